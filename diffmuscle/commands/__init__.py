@@ -1,0 +1,1 @@
+"""Subcommands of the `diffmuscle` command, one module each (see `diffmuscle.cli`)."""

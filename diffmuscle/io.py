@@ -1,0 +1,472 @@
+"""Reading and writing parameter sets and experiment folders (MODEL.md "Files").
+
+Every check raises `InputError` naming the file, trial, field or row. Every
+write is atomic: a file is written to a temporary name and renamed; a folder
+is built as a temporary sibling and renamed into place, so a failed run
+leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from .experiment import PROTOCOLS, Experiment, Trial
+from .params import Dynamic, FAngle, MuscleParams, Passive, PiecewiseVelocity, Recruitment, TwoLine
+
+__all__ = [
+    "InputError",
+    "params_from_dict",
+    "params_to_dict",
+    "read_params",
+    "read_param_file",
+    "write_params",
+    "read_experiment",
+    "write_experiment",
+    "atomic_file",
+    "atomic_dir",
+    "dumps_json",
+    "shipped_params",
+    "shipped_params_path",
+]
+
+CSV_COLUMNS = ("t_s", "pulse_width_us", "angle_deg", "torque_Nm")
+_T_TOL = 1e-6  # s: how far a row's t_s may sit from k*T_sp (CSV rounding)
+
+
+class InputError(ValueError):
+    """Bad input: the message names the file, trial, field or row."""
+
+
+# --------------------------------------------------------------------------- atomic writes
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside `path`; rename it to `path` on success."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Path]:
+    """Yield a temporary folder beside `path`; move it to `path` on success.
+
+    An existing `path` is replaced only once the new folder is complete.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise InputError(f"{path}: exists")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        yield tmp
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+            os.replace(path, old / "x")
+            os.replace(tmp, path)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+
+
+def dumps_json(obj: Any) -> str:
+    """JSON with an indent per object and lists of numbers kept on one line."""
+    text = json.dumps(obj, indent=2, allow_nan=False)
+    return re.sub(r"\[\s+([-0-9.eE+,\s]+?)\s+\]", lambda m: "[" + re.sub(r",\s+", ", ", m.group(1)) + "]", text)
+
+
+# --------------------------------------------------------------------------- validation helpers
+
+
+class _Where:
+    """Names a place in an input ('file: field a.b') for error messages."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def err(self, field: str, msg: str) -> InputError:
+        return InputError(f"{self.source}: {field}: {msg}")
+
+    def obj(self, d: Any, field: str, required: set[str], optional: set[str] = frozenset()) -> dict:
+        if not isinstance(d, dict):
+            raise self.err(field, f"must be a JSON object, got {type(d).__name__}")
+        missing = sorted(required - d.keys())
+        if missing:
+            raise self.err(field, f"missing field(s) {', '.join(missing)}")
+        unknown = sorted(d.keys() - required - optional)
+        if unknown:
+            raise self.err(field, f"unknown field(s) {', '.join(unknown)}; allowed: {', '.join(sorted(required | optional))}")
+        return d
+
+    def number(self, d: dict, key: str, field: str, lo=None, hi=None, lo_open=True, hi_open=True) -> float:
+        name = f"{field}.{key}" if field else key
+        x = d[key]
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise self.err(name, f"must be a number, got {x!r}")
+        x = float(x)
+        if not math.isfinite(x):
+            raise self.err(name, f"must be finite, got {x}")
+        if lo is not None and (x <= lo if lo_open else x < lo):
+            raise self.err(name, f"must be {'>' if lo_open else '>='} {lo}, got {x}")
+        if hi is not None and (x >= hi if hi_open else x > hi):
+            raise self.err(name, f"must be {'<' if hi_open else '<='} {hi}, got {x}")
+        return x
+
+    def numbers(self, d: dict, key: str, field: str, min_len: int = 2) -> np.ndarray:
+        name = f"{field}.{key}"
+        xs = d[key]
+        if not isinstance(xs, list) or len(xs) < min_len:
+            raise self.err(name, f"must be a list of at least {min_len} numbers")
+        for i, x in enumerate(xs):
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
+                raise self.err(f"{name}[{i}]", f"must be a finite number, got {x!r}")
+        return np.asarray(xs, dtype=float)
+
+    def increasing(self, xs: np.ndarray, name: str):
+        bad = np.nonzero(np.diff(xs) <= 0)[0]
+        if bad.size:
+            i = int(bad[0]) + 1
+            raise self.err(f"{name}[{i}]", f"knots must be strictly increasing ({xs[i - 1]} then {xs[i]})")
+
+
+# --------------------------------------------------------------------------- parameter sets
+
+_VELOCITY_FIELDS = {
+    "two_line": ({"kind", "h1", "h2_s_per_deg", "h3_s_per_deg"}, set()),
+    "dynamic": ({"kind", "h1", "h2_s_per_deg", "tau_s", "thr_deg_per_s"}, {"h3_s_per_deg"}),
+    "piecewise": ({"kind", "velocity_deg_per_s", "factor"}, set()),
+}
+
+
+def params_from_dict(d: Any, source: str = "<parameters>") -> MuscleParams:
+    """Validate a MODEL.md parameter object and build [`MuscleParams`][].
+
+    A ``"fit"`` block is allowed and ignored here (see `read_param_file`).
+    """
+    w = _Where(source)
+    w.obj(d, "parameters", {"T_sp_s", "a", "recruitment", "f_angle", "f_velocity", "passive"}, {"fit"})
+    T = w.number(d, "T_sp_s", "", lo=0)
+    a = w.number(d, "a", "", lo=0, hi=1)
+
+    rc = w.obj(d["recruitment"], "recruitment", {"pulse_width_us", "u"})
+    pw = w.numbers(rc, "pulse_width_us", "recruitment")
+    u = w.numbers(rc, "u", "recruitment")
+    if pw.shape != u.shape:
+        raise w.err("recruitment", f"pulse_width_us has {pw.size} knots, u has {u.size}")
+    if pw[0] < 0:
+        raise w.err("recruitment.pulse_width_us[0]", f"pulse widths must be >= 0, got {pw[0]}")
+    w.increasing(pw, "recruitment.pulse_width_us")
+    outside = np.nonzero((u < 0) | (u > 1))[0]
+    if outside.size:
+        i = int(outside[0])
+        raise w.err(f"recruitment.u[{i}]", f"must lie in [0, 1], got {u[i]}")
+    w.increasing(u, "recruitment.u")
+    if u[0] != 0 or u[-1] != 1:
+        raise w.err("recruitment.u", f"must run from 0 at threshold to 1 at saturation, got {u[0]} .. {u[-1]}")
+
+    fa = w.obj(d["f_angle"], "f_angle", {"angle_deg", "torque_Nm"})
+    ang = w.numbers(fa, "angle_deg", "f_angle")
+    tq = w.numbers(fa, "torque_Nm", "f_angle")
+    if ang.shape != tq.shape:
+        raise w.err("f_angle", f"angle_deg has {ang.size} knots, torque_Nm has {tq.size}")
+    w.increasing(ang, "f_angle.angle_deg")
+    neg = np.nonzero(tq < 0)[0]
+    if neg.size:
+        raise w.err(f"f_angle.torque_Nm[{int(neg[0])}]", f"must be >= 0, got {tq[neg[0]]}")
+
+    fvd = d["f_velocity"]
+    if not isinstance(fvd, dict) or "kind" not in fvd:
+        raise w.err("f_velocity", "must be an object with a kind (two_line, dynamic or piecewise)")
+    kind = fvd["kind"]
+    if kind not in _VELOCITY_FIELDS:
+        raise w.err("f_velocity.kind", f"must be one of {', '.join(_VELOCITY_FIELDS)}, got {kind!r}")
+    req, opt = _VELOCITY_FIELDS[kind]
+    w.obj(fvd, "f_velocity", req, opt)
+    if kind == "piecewise":
+        vk = w.numbers(fvd, "velocity_deg_per_s", "f_velocity")
+        fk = w.numbers(fvd, "factor", "f_velocity")
+        if vk.shape != fk.shape:
+            raise w.err("f_velocity", "velocity_deg_per_s and factor differ in length")
+        if vk[0] < 0:
+            raise w.err("f_velocity.velocity_deg_per_s[0]", f"must be >= 0, got {vk[0]}")
+        w.increasing(vk, "f_velocity.velocity_deg_per_s")
+        if np.any(fk < 0):
+            raise w.err("f_velocity.factor", "must be >= 0")
+        fvel = PiecewiseVelocity(vk, fk)
+    else:
+        h1 = w.number(fvd, "h1", "f_velocity", lo=0, hi=1)
+        h2 = w.number(fvd, "h2_s_per_deg", "f_velocity")
+        h3 = w.number(fvd, "h3_s_per_deg", "f_velocity") if "h3_s_per_deg" in fvd else None
+        if kind == "two_line":
+            if h3 <= h2:
+                raise w.err("f_velocity.h3_s_per_deg", f"must exceed h2_s_per_deg ({h2}) so the lines meet at v > 0, got {h3}")
+            fvel = TwoLine(h1, h2, h3)
+        else:
+            tau = w.number(fvd, "tau_s", "f_velocity", lo=0)
+            thr = w.number(fvd, "thr_deg_per_s", "f_velocity", lo=0, lo_open=False)
+            fvel = Dynamic(h1, h2, tau, thr, h3)
+
+    ps = w.obj(d["passive"], "passive", {"M_p0_Nm", "C_p_deg_per_Nm"})
+    passive = Passive(w.number(ps, "M_p0_Nm", "passive"), w.number(ps, "C_p_deg_per_Nm", "passive", lo=0))
+    return MuscleParams(T, a, Recruitment(pw, u), FAngle(ang, tq), fvel, passive)
+
+
+def _floats(x) -> list[float]:
+    return [float(v) for v in np.asarray(x).ravel()]
+
+
+def params_to_dict(params: MuscleParams, fit: dict | None = None) -> dict:
+    """The MODEL.md JSON object of a parameter set (plus a ``fit`` block)."""
+    fvel = params.f_velocity
+    if isinstance(fvel, TwoLine):
+        fvd = {"kind": "two_line", "h1": float(fvel.h1), "h2_s_per_deg": float(fvel.h2_s_per_deg), "h3_s_per_deg": float(fvel.h3_s_per_deg)}
+    elif isinstance(fvel, Dynamic):
+        fvd = {"kind": "dynamic", "h1": float(fvel.h1), "h2_s_per_deg": float(fvel.h2_s_per_deg)}
+        if fvel.h3_s_per_deg is not None:
+            fvd["h3_s_per_deg"] = float(fvel.h3_s_per_deg)
+        fvd.update(tau_s=float(fvel.tau_s), thr_deg_per_s=float(fvel.thr_deg_per_s))
+    elif isinstance(fvel, PiecewiseVelocity):
+        fvd = {"kind": "piecewise", "velocity_deg_per_s": _floats(fvel.velocity_deg_per_s), "factor": _floats(fvel.factor)}
+    else:
+        raise TypeError(f"cannot write velocity factor {type(fvel).__name__}")
+    d = {
+        "T_sp_s": float(params.T_sp_s),
+        "a": float(params.a),
+        "recruitment": {"pulse_width_us": _floats(params.recruitment.pulse_width_us), "u": _floats(params.recruitment.u)},
+        "f_angle": {"angle_deg": _floats(params.f_angle.angle_deg), "torque_Nm": _floats(params.f_angle.torque_Nm)},
+        "f_velocity": fvd,
+        "passive": {"M_p0_Nm": float(params.passive.M_p0_Nm), "C_p_deg_per_Nm": float(params.passive.C_p_deg_per_Nm)},
+    }
+    if fit is not None:
+        d["fit"] = fit
+    return d
+
+
+def _load_json(path: Path) -> Any:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: invalid JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
+
+
+def read_param_file(path: str | os.PathLike) -> tuple[MuscleParams, dict | None]:
+    """Read a parameter JSON file: the parameters and its ``fit`` block (or None)."""
+    path = Path(path)
+    d = _load_json(path)
+    params = params_from_dict(d, str(path))
+    return params, d.get("fit")
+
+
+def read_params(path: str | os.PathLike) -> MuscleParams:
+    """Read and validate a MODEL.md parameter JSON file."""
+    return read_param_file(path)[0]
+
+
+def write_params(path: str | os.PathLike, params: MuscleParams, fit: dict | None = None) -> None:
+    """Write a parameter set (and a fit block) as JSON, atomically."""
+    text = dumps_json(params_to_dict(params, fit)) + "\n"
+    with atomic_file(path) as tmp:
+        tmp.write_text(text)
+
+
+# --------------------------------------------------------------------------- experiments
+
+_LOAD_FORMS = (
+    ({"C_deg_per_Nm", "zeta", "f_n_hz", "phi_nom_deg"}, {"transform"}),
+    ({"I_Nm_s2_per_deg", "B_Nm_s_per_deg", "C_deg_per_Nm", "phi_nom_deg"}, {"transform"}),
+    ({"l1", "l2", "l3", "phi_nom_deg"}, set()),
+)
+
+
+def validate_load(spec: Any, w: _Where, field: str) -> dict:
+    """Check a load object against the three forms MODEL.md allows."""
+    if not isinstance(spec, dict):
+        raise w.err(field, "must be a JSON object")
+    keys = set(spec)
+    for req, opt in _LOAD_FORMS:
+        if req <= keys:
+            w.obj(spec, field, req, opt)
+            break
+    else:
+        raise w.err(field, "must give C_deg_per_Nm, zeta, f_n_hz, phi_nom_deg; or I_Nm_s2_per_deg, B_Nm_s_per_deg, C_deg_per_Nm, phi_nom_deg; or l1, l2, l3, phi_nom_deg")
+    positive = {"C_deg_per_Nm", "zeta", "f_n_hz", "I_Nm_s2_per_deg"}
+    for k in sorted(req):
+        w.number(spec, k, field, lo=0 if k in positive else None)
+    if "B_Nm_s_per_deg" in spec:
+        w.number(spec, "B_Nm_s_per_deg", field, lo=0)
+    if "transform" in spec and spec["transform"] not in ("impulse", "gain_matched"):
+        raise w.err(f"{field}.transform", f"must be impulse or gain_matched, got {spec['transform']!r}")
+    if "l1" in spec and abs(1.0 - spec["l1"] - spec["l2"]) < 1e-15:
+        raise w.err(field, "l1 + l2 = 1: the discrete load has no static equilibrium")
+    return spec
+
+
+def validate_plant(spec: Any, w: _Where, field: str) -> dict:
+    w.obj(spec, field, {"kind"}, {"n_sub"})
+    if spec["kind"] not in ("discrete", "continuous"):
+        raise w.err(f"{field}.kind", f"must be discrete or continuous, got {spec['kind']!r}")
+    if "n_sub" in spec and (not isinstance(spec["n_sub"], int) or isinstance(spec["n_sub"], bool) or spec["n_sub"] < 1):
+        raise w.err(f"{field}.n_sub", f"must be a positive integer, got {spec['n_sub']!r}")
+    return spec
+
+
+def _read_trial_csv(path: Path, T_sp: float, where: str) -> dict[str, np.ndarray]:
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except FileNotFoundError:
+        raise InputError(f"{where}: file {path} not found") from None
+    if not rows:
+        raise InputError(f"{path}: empty file (expected a header t_s, pulse_width_us|u, angle_deg, torque_Nm)")
+    header = [h.strip() for h in rows[0]]
+    stim = "u" if "u" in header else "pulse_width_us"
+    needed = ("t_s", stim, "angle_deg", "torque_Nm")
+    missing = [c for c in needed if c not in header]
+    if missing:
+        raise InputError(f"{path}: missing column(s) {', '.join(missing)}; header is {', '.join(header)}")
+    if "u" in header and "pulse_width_us" in header:
+        raise InputError(f"{path}: give either a u or a pulse_width_us column, not both")
+    unknown = [c for c in header if c not in needed]
+    if unknown:
+        raise InputError(f"{path}: unknown column(s) {', '.join(unknown)}")
+    idx = [header.index(c) for c in needed]
+    data = np.empty((len(rows) - 1, 4))
+    for r, row in enumerate(rows[1:]):
+        line = r + 2  # 1-based file line, after the header
+        if len(row) != len(header):
+            raise InputError(f"{path}: row {line}: {len(row)} values, header has {len(header)}")
+        for j, i in enumerate(idx):
+            try:
+                data[r, j] = float(row[i])
+            except ValueError:
+                raise InputError(f"{path}: row {line}, column {needed[j]}: not a number: {row[i]!r}") from None
+    if data.shape[0] < 1:
+        raise InputError(f"{path}: no samples")
+    bad = np.nonzero(~np.isfinite(data))
+    if bad[0].size:
+        r, j = int(bad[0][0]), int(bad[1][0])
+        raise InputError(f"{path}: row {r + 2}, column {needed[j]}: {data[r, j]} (NaN or infinite)")
+    k = np.arange(data.shape[0])
+    off = np.nonzero(np.abs(data[:, 0] - k * T_sp) > _T_TOL)[0]
+    if off.size:
+        r = int(off[0])
+        raise InputError(f"{path}: row {r + 2}: t_s = {data[r, 0]} but sample {r} must be at k*T_sp = {r * T_sp:g} s")
+    if stim == "pulse_width_us":
+        neg = np.nonzero(data[:, 1] < 0)[0]
+        if neg.size:
+            r = int(neg[0])
+            raise InputError(f"{path}: row {r + 2}, column pulse_width_us: {data[r, 1]} < 0")
+    else:
+        out = np.nonzero((data[:, 1] < 0) | (data[:, 1] > 1))[0]
+        if out.size:
+            r = int(out[0])
+            raise InputError(f"{path}: row {r + 2}, column u: {data[r, 1]} outside [0, 1]")
+    return {"t_s": data[:, 0], stim: data[:, 1], "angle_deg": data[:, 2], "torque_Nm": data[:, 3]}
+
+
+def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None) -> Experiment:
+    """Read an experiment folder (``experiment.json`` and one CSV per trial).
+
+    `T_sp_s`, if given (from a parameter file), must agree with the folder's.
+    """
+    folder = Path(folder)
+    jpath = folder / "experiment.json"
+    d = _load_json(jpath)
+    w = _Where(str(jpath))
+    w.obj(d, "experiment", {"T_sp_s", "trials"})
+    T = w.number(d, "T_sp_s", "", lo=0)
+    if T_sp_s is not None and abs(T - T_sp_s) > 1e-12:
+        raise InputError(f"{jpath}: T_sp_s = {T} s disagrees with the parameters' T_sp_s = {T_sp_s} s")
+    if not isinstance(d["trials"], list) or not d["trials"]:
+        raise w.err("trials", "must be a non-empty list")
+    trials, names = [], set()
+    for i, td in enumerate(d["trials"]):
+        name = td.get("name", f"#{i}") if isinstance(td, dict) else f"#{i}"
+        field = f"trials[{i}] ({name})"
+        w.obj(td, field, {"name", "protocol", "file"}, {"load", "plant"})
+        if name in names:
+            raise w.err(field, f"duplicate trial name {name!r}")
+        names.add(name)
+        if td["protocol"] not in PROTOCOLS:
+            raise w.err(f"{field}.protocol", f"must be one of {', '.join(PROTOCOLS)}, got {td['protocol']!r}")
+        if td["protocol"] == "load" and "load" not in td:
+            raise w.err(field, "a load trial needs a load")
+        if td["protocol"] != "load" and "load" in td:
+            raise w.err(f"{field}.load", f"only load trials take a load ({td['protocol']} trial)")
+        load = validate_load(td["load"], w, f"{field}.load") if "load" in td else None
+        plant = validate_plant(td["plant"], w, f"{field}.plant") if "plant" in td else None
+        if plant is not None and plant["kind"] == "continuous" and load is not None and "l1" in load:
+            raise w.err(f"{field}.plant", "a direct l1, l2, l3 load cannot drive the continuous plant")
+        cols = _read_trial_csv(folder / td["file"], T, f"{jpath}: {field}")
+        trials.append(Trial(name=name, protocol=td["protocol"], file=td["file"], load=load, plant=plant, **cols))
+    return Experiment(T, tuple(trials))
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))
+
+
+def write_experiment(folder: str | os.PathLike, experiment: Experiment, overwrite: bool = True) -> None:
+    """Write an experiment folder atomically (a temporary folder, then rename)."""
+    meta = {"T_sp_s": float(experiment.T_sp_s), "trials": []}
+    for t in experiment.trials:
+        td = {"name": t.name, "protocol": t.protocol, "file": t.file}
+        if t.load is not None:
+            td["load"] = t.load
+        if t.plant is not None:
+            td["plant"] = t.plant
+        meta["trials"].append(td)
+    with atomic_dir(folder, overwrite=overwrite) as tmp:
+        (tmp / "experiment.json").write_text(dumps_json(meta) + "\n")
+        for t in experiment.trials:
+            stim_name, stim = ("u", t.u) if t.u is not None else ("pulse_width_us", t.pulse_width_us)
+            cols = (t.t_s, stim, t.angle_deg, t.torque_Nm)
+            lines = [f"t_s,{stim_name},angle_deg,torque_Nm"]
+            lines += [",".join(_fmt(c[k]) for c in cols) for k in range(t.n_samples)]
+            (tmp / t.file).write_text("\n".join(lines) + "\n")
+
+
+
+def shipped_params_path(name: str) -> Path:
+    """Path of a parameter set shipped in `fits/` (e.g. ``"cat_soleus_default"``).
+
+    Found in the installed package (``diffmuscle/_fits``) or, in a source
+    checkout, in the repository's ``fits/`` folder.
+    """
+    here = Path(__file__).resolve().parent
+    for folder in (here / "_fits", here.parent / "fits"):
+        p = folder / f"{name}.json"
+        if p.exists():
+            return p
+    raise InputError(f"no shipped parameter set named {name!r} (looked in {here / '_fits'} and {here.parent / 'fits'})")
+
+
+def shipped_params(name: str = "cat_soleus_default") -> MuscleParams:
+    """Read a shipped parameter set; see `shipped_params_path`."""
+    return read_params(shipped_params_path(name))

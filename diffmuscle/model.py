@@ -1,0 +1,87 @@
+"""The paper's explicit discrete model: one step of MODEL.md "One step of the
+simulator", for the imposed (and isometric) protocol and for the load protocol.
+
+State before sample k: ``(A_{k-1}, A_{k-2}, phi_{k-1}, phi_{k-2}, M_{k-1},
+s_{k-1})``; the step takes ``u_{k-1}`` (and, imposed, ``phi_k``) and returns
+the state before sample k+1 with the sample's outputs. The response at k
+therefore depends on u_0 .. u_{k-1} only.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import Array
+
+from .load import DiscreteLoad
+from .params import MuscleParams
+
+__all__ = ["Sample", "DiscreteState", "muscle_torque", "init_imposed", "step_imposed", "init_load", "step_load"]
+
+
+class Sample(NamedTuple):
+    """What one sample reports. Leaves are arrays of any batch shape; a
+    simulation returns them stacked over time (leading axis N).
+
+    - `angle_deg`: phi_k.
+    - `torque_Nm`: total torque M_k = active + passive.
+    - `activation`: A_k.
+    - `velocity_deg_per_s`: v_k (the difference quotient (4) for the discrete
+      model; the last substep's velocity for the continuous plant).
+    - `fv`: the velocity factor fv_k.
+    """
+
+    angle_deg: Array
+    torque_Nm: Array
+    activation: Array
+    velocity_deg_per_s: Array
+    fv: Array
+
+
+class DiscreteState(NamedTuple):
+    """State of the discrete model before sample k (see module docstring)."""
+
+    A1: Array
+    A2: Array
+    phi1_deg: Array
+    phi2_deg: Array
+    M1_Nm: Array
+    s1_s: Array
+
+
+def muscle_torque(params: MuscleParams, activation: Array, angle_deg: Array, fv: Array) -> Array:
+    """Eqs. (1), (5), (6): ``A*f_angle(phi)*fv + M_p0 - phi/C_p`` in N*m."""
+    return activation * params.f_angle(angle_deg) * fv + params.passive(angle_deg)
+
+
+def _rest_state(params: MuscleParams, phi_deg: Array) -> DiscreteState:
+    phi = jnp.asarray(phi_deg, dtype=jnp.result_type(phi_deg, params.a))
+    zero = jnp.zeros_like(phi)
+    return DiscreteState(zero, zero, phi, phi, params.passive(phi), jnp.full_like(phi, jnp.inf))
+
+
+def init_imposed(params: MuscleParams, angle0_deg: Array) -> DiscreteState:
+    """At rest with ``phi_{-1} = phi_{-2} = phi_0`` (so v_0 = 0)."""
+    return _rest_state(params, angle0_deg)
+
+
+def init_load(params: MuscleParams, load: DiscreteLoad) -> DiscreteState:
+    """At rest at the static equilibrium of the discrete load, gain l3/(1-l1-l2)."""
+    return _rest_state(params, load.rest_angle_deg(params.passive.M_p0_Nm, params.passive.C_p_deg_per_Nm))
+
+
+def step_imposed(params: MuscleParams, state: DiscreteState, u_prev: Array, angle_deg: Array) -> tuple[DiscreteState, Sample]:
+    """Steps 2-6 for sample k with the angle ``phi_k`` given; ``u_prev = u_{k-1}``."""
+    A = params.activation_step(state.A1, state.A2, u_prev)
+    v = (angle_deg - state.phi1_deg) / params.T_sp_s
+    fv, s = params.f_velocity(v, state.s1_s, params.T_sp_s)
+    M = muscle_torque(params, A, angle_deg, fv)
+    new = DiscreteState(A, state.A1, angle_deg, state.phi1_deg, M, s)
+    return new, Sample(angle_deg, M, A, v, fv)
+
+
+def step_load(params: MuscleParams, load: DiscreteLoad, state: DiscreteState, u_prev: Array) -> tuple[DiscreteState, Sample]:
+    """Steps 1-6 for sample k: the angle from the discrete load (8), then as imposed."""
+    phi = load.step(state.phi1_deg, state.phi2_deg, state.M1_Nm)
+    return step_imposed(params, state, u_prev, phi)

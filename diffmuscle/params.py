@@ -1,0 +1,313 @@
+"""Parameter Modules of the muscle-skeleton system (MODEL.md, "Parameters").
+
+Every fit-able number is a JAX array leaf (``eqx.field(converter=jnp.asarray)``)
+so that ``jax.grad``, ``jax.vmap`` and ``eqx.filter_jit`` see it as data: a new
+value never recompiles. Strings and knot counts are the only static parts.
+
+Units are carried by the field names: s, deg, deg/s, N*m, deg/(N*m), us.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+from jax import Array
+
+from ._piecewise import hinge_interp
+
+__all__ = [
+    "Recruitment",
+    "FAngle",
+    "AbstractVelocityFactor",
+    "TwoLine",
+    "Dynamic",
+    "PiecewiseVelocity",
+    "Passive",
+    "MuscleParams",
+]
+
+
+def _array(x) -> Array:
+    return jnp.asarray(x)
+
+
+class Recruitment(eqx.Module):
+    """Recruitment curve R_c (eq. 3): pulse width (us) -> recruitment u in [0, 1].
+
+    Monotone piecewise linear through the knots; u = 0 at and below the first
+    knot (the threshold), 1 at and above the last (saturation).
+
+    **Fields:**
+    - `pulse_width_us`: knots, shape `(n,)`, strictly increasing.
+    - `u`: recruitment at the knots, shape `(n,)`, strictly increasing from 0 to 1.
+
+    ```python
+    rc = Recruitment([50.0, 200.0], [0.0, 1.0])
+    rc(125.0)          # 0.5
+    rc.inverse(0.5)    # 125.0
+    ```
+    """
+
+    pulse_width_us: Array = eqx.field(converter=_array)
+    u: Array = eqx.field(converter=_array)
+
+    def __call__(self, pulse_width_us: Array) -> Array:
+        """u for a pulse width (any shape, us)."""
+        return hinge_interp(pulse_width_us, self.pulse_width_us, self.u)
+
+    def inverse(self, u: Array) -> Array:
+        """Pulse width (us) for a recruitment level; u is clipped to [0, 1] first,
+        so ``inverse(0)`` is the threshold (first knot), not 0 us."""
+        return hinge_interp(jnp.clip(u, 0.0, 1.0), self.u, self.pulse_width_us)
+
+
+class FAngle(eqx.Module):
+    """Angle-torque relation f_angle: maximal active torque (N*m) against angle.
+
+    Piecewise linear through the knots, constant beyond the end knots.
+
+    **Fields:**
+    - `angle_deg`: knots, shape `(n,)`, strictly increasing.
+    - `torque_Nm`: maximal active torque at the knots, shape `(n,)`, >= 0.
+    """
+
+    angle_deg: Array = eqx.field(converter=_array)
+    torque_Nm: Array = eqx.field(converter=_array)
+
+    def __call__(self, angle_deg: Array) -> Array:
+        """f_angle(angle) in N*m (any shape)."""
+        return hinge_interp(angle_deg, self.angle_deg, self.torque_Nm)
+
+
+def _exp_neg_ratio(s: Array, tau: Array) -> Array:
+    """exp(-s/tau) that is 0 at s = +inf with a finite gradient in tau.
+
+    The plain form gives d/dtau = exp(-inf)*inf/tau^2 = nan at s = +inf (the
+    rest state); the double-where keeps both branches finite.
+    """
+    finite = jnp.isfinite(s)
+    safe_s = jnp.where(finite, s, 0.0)
+    return jnp.where(finite, jnp.exp(-safe_s / tau), 0.0)
+
+
+class AbstractVelocityFactor(eqx.Module):
+    """Angular-velocity factor fv: the third factor of the muscle torque (eq. 1).
+
+    A factor has one state scalar `s` (the time since the velocity was last
+    above the threshold, for `dynamic`; carried unchanged by the others).
+
+    Concrete factors implement:
+    - `__call__(v, s_prev, dt) -> (fv, s)`: the factor at velocity `v` (deg/s)
+      after a step of `dt` seconds from state `s_prev`, and the new state.
+      The discrete model calls it with dt = T_sp; the continuous plant with
+      the substep h.
+    - `pieces(s_prev, dt) -> (lo, hi, c0, c1)`: fv as candidate linear pieces
+      `c0 + c1*v` on `lo < v <= hi` (arrays of shape `(P,)`), used by the
+      continuous plant's exact implicit solve. A piece counts where it lies
+      in its interval and is the active one (it equals ``__call__``).
+    - `fallback_velocity`: the velocity used when no piece holds a root
+      (the jump of `dynamic` at its threshold).
+    """
+
+    kind: ClassVar[str]
+
+    @abc.abstractmethod
+    def __call__(self, v: Array, s_prev: Array, dt: Array) -> tuple[Array, Array]:
+        raise NotImplementedError
+
+    @abc.abstractmethod
+    def pieces(self, s_prev: Array, dt: Array) -> tuple[Array, Array, Array, Array]:
+        raise NotImplementedError
+
+    @property
+    @abc.abstractmethod
+    def fallback_velocity(self) -> Array:
+        raise NotImplementedError
+
+    @property
+    @abc.abstractmethod
+    def damping_slope_s_per_deg(self) -> Array | None:
+        """Slope of the factor's decrease with shortening velocity (s/deg),
+        used for the discrete model's stability warning; None if unknown."""
+        raise NotImplementedError
+
+
+class TwoLine(AbstractVelocityFactor):
+    """The paper's original velocity factor (Fig. 10): fv = 1 for v <= 0, else
+    ``max(1 - h3*v, h1 - h2*v, 0)``; the lines meet at ``(1-h1)/(h3-h2)``.
+
+    **Fields:** `h1` (-), `h2_s_per_deg`, `h3_s_per_deg` (s/deg).
+    """
+
+    kind: ClassVar[str] = "two_line"
+    h1: Array = eqx.field(converter=_array)
+    h2_s_per_deg: Array = eqx.field(converter=_array)
+    h3_s_per_deg: Array = eqx.field(converter=_array)
+
+    def __call__(self, v, s_prev, dt):
+        line = jnp.maximum(
+            jnp.maximum(1.0 - self.h3_s_per_deg * v, self.h1 - self.h2_s_per_deg * v),
+            0.0,
+        )
+        return jnp.where(v <= 0.0, 1.0, line), s_prev
+
+    def pieces(self, s_prev, dt):
+        inf = jnp.inf
+        zero = jnp.zeros_like(self.h1)
+        one = jnp.ones_like(self.h1)
+        lo = jnp.stack([-inf * one, zero, zero, zero])
+        hi = jnp.stack([zero, inf * one, inf * one, inf * one])
+        c0 = jnp.stack([one, one, self.h1, zero])
+        c1 = jnp.stack([zero, -self.h3_s_per_deg, -self.h2_s_per_deg, zero])
+        return lo, hi, c0, c1
+
+    @property
+    def fallback_velocity(self):
+        return jnp.zeros_like(self.h1)
+
+    @property
+    def damping_slope_s_per_deg(self):
+        return self.h3_s_per_deg
+
+
+class Dynamic(AbstractVelocityFactor):
+    """The paper's modified velocity factor (eq. 19).
+
+    If ``v > thr``: ``fv = max(h1 - h2*v, 0)`` and ``s = 0``; otherwise
+    ``s = s_prev + dt`` and ``fv = 1 - (1-h1)*exp(-s/tau)``, for every
+    ``v <= thr``, lengthening included (MODEL.md's choice). ``s = +inf``
+    (rest) gives fv = 1.
+
+    **Fields:** `h1` (-), `h2_s_per_deg` (s/deg), `tau_s` (s),
+    `thr_deg_per_s` (deg/s), and optionally `h3_s_per_deg` (kept for
+    reference and the stability warning; not used by the factor).
+    """
+
+    kind: ClassVar[str] = "dynamic"
+    h1: Array = eqx.field(converter=_array)
+    h2_s_per_deg: Array = eqx.field(converter=_array)
+    tau_s: Array = eqx.field(converter=_array)
+    thr_deg_per_s: Array = eqx.field(converter=_array)
+    h3_s_per_deg: Array | None = eqx.field(default=None, converter=lambda x: None if x is None else jnp.asarray(x))
+
+    def recovery(self, s: Array) -> Array:
+        """The below-threshold factor ``1 - (1-h1)*exp(-s/tau)``."""
+        return 1.0 - (1.0 - self.h1) * _exp_neg_ratio(s, self.tau_s)
+
+    def __call__(self, v, s_prev, dt):
+        above = v > self.thr_deg_per_s
+        s_below = s_prev + dt
+        fv = jnp.where(
+            above,
+            jnp.maximum(self.h1 - self.h2_s_per_deg * v, 0.0),
+            self.recovery(s_below),
+        )
+        return fv, jnp.where(above, 0.0, s_below)
+
+    def pieces(self, s_prev, dt):
+        inf = jnp.inf
+        one = jnp.ones_like(self.h1)
+        zero = jnp.zeros_like(self.h1)
+        thr = self.thr_deg_per_s * one
+        lo = jnp.stack([-inf * one, thr, thr])
+        hi = jnp.stack([thr, inf * one, inf * one])
+        c0 = jnp.stack([self.recovery(s_prev + dt) * one, self.h1 * one, zero])
+        c1 = jnp.stack([zero, -self.h2_s_per_deg * one, zero])
+        return lo, hi, c0, c1
+
+    @property
+    def fallback_velocity(self):
+        return self.thr_deg_per_s
+
+    @property
+    def damping_slope_s_per_deg(self):
+        return self.h3_s_per_deg
+
+
+class PiecewiseVelocity(AbstractVelocityFactor):
+    """A free-form velocity factor for fitting: fv = 1 for v <= 0; for v > 0
+    linear interpolation over the knots, constant beyond the end knots.
+
+    **Fields:**
+    - `velocity_deg_per_s`: knots, shape `(m,)`, strictly increasing, first >= 0.
+    - `factor`: fv at the knots, shape `(m,)`, >= 0.
+    """
+
+    kind: ClassVar[str] = "piecewise"
+    velocity_deg_per_s: Array = eqx.field(converter=_array)
+    factor: Array = eqx.field(converter=_array)
+
+    def __call__(self, v, s_prev, dt):
+        fv = hinge_interp(v, self.velocity_deg_per_s, self.factor)
+        return jnp.where(v <= 0.0, 1.0, fv), s_prev
+
+    def pieces(self, s_prev, dt):
+        x, f = self.velocity_deg_per_s, self.factor
+        inf = jnp.full((1,), jnp.inf, x.dtype)
+        slopes = jnp.diff(f) / jnp.diff(x)
+        zero1 = jnp.zeros((1,), x.dtype)
+        # (-inf, 0]: 1;  (0, x0]: f0;  (x_i, x_{i+1}]: lines;  (x_{m-1}, inf): f_{m-1}
+        lo = jnp.concatenate([-inf, zero1, x[:-1], x[-1:]])
+        hi = jnp.concatenate([zero1, x[:1], x[1:], inf])
+        c0 = jnp.concatenate([zero1 + 1.0, f[:1], f[:-1] - slopes * x[:-1], f[-1:]])
+        c1 = jnp.concatenate([zero1, zero1, slopes, zero1])
+        return lo, hi, c0, c1
+
+    @property
+    def fallback_velocity(self):
+        return jnp.zeros((), self.velocity_deg_per_s.dtype)
+
+    @property
+    def damping_slope_s_per_deg(self):
+        slopes = jnp.diff(self.factor) / jnp.diff(self.velocity_deg_per_s)
+        return jnp.max(-slopes)
+
+
+class Passive(eqx.Module):
+    """Linear passive torque (eq. 6): ``M_p = M_p0 - angle/C_p`` (N*m).
+
+    **Fields:** `M_p0_Nm` (N*m, the passive torque at angle 0),
+    `C_p_deg_per_Nm` (> 0, deg/(N*m)).
+    """
+
+    M_p0_Nm: Array = eqx.field(converter=_array)
+    C_p_deg_per_Nm: Array = eqx.field(converter=_array)
+
+    def __call__(self, angle_deg: Array) -> Array:
+        return self.M_p0_Nm - angle_deg / self.C_p_deg_per_Nm
+
+
+class MuscleParams(eqx.Module):
+    """A complete parameter set of the three-factor muscle model.
+
+    **Fields:**
+    - `T_sp_s`: stimulus period = time step (s).
+    - `a`: activation pole of eq. (2), 0 < a < 1.
+    - `recruitment`: [`Recruitment`][].
+    - `f_angle`: [`FAngle`][].
+    - `f_velocity`: a velocity factor ([`TwoLine`][], [`Dynamic`][],
+      [`PiecewiseVelocity`][]).
+    - `passive`: [`Passive`][].
+
+    Read and write with `diffmuscle.io.read_params` / `write_params`.
+    """
+
+    T_sp_s: Array = eqx.field(converter=_array)
+    a: Array = eqx.field(converter=_array)
+    recruitment: Recruitment
+    f_angle: FAngle
+    f_velocity: AbstractVelocityFactor
+    passive: Passive
+
+    @property
+    def f_an_hz(self) -> Array:
+        """Activation bandwidth ``-ln(a)/(2*pi*T_sp)`` in Hz."""
+        return -jnp.log(self.a) / (2.0 * jnp.pi * self.T_sp_s)
+
+    def activation_step(self, A1: Array, A2: Array, u_prev: Array) -> Array:
+        """Eq. (2): ``A_k = 2a*A_{k-1} - a^2*A_{k-2} + (1-a)^2*u_{k-1}``."""
+        a = self.a
+        return 2.0 * a * A1 - a * a * A2 + (1.0 - a) ** 2 * u_prev

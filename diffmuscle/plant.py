@@ -1,0 +1,185 @@
+"""Plants: what produces the angle in a load trial.
+
+- [`DiscretePlant`][]: the paper's explicit model (eq. 8 closed on eq. 1-6).
+  Often unstable against a light load (MODEL.md, "Stability").
+- [`ContinuousPlant`][]: the load ODE (7) coupled with the muscle, integrated
+  with `n_sub` implicit-Euler substeps per stimulus period, each solved
+  exactly on the pieces of the (piecewise-linear) velocity factor.
+
+A plant has three pure functions, all usable under jit, vmap and grad:
+``prepare(params, load)`` (once per trial: discretise, check),
+``init(params, prepared)`` (the rest state) and
+``step(params, prepared, state, u_prev) -> (state, Sample)`` (one sample).
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import ClassVar, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from . import model
+from .load import AnyLoad, DiscreteLoad, SecondOrderLoad, discretise
+from .model import Sample, muscle_torque
+from .params import AbstractVelocityFactor, MuscleParams
+
+__all__ = ["AbstractPlant", "DiscretePlant", "ContinuousPlant", "ContinuousState", "implicit_velocity", "substep_residual"]
+
+
+class AbstractPlant(eqx.Module):
+    """Interface of a plant; see the module docstring."""
+
+    kind: ClassVar[str]
+
+    @abc.abstractmethod
+    def prepare(self, params: MuscleParams, load: AnyLoad):
+        raise NotImplementedError
+
+    @abc.abstractmethod
+    def init(self, params: MuscleParams, prepared):
+        raise NotImplementedError
+
+    @abc.abstractmethod
+    def step(self, params: MuscleParams, prepared, state, u_prev: Array):
+        raise NotImplementedError
+
+    @abc.abstractmethod
+    def rest_angle_deg(self, params: MuscleParams, prepared) -> Array:
+        raise NotImplementedError
+
+
+class DiscretePlant(AbstractPlant):
+    """The paper's discrete model as a plant. A `SecondOrderLoad` is
+    discretised by its own `transform`; a `DiscreteLoad` is used as given."""
+
+    kind: ClassVar[str] = "discrete"
+
+    def prepare(self, params, load):
+        return discretise(load, params.T_sp_s)
+
+    def init(self, params, prepared: DiscreteLoad):
+        return model.init_load(params, prepared)
+
+    def step(self, params, prepared: DiscreteLoad, state, u_prev):
+        return model.step_load(params, prepared, state, u_prev)
+
+    def rest_angle_deg(self, params, prepared: DiscreteLoad):
+        return prepared.rest_angle_deg(params.passive.M_p0_Nm, params.passive.C_p_deg_per_Nm)
+
+
+class ContinuousState(NamedTuple):
+    """State of the continuous plant at t_{k-1}: activations ``A_{k-1}``,
+    ``A_{k-2}`` and the load's ``phi``, ``v`` and the velocity factor's ``s``."""
+
+    A1: Array
+    A2: Array
+    phi_deg: Array
+    v_deg_per_s: Array
+    s_s: Array
+
+
+def _implicit_coefficients(params: MuscleParams, load: SecondOrderLoad, phi_n, v_n, h):
+    # I*(v - v_n)/h + B*v + (phi_n + h*v - phi_nom)/C
+    #   = K*fv(v) + M_p0 - (phi_n + h*v)/C_p     rearranged as  alpha*v + beta = K*fv(v)
+    I, B, C = load.I_Nm_s2_per_deg, load.B_Nm_s_per_deg, load.C_deg_per_Nm
+    C_p = params.passive.C_p_deg_per_Nm
+    alpha = I / h + B + h / C + h / C_p
+    beta = -I * v_n / h + (phi_n - load.phi_nom_deg) / C - params.passive.M_p0_Nm + phi_n / C_p
+    return alpha, beta
+
+
+def implicit_velocity(fvel: AbstractVelocityFactor, alpha, beta, K, s_n, h):
+    """Solve ``alpha*v + beta = K*fv(v)`` exactly, piece by piece.
+
+    On each linear piece ``c0 + c1*v`` of fv the root is
+    ``(K*c0 - beta)/(alpha - K*c1)``; a root counts if it lies in its piece
+    and that piece is the active one there. The smallest such root is taken
+    (several exist only for a rising factor, h2 < 0); if none exists (the
+    jump of `dynamic` at thr) ``v = fallback_velocity``.
+
+    **Returns:** ``(v, fv, s)``, the velocity (deg/s), the factor there and
+    the factor's new state.
+    """
+    lo, hi, c0, c1 = fvel.pieces(s_n, h)
+    denom = alpha - K * c1
+    ok_denom = denom > 0.0
+    root = (K * c0 - beta) / jnp.where(ok_denom, denom, 1.0)
+    fv_at, _ = fvel(root, s_n, h)
+    tol = 64.0 * jnp.finfo(jnp.result_type(root)).eps
+    valid = ok_denom & (root > lo) & (root <= hi) & (c0 + c1 * root >= fv_at - tol * (1.0 + jnp.abs(fv_at)))
+    v = jnp.min(jnp.where(valid, root, jnp.inf))
+    v = jnp.where(jnp.any(valid), v, fvel.fallback_velocity)
+    fv, s = fvel(v, s_n, h)
+    return v, fv, s
+
+
+def substep_residual(params: MuscleParams, load: SecondOrderLoad, A, phi_n, v_n, s_n, h, v):
+    """Residual (N*m) of the implicit substep equation at a velocity ``v``."""
+    alpha, beta = _implicit_coefficients(params, load, phi_n, v_n, h)
+    fv, _ = params.f_velocity(v, s_n, h)
+    return alpha * v + beta - A * params.f_angle(phi_n) * fv
+
+
+class ContinuousPlant(AbstractPlant):
+    """The physical plant: load ODE (7) and muscle, implicit Euler in the
+    velocity with `n_sub` substeps per stimulus period (default 10: the
+    paper's 100 Hz load at T_sp = 0.1 s). Needs a `SecondOrderLoad`.
+
+    Within period k the activation is A_k; the sample at t_k reports phi_k and
+    ``M_k = A_k*f_angle(phi_k)*fv_k + M_p0 - phi_k/C_p`` with fv_k from the
+    last substep's solve (1 at rest).
+    """
+
+    kind: ClassVar[str] = "continuous"
+    n_sub: int = eqx.field(default=10, static=True)
+
+    def __check_init__(self):
+        if not isinstance(self.n_sub, int) or self.n_sub < 1:
+            raise ValueError(f"n_sub must be a positive integer, got {self.n_sub!r}")
+
+    def prepare(self, params, load):
+        if not isinstance(load, SecondOrderLoad):
+            raise ValueError(
+                "the continuous plant needs a load given as (I, B, C, phi_nom) or (C, zeta, f_n, phi_nom); "
+                "a direct (l1, l2, l3) load cannot drive it"
+            )
+        return load
+
+    def rest_angle_deg(self, params, prepared: SecondOrderLoad):
+        return prepared.rest_angle_deg(params.passive.M_p0_Nm, params.passive.C_p_deg_per_Nm)
+
+    def init(self, params, prepared: SecondOrderLoad):
+        phi = self.rest_angle_deg(params, prepared)
+        phi = jnp.asarray(phi, jnp.result_type(phi, params.a))
+        zero = jnp.zeros_like(phi)
+        return ContinuousState(zero, zero, phi, zero, jnp.full_like(phi, jnp.inf))
+
+    def substeps(self, params, load: SecondOrderLoad, A, phi, v, s):
+        """Integrate one stimulus period at activation A from ``(phi, v, s)``.
+
+        **Returns:** ``(phi, v, s, fv)`` at the period's end.
+        """
+        h = params.T_sp_s / self.n_sub
+        fvel = params.f_velocity
+
+        def sub(carry, _):
+            phi_n, v_n, s_n, _fv = carry
+            alpha, beta = _implicit_coefficients(params, load, phi_n, v_n, h)
+            K = A * params.f_angle(phi_n)
+            v_new, fv, s_new = implicit_velocity(fvel, alpha, beta, K, s_n, h)
+            return (phi_n + h * v_new, v_new, s_new, fv), None
+
+        init = (phi, v, s, jnp.ones_like(phi))
+        (phi, v, s, fv), _ = jax.lax.scan(sub, init, None, length=self.n_sub, unroll=min(self.n_sub, 10))
+        return phi, v, s, fv
+
+    def step(self, params, prepared: SecondOrderLoad, state: ContinuousState, u_prev):
+        # Period k-1 runs at A_{k-1} and ends at t_k with phi_k.
+        phi, v, s, fv = self.substeps(params, prepared, state.A1, state.phi_deg, state.v_deg_per_s, state.s_s)
+        A = params.activation_step(state.A1, state.A2, u_prev)
+        M = muscle_torque(params, A, phi, fv)
+        return ContinuousState(A, state.A1, phi, v, s), Sample(phi, M, A, v, fv)

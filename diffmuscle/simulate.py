@@ -1,0 +1,129 @@
+"""Simulation entry points: one `lax.scan` over samples under `eqx.filter_jit`.
+
+Every function takes arrays of one trial; batch with ``eqx.filter_vmap``
+(parameter sets, loads and inputs may all carry a batch axis). Only array
+shapes, the plant's kind/`n_sub` and `unroll` are static: new values never
+recompile.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from . import model
+from .load import AnyLoad, DiscreteLoad
+from .model import Sample
+from .params import MuscleParams
+from .plant import AbstractPlant, ContinuousPlant, DiscretePlant
+
+__all__ = ["simulate_imposed", "simulate_load", "previous_inputs", "discrete_loop_gain", "StabilityWarning"]
+
+
+class StabilityWarning(UserWarning):
+    """The simulated system is likely to run away or go into a limit cycle."""
+
+
+def previous_inputs(u: Array) -> Array:
+    """``u_{k-1}`` for k = 0..N-1 along the last axis, with ``u_{-1} = 0``."""
+    return jnp.concatenate([jnp.zeros_like(u[..., :1]), u[..., :-1]], axis=-1)
+
+
+@eqx.filter_jit
+def _simulate_imposed(params, angle_deg, u, unroll):
+    def body(state, x):
+        return model.step_imposed(params, state, *x)
+
+    state = model.init_imposed(params, angle_deg[0])
+    _, out = jax.lax.scan(body, state, (previous_inputs(u), angle_deg), unroll=unroll)
+    return out
+
+
+def simulate_imposed(params: MuscleParams, angle_deg: Array, u: Array, *, unroll: int = 1) -> Sample:
+    """Isometric / imposed protocol: the angle is given, the torque simulated.
+
+    **Arguments:**
+    - `params`: a [`MuscleParams`][].
+    - `angle_deg`: imposed angle phi_k, shape `(N,)` (constant for isometric).
+    - `u`: recruitment u_k, shape `(N,)` (use ``params.recruitment(pw)`` for
+      pulse widths).
+
+    **Returns:** a [`Sample`][] of arrays of shape `(N,)`. This is also the
+    teacher-forced model of a load trial, given its recorded angles.
+
+    ```python
+    out = simulate_imposed(params, jnp.full(60, 90.0), jnp.full(60, 0.5))
+    out.torque_Nm
+    ```
+    """
+    return _simulate_imposed(params, jnp.asarray(angle_deg), jnp.asarray(u), unroll)
+
+
+@eqx.filter_jit
+def _simulate_load(params, load, u, plant, unroll):
+    prepared = plant.prepare(params, load)
+
+    def body(state, u_prev):
+        return plant.step(params, prepared, state, u_prev)
+
+    state = plant.init(params, prepared)
+    _, out = jax.lax.scan(body, state, previous_inputs(u), unroll=unroll)
+    return out
+
+
+def discrete_loop_gain(params: MuscleParams, load: DiscreteLoad, out: Sample) -> Array | None:
+    """``l3*max(A*f_angle)*h3/T_sp`` along a simulated trial (MODEL.md,
+    "Stability"): above 1 the explicit model's velocity damping overshoots
+    within one sample. None if the velocity factor has no slope h3."""
+    slope = params.f_velocity.damping_slope_s_per_deg
+    if slope is None:
+        return None
+    drive = jnp.max(out.activation * params.f_angle(out.angle_deg))
+    return load.l3 * drive * slope / params.T_sp_s
+
+
+def simulate_load(params: MuscleParams, load: AnyLoad, u: Array, plant: AbstractPlant = DiscretePlant(), *, unroll: int = 1) -> Sample:
+    """Load protocol: the muscle drives the load from its rest state.
+
+    **Arguments:**
+    - `params`: a [`MuscleParams`][].
+    - `load`: a `SecondOrderLoad` or a `DiscreteLoad`.
+    - `u`: recruitment u_k, shape `(N,)`.
+    - `plant`: `DiscretePlant()` (the paper's model, the default here) or
+      `ContinuousPlant(n_sub)` (the physical plant; needs a `SecondOrderLoad`).
+    - `unroll`: `lax.scan` unroll factor (static).
+
+    **Returns:** a [`Sample`][] of arrays of shape `(N,)`.
+
+    Warns (`StabilityWarning`) when called outside a transformation and the
+    discrete model's loop gain exceeds 1, or when the continuous plant's
+    factor rises with velocity (h2 < 0), which can make a light load run away.
+    """
+    u = jnp.asarray(u)
+    out = _simulate_load(params, load, u, plant, unroll)
+    if not isinstance(out.angle_deg, jax.core.Tracer):
+        _warn_unstable(params, load, plant, out)
+    return out
+
+
+def _warn_unstable(params, load, plant, out):
+    h2 = getattr(params.f_velocity, "h2_s_per_deg", None)
+    if isinstance(plant, DiscretePlant):
+        gain = discrete_loop_gain(params, plant.prepare(params, load), out)
+        if gain is not None and jnp.ndim(gain) == 0 and float(gain) > 1.0:
+            warnings.warn(
+                f"discrete model in load mode: loop gain l3*max(A*f_angle)*h3/T_sp = {float(gain):.3g} > 1; "
+                "the explicit step is likely in a limit cycle. Use ContinuousPlant() for free simulation.",
+                StabilityWarning,
+                stacklevel=3,
+            )
+    elif isinstance(plant, ContinuousPlant) and h2 is not None and jnp.ndim(h2) == 0 and float(h2) < 0:
+        warnings.warn(
+            f"h2 = {float(h2):.3g} s/deg < 0: the muscle adds negative damping and a light load can run away",
+            StabilityWarning,
+            stacklevel=3,
+        )
