@@ -1,0 +1,21 @@
+"""Shared test fixtures: small parameter sets built in code (independent of fits/)."""
+
+from __future__ import annotations
+
+from diffmuscle import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
+
+RC_PW = [50.0, 75.0, 100.0, 125.0, 150.0, 175.0, 200.0]
+RC_U = [0.0, 0.06, 0.2, 0.45, 0.72, 0.92, 1.0]
+FA_ANG = [80.0, 90.0, 100.0, 110.0, 120.0, 130.0]
+FA_TQ = [0.2, 0.24, 0.25, 0.23, 0.19, 0.14]
+
+
+def make_params(kind: str = "dynamic", a: float = 0.22, h2: float = 0.002) -> MuscleParams:
+    """A cat-soleus-like parameter set (Table I-B magnitudes)."""
+    if kind == "dynamic":
+        fvel = Dynamic(0.7, h2, 1.0, 8.0, 0.03)
+    elif kind == "two_line":
+        fvel = TwoLine(0.7, h2, 0.03)
+    else:
+        raise ValueError(kind)
+    return MuscleParams(0.1, a, Recruitment(RC_PW, RC_U), FAngle(FA_ANG, FA_TQ), fvel, Passive(0.05, 1000.0))
