@@ -336,57 +336,58 @@ def validate_plant(spec: Any, w: _Where, field: str) -> dict:
     return spec
 
 
-def _read_trial_csv(path: Path, T_sp: float, where: str) -> dict[str, np.ndarray]:
+def _read_trial_csv(path: Path, T_sp: float, where: str, name: str) -> dict[str, np.ndarray]:
+    label = f"{path} (trial {name!r})"
     try:
         with open(path, newline="") as f:
             rows = list(csv.reader(f))
     except FileNotFoundError:
         raise InputError(f"{where}: file {path} not found") from None
     if not rows:
-        raise InputError(f"{path}: empty file (expected a header t_s, pulse_width_us|u, angle_deg, torque_Nm)")
+        raise InputError(f"{label}: empty file (expected a header t_s, pulse_width_us|u, angle_deg, torque_Nm)")
     header = [h.strip() for h in rows[0]]
     stim = "u" if "u" in header else "pulse_width_us"
     needed = ("t_s", stim, "angle_deg", "torque_Nm")
     missing = [c for c in needed if c not in header]
     if missing:
-        raise InputError(f"{path}: missing column(s) {', '.join(missing)}; header is {', '.join(header)}")
+        raise InputError(f"{label}: missing column(s) {', '.join(missing)}; header is {', '.join(header)}")
     if "u" in header and "pulse_width_us" in header:
-        raise InputError(f"{path}: give either a u or a pulse_width_us column, not both")
+        raise InputError(f"{label}: give either a u or a pulse_width_us column, not both")
     unknown = [c for c in header if c not in needed]
     if unknown:
-        raise InputError(f"{path}: unknown column(s) {', '.join(unknown)}")
+        raise InputError(f"{label}: unknown column(s) {', '.join(unknown)}")
     idx = [header.index(c) for c in needed]
     data = np.empty((len(rows) - 1, 4))
     for r, row in enumerate(rows[1:]):
         line = r + 2  # 1-based file line, after the header
         if len(row) != len(header):
-            raise InputError(f"{path}: row {line}: {len(row)} values, header has {len(header)}")
+            raise InputError(f"{label}: line {line} (sample {r}): {len(row)} values, header has {len(header)}")
         for j, i in enumerate(idx):
             try:
                 data[r, j] = float(row[i])
             except ValueError:
-                raise InputError(f"{path}: row {line}, column {needed[j]}: not a number: {row[i]!r}") from None
+                raise InputError(f"{label}: line {line} (sample {r}), column {needed[j]}: not a number: {row[i]!r}") from None
     if data.shape[0] < 1:
-        raise InputError(f"{path}: no samples")
+        raise InputError(f"{label}: no samples")
     bad = np.nonzero(~np.isfinite(data))
     if bad[0].size:
         r, j = int(bad[0][0]), int(bad[1][0])
-        raise InputError(f"{path}: row {r + 2}, column {needed[j]}: {data[r, j]} (NaN or infinite)")
+        raise InputError(f"{label}: line {r + 2} (sample {r}), column {needed[j]}: {data[r, j]} (NaN or infinite)")
     k = np.arange(data.shape[0])
     off = np.nonzero(np.abs(data[:, 0] - k * T_sp) > _T_TOL)[0]
     if off.size:
         r = int(off[0])
-        raise InputError(f"{path}: row {r + 2}: t_s = {data[r, 0]} but sample {r} must be at k*T_sp = {r * T_sp:g} s")
+        raise InputError(f"{label}: line {r + 2} (sample {r}): t_s = {data[r, 0]} but must be at k*T_sp = {r * T_sp:g} s")
     if stim == "pulse_width_us":
         neg = np.nonzero(data[:, 1] < 0)[0]
         if neg.size:
             r = int(neg[0])
-            raise InputError(f"{path}: row {r + 2}, column pulse_width_us: {data[r, 1]} < 0")
+            raise InputError(f"{label}: line {r + 2} (sample {r}), column pulse_width_us: {data[r, 1]} < 0")
     else:
         out = np.nonzero((data[:, 1] < 0) | (data[:, 1] > 1))[0]
         if out.size:
             r = int(out[0])
-            raise InputError(f"{path}: row {r + 2}, column u: {data[r, 1]} outside [0, 1]")
+            raise InputError(f"{label}: line {r + 2} (sample {r}), column u: {data[r, 1]} outside [0, 1]")
     return {"t_s": data[:, 0], stim: data[:, 1], "angle_deg": data[:, 2], "torque_Nm": data[:, 3]}
 
 
@@ -423,7 +424,7 @@ def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None) -> E
         plant = validate_plant(td["plant"], w, f"{field}.plant") if "plant" in td else None
         if plant is not None and plant["kind"] == "continuous" and load is not None and "l1" in load:
             raise w.err(f"{field}.plant", "a direct l1, l2, l3 load cannot drive the continuous plant")
-        cols = _read_trial_csv(folder / td["file"], T, f"{jpath}: {field}")
+        cols = _read_trial_csv(folder / td["file"], T, f"{jpath}: {field}", name)
         trials.append(Trial(name=name, protocol=td["protocol"], file=td["file"], load=load, plant=plant, **cols))
     return Experiment(T, tuple(trials))
 

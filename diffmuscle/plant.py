@@ -158,20 +158,26 @@ class ContinuousPlant(AbstractPlant):
         zero = jnp.zeros_like(phi)
         return ContinuousState(zero, zero, phi, zero, jnp.full_like(phi, jnp.inf))
 
+    def substep(self, params, load: SecondOrderLoad, A, phi, v, s):
+        """One implicit-Euler substep of length ``h = T_sp/n_sub`` at
+        activation A from ``(phi, v, s)``.
+
+        **Returns:** ``(phi, v, s, fv)`` after the substep.
+        """
+        h = params.T_sp_s / self.n_sub
+        alpha, beta = _implicit_coefficients(params, load, phi, v, h)
+        K = A * params.f_angle(phi)
+        v_new, fv, s_new = implicit_velocity(params.f_velocity, alpha, beta, K, s, h)
+        return phi + h * v_new, v_new, s_new, fv
+
     def substeps(self, params, load: SecondOrderLoad, A, phi, v, s):
         """Integrate one stimulus period at activation A from ``(phi, v, s)``.
 
         **Returns:** ``(phi, v, s, fv)`` at the period's end.
         """
-        h = params.T_sp_s / self.n_sub
-        fvel = params.f_velocity
 
         def sub(carry, _):
-            phi_n, v_n, s_n, _fv = carry
-            alpha, beta = _implicit_coefficients(params, load, phi_n, v_n, h)
-            K = A * params.f_angle(phi_n)
-            v_new, fv, s_new = implicit_velocity(fvel, alpha, beta, K, s_n, h)
-            return (phi_n + h * v_new, v_new, s_new, fv), None
+            return self.substep(params, load, A, *carry[:3]), None
 
         init = (phi, v, s, jnp.ones_like(phi))
         (phi, v, s, fv), _ = jax.lax.scan(sub, init, None, length=self.n_sub, unroll=min(self.n_sub, 10))

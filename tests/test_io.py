@@ -1,0 +1,206 @@
+"""Parameter JSON and experiment folders: round trips, every bad input, atomic writes, the simulate CLI."""
+
+import copy
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import make_params
+
+from diffmuscle import io
+from diffmuscle.cli import main
+from diffmuscle.experiment import Experiment, Trial, simulate_experiment
+
+FITS = Path(__file__).resolve().parent.parent / "fits"
+GOOD = json.loads((FITS / "paper_experiment_II.json").read_text())
+
+
+def test_shipped_parameter_sets_round_trip(tmp_path):
+    for path in sorted(FITS.glob("*.json")):
+        params = io.read_params(path)
+        io.write_params(tmp_path / path.name, params)
+        assert json.loads((tmp_path / path.name).read_text()) == json.loads(path.read_text())
+        # and reading what was written gives the same numbers
+        again = io.read_params(tmp_path / path.name)
+        assert io.params_to_dict(again) == io.params_to_dict(params)
+
+
+def test_fit_block_is_kept(tmp_path):
+    fit = {"loss": 0.5, "iterations": 12, "converged": True, "standard_errors": {"a": 0.01}}
+    io.write_params(tmp_path / "f.json", make_params(), fit=fit)
+    p, got = io.read_param_file(tmp_path / "f.json")
+    assert got == fit
+    assert float(p.a) == 0.22
+
+
+def _mutated(edit):
+    d = copy.deepcopy(GOOD)
+    edit(d)
+    return d
+
+
+BAD_PARAMS = [
+    (lambda d: d.pop("a"), "missing field(s) a"),
+    (lambda d: d.update(extra=1), "unknown field(s) extra"),
+    (lambda d: d["passive"].update(C_p=3), "passive: unknown field(s) C_p"),
+    (lambda d: d["f_velocity"].pop("tau_s"), "f_velocity: missing field(s) tau_s"),
+    (lambda d: d["recruitment"]["pulse_width_us"].__setitem__(3, 90), "recruitment.pulse_width_us[3]: knots must be strictly increasing"),
+    (lambda d: d["recruitment"]["u"].__setitem__(2, 0.5), "recruitment.u[3]: knots must be strictly increasing"),
+    (lambda d: d["recruitment"]["u"].__setitem__(6, 1.2), "recruitment.u[6]: must lie in [0, 1]"),
+    (lambda d: d["f_angle"]["angle_deg"].__setitem__(1, 75), "f_angle.angle_deg[1]: knots must be strictly increasing"),
+    (lambda d: d["f_angle"]["torque_Nm"].__setitem__(0, -0.1), "f_angle.torque_Nm[0]: must be >= 0"),
+    (lambda d: d.update(a=0.0), "a: must be > 0"),
+    (lambda d: d.update(a=1.0), "a: must be < 1"),
+    (lambda d: d["passive"].update(C_p_deg_per_Nm=0), "passive.C_p_deg_per_Nm: must be > 0"),
+    (lambda d: d["passive"].update(C_p_deg_per_Nm=-5), "passive.C_p_deg_per_Nm: must be > 0"),
+    (lambda d: d["f_velocity"].update(h1=float("nan")), "f_velocity.h1: must be finite"),
+    (lambda d: d["f_angle"]["torque_Nm"].__setitem__(2, float("inf")), "f_angle.torque_Nm[2]: must be a finite number"),
+    (lambda d: d["f_velocity"].update(kind="three_line"), "f_velocity.kind: must be one of"),
+    (lambda d: d["f_velocity"].update(tau_s=0), "f_velocity.tau_s: must be > 0"),
+    (lambda d: d.update(a="0.2"), "a: must be a number"),
+]
+
+
+@pytest.mark.parametrize("edit,message", BAD_PARAMS)
+def test_bad_parameter_files_are_refused_with_the_field_named(tmp_path, edit, message):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(_mutated(edit)))
+    with pytest.raises(io.InputError) as e:
+        io.read_params(path)
+    assert str(path) in str(e.value)
+    assert message in str(e.value)
+
+
+def test_invalid_json_names_line(tmp_path):
+    path = tmp_path / "p.json"
+    path.write_text('{"a": 0.2,\n "T_sp_s": }')
+    with pytest.raises(io.InputError, match=r"p.json: invalid JSON at line 2"):
+        io.read_params(path)
+
+
+def _experiment(n=40):
+    t = np.arange(n) * 0.1
+    pw = np.where((t >= 1.0) & (t < 3.0), 150.0, 0.0)
+    trials = (
+        Trial("iso_90", "isometric", "iso_90.csv", t, np.full(n, 90.0), np.zeros(n), pulse_width_us=pw),
+        Trial("sine", "imposed", "sine.csv", t, 90.0 + 15.0 * np.sin(np.pi * t), np.zeros(n), u=np.full(n, 0.3)),
+        Trial("burst1", "load", "burst1.csv", t, np.zeros(n), np.zeros(n), pulse_width_us=pw,
+              load={"C_deg_per_Nm": 200, "zeta": 1, "f_n_hz": 1, "phi_nom_deg": 85}, plant={"kind": "continuous", "n_sub": 10}),
+        Trial("burst2", "load", "burst2.csv", t, np.zeros(n), np.zeros(n), pulse_width_us=pw,
+              load={"l1": 1.3, "l2": -0.45, "l3": 4.0, "phi_nom_deg": 85}),
+    )
+    return simulate_experiment(make_params(), Experiment(0.1, trials))
+
+
+def test_experiment_round_trip_is_exact(tmp_path):
+    exp = _experiment()
+    io.write_experiment(tmp_path / "a", exp)
+    back = io.read_experiment(tmp_path / "a")
+    io.write_experiment(tmp_path / "b", back)
+    for name in ["experiment.json", "iso_90.csv", "sine.csv", "burst1.csv", "burst2.csv"]:
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
+    for t0, t1 in zip(exp.trials, back.trials):
+        np.testing.assert_array_equal(t0.angle_deg, t1.angle_deg)
+        np.testing.assert_array_equal(t0.torque_Nm, t1.torque_Nm)
+    assert back.trial("burst1").plant == {"kind": "continuous", "n_sub": 10}
+    assert back.trial("sine").u is not None and back.trial("sine").pulse_width_us is None
+
+
+def _write(tmp_path, meta_edit=None, csv_edit=None):
+    folder = tmp_path / "exp"
+    io.write_experiment(folder, _experiment())
+    if meta_edit:
+        meta = json.loads((folder / "experiment.json").read_text())
+        meta_edit(meta)
+        (folder / "experiment.json").write_text(json.dumps(meta))
+    if csv_edit:
+        name, fn = csv_edit
+        lines = (folder / name).read_text().splitlines()
+        (folder / name).write_text("\n".join(fn(lines)) + "\n")
+    return folder
+
+
+def _set_row(i, col, value):
+    def fn(lines):
+        cells = lines[i].split(",")
+        cells[col] = value
+        lines[i] = ",".join(cells)
+        return lines
+
+    return fn
+
+
+BAD_EXPERIMENTS = [
+    (dict(meta_edit=lambda m: m["trials"][2].pop("load")), "trials[2] (burst1): a load trial needs a load"),
+    (dict(meta_edit=lambda m: m["trials"][2]["load"].update(zeta=0)), "trials[2] (burst1).load.zeta: must be > 0"),
+    (dict(meta_edit=lambda m: m["trials"][2]["load"].update(C_deg_per_Nm=-1)), "trials[2] (burst1).load.C_deg_per_Nm: must be > 0"),
+    (dict(meta_edit=lambda m: m["trials"][2]["load"].update(f_n_hz=0)), "trials[2] (burst1).load.f_n_hz: must be > 0"),
+    (dict(meta_edit=lambda m: m["trials"][2]["load"].update(spring=1)), "trials[2] (burst1).load: unknown field(s) spring"),
+    (dict(meta_edit=lambda m: m["trials"][0].update(protocol="isotonic")), "trials[0] (iso_90).protocol: must be one of"),
+    (dict(meta_edit=lambda m: m["trials"][0].pop("file")), "trials[0] (iso_90): missing field(s) file"),
+    (dict(meta_edit=lambda m: m.update(T_sp=0.1)), "unknown field(s) T_sp"),
+    (dict(meta_edit=lambda m: m["trials"][3].update(plant={"kind": "continuous"})), "direct l1, l2, l3 load cannot drive"),
+    (dict(csv_edit=("iso_90.csv", _set_row(5, 0, "0.45"))), "iso_90.csv (trial 'iso_90'): line 6 (sample 4): t_s = 0.45 but must be at k*T_sp = 0.4 s"),
+    (dict(csv_edit=("iso_90.csv", _set_row(7, 1, "-10"))), "iso_90.csv (trial 'iso_90'): line 8 (sample 6), column pulse_width_us: -10.0 < 0"),
+    (dict(csv_edit=("iso_90.csv", _set_row(9, 3, "nan"))), "iso_90.csv (trial 'iso_90'): line 10 (sample 8), column torque_Nm: nan (NaN or infinite)"),
+    (dict(csv_edit=("sine.csv", _set_row(4, 2, "abc"))), "sine.csv (trial 'sine'): line 5 (sample 3), column angle_deg: not a number"),
+    (dict(csv_edit=("sine.csv", lambda ls: [ls[0].replace("torque_Nm", "torque")] + ls[1:])), "sine.csv (trial 'sine'): missing column(s) torque_Nm"),
+    (dict(csv_edit=("sine.csv", _set_row(3, 1, "1.5"))), "sine.csv (trial 'sine'): line 4 (sample 2), column u: 1.5 outside [0, 1]"),
+]
+
+
+@pytest.mark.parametrize("edits,message", BAD_EXPERIMENTS)
+def test_bad_experiments_are_refused_with_the_place_named(tmp_path, edits, message):
+    folder = _write(tmp_path, **edits)
+    with pytest.raises(io.InputError) as e:
+        io.read_experiment(folder)
+    assert message in str(e.value)
+
+
+def test_T_sp_disagreement_between_files(tmp_path):
+    folder = _write(tmp_path)
+    with pytest.raises(io.InputError, match=r"T_sp_s = 0.1 s disagrees with the parameters' T_sp_s = 0.05 s"):
+        io.read_experiment(folder, T_sp_s=0.05)
+
+
+def test_simulate_cli_writes_an_experiment_folder(tmp_path):
+    folder = _write(tmp_path)
+    params_path = tmp_path / "p.json"
+    io.write_params(params_path, make_params("two_line"))
+    out = tmp_path / "sim"
+    assert main(["simulate", "--params", str(params_path), "--experiment", str(folder), "--out", str(out), "--plant", "continuous",
+                 "--n-sub", "20"]) == 2  # burst2 has a direct l1, l2, l3 load
+    assert not out.exists()
+    assert main(["simulate", "--params", str(params_path), "--experiment", str(folder), "--out", str(out)]) == 0
+    sim = io.read_experiment(out)
+    want = simulate_experiment(make_params("two_line"), io.read_experiment(folder))
+    for a, b in zip(sim.trials, want.trials):
+        np.testing.assert_array_equal(a.torque_Nm, b.torque_Nm)
+        np.testing.assert_array_equal(a.angle_deg, b.angle_deg)
+    # imposed angles are kept, load angles are simulated
+    np.testing.assert_array_equal(sim.trial("sine").angle_deg, io.read_experiment(folder).trial("sine").angle_deg)
+    assert np.ptp(sim.trial("burst1").angle_deg) > 5
+
+
+def test_failed_simulation_leaves_nothing(tmp_path, capsys):
+    folder = _write(tmp_path, meta_edit=lambda m: m["trials"][2]["load"].update(zeta=-1))
+    params_path = tmp_path / "p.json"
+    io.write_params(params_path, make_params())
+    out = tmp_path / "sim"
+    assert main(["simulate", "--params", str(params_path), "--experiment", str(folder), "--out", str(out)]) == 2
+    assert "zeta: must be > 0" in capsys.readouterr().err
+    assert not out.exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_atomic_dir_keeps_old_output_when_writing_fails(tmp_path):
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "old.txt").write_text("old")
+    with pytest.raises(RuntimeError):
+        with io.atomic_dir(target) as tmp:
+            (tmp / "half.txt").write_text("half")
+            raise RuntimeError("crash mid-write")
+    assert [p.name for p in target.iterdir()] == ["old.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
