@@ -21,7 +21,7 @@ from .model import Sample
 from .params import MuscleParams
 from .plant import AbstractPlant, ContinuousPlant, DiscretePlant
 
-__all__ = ["simulate_imposed", "simulate_load", "previous_inputs", "discrete_loop_gain", "StabilityWarning"]
+__all__ = ["simulate_imposed", "simulate_load", "load_trial_loss", "previous_inputs", "discrete_loop_gain", "StabilityWarning"]
 
 
 class StabilityWarning(UserWarning):
@@ -127,3 +127,31 @@ def _warn_unstable(params, load, plant, out):
             StabilityWarning,
             stacklevel=3,
         )
+
+
+@eqx.filter_jit
+def _load_trial_loss(params, load, u, angle_deg, torque_Nm, plant, unroll):
+    prepared = plant.prepare(params, load)
+
+    def body(carry, x):
+        state, sse = carry
+        u_prev, phi_rec, M_rec = x
+        state, out = plant.step(params, prepared, state, u_prev)
+        return (state, sse + (out.angle_deg - phi_rec) ** 2 + (out.torque_Nm - M_rec) ** 2), None
+
+    init = (plant.init(params, prepared), jnp.zeros((), jnp.result_type(params.a, u)))
+    (_, sse), _ = jax.lax.scan(body, init, (previous_inputs(u), angle_deg, torque_Nm), unroll=unroll)
+    return sse
+
+
+def load_trial_loss(params: MuscleParams, load: AnyLoad, u: Array, angle_deg: Array, torque_Nm: Array,
+                    plant: AbstractPlant = DiscretePlant(), *, unroll: int = 1) -> Array:
+    """Sum over samples of ``(phi_k - angle_k)^2 + (M_k - torque_k)^2`` for a
+    freely simulated load trial (deg^2 and (N*m)^2 summed as they are: weight
+    the targets to taste). The sum is accumulated in the scan's carry, so no
+    trajectory is stored: the cheap path for batches and gradients.
+
+    **Arguments:** as [`simulate_load`][], plus the recorded `angle_deg` and
+    `torque_Nm`, shape `(N,)`. **Returns:** a scalar.
+    """
+    return _load_trial_loss(params, load, jnp.asarray(u), jnp.asarray(angle_deg), jnp.asarray(torque_Nm), plant, unroll)

@@ -1,0 +1,128 @@
+"""`diffmuscle bench sim`: the load-protocol simulation by diffmuscle and by a
+vectorised NumPy loop over time, in the same process, on the same per-trial
+parameters; ns per trial-step, their ratio, compile time and the cost of
+``jax.grad`` of the trial loss relative to the forward pass."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..io import shipped_params
+from ..load import SecondOrderLoad, discretise
+from ..plant import ContinuousPlant, DiscretePlant
+from ..simulate import load_trial_loss
+from . import numpy_model
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--batches", default="1,1000,100000", help="comma-separated batch sizes (default 1,1000,100000)")
+    p.add_argument("--steps", type=int, default=150, help="samples per trial (default 150)")
+    p.add_argument("--plants", default="discrete,continuous", help="plants to time (default both)")
+    p.add_argument("--numpy-max-batch", type=int, default=20000,
+                   help="largest batch timed with NumPy; its ns per trial-step is measured on a subsample above this")
+    p.add_argument("--chunk", type=int, default=512, help="trials per lax.map chunk, so the scan carry stays in cache")
+
+
+def _draw(B: int, N: int, seed: int = 0):
+    """Per-trial parameters (the shipped truth perturbed by 5 %), random
+    Table I-A loads and a burst of u, as a batched pytree and a NumPy dict."""
+    rng = np.random.default_rng(seed)
+    base = shipped_params("cat_soleus_default")
+
+    def jitter(x):
+        x = np.asarray(x, float)
+        return x * (1.0 + 0.05 * rng.uniform(-1, 1, size=(B,) + x.shape))
+
+    params = eqx.tree_at(
+        lambda q: (q.a, q.f_angle.torque_Nm, q.f_velocity.h1, q.f_velocity.tau_s, q.passive.M_p0_Nm, q.passive.C_p_deg_per_Nm),
+        base,
+        (jitter(base.a), jitter(base.f_angle.torque_Nm), jitter(base.f_velocity.h1), jitter(base.f_velocity.tau_s),
+         jitter(base.passive.M_p0_Nm), jitter(base.passive.C_p_deg_per_Nm)),
+    )
+    params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (B,) + jnp.shape(x)[1:] if jnp.ndim(x) and jnp.shape(x)[0] == B else (B,) + jnp.shape(x)), params)
+    C = rng.uniform(100, 400, B)
+    zeta = rng.choice([1.0, 2.0], B)
+    f_n = rng.uniform(1, 4, B)
+    load = SecondOrderLoad.from_natural(C, zeta, f_n, np.full(B, 85.0))
+    k = np.arange(N)
+    u = np.where((k >= 10) & (k < N // 2), 1.0, 0.0)[None, :] * rng.uniform(0.3, 1.0, (B, 1))
+    angle = np.full((B, N), 95.0)
+    torque = np.full((B, N), 0.1)
+    return params, load, u, angle, torque
+
+
+def _numpy_params(params, load, discrete):
+    p = {
+        "a": np.asarray(params.a), "T": float(np.asarray(params.T_sp_s)[0]), "h1": np.asarray(params.f_velocity.h1),
+        "h2": np.asarray(params.f_velocity.h2_s_per_deg), "tau": np.asarray(params.f_velocity.tau_s),
+        "thr": np.asarray(params.f_velocity.thr_deg_per_s), "M_p0": np.asarray(params.passive.M_p0_Nm),
+        "C_p": np.asarray(params.passive.C_p_deg_per_Nm), "fa_x": np.asarray(params.f_angle.angle_deg)[0],
+        "fa_y": np.asarray(params.f_angle.torque_Nm), "phi_nom": np.asarray(load.phi_nom_deg),
+        "I": np.asarray(load.I_Nm_s2_per_deg), "B": np.asarray(load.B_Nm_s_per_deg), "C": np.asarray(load.C_deg_per_Nm),
+    }
+    if discrete:
+        d = jax.vmap(discretise, in_axes=(0, None))(load, p["T"])
+        p.update(l1=np.asarray(d.l1), l2=np.asarray(d.l2), l3=np.asarray(d.l3))
+    return p
+
+
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t0
+
+
+def run(args) -> dict:
+    N = args.steps
+    batches = [int(b) for b in args.batches.split(",")]
+    results = []
+    for kind in args.plants.split(","):
+        plant = DiscretePlant() if kind == "discrete" else ContinuousPlant(10)
+        chunk = args.chunk
+
+        def one(x, plant=plant):
+            return load_trial_loss(*x, plant)
+
+        forward = eqx.filter_jit(lambda P, L, U, A, M: jax.lax.map(one, (P, L, U, A, M), batch_size=min(chunk, U.shape[0])))
+        grad = eqx.filter_jit(eqx.filter_grad(lambda P, L, U, A, M: jnp.sum(jax.vmap(lambda *x: load_trial_loss(*x, plant))(P, L, U, A, M))))
+        for B in batches:
+            params, load, u, angle, torque = _draw(B, N)
+            args_j = (params, load, jnp.asarray(u), jnp.asarray(angle), jnp.asarray(torque))
+            out, t_first = _timed(forward, *args_j)
+            _, t_run = min((_timed(forward, *args_j) for _ in range(3)), key=lambda r: r[1])
+            nb = min(B, args.numpy_max_batch)
+            p_np = _numpy_params(jax.tree_util.tree_map(lambda x: x[:nb], params), jax.tree_util.tree_map(lambda x: x[:nb], load), kind == "discrete")
+            np_fn = numpy_model.discrete_loss if kind == "discrete" else numpy_model.continuous_loss
+            t0 = time.perf_counter()
+            ref = np_fn(p_np, u[:nb], angle[:nb], torque[:nb])
+            t_np = time.perf_counter() - t0
+            agree = float(np.max(np.abs(np.asarray(out)[:nb] - ref) / np.maximum(np.abs(ref), 1e-300)))
+            row = {
+                "plant": kind, "batch": B, "steps": N,
+                "diffmuscle_ns_per_trial_step": t_run / (B * N) * 1e9,
+                "numpy_ns_per_trial_step": t_np / (nb * N) * 1e9, "numpy_batch": nb,
+                "speedup_vs_numpy": (t_np / nb) / (t_run / B),
+                "compile_s": max(t_first - t_run, 0.0),
+                "max_rel_diff_vs_numpy": agree,
+            }
+            if B <= 1000:
+                _, g_first = _timed(grad, *args_j)
+                _, g_run = min((_timed(grad, *args_j) for _ in range(3)), key=lambda r: r[1])
+                row["grad_over_forward"] = g_run / t_run
+                row["grad_compile_s"] = max(g_first - g_run, 0.0)
+            results.append(row)
+            print(
+                f"{kind:10s} B={B:>7d}: diffmuscle {row['diffmuscle_ns_per_trial_step']:8.2f} ns/trial-step, "
+                f"numpy {row['numpy_ns_per_trial_step']:8.2f} (B={nb}), x{row['speedup_vs_numpy']:6.1f}, "
+                f"compile {row['compile_s']:.2f} s"
+                + (f", grad/forward {row['grad_over_forward']:.2f}" if "grad_over_forward" in row else "")
+                + f", max rel diff {agree:.1e}",
+                file=sys.stderr,
+            )
+    return {"bench": "sim", "dtype": str(jnp.asarray(1.0).dtype), "results": results}
