@@ -8,8 +8,42 @@ argument. Both are the same function; gradients reach every knot value.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
+
+
+class HingeCurve(eqx.Module):
+    """A piecewise-linear curve with its hinge coefficients precomputed, so
+    that a loop evaluating it many times does no divisions. Build it inside
+    the traced function (``HingeCurve.from_knots(xp, fp)``) so gradients flow
+    to the knots.
+
+    **Fields:** `x_lo`, `x_hi` (end knots), `y0`, `s0` (value and slope at
+    `x_lo`), `knots` (interior knots, `(n-2,)`), `dslopes` (slope changes
+    there, `(n-2,)`).
+    """
+
+    x_lo: Array
+    x_hi: Array
+    y0: Array
+    s0: Array
+    knots: Array
+    dslopes: Array
+
+    @classmethod
+    def from_knots(cls, xp: Array, fp: Array) -> HingeCurve:
+        slopes = jnp.diff(fp, axis=-1) / jnp.diff(xp, axis=-1)
+        return cls(xp[..., 0], xp[..., -1], fp[..., 0], slopes[..., 0], xp[..., 1:-1], jnp.diff(slopes, axis=-1))
+
+    def __call__(self, x: Array) -> Array:
+        xc = jnp.clip(x, self.x_lo, self.x_hi)
+        y = self.y0 + self.s0 * (xc - self.x_lo)
+        # The knot count is static and small: a Python loop unrolls into a few
+        # fused elementwise ops, cheaper than a gather inside a scan body.
+        for i in range(self.knots.shape[-1]):
+            y = y + self.dslopes[..., i] * jnp.maximum(xc - self.knots[..., i], 0.0)
+        return y
 
 
 def hinge_interp(x: Array, xp: Array, fp: Array) -> Array:
@@ -22,11 +56,4 @@ def hinge_interp(x: Array, xp: Array, fp: Array) -> Array:
 
     **Returns:** an array of the shape of `x`, equal to `jnp.interp(x, xp, fp)`.
     """
-    xc = jnp.clip(x, xp[0], xp[-1])
-    slopes = jnp.diff(fp) / jnp.diff(xp)
-    y = fp[0] + slopes[0] * (xc - xp[0])
-    # The knot count is static and small, so a Python loop unrolls into a few
-    # fused elementwise ops: cheaper than a gather inside a scan body.
-    for i in range(1, xp.shape[0] - 1):
-        y = y + (slopes[i] - slopes[i - 1]) * jnp.maximum(xc - xp[i], 0.0)
-    return y
+    return HingeCurve.from_knots(xp, fp)(x)

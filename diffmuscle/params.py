@@ -127,6 +127,35 @@ class AbstractVelocityFactor(eqx.Module):
     def fallback_velocity(self) -> Array:
         raise NotImplementedError
 
+    def solve_by_pieces(self, alpha, beta, K, s_n, h):
+        """Solve ``alpha*v + beta = K*fv(v)`` exactly on the pieces of fv.
+
+        On each linear piece ``c0 + c1*v`` the root is
+        ``(K*c0 - beta)/(alpha - K*c1)``; a root counts if it lies in its piece
+        and that piece is the active one there. The smallest such root is
+        taken (several exist only for a factor rising with v, h2 < 0); if none
+        exists (the jump of `dynamic` at thr) ``v = fallback_velocity``.
+
+        **Returns:** ``(v, fv, s)``: velocity (deg/s), the factor there, the
+        factor's new state.
+        """
+        lo, hi, c0, c1 = self.pieces(s_n, h)
+        denom = alpha - K * c1
+        ok_denom = denom > 0.0
+        root = (K * c0 - beta) / jnp.where(ok_denom, denom, 1.0)
+        fv_at, _ = self(root, s_n, h)
+        tol = 64.0 * jnp.finfo(jnp.result_type(root)).eps
+        valid = ok_denom & (root > lo) & (root <= hi) & (c0 + c1 * root >= fv_at - tol * (1.0 + jnp.abs(fv_at)))
+        v = jnp.min(jnp.where(valid, root, jnp.inf))
+        v = jnp.where(jnp.any(valid), v, self.fallback_velocity)
+        fv, s = self(v, s_n, h)
+        return v, fv, s
+
+    def solve_implicit(self, alpha, inv_alpha, beta, K, s_n, h):
+        """The same solve as [`solve_by_pieces`][]; factors override it with a
+        closed form that does less work per substep. `inv_alpha` is ``1/alpha``."""
+        return self.solve_by_pieces(alpha, beta, K, s_n, h)
+
     @property
     @abc.abstractmethod
     def damping_slope_s_per_deg(self) -> Array | None:
@@ -171,6 +200,23 @@ class TwoLine(AbstractVelocityFactor):
     @property
     def damping_slope_s_per_deg(self):
         return self.h3_s_per_deg
+
+    def solve_implicit(self, alpha, inv_alpha, beta, K, s_n, h):
+        h1, h2, h3 = self.h1, self.h2_s_per_deg, self.h3_s_per_deg
+        r0 = (K - beta) * inv_alpha  # fv = 1 (v <= 0)
+        r1 = (K - beta) / (alpha + K * h3)  # fv = 1 - h3*v
+        d2 = alpha + K * h2
+        r2 = (K * h1 - beta) / jnp.where(d2 > 0.0, d2, 1.0)  # fv = h1 - h2*v
+        r3 = -beta * inv_alpha  # fv = 0
+        line1, line2 = 1.0 - h3 * r1, h1 - h2 * r1
+        ok1 = (r1 > 0.0) & (line1 >= line2) & (line1 >= 0.0)
+        line1, line2 = 1.0 - h3 * r2, h1 - h2 * r2
+        ok2 = (d2 > 0.0) & (r2 > 0.0) & (line2 >= line1) & (line2 >= 0.0)
+        ok3 = (r3 > 0.0) & (1.0 - h3 * r3 <= 0.0) & (h1 - h2 * r3 <= 0.0)
+        v_pos = jnp.minimum(jnp.minimum(jnp.where(ok1, r1, jnp.inf), jnp.where(ok2, r2, jnp.inf)), jnp.where(ok3, r3, jnp.inf))
+        v = jnp.where(r0 <= 0.0, r0, jnp.where(jnp.isfinite(v_pos), v_pos, 0.0))
+        fv, s = self(v, s_n, h)
+        return v, fv, s
 
 
 class Dynamic(AbstractVelocityFactor):
@@ -221,6 +267,22 @@ class Dynamic(AbstractVelocityFactor):
     @property
     def fallback_velocity(self):
         return self.thr_deg_per_s
+
+    def solve_implicit(self, alpha, inv_alpha, beta, K, s_n, h):
+        h1, h2, thr = self.h1, self.h2_s_per_deg, self.thr_deg_per_s
+        s_below = s_n + h
+        F = self.recovery(s_below)
+        r0 = (K * F - beta) * inv_alpha  # v <= thr: fv = F
+        d1 = alpha + K * h2
+        r1 = (K * h1 - beta) / jnp.where(d1 > 0.0, d1, 1.0)  # v > thr: fv = h1 - h2*v
+        r2 = -beta * inv_alpha  # v > thr: fv = 0
+        ok1 = (d1 > 0.0) & (r1 > thr) & (h1 - h2 * r1 >= 0.0)
+        ok2 = (r2 > thr) & (h1 - h2 * r2 <= 0.0)
+        # r0 <= thr < r1, r2 and r1, r2 cannot both hold: the order is the smallest root.
+        v = jnp.where(r0 <= thr, r0, jnp.where(ok1, r1, jnp.where(ok2, r2, thr)))
+        above = v > thr
+        fv = jnp.where(above, jnp.maximum(h1 - h2 * v, 0.0), F)
+        return v, fv, jnp.where(above, 0.0, s_below)
 
     @property
     def damping_slope_s_per_deg(self):

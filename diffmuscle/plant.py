@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import model
+from ._piecewise import HingeCurve
 from .load import AnyLoad, DiscreteLoad, SecondOrderLoad, discretise
 from .model import Sample, muscle_torque
 from .params import AbstractVelocityFactor, MuscleParams
@@ -93,28 +94,9 @@ def _implicit_coefficients(params: MuscleParams, load: SecondOrderLoad, phi_n, v
 
 
 def implicit_velocity(fvel: AbstractVelocityFactor, alpha, beta, K, s_n, h):
-    """Solve ``alpha*v + beta = K*fv(v)`` exactly, piece by piece.
-
-    On each linear piece ``c0 + c1*v`` of fv the root is
-    ``(K*c0 - beta)/(alpha - K*c1)``; a root counts if it lies in its piece
-    and that piece is the active one there. The smallest such root is taken
-    (several exist only for a rising factor, h2 < 0); if none exists (the
-    jump of `dynamic` at thr) ``v = fallback_velocity``.
-
-    **Returns:** ``(v, fv, s)``, the velocity (deg/s), the factor there and
-    the factor's new state.
-    """
-    lo, hi, c0, c1 = fvel.pieces(s_n, h)
-    denom = alpha - K * c1
-    ok_denom = denom > 0.0
-    root = (K * c0 - beta) / jnp.where(ok_denom, denom, 1.0)
-    fv_at, _ = fvel(root, s_n, h)
-    tol = 64.0 * jnp.finfo(jnp.result_type(root)).eps
-    valid = ok_denom & (root > lo) & (root <= hi) & (c0 + c1 * root >= fv_at - tol * (1.0 + jnp.abs(fv_at)))
-    v = jnp.min(jnp.where(valid, root, jnp.inf))
-    v = jnp.where(jnp.any(valid), v, fvel.fallback_velocity)
-    fv, s = fvel(v, s_n, h)
-    return v, fv, s
+    """Solve ``alpha*v + beta = K*fv(v)`` exactly, piece by piece (see
+    `AbstractVelocityFactor.solve_by_pieces`). **Returns:** ``(v, fv, s)``."""
+    return fvel.solve_by_pieces(alpha, beta, K, s_n, h)
 
 
 def substep_residual(params: MuscleParams, load: SecondOrderLoad, A, phi_n, v_n, s_n, h, v):
@@ -122,6 +104,16 @@ def substep_residual(params: MuscleParams, load: SecondOrderLoad, A, phi_n, v_n,
     alpha, beta = _implicit_coefficients(params, load, phi_n, v_n, h)
     fv, _ = params.f_velocity(v, s_n, h)
     return alpha * v + beta - A * params.f_angle(phi_n) * fv
+
+
+class _SubstepConstants(NamedTuple):
+    h: Array
+    alpha: Array
+    inv_alpha: Array
+    beta_v: Array
+    beta_phi: Array
+    beta_0: Array
+    f_angle: HingeCurve
 
 
 class ContinuousPlant(AbstractPlant):
@@ -158,26 +150,40 @@ class ContinuousPlant(AbstractPlant):
         zero = jnp.zeros_like(phi)
         return ContinuousState(zero, zero, phi, zero, jnp.full_like(phi, jnp.inf))
 
-    def substep(self, params, load: SecondOrderLoad, A, phi, v, s):
+    def constants(self, params: MuscleParams, load: SecondOrderLoad) -> _SubstepConstants:
+        """What the substeps of a trial share: the implicit equation's
+        ``alpha`` and the coefficients of ``beta``, and f_angle's hinges."""
+        I, B, C = load.I_Nm_s2_per_deg, load.B_Nm_s_per_deg, load.C_deg_per_Nm
+        C_p = params.passive.C_p_deg_per_Nm
+        h = params.T_sp_s / self.n_sub
+        alpha = I / h + B + h / C + h / C_p
+        return _SubstepConstants(
+            h, alpha, 1.0 / alpha, -I / h, 1.0 / C + 1.0 / C_p, -load.phi_nom_deg / C - params.passive.M_p0_Nm,
+            HingeCurve.from_knots(params.f_angle.angle_deg, params.f_angle.torque_Nm),
+        )
+
+    def substep(self, params, load: SecondOrderLoad, A, phi, v, s, consts: _SubstepConstants | None = None):
         """One implicit-Euler substep of length ``h = T_sp/n_sub`` at
         activation A from ``(phi, v, s)``.
 
         **Returns:** ``(phi, v, s, fv)`` after the substep.
         """
-        h = params.T_sp_s / self.n_sub
-        alpha, beta = _implicit_coefficients(params, load, phi, v, h)
-        K = A * params.f_angle(phi)
-        v_new, fv, s_new = implicit_velocity(params.f_velocity, alpha, beta, K, s, h)
-        return phi + h * v_new, v_new, s_new, fv
+        c = self.constants(params, load) if consts is None else consts
+        # beta = -I*v_n/h + (phi_n - phi_nom)/C - M_p0 + phi_n/C_p
+        beta = c.beta_v * v + c.beta_phi * phi + c.beta_0
+        K = A * c.f_angle(phi)
+        v_new, fv, s_new = params.f_velocity.solve_implicit(c.alpha, c.inv_alpha, beta, K, s, c.h)
+        return phi + c.h * v_new, v_new, s_new, fv
 
     def substeps(self, params, load: SecondOrderLoad, A, phi, v, s):
         """Integrate one stimulus period at activation A from ``(phi, v, s)``.
 
         **Returns:** ``(phi, v, s, fv)`` at the period's end.
         """
+        consts = self.constants(params, load)
 
         def sub(carry, _):
-            return self.substep(params, load, A, *carry[:3]), None
+            return self.substep(params, load, A, *carry[:3], consts), None
 
         init = (phi, v, s, jnp.ones_like(phi))
         (phi, v, s, fv), _ = jax.lax.scan(sub, init, None, length=self.n_sub, unroll=min(self.n_sub, 10))

@@ -192,3 +192,25 @@ def test_continuous_plant_warns_for_rising_velocity_factor():
     p = make_params("dynamic", h2=-0.004)
     with pytest.warns(StabilityWarning, match="negative damping"):
         simulate_load(p, SecondOrderLoad.from_natural(200.0, 1.0, 2.0, 85.0), np.zeros(5), ContinuousPlant())
+
+
+@pytest.mark.parametrize("kind", ["dynamic", "two_line"])
+@pytest.mark.parametrize("h2", [0.003, 0.0, -0.004])
+def test_closed_form_solve_equals_the_piecewise_solve(kind, h2):
+    """Each factor's closed-form implicit solve picks the same root as the
+    generic piece-by-piece solve, over random coefficients that cover every
+    piece, the jump at thr and (h2 < 0) multiple roots."""
+    fvel = make_params(kind, h2=h2).f_velocity
+    rng = np.random.default_rng(1)
+    n = 20000
+    alpha = rng.uniform(0.005, 0.2, n)
+    beta = rng.uniform(-0.6, 0.3, n)
+    K = rng.uniform(0.0, 0.3, n)
+    s = np.where(rng.uniform(size=n) < 0.2, np.inf, rng.uniform(0, 3, n))
+    h = 0.01
+    v1, fv1, s1 = jax.vmap(lambda a, b, k, ss: fvel.solve_implicit(a, 1.0 / a, b, k, ss, h))(alpha, beta, K, s)
+    v2, fv2, s2 = jax.vmap(lambda a, b, k, ss: fvel.solve_by_pieces(a, b, k, ss, h))(alpha, beta, K, s)
+    np.testing.assert_allclose(v1, v2, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fv1, fv2, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(s1, s2)
+    assert np.sum(np.asarray(v1) > 8.0) > 100 and np.sum(np.asarray(v1) < 0) > 100  # both sides exercised
