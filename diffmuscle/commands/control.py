@@ -1,0 +1,210 @@
+"""`diffmuscle control`: one closed-loop trial (compensator, PID or both)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+
+_LOAD_KEYS = {"C": "C_deg_per_Nm", "zeta": "zeta", "f_n": "f_n_hz", "phi_nom": "phi_nom_deg"}
+# two_line -> dynamic: the defaults for what the two-line factor does not have
+TWO_LINE_TO_DYNAMIC_TAU_S = 1.0  # Table I: tau 0.9-1.1 s
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "control",
+        help="run one closed-loop trial: the model-based compensator, the PID or both",
+        description="Build a controller from --model and run it against --plant (default: the model itself). "
+        "Prints JSON (rms_deg, the PID gains K, z1, z2, saturation counts) on stdout.",
+    )
+    p.add_argument("--model", required=True, help="the controller's model: parameter JSON (MODEL.md format)")
+    p.add_argument("--plant", help="the plant's parameter JSON (default: the model)")
+    p.add_argument("--plant-kind", choices=["continuous", "discrete"], default="continuous", help="plant (default continuous)")
+    p.add_argument("--n-sub", type=int, default=10, help="continuous plant substeps per stimulus period (default 10)")
+    p.add_argument(
+        "--load", required=True, help="C=..,zeta=..,f_n=..,phi_nom=.. (deg/(N*m), -, Hz, deg) [,transform=impulse|gain_matched]"
+    )
+    p.add_argument("--controller", required=True, choices=["compensator", "pid", "combined"])
+    p.add_argument(
+        "--velocity",
+        choices=["two_line", "dynamic"],
+        help="convert the model's velocity factor: dynamic -> two_line keeps h1, h2, h3 (h3 required); "
+        f"two_line -> dynamic keeps h1, h2, h3 and sets tau_s = {TWO_LINE_TO_DYNAMIC_TAU_S} s and "
+        "thr_deg_per_s = (1-h1)/(h3-h2), where the two lines meet",
+    )
+    p.add_argument(
+        "--reference", help="reference CSV with columns t_s, angle_deg (default: the paper-like reference from the plant's rest)"
+    )
+    p.add_argument("--K", type=float, help="PID gain (u per deg) instead of the paper's tuning rule")
+    p.add_argument("--overshoot", type=float, help="tuning target (default 0.20 pid, 0.10 combined)")
+    p.add_argument("--out", help="folder to write trial.csv and summary.json into (atomically)")
+    p.set_defaults(run=run)
+
+
+def parse_load(text: str):
+    """``C=200,zeta=2,f_n=3,phi_nom=85[,transform=..]`` -> SecondOrderLoad."""
+    from ..io import InputError
+    from ..load import SecondOrderLoad
+
+    values, transform = {}, "impulse"
+    for part in filter(None, (s.strip() for s in text.split(","))):
+        key, sep, val = part.partition("=")
+        key = key.strip()
+        if not sep:
+            raise InputError(f"--load: {part!r} is not key=value")
+        if key == "transform":
+            if val not in ("impulse", "gain_matched"):
+                raise InputError(f"--load: transform must be impulse or gain_matched, got {val!r}")
+            transform = val
+            continue
+        if key not in _LOAD_KEYS:
+            raise InputError(f"--load: unknown key {key!r}; expected {', '.join(_LOAD_KEYS)} (and optionally transform)")
+        try:
+            x = float(val)
+        except ValueError:
+            raise InputError(f"--load: {key}={val!r} is not a number") from None
+        if not math.isfinite(x):
+            raise InputError(f"--load: {key} must be finite, got {x}")
+        values[key] = x
+    missing = [k for k in _LOAD_KEYS if k not in values]
+    if missing:
+        raise InputError(f"--load: missing {', '.join(missing)}")
+    for k in ("C", "zeta", "f_n"):
+        if values[k] <= 0:
+            raise InputError(f"--load: {k} must be > 0, got {values[k]}")
+    return SecondOrderLoad.from_natural(values["C"], values["zeta"], values["f_n"], values["phi_nom"], transform)
+
+
+def convert_velocity(params, kind: str | None, source: str):
+    """The model with its velocity factor converted to `kind` (see --velocity)."""
+    import equinox as eqx
+
+    from ..io import InputError
+    from ..params import Dynamic, TwoLine
+
+    fvel = params.f_velocity
+    if kind is None or fvel.kind == kind:
+        return params
+    if fvel.kind == "dynamic" and kind == "two_line":
+        if fvel.h3_s_per_deg is None:
+            raise InputError(f"{source}: f_velocity: dynamic -> two_line needs h3_s_per_deg, which this file does not give")
+        if float(fvel.h3_s_per_deg) <= float(fvel.h2_s_per_deg):
+            raise InputError(f"{source}: f_velocity: two_line needs h3_s_per_deg > h2_s_per_deg")
+        new = TwoLine(fvel.h1, fvel.h2_s_per_deg, fvel.h3_s_per_deg)
+    elif fvel.kind == "two_line" and kind == "dynamic":
+        thr = (1.0 - fvel.h1) / (fvel.h3_s_per_deg - fvel.h2_s_per_deg)
+        new = Dynamic(fvel.h1, fvel.h2_s_per_deg, TWO_LINE_TO_DYNAMIC_TAU_S, thr, fvel.h3_s_per_deg)
+    else:
+        raise InputError(f"{source}: f_velocity: cannot convert a {fvel.kind} factor to {kind}")
+    return eqx.tree_at(lambda p: p.f_velocity, params, new)
+
+
+def read_reference(path: str, T_sp: float):
+    """A CSV with columns t_s, angle_deg at t_s = k*T_sp."""
+    import numpy as np
+
+    from ..io import InputError
+
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    if not rows:
+        raise InputError(f"{path}: empty file (expected a header t_s, angle_deg)")
+    header = [h.strip() for h in rows[0]]
+    for col in ("t_s", "angle_deg"):
+        if col not in header:
+            raise InputError(f"{path}: missing column {col}; header is {', '.join(header)}")
+    it, ia = header.index("t_s"), header.index("angle_deg")
+    data = []
+    for r, row in enumerate(rows[1:]):
+        line = r + 2
+        if len(row) != len(header):
+            raise InputError(f"{path}: row {line}: {len(row)} values, header has {len(header)}")
+        try:
+            t, a = float(row[it]), float(row[ia])
+        except ValueError:
+            raise InputError(f"{path}: row {line}: not a number") from None
+        if not (math.isfinite(t) and math.isfinite(a)):
+            raise InputError(f"{path}: row {line}: NaN or infinite value")
+        if abs(t - r * T_sp) > 1e-6:
+            raise InputError(f"{path}: row {line}: t_s = {t} but sample {r} must be at k*T_sp = {r * T_sp:g} s")
+        data.append(a)
+    if len(data) < 3:
+        raise InputError(f"{path}: needs at least 3 samples (the controllers act two samples late), got {len(data)}")
+    return np.asarray(data)
+
+
+def run(args) -> int:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ..control import PID, Combined, build_controller, closed_loop, paper_reference
+    from ..io import InputError, atomic_dir, dumps_json, read_params
+    from ..plant import ContinuousPlant, DiscretePlant
+
+    model = convert_velocity(read_params(args.model), args.velocity, args.model)
+    plant_params = read_params(args.plant) if args.plant else model
+    if abs(float(plant_params.T_sp_s) - float(model.T_sp_s)) > 1e-12:
+        raise InputError(
+            f"{args.plant}: T_sp_s = {float(plant_params.T_sp_s)} s disagrees with the model's {float(model.T_sp_s)} s"
+        )
+    load = parse_load(args.load)
+    if args.n_sub < 1:
+        raise InputError(f"--n-sub must be >= 1, got {args.n_sub}")
+    plant = ContinuousPlant(args.n_sub) if args.plant_kind == "continuous" else DiscretePlant()
+    if args.controller == "compensator" and (args.K is not None or args.overshoot is not None):
+        raise InputError("--K and --overshoot apply to the pid and combined controllers")
+    if args.K is not None and not (math.isfinite(args.K) and args.K >= 0):
+        raise InputError(f"--K must be a finite number >= 0, got {args.K}")
+
+    if args.reference:
+        reference = jnp.asarray(read_reference(args.reference, float(model.T_sp_s)))
+    else:
+        rest = plant.rest_angle_deg(plant_params, plant.prepare(plant_params, load))
+        reference = paper_reference(rest, model.T_sp_s)
+    if args.controller != "compensator" and args.K is None:
+        print("diffmuscle control: tuning K on the model's 5 deg step test", file=sys.stderr)
+    ctrl = build_controller(args.controller, model, load, reference, K=args.K, overshoot=args.overshoot)
+    trial = closed_loop(ctrl, plant_params, load, reference, plant=plant)
+
+    summary = {
+        "controller": args.controller,
+        "rms_deg": float(trial.rms_deg),
+        "K": None,
+        "z1": None,
+        "z2": None,
+        "n_saturated_low": int(trial.n_saturated_low),
+        "n_saturated_high": int(trial.n_saturated_high),
+        "n_samples": int(reference.shape[0]),
+        "plant_kind": plant.kind,
+        "n_sub": args.n_sub if plant.kind == "continuous" else None,
+    }
+    if isinstance(ctrl, (PID, Combined)):
+        summary.update(K=float(ctrl.gains.K), z1=float(ctrl.gains.z1), z2=float(ctrl.gains.z2))
+    if not math.isfinite(summary["rms_deg"]):
+        raise InputError(f"the closed loop produced a non-finite angle (rms {summary['rms_deg']}); the plant ran away")
+    if args.out:
+        t = np.arange(reference.shape[0]) * float(model.T_sp_s)
+        cols = {
+            "t_s": t,
+            "u": trial.u,
+            "pulse_width_us": trial.pulse_width_us,
+            "torque_Nm": trial.torque_Nm,
+            "angle_deg": trial.angle_deg,
+            "reference_deg": trial.reference_deg,
+        }
+        cols = {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+        lines = [",".join(cols)] + [",".join(repr(float(c[k])) for c in cols.values()) for k in range(t.size)]
+        with atomic_dir(args.out) as tmp:
+            (tmp / "trial.csv").write_text("\n".join(lines) + "\n")
+            (tmp / "summary.json").write_text(dumps_json(summary) + "\n")
+        print(f"diffmuscle control: wrote {args.out}/trial.csv", file=sys.stderr)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+__all__ = ["register", "run", "parse_load", "convert_velocity", "read_reference"]

@@ -1,0 +1,148 @@
+"""The paper's K-tuning rule (MODEL.md, "Conventions"): the PID's gain is the
+one for which a 5 deg step, with controller and plant both the discrete
+model and the trial's load, overshoots by a chosen fraction.
+
+`tune` is one jitted function (a log-spaced grid, then bisection between the
+first two grid points that bracket the target), so a batch of models and
+loads is tuned with `eqx.filter_vmap` in one call.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..load import AnyLoad, discretise
+from ..params import MuscleParams
+from ..plant import DiscretePlant
+from ._checks import check_load, is_concrete
+from .closed_loop import _scan
+from .controllers import PID
+from .pid import PIDGains, pid_zeros
+from .reference import step_reference
+
+__all__ = ["TuneResult", "step_overshoot", "step_response", "tune", "tune_K", "TuningWarning"]
+
+STEP_DEG = 5.0
+STEP_K0 = 10
+STEP_N = 100
+
+
+class TuningWarning(UserWarning):
+    """The target overshoot was not reached within the gain range."""
+
+
+class TuneResult(NamedTuple):
+    """`K` (u per deg), the `overshoot` it gives, and `reached` (bool): whether
+    the grid bracketed the target."""
+
+    K: Array
+    overshoot: Array
+    reached: Array
+
+
+def step_response(
+    model_params: MuscleParams, model_load: AnyLoad, K, zeros=None, *, step_deg=STEP_DEG, k0: int = STEP_K0, N: int = STEP_N
+):
+    """The K-tuning step test's angle, shape `(N,)`, and its rest angle (deg).
+
+    PID alone with gains ``(K, zeros)`` (default [`pid_zeros`][]); controller
+    and plant are the model, the load discretised by its transform, discrete plant.
+    """
+    dl = discretise(model_load, model_params.T_sp_s)
+    z1, z2 = pid_zeros(model_params, dl) if zeros is None else zeros
+    rest = dl.rest_angle_deg(model_params.passive.M_p0_Nm, model_params.passive.C_p_deg_per_Nm)
+    r = step_reference(rest, step_deg, k0, N)
+    ctrl = PID(PIDGains(K, z1, z2), model_params.recruitment)
+    out = _scan(ctrl, model_params, dl, r, jnp.zeros_like(r), DiscretePlant(), True)
+    return out.angle_deg, rest
+
+
+def step_overshoot(
+    model_params: MuscleParams, model_load: AnyLoad, K, zeros=None, *, step_deg=STEP_DEG, k0: int = STEP_K0, N: int = STEP_N
+) -> Array:
+    """Overshoot of the step test: ``(max_{k>=k0} phi_k - (rest + step))/step`` (fraction)."""
+    phi, rest = step_response(model_params, model_load, K, zeros, step_deg=step_deg, k0=k0, N=N)
+    return (jnp.max(phi[k0:]) - (rest + step_deg)) / step_deg
+
+
+@eqx.filter_jit
+def _tune(model_params, model_load, target, zeros, K_min, K_max, n_grid: int, n_bisect: int):
+    def os_at(logK):
+        return step_overshoot(model_params, model_load, jnp.exp(logK), zeros)
+
+    grid = jnp.linspace(jnp.log(K_min), jnp.log(K_max), n_grid)
+    os_grid = jax.vmap(os_at)(grid)
+    # nan: the loop ran away, which counts as too much overshoot
+    hit = (os_grid >= target) | jnp.isnan(os_grid)
+    reached = jnp.any(hit)
+    idx = jnp.argmax(hit)
+    lo = grid[jnp.maximum(idx - 1, 0)]
+    hi = grid[idx]
+
+    def bisect(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        os_mid = os_at(mid)
+        over = (os_mid >= target) | jnp.isnan(os_mid)
+        return jnp.where(over, lo, mid), jnp.where(over, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, n_bisect, bisect, (lo, hi))
+    logK = jnp.where(reached, jnp.where(idx == 0, grid[0], hi), grid[-1])
+    return TuneResult(jnp.exp(logK), os_at(logK), reached & (idx > 0))
+
+
+def tune(
+    model_params: MuscleParams,
+    model_load: AnyLoad,
+    overshoot=0.20,
+    *,
+    zeros=None,
+    K_min=1e-4,
+    K_max=1e2,
+    n_grid: int = 25,
+    n_bisect: int = 30,
+) -> TuneResult:
+    """Find the PID gain K whose 5 deg step test overshoots by `overshoot`.
+
+    **Arguments:**
+    - `model_params`, `model_load`: the model (controller and plant).
+    - `overshoot`: target fraction (0.20: the paper's 15-25 %; the combined
+      controller uses 0.10).
+    - `zeros`: ``(z1, z2)``; default [`pid_zeros`][].
+    - `K_min`, `K_max`, `n_grid`: the log-spaced search grid (u per deg);
+      `n_bisect`: bisection steps in log K after the first bracketing pair.
+
+    **Returns:** a [`TuneResult`][]: the smallest K on the grid's first
+    crossing, the overshoot there (within ~(K_max/K_min)^(1/n_grid/2^n_bisect)
+    of the target) and whether the target was bracketed. Warns
+    (`TuningWarning`) on concrete values when it was not.
+    """
+    if is_concrete(model_load):
+        check_load(model_load, "model load")
+    dl = discretise(model_load, model_params.T_sp_s)
+    z = pid_zeros(model_params, dl) if zeros is None else tuple(jnp.asarray(x) for x in zeros)
+    out = _tune(model_params, dl, jnp.asarray(overshoot), z, jnp.asarray(K_min), jnp.asarray(K_max), n_grid, n_bisect)
+    if is_concrete(out) and not bool(out.reached):
+        warnings.warn(
+            f"K tuning: the step test's overshoot {float(out.overshoot):.3g} does not bracket the target "
+            f"{float(overshoot):.3g} within K in [{float(K_min):g}, {float(K_max):g}]; K = {float(out.K):.4g}",
+            TuningWarning,
+            stacklevel=2,
+        )
+    return out
+
+
+def tune_K(model_params: MuscleParams, model_load: AnyLoad, overshoot=0.20, **kwargs) -> Array:
+    """The gain K of [`tune`][] (u per deg).
+
+    ```python
+    K = tune_K(params, SecondOrderLoad.from_natural(200.0, 2.0, 3.0, 85.0))
+    ```
+    """
+    return tune(model_params, model_load, overshoot, **kwargs).K

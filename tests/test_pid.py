@@ -1,0 +1,85 @@
+"""PID (14), (15): zeros against numpy roots, the control law against a plain
+loop, the paper's K-tuning rule, and the combined controller's law."""
+
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from control_ref import feedback_u
+from helpers import make_params
+
+from diffmuscle import DiscreteLoad, DiscretePlant, SecondOrderLoad, StabilityWarning, discretise, simulate_load
+from diffmuscle.control import (
+    PID,
+    Combined,
+    PIDGains,
+    build_controller,
+    closed_loop,
+    compensate,
+    paper_reference,
+    pid_zeros,
+    step_reference,
+    tune,
+)
+
+LOAD = SecondOrderLoad.from_natural(200.0, 2.0, 1.0, 95.0)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return make_params("dynamic")
+
+
+def test_zeros_are_the_two_slowest_poles(model):
+    for C, zeta, f_n in [(200.0, 2.0, 1.0), (100.0, 1.0, 4.0), (400.0, 2.0, 3.0)]:
+        load = SecondOrderLoad.from_natural(C, zeta, f_n, 95.0)
+        dl = discretise(load, 0.1)
+        poles = list(np.roots([1.0, -float(dl.l1), -float(dl.l2)]).real) + [float(model.a)] * 2
+        expect = sorted(poles, key=abs, reverse=True)[:2]
+        z1, z2 = pid_zeros(model, load)
+        np.testing.assert_allclose([float(z1), float(z2)], expect, rtol=1e-6, atol=1e-9)
+    # a fast load: both zeros at the activation pole
+    z1, z2 = pid_zeros(model, DiscreteLoad(0.01, -0.001, 5.0, 90.0))
+    assert float(z1) == float(z2) == pytest.approx(float(model.a))
+
+
+@pytest.mark.parametrize("kind", ["pid", "combined"])
+def test_feedback_law_against_plain_loop(model, kind):
+    dl = discretise(LOAD, model.T_sp_s)
+    rest = float(dl.rest_angle_deg(model.passive.M_p0_Nm, model.passive.C_p_deg_per_Nm))
+    r = paper_reference(rest, N=80)
+    K, (z1, z2) = 0.05, pid_zeros(model, LOAD)
+    noise = 0.3 * np.sin(np.arange(80) * 1.7)
+    if kind == "pid":
+        ctrl = PID(PIDGains(K, z1, z2), model.recruitment)
+        c, r_e = None, np.asarray(r)
+    else:
+        c = np.asarray(compensate(model, LOAD, r, 0).u_raw)
+        ctrl = Combined(c, PIDGains(K, z1, z2), model.recruitment)
+        r_e = np.concatenate([np.asarray(r[:1]), np.asarray(r[:1]), np.asarray(r[:-2])])
+    tr = closed_loop(ctrl, model, LOAD, r, plant=DiscretePlant(), noise_deg=jnp.asarray(noise))
+    u = feedback_u(K, float(z1), float(z2), r_e, np.asarray(tr.angle_deg) + noise, c)
+    np.testing.assert_allclose(tr.u, u, atol=1e-12)
+    # the plant side is the core simulator driven by u_plant (the explicit
+    # model may chatter on this reference; the identity holds regardless)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", StabilityWarning)
+        sim = simulate_load(model, dl, tr.u_plant)
+    np.testing.assert_allclose(sim.angle_deg, tr.angle_deg, atol=1e-10)
+
+
+def test_tuned_K_gives_the_overshoot(model):
+    for target in (0.20, 0.10):
+        res = tune(model, LOAD, target)
+        assert bool(res.reached)
+        # independent check: run the step test and measure the overshoot here
+        dl = discretise(LOAD, model.T_sp_s)
+        rest = float(dl.rest_angle_deg(model.passive.M_p0_Nm, model.passive.C_p_deg_per_Nm))
+        ctrl = PID(PIDGains(res.K, *pid_zeros(model, LOAD)), model.recruitment)
+        tr = closed_loop(ctrl, model, LOAD, step_reference(rest), plant=DiscretePlant())
+        os = (np.max(np.asarray(tr.angle_deg)[10:]) - (rest + 5.0)) / 5.0
+        assert os == pytest.approx(target, abs=1e-3)
+        assert 0.15 <= os <= 0.25 if target == 0.20 else os < 0.15
+    ctrl = build_controller("pid", model, LOAD, step_reference(rest))
+    assert float(ctrl.gains.K) == pytest.approx(float(tune(model, LOAD, 0.20).K), rel=1e-12)
