@@ -1,0 +1,73 @@
+"""`diffmuscle study CONFIG.json`: a robustness study (see `diffmuscle.study`).
+
+Writes to ``--out`` (default ``runs/study-<config name>``): ``chunks/`` and
+``study_state.json`` (the checkpoint, after every chunk), then
+``results.npz`` and ``results.csv`` (one row per trial: every factor,
+rms_deg, the saturation counts and K), ``summary.json`` (per controller n,
+mean, sd, median rms), ``config.json`` and ``plots/*.png``. Rerunning the
+same command resumes; a changed config is refused unless ``--restart``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("study", help="a robustness study: batched closed-loop trials over loads, model errors and controllers")
+    p.add_argument("config", help="study config JSON (schema: diffmuscle.study module docstring; example: examples/study_small.json)")
+    p.add_argument("--out", help="output and checkpoint folder (default runs/study-<config name>)")
+    p.add_argument("--max-memory-mb", type=float, default=1024.0, help="memory bound of one chunk in MiB (default 1024)")
+    p.add_argument("--chunk-size", type=int, help="trials per chunk (overrides --max-memory-mb)")
+    p.add_argument("--restart", action="store_true", help="discard an existing checkpoint in --out and start over")
+    p.add_argument("--float32", action="store_true", help="run in float32 (faster; the config's float32 key does the same)")
+    p.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize() first (its "
+                   "coordinator, process count and id from the environment, as jax documents)")
+    p.add_argument("--cpu-devices", type=int, help="split the CPU into N JAX devices so the sharded batch uses N cores "
+                   "(measured about 2x on a 2-core CPU; the device count must be set before JAX starts)")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    import dataclasses
+
+    import jax
+
+    from ..io import InputError
+    from ..study import build_table, format_summary, read_config, run_study, write_results
+
+    if args.cpu_devices:
+        from ..study import use_cpu_devices
+
+        use_cpu_devices(args.cpu_devices)
+    if args.distributed:
+        jax.distributed.initialize()
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise InputError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    if args.max_memory_mb <= 0:
+        raise InputError(f"--max-memory-mb must be > 0, got {args.max_memory_mb}")
+    config = read_config(args.config)
+    if args.float32 and not config.float32:
+        config = dataclasses.replace(config, float32=True, hash=config.hash + "-f32")
+    # the CLI turns x64 on; a float32 study switches it off before any array is built
+    jax.config.update("jax_enable_x64", not config.float32)
+    table = build_table(config)
+    out = Path(args.out) if args.out else Path("runs") / f"study-{Path(args.config).stem}"
+    writer = jax.process_index() == 0
+    if not args.quiet:
+        print(f"study {config.source}: {table.n_rows} trials in {len(table.groups)} groups on "
+              f"{jax.device_count()} device(s), {'float32' if config.float32 else 'float64'}; output {out}",
+              file=sys.stderr)
+    result = run_study(config, table, out, chunk_rows=args.chunk_size, max_memory_mb=args.max_memory_mb,
+                       restart=args.restart, progress=not args.quiet)
+    if result.n_resumed and not args.quiet:
+        print(f"study: resumed {result.n_resumed} finished trials from {out / 'chunks'}", file=sys.stderr)
+    if writer:
+        summary = write_results(out, config, result, plots=not args.no_plots)
+        print(format_summary(summary["by_controller"]))
+        if not args.quiet:
+            print(f"study: {result.n_run} trials run in {result.seconds:.1f} s; results in {out}", file=sys.stderr)
+    return 0
