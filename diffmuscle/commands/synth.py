@@ -1,0 +1,82 @@
+"""`diffmuscle synth`: write a synthetic identification experiment (Methods B)
+simulated from a known parameter set, with optional measurement noise."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="write a synthetic identification experiment (the paper's Methods B protocols) from a known truth",
+        description=(
+            "Simulate the paper's identification protocol from a parameter set: isometric trains, a passive sinusoid, "
+            "isometric bursts, isokinetic ramps, loaded bursts and loaded trains. Load trials run on the continuous "
+            "plant; their torque is the model's torque from the recorded angle (teacher forcing) unless "
+            "--torque-source plant. Angle noise is added to load trials only (imposed angles are exact)."
+        ),
+    )
+    p.add_argument(
+        "--truth", required=True, help="parameter JSON (MODEL.md format), or the name of a shipped set (e.g. cat_soleus_default)"
+    )
+    p.add_argument("--out", required=True, help="output experiment folder (written atomically; replaced if it exists)")
+    p.add_argument("--noise-angle-deg", type=float, default=0.0, help="sd of the angle noise on load trials, deg (default 0)")
+    p.add_argument(
+        "--noise-torque-frac", type=float, default=0.0, help="sd of the torque noise as a fraction of max f_angle (default 0)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of numpy.random.default_rng for the noise (default 0)")
+    p.add_argument("--n-sub", type=int, default=10, help="continuous-plant substeps per stimulus period (default 10)")
+    p.add_argument("--torque-source", choices=["model", "plant"], default="model", help="torque of load trials (default model)")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(run=run)
+
+
+def _read_truth(spec: str):
+    from ..io import InputError, read_params, shipped_params
+
+    path = Path(spec)
+    if path.exists() or path.suffix == ".json" or "/" in spec:
+        return read_params(path)
+    try:
+        return shipped_params(spec)
+    except InputError:
+        raise InputError(f"--truth {spec}: no such file, and no shipped parameter set of that name") from None
+
+
+def run(args) -> int:
+    from ..io import InputError, write_experiment
+    from ..protocols import identification_experiment
+
+    if args.noise_angle_deg < 0:
+        raise InputError(f"--noise-angle-deg must be >= 0, got {args.noise_angle_deg}")
+    if args.noise_torque_frac < 0:
+        raise InputError(f"--noise-torque-frac must be >= 0, got {args.noise_torque_frac}")
+    if args.n_sub < 1:
+        raise InputError(f"--n-sub must be >= 1, got {args.n_sub}")
+    truth = _read_truth(args.truth)
+    t0 = time.perf_counter()
+
+    def progress(msg: str) -> None:
+        if not args.quiet:
+            print(f"synth [{time.perf_counter() - t0:5.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    try:
+        experiment = identification_experiment(
+            truth,
+            noise_angle_deg=args.noise_angle_deg,
+            noise_torque_frac=args.noise_torque_frac,
+            seed=args.seed,
+            n_sub=args.n_sub,
+            torque_source=args.torque_source,
+            progress=progress,
+        )
+    except ValueError as e:
+        raise InputError(f"{args.truth}: {e}") from None
+    write_experiment(args.out, experiment)
+    n = sum(t.n_samples for t in experiment.trials)
+    if not args.quiet:
+        print(f"wrote {len(experiment.trials)} trials ({n} samples) to {args.out}", file=sys.stderr)
+    return 0
