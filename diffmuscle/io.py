@@ -336,7 +336,7 @@ def validate_plant(spec: Any, w: _Where, field: str) -> dict:
     return spec
 
 
-def _read_trial_csv(path: Path, T_sp: float, where: str, name: str) -> dict[str, np.ndarray]:
+def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: bool = False) -> dict[str, np.ndarray]:
     label = f"{path} (trial {name!r})"
     try:
         with open(path, newline="") as f:
@@ -364,12 +364,13 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str) -> dict[str,
             raise InputError(f"{label}: line {line} (sample {r}): {len(row)} values, header has {len(header)}")
         for j, i in enumerate(idx):
             try:
-                data[r, j] = float(row[i])
+                # allow_nan: an empty cell is a missing sample (NaN), left for the caller to mask
+                data[r, j] = float(row[i]) if (row[i].strip() or not allow_nan or j == 0) else math.nan
             except ValueError:
                 raise InputError(f"{label}: line {line} (sample {r}), column {needed[j]}: not a number: {row[i]!r}") from None
     if data.shape[0] < 1:
         raise InputError(f"{label}: no samples")
-    bad = np.nonzero(~np.isfinite(data))
+    bad = np.nonzero(~np.isfinite(data[:, :1] if allow_nan else data))
     if bad[0].size:
         r, j = int(bad[0][0]), int(bad[1][0])
         raise InputError(f"{label}: line {r + 2} (sample {r}), column {needed[j]}: {data[r, j]} (NaN or infinite)")
@@ -391,10 +392,12 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str) -> dict[str,
     return {"t_s": data[:, 0], stim: data[:, 1], "angle_deg": data[:, 2], "torque_Nm": data[:, 3]}
 
 
-def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None) -> Experiment:
+def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None, allow_nan: bool = False) -> Experiment:
     """Read an experiment folder (``experiment.json`` and one CSV per trial).
 
     `T_sp_s`, if given (from a parameter file), must agree with the folder's.
+    `allow_nan`: keep NaN or empty samples (t_s excepted) instead of raising,
+    for a fit that masks them (``diffmuscle fit --drop-nan``).
     """
     folder = Path(folder)
     jpath = folder / "experiment.json"
@@ -424,7 +427,7 @@ def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None) -> E
         plant = validate_plant(td["plant"], w, f"{field}.plant") if "plant" in td else None
         if plant is not None and plant["kind"] == "continuous" and load is not None and "l1" in load:
             raise w.err(f"{field}.plant", "a direct l1, l2, l3 load cannot drive the continuous plant")
-        cols = _read_trial_csv(folder / td["file"], T, f"{jpath}: {field}", name)
+        cols = _read_trial_csv(folder / td["file"], T, f"{jpath}: {field}", name, allow_nan)
         trials.append(Trial(name=name, protocol=td["protocol"], file=td["file"], load=load, plant=plant, **cols))
     return Experiment(T, tuple(trials))
 

@@ -1,0 +1,211 @@
+"""`diffmuscle bench fit`: the gradient fit against scipy least_squares.
+
+Both fit the standard synthetic experiment (`protocols.identification_experiment`
+of the shipped ``cat_soleus_default`` truth, noise-free unless told) from the
+same start: the truth with its unconstrained coordinates perturbed by
+N(0, 0.1^2) (seeded) and thr moved to 10.5 deg/s (outside its gap). The
+baseline is `scipy.optimize.least_squares` (trf, 2-point finite-difference
+Jacobian) on a vectorised NumPy implementation of the same teacher-forcing
+residuals (a loop over samples, vectorised over trials) in the same
+unconstrained coordinates. Figures: wall time, function evaluations, worst
+relative parameter error (thr excluded, reported as in/out of its gap; a
+parameter whose truth is 0 is compared with 1e-3 of its unit).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import numpy as np
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--truth", help="truth parameter JSON (default: shipped cat_soleus_default)")
+    parser.add_argument("--noise-angle-deg", type=float, default=0.0)
+    parser.add_argument("--noise-torque-frac", type=float, default=0.0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the start's perturbation and the noise")
+    parser.add_argument("--skip-scipy", action="store_true", help="time only the gradient fit")
+
+
+_NAMES = ("a", "tau_s", "h1", "h2_s_per_deg", "thr_deg_per_s", "M_p0_Nm", "C_p_deg_per_Nm")
+
+
+def param_values(params) -> dict[str, np.ndarray]:
+    """The dynamic model's fit-able values by MODEL.md name (natural units)."""
+    fv = params.f_velocity
+    return {
+        "a": np.asarray(params.a, float),
+        "tau_s": np.asarray(fv.tau_s, float),
+        "h1": np.asarray(fv.h1, float),
+        "h2_s_per_deg": np.asarray(fv.h2_s_per_deg, float),
+        "thr_deg_per_s": np.asarray(fv.thr_deg_per_s, float),
+        "M_p0_Nm": np.asarray(params.passive.M_p0_Nm, float),
+        "C_p_deg_per_Nm": np.asarray(params.passive.C_p_deg_per_Nm, float),
+        "f_angle.torque_Nm": np.asarray(params.f_angle.torque_Nm, float),
+        "recruitment.u": np.asarray(params.recruitment.u, float)[1:-1],
+    }
+
+
+def worst_relative_error(params, truth) -> tuple[float, str]:
+    """max |x - x_true| / max(|x_true|, 1e-3) over the fit-able values, thr excluded."""
+    got, ref = param_values(params), param_values(truth)
+    worst, where = 0.0, ""
+    for k in got:
+        if k == "thr_deg_per_s":
+            continue
+        err = np.max(np.abs(got[k] - ref[k]) / np.maximum(np.abs(ref[k]), 1e-3))
+        if err > worst:
+            worst, where = float(err), k
+    return worst, where
+
+
+def perturbed_start(truth, seed: int):
+    """The truth with its unconstrained coordinates perturbed by N(0, 0.1^2) and thr = 10.5 deg/s."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from ..identify import fit as F
+
+    raw = F._to_raw(F._as_float64(truth))
+    spec = F._filter_spec(raw, frozenset(F._APPLIES["dynamic"]))
+    free, fixed = eqx.partition(raw, spec)
+    rng = np.random.default_rng(seed)
+    free = jax.tree.map(lambda x: x + 0.1 * jnp.asarray(rng.standard_normal(np.shape(x))), free)
+    start = F._from_raw(eqx.combine(free, fixed))
+    return eqx.tree_at(lambda p: p.f_velocity.thr_deg_per_s, start, jnp.asarray(10.5))
+
+
+# --------------------------------------------------------------------------- the NumPy baseline
+
+
+def _np_params(x, n_fa, n_rc):
+    """Unconstrained vector -> natural values, the same maps as `identify.fit`."""
+    sig = lambda z: 1.0 / (1.0 + np.exp(-z))  # noqa: E731
+    a, tau, h1, h2, thr, mp0, cp = x[:7]
+    fa = np.exp(x[7 : 7 + n_fa])
+    z = x[7 + n_fa : 7 + n_fa + n_rc - 1]
+    e = np.exp(z - z.max())
+    u = np.concatenate([[0.0], np.cumsum(e / e.sum())[:-1], [1.0]])
+    return sig(a), np.exp(tau), sig(h1), 0.01 * h2, 10.0 * np.logaddexp(0.0, thr), 0.1 * mp0, np.exp(cp), fa, u
+
+
+def _np_start_vector(params):
+    fv = params.f_velocity
+    lg = lambda p: math.log(p) - math.log1p(-p)  # noqa: E731
+    thr = float(fv.thr_deg_per_s) / 10.0
+    head = [lg(float(params.a)), math.log(float(fv.tau_s)), lg(float(fv.h1)), float(fv.h2_s_per_deg) / 0.01,
+            math.log(math.expm1(thr)), float(params.passive.M_p0_Nm) / 0.1, math.log(float(params.passive.C_p_deg_per_Nm))]
+    fa = np.log(np.asarray(params.f_angle.torque_Nm, float))
+    rc = np.log(np.diff(np.asarray(params.recruitment.u, float)))
+    return np.concatenate([head, fa, rc])
+
+
+def np_residuals(x, angle, torque, pw, mask, scale, T, fa_knots, rc_knots):
+    """Teacher-forcing residuals in NumPy, shape `(B*N,)`: a loop over samples,
+    vectorised over the B trials."""
+    a, tau, h1, h2, thr, mp0, cp, fa_val, u_val = _np_params(x, fa_knots.size, rc_knots.size)
+    u = np.interp(pw, rc_knots, u_val)
+    u_prev = np.concatenate([np.zeros_like(u[:, :1]), u[:, :-1]], axis=1)
+    v = np.concatenate([np.zeros_like(angle[:, :1]), np.diff(angle, axis=1)], axis=1) / T
+    B, N = angle.shape
+    A = np.empty((B, N))
+    fv = np.empty((B, N))
+    A1 = np.zeros(B)
+    A2 = np.zeros(B)
+    s = np.full(B, np.inf)
+    for k in range(N):
+        Ak = 2 * a * A1 - a * a * A2 + (1 - a) ** 2 * u_prev[:, k]
+        above = v[:, k] > thr
+        s = np.where(above, 0.0, s + T)
+        fv[:, k] = np.where(above, np.maximum(h1 - h2 * v[:, k], 0.0), 1.0 - (1.0 - h1) * np.exp(-s / tau))
+        A[:, k] = Ak
+        A1, A2 = Ak, A1
+    M = A * np.interp(angle, fa_knots, fa_val) * fv + mp0 - angle / cp
+    return (mask * (M - torque) / scale).ravel()
+
+
+def _np_to_params(x, template):
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    a, tau, h1, h2, thr, mp0, cp, fa, u = _np_params(x, template.f_angle.torque_Nm.shape[0], template.recruitment.u.shape[0])
+    p = template
+    for get, val in [(lambda q: q.a, a), (lambda q: q.f_velocity.tau_s, tau), (lambda q: q.f_velocity.h1, h1),
+                     (lambda q: q.f_velocity.h2_s_per_deg, h2), (lambda q: q.f_velocity.thr_deg_per_s, thr),
+                     (lambda q: q.passive.M_p0_Nm, mp0), (lambda q: q.passive.C_p_deg_per_Nm, cp),
+                     (lambda q: q.f_angle.torque_Nm, fa), (lambda q: q.recruitment.u, u)]:
+        p = eqx.tree_at(get, p, jnp.asarray(val, jnp.float64))
+    return p
+
+
+def run(args) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from ..identify import fit as F
+    from ..io import read_params, shipped_params
+    from ..protocols import identification_experiment
+
+    truth = read_params(args.truth) if args.truth else shipped_params("cat_soleus_default")
+    say = lambda m: print(f"bench fit: {m}", file=sys.stderr, flush=True)  # noqa: E731
+    say("simulating the standard synthetic experiment")
+    exp = identification_experiment(truth, noise_angle_deg=args.noise_angle_deg, noise_torque_frac=args.noise_torque_frac, seed=args.seed)
+    start = perturbed_start(truth, args.seed)
+    start2 = perturbed_start(truth, args.seed + 1)
+    data = F.pack_experiment(exp)
+    v_rec = F.recorded_velocities(data, exp.T_sp_s)
+    true_gap = F.velocity_gap(v_rec, float(truth.f_velocity.thr_deg_per_s))
+
+    def summarise(params, wall, nfev, extra=None):
+        err, where = worst_relative_error(params, truth)
+        thr = float(params.f_velocity.thr_deg_per_s)
+        gap = F.velocity_gap(v_rec, thr)
+        out = {"wall_s": wall, "function_evaluations": nfev, "worst_relative_error": err, "worst_parameter": where,
+               "thr_deg_per_s": thr, "thr_in_true_gap": gap == true_gap}
+        out.update(extra or {})
+        return out
+
+    figures = {"trials": len(exp.trials), "samples": int(np.asarray(data.mask).sum()),
+               "true_thr_gap_deg_per_s": [true_gap[0], true_gap[1]]}
+    say("gradient fit, first (includes compilation)")
+    t0 = time.perf_counter()
+    res = F.fit(exp, start, quiet=True)
+    t1 = time.perf_counter()
+    figures["gradient_first"] = summarise(res.params, t1 - t0, res.evaluations, {"iterations": res.iterations, "converged": res.converged})
+    say("gradient fit, second (same-shaped data, another start)")
+    t0 = time.perf_counter()
+    res2 = F.fit(exp, start2, quiet=True)
+    t1 = time.perf_counter()
+    figures["gradient_second"] = summarise(res2.params, t1 - t0, res2.evaluations, {"iterations": res2.iterations, "converged": res2.converged})
+
+    if not args.skip_scipy:
+        from scipy.optimize import least_squares
+
+        say("scipy least_squares (2-point finite differences)")
+        angle, torque = np.asarray(data.angle_deg), np.asarray(data.torque_Nm)
+        pw, mask, scale = np.asarray(data.stim), np.asarray(data.mask), float(data.torque_scale_Nm)
+        fa_knots = np.asarray(truth.f_angle.angle_deg, float)
+        rc_knots = np.asarray(truth.recruitment.pulse_width_us, float)
+        x0 = _np_start_vector(start)
+        fun = lambda x: np_residuals(x, angle, torque, pw, mask, scale, exp.T_sp_s, fa_knots, rc_knots)  # noqa: E731
+        t0 = time.perf_counter()
+        ls = least_squares(fun, x0, jac="2-point", method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        t1 = time.perf_counter()
+        p_ls = _np_to_params(ls.x, F._as_float64(start))
+        figures["scipy_least_squares"] = summarise(p_ls, t1 - t0, int(ls.nfev + ls.njev * x0.size), {"status": int(ls.status)})
+    g1, g2 = figures["gradient_first"], figures["gradient_second"]
+    figures["goals"] = {"first_under_10_s_at_1pct": bool(g1["wall_s"] < 10 and g1["worst_relative_error"] < 0.01 and g1["thr_in_true_gap"]),
+                        "second_under_1_s": bool(g2["wall_s"] < 1.0)}
+    if not args.json:
+        for key in ("gradient_first", "gradient_second", "scipy_least_squares"):
+            if key in figures:
+                f = figures[key]
+                print(f"{key:<22s} wall {f['wall_s']:7.2f} s  evaluations {f['function_evaluations']:6d}  "
+                      f"worst rel. error {f['worst_relative_error']:.2e} ({f['worst_parameter']})  thr {f['thr_deg_per_s']:.4g} "
+                      f"{'in' if f['thr_in_true_gap'] else 'NOT in'} its gap")
+        if "scipy_least_squares" in figures:
+            print(f"speed-up of the first gradient fit over scipy: {figures['scipy_least_squares']['wall_s'] / g1['wall_s']:.2f}x")
+    return figures

@@ -1,0 +1,121 @@
+"""`diffmuscle fit`: identify the model's parameters from an experiment folder."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+
+def register(sub) -> None:
+    p = sub.add_parser("fit", help="fit the model's parameters to an experiment folder (gradient or classical)")
+    p.add_argument("experiment", metavar="DIR", help="experiment folder with experiment.json and trial CSVs")
+    p.add_argument("--out", required=True, help="parameter JSON to write, with its fit block (atomically)")
+    p.add_argument("--method", choices=["gradient", "classical"], default="gradient", help="gradient fit (default) or the paper's procedure")
+    p.add_argument("--velocity", choices=["dynamic", "two_line"], default="dynamic", help="velocity factor to fit (default dynamic, eq. 19)")
+    p.add_argument("--init", help="start from this parameter JSON (default: the classical estimate)")
+    p.add_argument("--free", help="comma-separated free parameters (default all): a,tau_s,h1,h2_s_per_deg,h3_s_per_deg,"
+                   "thr_deg_per_s,M_p0_Nm,C_p_deg_per_Nm,f_angle,recruitment")
+    p.add_argument("--objective", choices=["teacher", "output_error"], default="teacher",
+                   help="teacher forcing on the recorded angles (default) or free simulation of load trials")
+    p.add_argument("--angle-noise-deg", type=float, help="angle noise sd for the error bars (default: estimated)")
+    p.add_argument("--starts", type=int, default=1, help="number of starts (multi-start; default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the extra starts' perturbations")
+    p.add_argument("--max-iter", type=int, default=3000, help="L-BFGS steps per phase (default 3000)")
+    p.add_argument("--drop-nan", action="store_true", help="mask NaN or missing samples instead of failing")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(run=run)
+
+
+def _fmt(x) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x:.6g}"
+
+
+def _table(params, se: dict) -> str:
+    """A table of values and standard errors (MODEL.md field names)."""
+    fv = params.f_velocity
+    rows = [("a", float(params.a), se.get("a"))]
+    for name in ("h1", "h2_s_per_deg", "h3_s_per_deg", "tau_s", "thr_deg_per_s"):
+        val = getattr(fv, name, None)
+        if val is not None:
+            rows.append((name, float(val), se.get(name)))
+    rows.append(("M_p0_Nm", float(params.passive.M_p0_Nm), se.get("M_p0_Nm")))
+    rows.append(("C_p_deg_per_Nm", float(params.passive.C_p_deg_per_Nm), se.get("C_p_deg_per_Nm")))
+    fa_se = se.get("f_angle.torque_Nm") or [None] * len(params.f_angle.torque_Nm)
+    for ang, tq, s in zip(params.f_angle.angle_deg, params.f_angle.torque_Nm, fa_se):
+        rows.append((f"f_angle.torque_Nm @ {float(ang):g} deg", float(tq), s))
+    rc_se = se.get("recruitment.u") or [None] * len(params.recruitment.u)
+    for pw, u, s in zip(params.recruitment.pulse_width_us, params.recruitment.u, rc_se):
+        rows.append((f"recruitment.u @ {float(pw):g} us", float(u), s))
+    width = max(len(r[0]) for r in rows)
+    lines = [f"{'parameter':<{width}}  {'value':>12}  {'std. error':>12}"]
+    lines += [f"{n:<{width}}  {_fmt(v):>12}  {_fmt(s):>12}" for n, v, s in rows]
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    import jax.numpy as jnp
+
+    from ..identify import fit as gradient
+    from ..io import InputError, read_experiment, read_params, write_params
+
+    init = read_params(args.init) if args.init else None
+    experiment = read_experiment(args.experiment, T_sp_s=None if init is None else float(init.T_sp_s), allow_nan=args.drop_nan)
+    free = None
+    if args.free:
+        free = [s.strip() for s in args.free.split(",") if s.strip()]
+        unknown = sorted(set(free) - set(gradient.FREE_NAMES))
+        if unknown:
+            raise InputError(f"--free: unknown parameter(s) {', '.join(unknown)}; choose from {', '.join(gradient.FREE_NAMES)}")
+    if args.starts < 1:
+        raise InputError(f"--starts must be >= 1, got {args.starts}")
+
+    if args.method == "classical":
+        from ..identify.classical import classical_fit
+
+        res = classical_fit(experiment, velocity=args.velocity, allow_missing=True, drop_nan=args.drop_nan)
+        data = gradient.pack_experiment(experiment, drop_nan=args.drop_nan, source=f"{args.experiment}: ")
+        value = float(gradient._loss_exact(gradient._as_float64(res.params), data, None))
+        block = {"method": "classical", "loss": value if math.isfinite(value) else None, "iterations": 0,
+                 "converged": True, "standard_errors": {}, "notes": list(res.notes)}
+        fv = res.params.f_velocity
+        if getattr(fv, "thr_deg_per_s", None) is not None:
+            v = gradient.recorded_velocities(data, experiment.T_sp_s)
+            lo, hi = gradient.velocity_gap(v, float(fv.thr_deg_per_s))
+            block["thr_interval_deg_per_s"] = [lo if math.isfinite(lo) else 0.0, hi]
+        write_params(args.out, res.params, fit=block)
+        print(_table(res.params, {}))
+        for note in res.notes:
+            print(f"note: {note}", file=sys.stderr)
+        print(f"wrote {args.out} (classical, loss {value:.4g})", file=sys.stderr)
+        return 0
+
+    try:
+        result = gradient.fit(
+            experiment,
+            init,
+            velocity=args.velocity,
+            free=free,
+            method=args.objective,
+            drop_nan=args.drop_nan,
+            angle_noise_deg=args.angle_noise_deg,
+            n_starts=args.starts,
+            seed=args.seed,
+            max_iter=args.max_iter,
+            quiet=args.quiet,
+        )
+    except InputError as e:
+        raise InputError(f"{args.experiment}: {e}") from None
+    if not all(bool(jnp.all(jnp.isfinite(x))) for x in (result.params.a, result.params.f_angle.torque_Nm)):
+        raise InputError("the fit produced non-finite parameters; nothing written")
+    write_params(args.out, result.params, fit=result.fit_block())
+    print(_table(result.params, result.standard_errors))
+    if result.thr_interval_deg_per_s is not None:
+        lo, hi = result.thr_interval_deg_per_s
+        print(f"thr_deg_per_s lies in the gap between recorded velocities [{_fmt(lo)}, {_fmt(hi)}] deg/s")
+    print(f"loss {result.loss:.6g}, {result.iterations} iterations, {result.message}")
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0 if result.converged else 1

@@ -1,0 +1,1051 @@
+"""Gradient fit of the muscle model to an experiment (issue 3).
+
+One loss over all trials: the trials are padded to a common length with a
+mask and simulated together (the scan runs over time with the trials as a
+batch axis), so one evaluation is one `lax.scan`, never a Python loop over
+trials or samples.
+
+**Methods.**
+- ``"teacher"`` (default, the paper's): the torque of every trial is
+  predicted from its *recorded* angles with the imposed model (MODEL.md,
+  "Stability": load trials are treated like imposed ones). Stable for every
+  load. Residuals ``(M_model - M_recorded)/M_scale`` with ``M_scale`` the
+  largest recorded |torque|.
+- ``"output_error"``: load trials are simulated freely on the continuous
+  plant (`ContinuousPlant`, the trial's `n_sub`) and both torque and angle
+  are compared (angle residuals divided by the sd of the recorded load-trial
+  angles); isometric and imposed trials as in ``"teacher"``.
+
+**Parameters and constraints.** Any subset of `FREE_NAMES` is free, the rest
+fixed: a bool filter spec over a pytree of *unconstrained* values,
+``eqx.partition``/``eqx.combine`` inside the loss. The constraints are
+reparameterisations resolved inside the loss, never clipping: ``a`` and
+``h1`` through a sigmoid (0 < . < 1), ``tau_s`` and ``C_p`` through exp,
+``f_angle`` knots through exp (> 0), ``thr`` through softplus (>= 0), the
+recruitment knots as ``u = [0, cumsum(softmax(z))]`` (monotone from 0 to 1);
+``h2``, ``h3`` and ``M_p0`` are free reals (scaled to order one).
+
+**The threshold.** The dynamic factor switches at ``thr``; with recorded
+angles the exact loss is piecewise constant in ``thr`` (it changes only when
+``thr`` crosses a recorded velocity), so its gradient is zero. The fit runs
+on a smooth surrogate, the switch ``v > thr`` replaced by
+``sigmoid((v - thr)/T)`` (and the state ``s`` carried as ``E = exp(-s/tau)``
+so that a blend of "reset" and "keep counting" is defined), with the
+temperature ``T`` (deg/s) annealed towards 0. It then evaluates the *exact*
+loss at the midpoint of every gap between neighbouring recorded velocities
+near the surrogate's ``thr``, keeps the best gap and polishes the other
+parameters with the exact model at that ``thr``. The result reports
+``thr_interval_deg_per_s = [lo, hi]``, the gap, instead of a standard error.
+The two-line factor's ``max`` of lines is smoothed the same way
+(``T*0.01`` in factor units) during the anneal. The reported fit, its loss
+and standard errors use the exact model.
+
+**Optimiser.** optax L-BFGS with a zoom line search. The whole step (value,
+gradient, update, apply) runs inside one `eqx.filter_jit`, a
+`lax.while_loop` of up to `chunk` steps, with the data, the fixed parameters
+and the temperature passed as arguments: a second fit of same-shaped data
+compiles nothing. A run stops when the gradient norm in the unconstrained
+coordinates is below `gtol`, or when an iteration lowers the loss by less
+than ``ftol*|loss|`` (the line search found nothing better), or after
+`max_iter` steps; a fit that stops on a stall with a large gradient or on
+the step limit is reported ``converged=False``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import sys
+import time
+from collections.abc import Iterable
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optax.tree_utils as otu
+from jax import Array
+
+from ..experiment import Experiment
+from ..io import InputError
+from ..load import SecondOrderLoad
+from ..params import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
+from ..plant import ContinuousPlant
+from ..simulate import previous_inputs
+from . import uncertainty
+
+__all__ = [
+    "FREE_NAMES",
+    "FitData",
+    "LoadData",
+    "FitResult",
+    "fit",
+    "pack_experiment",
+    "pack_load_trials",
+    "residuals",
+    "loss",
+    "convert_velocity",
+    "velocity_gap",
+    "recorded_velocities",
+    "teacher_torque",
+]
+
+FREE_NAMES = (
+    "a",
+    "tau_s",
+    "h1",
+    "h2_s_per_deg",
+    "h3_s_per_deg",
+    "thr_deg_per_s",
+    "M_p0_Nm",
+    "C_p_deg_per_Nm",
+    "f_angle",
+    "recruitment",
+)
+_APPLIES = {
+    "dynamic": {"a", "tau_s", "h1", "h2_s_per_deg", "thr_deg_per_s", "M_p0_Nm", "C_p_deg_per_Nm", "f_angle", "recruitment"},
+    "two_line": {"a", "h1", "h2_s_per_deg", "h3_s_per_deg", "M_p0_Nm", "C_p_deg_per_Nm", "f_angle", "recruitment"},
+}
+MIN_SAMPLES = 3  # a trial needs two velocities (4) and a torque to say anything
+# Scales that bring the free reals to order one for L-BFGS's first steps.
+_SCALE_H = 0.01  # s/deg
+_SCALE_MP0 = 0.1  # N*m
+_SCALE_THR = 10.0  # deg/s
+# Smooth-max temperature of the two-line factor per deg/s of surrogate temperature.
+_TWO_LINE_FV_PER_DEG_S = 0.01
+_N_THR_CANDIDATES = 64
+_ANNEAL_GTOL = 1e-7
+_ANNEAL_MAX_ITER = 200
+_EVALS = [0]  # value-and-gradient evaluations of the current fit (reported in FitResult)
+
+
+# --------------------------------------------------------------------------- data
+
+
+class FitData(eqx.Module):
+    """The trials of an experiment as padded arrays (teacher forcing).
+
+    **Fields** (B trials, padded to N samples):
+    - `angle_deg`, `torque_Nm`, `stim`: shape `(B, N)`; `stim` is the pulse
+      width (us) where `stim_is_pw`, else the recruitment u.
+    - `stim_is_pw`: shape `(B,)` bool.
+    - `mask`: shape `(B, N)`, 1 for samples that enter the loss.
+    - `torque_scale_Nm`: scalar, the residuals' divisor.
+    """
+
+    angle_deg: Array
+    torque_Nm: Array
+    stim: Array
+    stim_is_pw: Array
+    mask: Array
+    torque_scale_Nm: Array
+
+    @property
+    def n_valid(self) -> Array:
+        return jnp.sum(self.mask)
+
+
+class LoadData(eqx.Module):
+    """Load trials for output-error fitting: as `FitData` plus the stacked
+    loads (a `SecondOrderLoad` with leaves of shape `(L,)`), the torque
+    residuals' divisor `torque_scale_Nm` (the whole experiment's) and the
+    angle residuals' `angle_scale_deg`. `n_sub` (static) is the plant's."""
+
+    angle_deg: Array
+    torque_Nm: Array
+    stim: Array
+    stim_is_pw: Array
+    mask: Array
+    loads: SecondOrderLoad
+    torque_scale_Nm: Array
+    angle_scale_deg: Array
+    n_sub: int = eqx.field(static=True, default=10)
+
+
+def _fill_nan(x: np.ndarray) -> np.ndarray:
+    bad = ~np.isfinite(x)
+    if not bad.any():
+        return x
+    k = np.arange(x.size)
+    if bad.all():
+        return np.zeros_like(x)
+    return np.interp(k, k[~bad], x[~bad])
+
+
+def _trial_arrays(trial, drop_nan: bool, source: str):
+    angle = np.asarray(trial.angle_deg, float)
+    torque = np.asarray(trial.torque_Nm, float)
+    is_pw = trial.pulse_width_us is not None
+    stim = np.asarray(trial.pulse_width_us if is_pw else trial.u, float)
+    n = angle.shape[0]
+    if n < MIN_SAMPLES:
+        raise InputError(f"{source}trial {trial.name!r}: {n} samples; the fit needs at least {MIN_SAMPLES}")
+    mask = np.ones(n)
+    cols = (("angle_deg", angle), ("torque_Nm", torque), ("pulse_width_us" if is_pw else "u", stim))
+    for col, x in cols:
+        bad = np.nonzero(~np.isfinite(x))[0]
+        if bad.size and not drop_nan:
+            raise InputError(
+                f"{source}trial {trial.name!r}: row {int(bad[0]) + 2} (sample {int(bad[0])}), column {col}: "
+                f"{x[bad[0]]} (NaN or missing); use --drop-nan (drop_nan=True) to mask such samples"
+            )
+        if bad.size:
+            mask[bad] = 0.0
+            if col == "angle_deg":
+                mask[np.minimum(bad + 1, n - 1)] = 0.0  # the velocity (4) there used the bad sample
+            elif col != "torque_Nm":
+                # the stimulation reaches the torque from the next sample on (A_{k+1}); its
+                # effect decays as a^j, so three samples cover it to a^3 ~ 1 %
+                for j in (1, 2, 3):
+                    mask[np.minimum(bad + j, n - 1)] = 0.0
+    angle, torque, stim = _fill_nan(angle), np.where(np.isfinite(torque), torque, 0.0), _fill_nan(stim)
+    if mask.sum() < 1:
+        raise InputError(f"{source}trial {trial.name!r}: no valid samples left after masking NaN")
+    return angle, torque, stim, is_pw, mask
+
+
+def _pad(rows, n, value=0.0):
+    out = np.full((len(rows), n), value)
+    for i, r in enumerate(rows):
+        out[i, : r.shape[0]] = r
+    return out
+
+
+def _pad_edge(rows, n):
+    # Padding repeats the last value: the padded samples are masked, and a
+    # constant angle keeps the padded velocities at 0 (no spurious switches).
+    out = np.empty((len(rows), n))
+    for i, r in enumerate(rows):
+        out[i, : r.shape[0]] = r
+        out[i, r.shape[0] :] = r[-1]
+    return out
+
+
+def _check_x64():
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError("the fit needs float64: call jax.config.update('jax_enable_x64', True) first")
+
+
+def pack_experiment(experiment: Experiment, *, drop_nan: bool = False, trials=None, source: str = "") -> FitData:
+    """Pad the trials of an experiment into one [`FitData`][] (teacher forcing).
+
+    **Arguments:**
+    - `experiment`: an `Experiment`.
+    - `drop_nan`: mask NaN samples instead of raising `InputError` (an angle
+      NaN also masks the next sample, whose velocity used it; a stimulation
+      NaN the next three).
+    - `trials`: optionally a subset of the trials (default all).
+
+    Raises `InputError` for NaN samples (naming trial, row and column) and
+    for trials shorter than `MIN_SAMPLES`.
+    """
+    _check_x64()
+    trials = experiment.trials if trials is None else trials
+    if not trials:
+        raise InputError(f"{source}no trials to fit")
+    packed = [_trial_arrays(t, drop_nan, source) for t in trials]
+    n = max(p[0].shape[0] for p in packed)
+    angle = _pad_edge([p[0] for p in packed], n)
+    torque = _pad([p[1] for p in packed], n)
+    stim = _pad_edge([p[2] for p in packed], n)
+    mask = _pad([p[4] for p in packed], n)
+    valid_torque = np.abs(torque[mask > 0])
+    scale = float(valid_torque.max()) if valid_torque.size else 1.0
+    if not scale > 0:
+        scale = 1.0
+    return FitData(
+        jnp.asarray(angle),
+        jnp.asarray(torque),
+        jnp.asarray(stim),
+        jnp.asarray([p[3] for p in packed]),
+        jnp.asarray(mask),
+        jnp.asarray(scale),
+    )
+
+
+def pack_load_trials(experiment: Experiment, *, drop_nan: bool = False, torque_scale_Nm=None, source: str = "") -> LoadData | None:
+    """The load trials of an experiment as [`LoadData`][] (output error), or None."""
+    _check_x64()
+    trials = experiment.by_protocol("load")
+    if not trials:
+        return None
+    loads, n_subs = [], set()
+    for t in trials:
+        load = t.load_model()
+        if not isinstance(load, SecondOrderLoad):
+            raise InputError(f"{source}trial {t.name!r}: output-error fitting needs a continuous load (C, zeta, f_n or I, B, C), not l1, l2, l3")
+        loads.append(SecondOrderLoad(load.I_Nm_s2_per_deg, load.B_Nm_s_per_deg, load.C_deg_per_Nm, load.phi_nom_deg))
+        n_subs.add(int((t.plant or {}).get("n_sub", 10)))
+    if len(n_subs) > 1:
+        raise InputError(f"{source}load trials use different n_sub {sorted(n_subs)}; output-error fitting needs one")
+    data = pack_experiment(experiment, drop_nan=drop_nan, trials=trials, source=source)
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *loads)
+    ang = np.asarray(data.angle_deg)[np.asarray(data.mask) > 0]
+    angle_scale = float(np.std(ang)) if ang.size > 1 and np.std(ang) > 0 else 1.0
+    scale = data.torque_scale_Nm if torque_scale_Nm is None else jnp.asarray(torque_scale_Nm)
+    return LoadData(data.angle_deg, data.torque_Nm, data.stim, data.stim_is_pw, data.mask, stacked, scale, jnp.asarray(angle_scale), n_subs.pop())
+
+
+# --------------------------------------------------------------------------- the model along recorded angles
+
+
+def _switch(v: Array, thr: Array, temp: Array) -> Array:
+    """``v > thr`` as 0/1, or ``sigmoid((v - thr)/temp)`` for ``temp > 0``."""
+    smooth = temp > 0
+    safe = jnp.where(smooth, temp, 1.0)  # double-where: no 1/0 in the unused branch
+    return jnp.where(smooth, jax.nn.sigmoid((v - thr) / safe), (v > thr).astype(v.dtype))
+
+
+def _smax(x: Array, y: Array, temp: Array) -> Array:
+    """``max(x, y)``, or the smooth ``max + temp*log1p(exp(-|x-y|/temp))``."""
+    smooth = temp > 0
+    safe = jnp.where(smooth, temp, 1.0)
+    m = jnp.maximum(x, y)
+    return jnp.where(smooth, m + safe * jnp.log1p(jnp.exp(-jnp.abs(x - y) / safe)), m)
+
+
+def _stimulus_u(params: MuscleParams, stim: Array, stim_is_pw: Array) -> Array:
+    return jnp.where(stim_is_pw[:, None], params.recruitment(stim), stim)
+
+
+def teacher_torque(params: MuscleParams, angle_deg: Array, u: Array, temp=0.0) -> tuple[Array, Array]:
+    """Torque (N*m) of the imposed model along recorded angles, batched.
+
+    **Arguments:** `angle_deg`, `u` of shape `(B, N)`; `temp` (deg/s) the
+    surrogate temperature (0: the exact model, equal to `simulate_imposed`).
+
+    **Returns:** ``(torque_Nm, velocity_deg_per_s)``, both `(B, N)`.
+    """
+    temp = jnp.asarray(temp)
+    T = params.T_sp_s
+    a = params.a
+    zero = jnp.zeros_like(angle_deg[:, :1])
+    v = jnp.concatenate([zero, jnp.diff(angle_deg, axis=1)], axis=1) / T
+    fvel = params.f_velocity
+    u_prev = previous_inputs(u)
+
+    if isinstance(fvel, Dynamic):
+        decay = jnp.exp(-T / fvel.tau_s)
+
+        def body(carry, x):
+            A1, A2, E = carry[0], carry[1], carry[2]
+            up, vk = x[0], x[1]
+            A = 2.0 * a * A1 - a * a * A2 + (1.0 - a) ** 2 * up
+            w = _switch(vk, fvel.thr_deg_per_s, temp)
+            E_below = E * decay
+            fv = w * jnp.maximum(fvel.h1 - fvel.h2_s_per_deg * vk, 0.0) + (1.0 - w) * (1.0 - (1.0 - fvel.h1) * E_below)
+            # E = exp(-s/tau): 1 after a sample above threshold (s = 0), decaying below it.
+            E_new = w + (1.0 - w) * E_below
+            return jnp.stack([A, A1, E_new]), jnp.stack([A, fv])
+
+        init = jnp.zeros((3, angle_deg.shape[0]), angle_deg.dtype)  # A = 0 and s = +inf (E = 0) at rest
+        _, out = jax.lax.scan(body, init, jnp.stack([u_prev.T, v.T], axis=1))
+        A, fv = out[:, 0].T, out[:, 1].T
+    elif isinstance(fvel, TwoLine):
+
+        def body(carry, up):
+            A = 2.0 * a * carry[0] - a * a * carry[1] + (1.0 - a) ** 2 * up
+            return jnp.stack([A, carry[0]]), A
+
+        init = jnp.zeros((2, angle_deg.shape[0]), angle_deg.dtype)
+        _, A = jax.lax.scan(body, init, u_prev.T)
+        A = A.T
+        t_fv = temp * _TWO_LINE_FV_PER_DEG_S
+        line = jnp.maximum(_smax(1.0 - fvel.h3_s_per_deg * v, fvel.h1 - fvel.h2_s_per_deg * v, t_fv), 0.0)
+        fv = jnp.where(v <= 0.0, 1.0, line)
+    else:
+        raise ValueError(f"the gradient fit supports the dynamic and two_line velocity factors, not {type(fvel).__name__}")
+    torque = A * params.f_angle(angle_deg) * fv + params.passive(angle_deg)
+    return torque, v
+
+
+def _output_error_residuals(params: MuscleParams, data: LoadData) -> Array:
+    plant = ContinuousPlant(data.n_sub)
+    u = _stimulus_u(params, data.stim, data.stim_is_pw)
+
+    def one(load, u_trial):
+        state = plant.init(params, load)
+
+        def body(st, up):
+            return plant.step(params, load, st, up)
+
+        _, out = jax.lax.scan(body, state, previous_inputs(u_trial))
+        return out.torque_Nm, out.angle_deg
+
+    torque, angle = jax.vmap(one)(data.loads, u)
+    rt = data.mask * (torque - data.torque_Nm) / data.torque_scale_Nm
+    ra = data.mask * (angle - data.angle_deg) / data.angle_scale_deg
+    return jnp.concatenate([rt, ra], axis=1)
+
+
+def residuals(params: MuscleParams, data: FitData, temp=0.0, load_data: LoadData | None = None) -> Array:
+    """Normalised residuals ``mask*(M_model - M_recorded)/M_scale``, shape `(B, N)`
+    (teacher forcing; with `load_data`, output-error residuals of the load
+    trials, torque and angle, are appended as `(L, 2N')` flattened after)."""
+    u = _stimulus_u(params, data.stim, data.stim_is_pw)
+    torque, _ = teacher_torque(params, data.angle_deg, u, temp)
+    r = data.mask * (torque - data.torque_Nm) / data.torque_scale_Nm
+    if load_data is None:
+        return r
+    return jnp.concatenate([r.ravel(), _output_error_residuals(params, load_data).ravel()])
+
+
+def _n_valid(data: FitData, load_data) -> Array:
+    n = data.n_valid
+    if load_data is not None:
+        n = n + 2.0 * jnp.sum(load_data.mask)
+    return n
+
+
+def loss(params: MuscleParams, data: FitData, temp=0.0, load_data: LoadData | None = None) -> Array:
+    """Mean squared normalised residual (dimensionless)."""
+    r = residuals(params, data, temp, load_data)
+    return jnp.sum(r**2) / _n_valid(data, load_data)
+
+
+# --------------------------------------------------------------------------- parameterisation
+
+
+def _logit(x):
+    return jnp.log(x) - jnp.log1p(-x)
+
+
+def _inv_softplus(x):
+    x = jnp.asarray(x)
+    return jnp.where(x > 30.0, x, jnp.log(jnp.expm1(jnp.maximum(x, 1e-12))))
+
+
+def _to_raw(p: MuscleParams) -> MuscleParams:
+    """The unconstrained pytree of a parameter set (same structure)."""
+    fv = p.f_velocity
+    if isinstance(fv, Dynamic):
+        raw_fv = Dynamic(_logit(fv.h1), fv.h2_s_per_deg / _SCALE_H, jnp.log(fv.tau_s), _inv_softplus(fv.thr_deg_per_s / _SCALE_THR), fv.h3_s_per_deg)
+    else:
+        raw_fv = TwoLine(_logit(fv.h1), fv.h2_s_per_deg / _SCALE_H, fv.h3_s_per_deg / _SCALE_H)
+    u = p.recruitment.u
+    raw_u = jnp.concatenate([jnp.zeros(1, u.dtype), jnp.log(jnp.diff(u))])
+    tq = p.f_angle.torque_Nm
+    floor = 1e-6 * jnp.maximum(jnp.max(tq), 1e-3)  # a zero knot becomes a tiny positive one
+    return MuscleParams(
+        p.T_sp_s,
+        _logit(p.a),
+        Recruitment(p.recruitment.pulse_width_us, raw_u),
+        FAngle(p.f_angle.angle_deg, jnp.log(jnp.maximum(tq, floor))),
+        raw_fv,
+        Passive(p.passive.M_p0_Nm / _SCALE_MP0, jnp.log(p.passive.C_p_deg_per_Nm)),
+    )
+
+
+def _from_raw(r: MuscleParams) -> MuscleParams:
+    """The constrained parameter set of an unconstrained pytree."""
+    fv = r.f_velocity
+    if isinstance(fv, Dynamic):
+        nat_fv = Dynamic(jax.nn.sigmoid(fv.h1), fv.h2_s_per_deg * _SCALE_H, jnp.exp(fv.tau_s), _SCALE_THR * jax.nn.softplus(fv.thr_deg_per_s), fv.h3_s_per_deg)
+    else:
+        nat_fv = TwoLine(jax.nn.sigmoid(fv.h1), fv.h2_s_per_deg * _SCALE_H, fv.h3_s_per_deg * _SCALE_H)
+    z = r.recruitment.u[1:]
+    inner = jnp.cumsum(jax.nn.softmax(z))[:-1]
+    one = jnp.ones(1, z.dtype)
+    u = jnp.concatenate([0.0 * one, inner, one])
+    return MuscleParams(
+        r.T_sp_s,
+        jax.nn.sigmoid(r.a),
+        Recruitment(r.recruitment.pulse_width_us, u),
+        FAngle(r.f_angle.angle_deg, jnp.exp(r.f_angle.torque_Nm)),
+        nat_fv,
+        Passive(r.passive.M_p0_Nm * _SCALE_MP0, jnp.exp(r.passive.C_p_deg_per_Nm)),
+    )
+
+
+_LEAF = {
+    "a": lambda p: p.a,
+    "tau_s": lambda p: p.f_velocity.tau_s,
+    "h1": lambda p: p.f_velocity.h1,
+    "h2_s_per_deg": lambda p: p.f_velocity.h2_s_per_deg,
+    "h3_s_per_deg": lambda p: p.f_velocity.h3_s_per_deg,
+    "thr_deg_per_s": lambda p: p.f_velocity.thr_deg_per_s,
+    "M_p0_Nm": lambda p: p.passive.M_p0_Nm,
+    "C_p_deg_per_Nm": lambda p: p.passive.C_p_deg_per_Nm,
+    "f_angle": lambda p: p.f_angle.torque_Nm,
+    "recruitment": lambda p: p.recruitment.u,
+}
+
+
+def _filter_spec(params: MuscleParams, free: frozenset) -> MuscleParams:
+    spec = jax.tree.map(lambda _: False, params)
+    for name in free:
+        spec = eqx.tree_at(_LEAF[name], spec, True)
+    return spec
+
+
+def convert_velocity(params: MuscleParams, velocity: str) -> MuscleParams:
+    """A parameter set with its velocity factor turned into `velocity`
+    (``"dynamic"`` or ``"two_line"``), for a start of another kind: a
+    two-line start gives ``thr`` at the lines' meeting point and ``tau = 1 s``;
+    a dynamic start without h3 gives ``h3 = 0.03 s/deg``."""
+    fv = params.f_velocity
+    if velocity == fv.kind:
+        return params
+    if velocity == "two_line" and isinstance(fv, Dynamic):
+        h3 = fv.h3_s_per_deg if fv.h3_s_per_deg is not None else 0.03
+        new = TwoLine(fv.h1, fv.h2_s_per_deg, jnp.maximum(h3, fv.h2_s_per_deg + 1e-3))
+    elif velocity == "dynamic" and isinstance(fv, TwoLine):
+        thr = (1.0 - fv.h1) / (fv.h3_s_per_deg - fv.h2_s_per_deg)
+        new = Dynamic(fv.h1, fv.h2_s_per_deg, 1.0, thr, fv.h3_s_per_deg)
+    else:
+        raise ValueError(f"cannot convert a {fv.kind} velocity factor to {velocity!r}")
+    return eqx.tree_at(lambda p: p.f_velocity, params, new)
+
+
+def _as_float64(params: MuscleParams) -> MuscleParams:
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), params)
+
+
+def _strong(tree):
+    """Every array leaf with a fixed (not weak) dtype: a weak-typed leaf is a
+    different signature for `filter_jit`, i.e. a recompilation."""
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)) if eqx.is_array(x) else x, tree)
+
+
+# --------------------------------------------------------------------------- natural-unit vector (standard errors)
+
+
+def _natural_layout(params: MuscleParams, free: Iterable[str]) -> list[tuple[str, int]]:
+    out = []
+    for name in FREE_NAMES:
+        if name not in free or name == "thr_deg_per_s":
+            continue
+        if name == "f_angle":
+            out.append((name, int(params.f_angle.torque_Nm.shape[0])))
+        elif name == "recruitment":
+            n = int(params.recruitment.u.shape[0]) - 2
+            if n > 0:
+                out.append((name, n))
+        else:
+            out.append((name, 1))
+    return out
+
+
+def _natural_vector(params, layout):
+    parts = []
+    for name, n in layout:
+        x = _LEAF[name](params)
+        parts.append(x[1:-1] if name == "recruitment" else jnp.reshape(x, (-1,)))
+    return jnp.concatenate(parts) if parts else jnp.zeros(0)
+
+
+def _set_natural(params, layout, theta):
+    i = 0
+    for name, n in layout:
+        seg = theta[i : i + n]
+        i += n
+        if name == "recruitment":
+            u = params.recruitment.u
+            seg = jnp.concatenate([u[:1], seg, u[-1:]])
+        elif name != "f_angle":
+            seg = seg[0]
+        params = eqx.tree_at(_LEAF[name], params, seg)
+    return params
+
+
+def _labels(layout):
+    out = []
+    for name, n in layout:
+        if name == "f_angle":
+            out += [f"f_angle.torque_Nm[{i}]" for i in range(n)]
+        elif name == "recruitment":
+            out += [f"recruitment.u[{i + 1}]" for i in range(n)]
+        else:
+            out.append(name)
+    return out
+
+
+# --------------------------------------------------------------------------- optimiser
+
+
+@functools.lru_cache(maxsize=8)
+def _lbfgs(memory_size: int = 20) -> optax.GradientTransformationExtraArgs:
+    # Cached so the same object (a static argument of the jitted run) is reused: no recompile.
+    return optax.lbfgs(memory_size=memory_size, linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
+
+
+def _value_fn(free, *, fixed, data, temp, load_data):
+    return loss(_from_raw(eqx.combine(free, fixed)), data, temp, load_data)
+
+
+@eqx.filter_jit
+def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, ftol, optimizer):
+    """Up to `max_steps` L-BFGS steps in one compiled `while_loop`.
+
+    **Returns:** ``(free, opt_state, steps, loss, grad_norm, stalled,
+    evaluations)``; evaluations counts the value-and-gradient evaluations
+    (one per step plus the line search's trial points).
+    """
+    vag = optax.value_and_grad_from_state(_value_fn)
+    kw = dict(fixed=fixed, data=data, temp=temp, load_data=load_data)
+
+    def step(carry):
+        free, state, k, f, g, stalled, n_eval = carry
+        value, grad = vag(free, state=state, **kw)
+        updates, state = optimizer.update(grad, state, free, value=value, grad=grad, value_fn=_value_fn, **kw)
+        free = optax.apply_updates(free, updates)
+        f_new = otu.tree_get(state, "value")
+        g_new = otu.tree_norm(otu.tree_get(state, "grad"))
+        stalled = jnp.abs(value - f_new) <= ftol * jnp.abs(f_new)
+        n_eval = n_eval + 1 + otu.tree_get(state, "num_linesearch_steps").astype(n_eval.dtype)
+        return free, state, k + 1, f_new, g_new, stalled, n_eval
+
+    def cond(carry):
+        _, _, k, f, g, stalled, _ = carry
+        return (k < max_steps) & (g > gtol) & ~stalled & ~jnp.isnan(f)
+
+    # (inf, inf) only opens the loop; the first step evaluates the loss itself.
+    inf = jnp.asarray(jnp.inf, jnp.float64)
+    zero = jnp.zeros((), max_steps.dtype)
+    init = (free, opt_state, zero, inf, inf, jnp.asarray(False), zero)
+    return jax.lax.while_loop(cond, step, init)
+
+
+@eqx.filter_jit
+def _loss_exact(params, data, load_data):
+    return loss(params, data, 0.0, load_data)
+
+
+@eqx.filter_jit
+def _loss_over_thr(params, data, thr):
+    """Exact teacher-forcing loss for each threshold in `thr` (shape `(K,)`)."""
+
+    def one(t):
+        return loss(eqx.tree_at(_LEAF["thr_deg_per_s"], params, t), data, 0.0)
+
+    return jax.vmap(one)(thr)
+
+
+@eqx.filter_jit
+def _jacobians(params, data, load_data, theta, layout):
+    """Residuals, their Jacobian in natural units and the two diagonals of
+    ``dr/dphi`` (teacher trials), all at the exact model."""
+    layout = list(layout)
+
+    def r_of(th):
+        return residuals(_set_natural(params, layout, th), data, 0.0, load_data)
+
+    r = r_of(theta)
+    J = jax.jacfwd(r_of)(theta)
+
+    def r_of_angle(angle):
+        return residuals(params, eqx.tree_at(lambda d: d.angle_deg, data, angle))
+
+    N = data.angle_deg.shape[1]
+    even = jnp.broadcast_to((jnp.arange(N) % 2 == 0).astype(data.angle_deg.dtype), data.angle_deg.shape)
+    _, t_even = jax.jvp(r_of_angle, (data.angle_deg,), (even,))
+    _, t_odd = jax.jvp(r_of_angle, (data.angle_deg,), (1.0 - even,))
+    # r_k depends on phi_k and phi_{k-1} only: split the two diagonals by parity.
+    is_even = even > 0
+    d0 = jnp.where(is_even, t_even, t_odd)
+    d1 = jnp.where(is_even, t_odd, t_even)
+    return r, J, d0, d1
+
+
+# --------------------------------------------------------------------------- result
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """The outcome of [`fit`][].
+
+    **Fields:**
+    - `params`: the fitted `MuscleParams` (finite; the start if the fit diverged).
+    - `loss`: final mean squared normalised residual (exact model).
+    - `iterations`: L-BFGS steps over all phases and starts.
+    - `evaluations`: loss-and-gradient evaluations (steps and line-search points).
+    - `converged`: whether the last phase met its tolerance.
+    - `standard_errors`: keyed by MODEL.md field names; curves
+      (``"f_angle.torque_Nm"``, ``"recruitment.u"``) as lists. None where
+      the data do not identify the parameter.
+    - `thr_interval_deg_per_s`: ``(lo, hi)``, the gap between recorded
+      velocities that holds the fitted thr (teacher forcing, thr free), else None.
+    - `correlation`: the correlation matrix, labels in `correlation_labels`.
+    - `warnings`: messages (strong correlations, unidentifiable parameters,
+      divergence).
+    - `message`: one line on how the fit ended.
+    - `covariance`: the full [`uncertainty.Covariance`][], or None.
+    """
+
+    params: MuscleParams
+    loss: float
+    iterations: int
+    evaluations: int
+    converged: bool
+    standard_errors: dict
+    thr_interval_deg_per_s: tuple[float, float | None] | None
+    correlation: np.ndarray
+    correlation_labels: tuple[str, ...]
+    warnings: tuple[str, ...]
+    message: str
+    method: str = "teacher"
+    covariance: uncertainty.Covariance | None = None
+
+    def fit_block(self) -> dict:
+        """MODEL.md's ``"fit"`` object (JSON-ready: no NaN, no inf)."""
+
+        def num(x):
+            return float(x) if x is not None and math.isfinite(float(x)) else None
+
+        se = {}
+        for k, v in self.standard_errors.items():
+            se[k] = [num(x) for x in v] if isinstance(v, list) else num(v)
+        block = {
+            "method": "gradient",
+            "objective": self.method,
+            "loss": num(self.loss),
+            "iterations": int(self.iterations),
+            "evaluations": int(self.evaluations),
+            "converged": bool(self.converged),
+            "standard_errors": se,
+        }
+        if self.thr_interval_deg_per_s is not None:
+            lo, hi = self.thr_interval_deg_per_s
+            block["thr_interval_deg_per_s"] = [num(lo), num(hi)]
+        if self.warnings:
+            block["warnings"] = list(self.warnings)
+        block["message"] = self.message
+        return block
+
+
+def recorded_velocities(data: FitData, T_sp_s: float) -> np.ndarray:
+    """The velocities (4) ``(phi_k - phi_{k-1})/T_sp`` (deg/s) of every sample
+    in the loss (``v_0 = 0``), flattened: shape `(n_valid,)`."""
+    angle = np.asarray(data.angle_deg)
+    v = np.concatenate([np.zeros_like(angle[:, :1]), np.diff(angle, axis=1)], axis=1) / float(T_sp_s)
+    return v[np.asarray(data.mask) > 0]
+
+
+def velocity_gap(velocities: np.ndarray, thr: float) -> tuple[float, float | None]:
+    """The gap ``[lo, hi)`` of recorded velocities that holds `thr`: ``lo`` the
+    largest velocity <= thr, ``hi`` the smallest > thr (None if none)."""
+    v = np.asarray(velocities, float)
+    below, above = v[v <= thr], v[v > thr]
+    lo = float(below.max()) if below.size else -math.inf
+    hi = float(above.min()) if above.size else None
+    return lo, hi
+
+
+def _gap_candidates(velocities: np.ndarray, thr: float, k: int = _N_THR_CANDIDATES) -> np.ndarray:
+    """Midpoints of the `k` gaps between distinct recorded velocities nearest
+    to `thr` (positive velocities only: a threshold at or below 0 would call
+    every hold 'shortening')."""
+    v = np.unique(velocities[velocities > 0])
+    if v.size < 2:
+        return np.full(k, thr)
+    mids = 0.5 * (v[1:] + v[:-1])
+    mids = np.concatenate([[0.5 * v[0]], mids, [v[-1] * 1.05 + 1.0]])
+    order = np.argsort(np.abs(mids - thr))[:k]
+    out = mids[np.sort(order)]
+    return np.pad(out, (0, k - out.size), mode="edge")
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+class _Progress:
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.t0 = time.perf_counter()
+        self.shown = False
+
+    def __call__(self, phase: str, it: int, value: float, gnorm: float):
+        if self.quiet:
+            return
+        if time.perf_counter() - self.t0 > 1.0:
+            self.shown = True
+            print(f"fit: {phase:<18s} iteration {it:5d}  loss {value:.6e}  |grad| {gnorm:.2e}", file=sys.stderr, flush=True)
+
+    def done(self, msg: str):
+        if self.shown and not self.quiet:
+            print(f"fit: {msg} ({time.perf_counter() - self.t0:.1f} s)", file=sys.stderr, flush=True)
+
+
+def _resolve_free(free, velocity: str, data: FitData) -> frozenset:
+    if free is None:
+        chosen = set(_APPLIES[velocity])
+    else:
+        chosen = set([free] if isinstance(free, str) else free)
+        unknown = sorted(chosen - set(FREE_NAMES))
+        if unknown:
+            raise InputError(f"unknown free parameter(s) {', '.join(unknown)}; choose from {', '.join(FREE_NAMES)}")
+        chosen &= _APPLIES[velocity]
+    if not bool(np.any(np.asarray(data.stim_is_pw))):
+        chosen.discard("recruitment")  # no pulse widths recorded: the curve is never used
+    if not chosen:
+        raise InputError(f"no free parameter applies to the {velocity} model")
+    return frozenset(chosen)
+
+
+def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk, memory_size, progress, phase):
+    free, fixed = eqx.partition(_strong(raw), spec)
+    opt = _lbfgs(memory_size)
+    state = _strong(opt.init(free))
+    total, last_good, f, g, stalled = 0, free, math.inf, math.inf, False
+    temp = jnp.asarray(temp, jnp.float64)
+    gtol_a, ftol_a = jnp.asarray(gtol, jnp.float64), jnp.asarray(ftol, jnp.float64)
+    while total < max_iter:
+        steps = min(chunk, max_iter - total)
+        free_new, state, k, f_j, g_j, st_j, n_j = _lbfgs_run(free, state, fixed, data, load_data, temp, jnp.asarray(steps, jnp.int64), gtol_a, ftol_a, opt)
+        free_new, state = _strong(free_new), _strong(state)
+        total += int(k)
+        _EVALS[0] += int(n_j)
+        f, g, stalled = float(f_j), float(g_j), bool(st_j)
+        finite = math.isfinite(f) and all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(free_new))
+        if not finite:
+            return eqx.combine(last_good, fixed), total, f, g, "diverged"
+        free = last_good = free_new
+        progress(phase, total, f, g)
+        if g <= gtol:
+            return eqx.combine(free, fixed), total, f, g, "gtol"
+        if stalled or int(k) < steps:
+            return eqx.combine(free, fixed), total, f, g, "stalled"
+    return eqx.combine(free, fixed), total, f, g, "max_iter"
+
+
+def _fit_one(raw0, spec, data, load_data, *, anneal, thr_free, velocities, opts, progress):
+    """One start: the anneal (surrogate), the gap search for thr, the exact polish."""
+    raw, iters = raw0, 0
+    how = "stalled"
+    # The surrogate phases only have to bring thr near its gap and the rest near
+    # the optimum: a loose tolerance there, the stated one in the exact polish.
+    loose = dict(opts, gtol=max(opts["gtol"], _ANNEAL_GTOL), max_iter=min(opts["max_iter"], _ANNEAL_MAX_ITER))
+    for i, temp in enumerate(anneal):
+        raw, k, f, g, how = _run_phase(raw, spec, data, load_data, temp, progress=progress, phase=f"anneal T={temp:.3g}", **loose)
+        iters += k
+        if how == "diverged":
+            return raw, iters, f, g, how
+    if thr_free:
+        # The exact loss has zero gradient in thr, so L-BFGS (fresh memory) never
+        # moves it: the same filter spec, hence no second compilation.
+        spec_exact = spec
+        for _ in range(3):
+            params = _from_raw(raw)
+            thr = float(params.f_velocity.thr_deg_per_s)
+            cand = _gap_candidates(velocities, thr)
+            losses = np.asarray(_loss_over_thr(_strong(params), data, jnp.asarray(cand, jnp.float64)))
+            best = float(np.min(losses))
+            # ties (same gap) are broken towards the surrogate's own thr
+            ok = np.nonzero(losses <= best * (1 + 1e-12) + 1e-300)[0]
+            new_thr = float(cand[ok[np.argmin(np.abs(cand[ok] - thr))]])
+            lo, hi = velocity_gap(velocities, new_thr)
+            new_thr = 0.5 * (lo + hi) if (hi is not None and math.isfinite(lo)) else new_thr
+            changed = velocity_gap(velocities, thr) != (lo, hi)
+            params = eqx.tree_at(_LEAF["thr_deg_per_s"], params, jnp.asarray(new_thr, jnp.float64))
+            raw = _to_raw(params)
+            raw, k, f, g, how = _run_phase(raw, spec_exact, data, load_data, 0.0, progress=progress, phase="exact polish", **opts)
+            iters += k
+            if how == "diverged" or not changed:
+                break
+    else:
+        raw, k, f, g, how = _run_phase(raw, spec, data, load_data, 0.0, progress=progress, phase="exact", **opts)
+        iters += k
+    return raw, iters, f, g, how
+
+
+def fit(
+    experiment: Experiment,
+    init: MuscleParams | None = None,
+    *,
+    velocity: Literal["dynamic", "two_line"] = "dynamic",
+    free: Iterable[str] | None = None,
+    method: Literal["teacher", "output_error"] = "teacher",
+    drop_nan: bool = False,
+    angle_noise_deg: float | None = None,
+    n_starts: int = 1,
+    seed: int = 0,
+    max_iter: int = 3000,
+    gtol: float = 1e-10,
+    ftol: float = 1e-13,
+    anneal: tuple[float, ...] | None = None,
+    chunk: int = 100,
+    memory_size: int = 20,
+    quiet: bool = False,
+) -> FitResult:
+    """Fit the model to every trial of an experiment by gradient (L-BFGS).
+
+    **Arguments:**
+    - `experiment`: an `Experiment` (e.g. `io.read_experiment`).
+    - `init`: the start; default the classical procedure's estimate
+      (`identify.classical.classical_fit`). Its velocity factor is converted
+      to `velocity` if it is of the other kind (`convert_velocity`).
+    - `velocity`: ``"dynamic"`` (eq. 19, the default) or ``"two_line"``.
+    - `free`: names from `FREE_NAMES` (default all that apply to `velocity`:
+      h3 is not used by the dynamic factor, tau and thr not by two_line).
+    - `method`: ``"teacher"`` (torque from the recorded angles) or
+      ``"output_error"`` (load trials simulated on the continuous plant; no
+      surrogate for thr there: it is fitted as an ordinary parameter).
+    - `drop_nan`: mask NaN samples instead of raising `InputError`.
+    - `angle_noise_deg`: angle noise sd for the error bars; None estimates it
+      (`uncertainty.estimate_angle_noise_deg`).
+    - `n_starts`: starts; the first is `init`, the others perturb its
+      unconstrained values by N(0, 0.3^2) (seeded by `seed`); the lowest loss wins.
+    - `max_iter`, `gtol`, `ftol`, `chunk`, `memory_size`: per phase, see the
+      module docstring ("Optimiser").
+    - `anneal`: the surrogate temperatures (deg/s), default
+      ``(2, 0.5, 0.1, 0.02)`` when thr is free (two_line: ``(2, 0.5, 0.1)``).
+    - `quiet`: no progress on stderr (shown only for fits longer than 1 s).
+
+    **Returns:** a [`FitResult`][].
+
+    ```python
+    result = fit(experiment, init, velocity="dynamic")
+    io.write_params("fit.json", result.params, fit=result.fit_block())
+    ```
+    """
+    _check_x64()
+    if velocity not in _APPLIES:
+        raise InputError(f"velocity must be dynamic or two_line, got {velocity!r}")
+    if method not in ("teacher", "output_error"):
+        raise InputError(f"method must be teacher or output_error, got {method!r}")
+    data = pack_experiment(experiment, drop_nan=drop_nan)
+    load_data = None
+    if method == "output_error":
+        load_data = pack_load_trials(experiment, drop_nan=drop_nan, torque_scale_Nm=data.torque_scale_Nm)
+        teacher_trials = [t for t in experiment.trials if t.protocol != "load"]
+        if load_data is not None and teacher_trials:
+            data = pack_experiment(experiment, drop_nan=drop_nan, trials=teacher_trials)
+            data = eqx.tree_at(lambda d: d.torque_scale_Nm, data, load_data.torque_scale_Nm)
+        elif load_data is not None:
+            # only load trials: a zero-mask teacher block keeps one code path
+            data = eqx.tree_at(lambda d: d.mask, pack_experiment(experiment, drop_nan=drop_nan), lambda m: 0.0 * m)
+    free_set = _resolve_free(free, velocity, data)
+    if init is None:
+        from .classical import classical_fit  # the paper's procedure (issue 3, the other half)
+
+        init = classical_fit(experiment, velocity=velocity, allow_missing=True, drop_nan=drop_nan).params
+    if not np.isclose(float(init.T_sp_s), experiment.T_sp_s, rtol=0, atol=1e-12):
+        raise InputError(f"T_sp_s disagrees: start {float(init.T_sp_s)} s, experiment {experiment.T_sp_s} s")
+    init = _as_float64(convert_velocity(init, velocity))
+    progress = _Progress(quiet)
+
+    thr_free = method == "teacher" and "thr_deg_per_s" in free_set
+    if anneal is None:
+        anneal = (2.0, 0.5, 0.1, 0.02) if thr_free else ((2.0, 0.5, 0.1) if velocity == "two_line" and method == "teacher" else ())
+    if method == "output_error":
+        anneal = ()
+    v_rec = recorded_velocities(data, experiment.T_sp_s)
+    opts = dict(max_iter=max_iter, gtol=gtol, ftol=ftol, chunk=chunk, memory_size=memory_size)
+
+    raw0 = _to_raw(init)
+    spec = _filter_spec(raw0, free_set)
+    rng = np.random.default_rng(seed)
+    _EVALS[0] = 0
+    best = None
+    total_iters = 0
+    for start in range(max(1, int(n_starts))):
+        if start == 0:
+            raw_s = raw0
+        else:
+            free_part, fixed_part = eqx.partition(raw0, spec)
+            free_part = jax.tree.map(lambda x: x + 0.3 * jnp.asarray(rng.standard_normal(np.shape(x))), free_part)
+            raw_s = eqx.combine(free_part, fixed_part)
+        raw, iters, f, g, how = _fit_one(raw_s, spec, data, load_data, anneal=anneal, thr_free=thr_free, velocities=v_rec, opts=opts, progress=progress)
+        total_iters += iters
+        params = _from_raw(raw)
+        f_exact = float(_loss_exact(params, data, load_data))
+        if not math.isfinite(f_exact):
+            how = "diverged"
+        if best is None or (how != "diverged" and (best[3] == "diverged" or f_exact < best[1])):
+            best = (params, f_exact, g, how)
+    params, f_final, g_final, how = best
+    warnings_out = []
+    if how == "diverged":
+        params = init
+        f_final = float(_loss_exact(init, data, load_data))
+        warnings_out.append("the fit diverged (non-finite loss or parameters); the start is returned unchanged")
+    converged = how in ("gtol", "stalled") and math.isfinite(f_final)
+    if how == "stalled" and g_final > 1e3 * gtol * max(1.0, f_final) and g_final > 1e-6:
+        converged = False
+    message = {
+        "gtol": f"converged: gradient norm {g_final:.2e} <= gtol {gtol:g}",
+        "stalled": f"stopped: relative loss decrease below ftol {ftol:g} (gradient norm {g_final:.2e})",
+        "max_iter": f"not converged: max_iter {max_iter} reached (gradient norm {g_final:.2e})",
+        "diverged": "diverged: non-finite loss; start returned",
+    }[how]
+    progress.done(message)
+
+    # thr interval from the recorded velocities (4) at the fitted model
+    thr_interval = None
+    if thr_free:
+        thr_interval = velocity_gap(v_rec, float(params.f_velocity.thr_deg_per_s))
+        if not math.isfinite(thr_interval[0]):
+            thr_interval = (0.0, thr_interval[1])
+
+    if how == "diverged" or not math.isfinite(f_final):
+        # no error bars around a start the fit could not leave
+        se, corr, labels, cov = {}, np.zeros((0, 0)), [], None
+    else:
+        se, corr, labels, cov = _standard_errors(params, data, load_data, free_set, experiment, angle_noise_deg, warnings_out)
+    return FitResult(
+        params=params,
+        loss=f_final,
+        iterations=total_iters,
+        evaluations=_EVALS[0],
+        converged=bool(converged),
+        standard_errors=se,
+        thr_interval_deg_per_s=thr_interval,
+        correlation=corr,
+        correlation_labels=tuple(labels),
+        warnings=tuple(warnings_out),
+        message=message,
+        method=method,
+        covariance=cov,
+    )
+
+
+def _teacher_trials(experiment, load_data):
+    return experiment.trials if load_data is None else [t for t in experiment.trials if t.protocol != "load"]
+
+
+def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_deg, warnings_out):
+    layout = _natural_layout(params, free_set)
+    labels = _labels(layout)
+    if not layout:
+        return {}, np.zeros((0, 0)), labels, None
+    theta = _natural_vector(params, layout)
+    r, J, d0, d1 = _jacobians(params, data, load_data, theta, tuple(layout))
+    r, J, d0, d1 = (np.asarray(x) for x in (r, J, d0, d1))
+    n_valid = int(round(float(_n_valid(data, load_data))))
+    if load_data is None:
+        mask = np.asarray(data.mask)
+        is_load = np.array([t.protocol == "load" for t in _teacher_trials(experiment, load_data)])
+        if angle_noise_deg is None:
+            # measured angles (load trials) and motor-set ones (isometric, imposed) separately
+            angle = np.asarray(data.angle_deg)
+            sigma = np.zeros(is_load.shape)
+            for group in (is_load, ~is_load):
+                if group.any():
+                    sigma[group] = uncertainty.estimate_angle_noise_deg(angle[group], mask[group])
+        else:
+            sigma = np.full(is_load.shape, float(angle_noise_deg))
+        cov = uncertainty.gauss_newton_covariance(J, r, labels, n_valid=n_valid, d0=d0 * mask, d1=d1 * mask, sigma_angle_deg=sigma)
+    else:
+        cov = uncertainty.gauss_newton_covariance(J.reshape(1, -1, J.shape[-1]), r.reshape(1, -1), labels, n_valid=n_valid)
+    sd = cov.standard_errors
+    sd = np.where(cov.identifiable, sd, np.nan)
+    for lab, ok in zip(labels, cov.identifiable):
+        if not ok:
+            warnings_out.append(f"parameter {lab} is not identifiable from these data (no standard error)")
+    corr = uncertainty.correlation(cov.cov)
+    warnings_out.extend(uncertainty.correlation_warnings(corr, labels))
+
+    se, i = {}, 0
+    for name, n in layout:
+        seg = sd[i : i + n]
+        i += n
+        if name == "f_angle":
+            se["f_angle.torque_Nm"] = [float(x) for x in seg]
+        elif name == "recruitment":
+            se["recruitment.u"] = [0.0] + [float(x) for x in seg] + [0.0]
+        else:
+            se[name] = float(seg[0])
+    return se, corr, labels, cov

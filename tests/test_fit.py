@@ -1,0 +1,243 @@
+"""The gradient fit: its model along recorded angles, the reparameterisation,
+recovery of a known truth from a perturbed start, thr's gap, no recompilation,
+bad input, the fit block and the command."""
+
+from __future__ import annotations
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffmuscle import cli
+from diffmuscle.bench.fit import _np_start_vector, np_residuals, perturbed_start, worst_relative_error
+from diffmuscle.experiment import Experiment
+from diffmuscle.identify import fit as F
+from diffmuscle.io import InputError, read_param_file, shipped_params, write_experiment, write_params
+from diffmuscle.protocols import identification_experiment
+from diffmuscle.simulate import simulate_imposed
+
+
+@pytest.fixture(scope="module")
+def truth():
+    return F._as_float64(shipped_params())
+
+
+@pytest.fixture(scope="module")
+def experiment(truth):
+    return identification_experiment(truth)
+
+
+@pytest.fixture(scope="module")
+def data(experiment):
+    return F.pack_experiment(experiment)
+
+
+@pytest.fixture(scope="module")
+def fitted(experiment, truth):
+    """One noise-free fit from a perturbed start (thr outside its gap), shared."""
+    return F.fit(experiment, perturbed_start(truth, 0), quiet=True)
+
+
+def test_teacher_torque_is_the_imposed_model(truth, experiment, data):
+    u = F._stimulus_u(truth, data.stim, data.stim_is_pw)
+    torque, v = F.teacher_torque(truth, data.angle_deg, u)
+    for i in (7, 22):  # an imposed and a load trial (one compile per trial length)
+        tr = experiment.trials[i]
+        ref = simulate_imposed(truth, jnp.asarray(tr.angle_deg), tr.recruitment(truth))
+        np.testing.assert_allclose(torque[i, : tr.n_samples], ref.torque_Nm, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(v[i, : tr.n_samples], ref.velocity_deg_per_s, rtol=0, atol=1e-11)
+    # the noise-free synthetic torque is the teacher-forced model: zero loss at the truth
+    assert float(F._loss_exact(truth, data, None)) < 1e-28
+
+
+def test_loss_matches_independent_numpy_residuals(truth, data, experiment):
+    start = perturbed_start(truth, 3)
+    x = _np_start_vector(start)
+    r_np = np_residuals(x, np.asarray(data.angle_deg), np.asarray(data.torque_Nm), np.asarray(data.stim), np.asarray(data.mask),
+                        float(data.torque_scale_Nm), experiment.T_sp_s, np.asarray(truth.f_angle.angle_deg), np.asarray(truth.recruitment.pulse_width_us))
+    r = np.asarray(F.residuals(start, data)).ravel()
+    np.testing.assert_allclose(r, r_np, rtol=0, atol=1e-12)
+
+
+def test_reparameterisation_roundtrip_and_constraints(truth):
+    back = F._from_raw(F._to_raw(truth))
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(truth)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
+    raw = F._to_raw(truth)
+    rng = np.random.default_rng(1)
+    wild = jax.tree.map(lambda x: x + 5.0 * jnp.asarray(rng.standard_normal(np.shape(x))), raw)
+    p = F._from_raw(wild)
+    u = np.asarray(p.recruitment.u)
+    assert u[0] == 0.0 and u[-1] == 1.0 and np.all(np.diff(u) > 0)
+    assert 0 < float(p.a) < 1 and 0 < float(p.f_velocity.h1) < 1
+    assert float(p.f_velocity.tau_s) > 0 and float(p.passive.C_p_deg_per_Nm) > 0 and float(p.f_velocity.thr_deg_per_s) >= 0
+    assert np.all(np.asarray(p.f_angle.torque_Nm) > 0)
+
+
+def test_surrogate_gives_thr_a_gradient_and_tends_to_the_exact_model(truth, data):
+    @eqx.filter_jit
+    def l_thr(thr, temp):
+        return F.loss(eqx.tree_at(lambda p: p.f_velocity.thr_deg_per_s, truth, thr), data, temp)
+
+    grad = eqx.filter_jit(jax.grad(l_thr))
+    thr = jnp.asarray(9.0)
+    g_exact = grad(thr, jnp.asarray(0.0))
+    assert float(g_exact) == 0.0  # piecewise constant: the reason for the surrogate
+    g = float(grad(thr, jnp.asarray(0.5)))
+    h = 1e-5
+    fd = (float(l_thr(thr + h, jnp.asarray(0.5))) - float(l_thr(thr - h, jnp.asarray(0.5)))) / (2 * h)
+    assert g != 0.0 and abs(g - fd) <= 1e-6 * abs(fd) + 1e-14
+    exact = float(l_thr(thr, jnp.asarray(0.0)))
+    gaps = [abs(float(l_thr(thr, jnp.asarray(t))) - exact) for t in (0.1, 0.01, 1e-4)]
+    assert gaps[0] > gaps[1] > gaps[2] and gaps[2] < 1e-6 * exact
+
+
+def test_noise_free_fit_recovers_truth_from_perturbed_start(fitted, truth, experiment, data):
+    res = fitted
+    assert res.converged, res.message
+    err, where = worst_relative_error(res.params, truth)
+    assert err < 0.01, (err, where)
+    # thr: the gap between the recorded velocities either side of the truth
+    v = np.concatenate([np.diff(t.angle_deg) / experiment.T_sp_s for t in experiment.trials] + [np.zeros(1)])
+    thr_true = float(truth.f_velocity.thr_deg_per_s)
+    lo, hi = v[v <= thr_true].max(), v[v > thr_true].min()
+    assert res.thr_interval_deg_per_s == (lo, hi)
+    assert lo <= float(res.params.f_velocity.thr_deg_per_s) < hi
+    assert "thr_deg_per_s" not in res.standard_errors
+    assert res.loss < 1e-14
+
+
+def test_second_fit_of_same_shaped_data_does_not_compile(fitted, truth):
+    noisy = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=5)
+    calls = []
+    orig = F.teacher_torque
+    F.teacher_torque = lambda *a, **k: calls.append(1) or orig(*a, **k)
+    try:
+        res = F.fit(noisy, perturbed_start(truth, 1), quiet=True)
+    finally:
+        F.teacher_torque = orig
+    assert calls == []  # the model was never traced again
+    assert res.converged
+    assert worst_relative_error(res.params, truth)[0] < 0.2
+
+
+# The subset tests share one data shape (16 trials) and one free set, so
+# they share one compilation.
+SUBSET = {"a", "M_p0_Nm"}
+
+
+def test_free_subset_keeps_the_rest_fixed(experiment, truth):
+    start = eqx.tree_at(lambda p: (p.a, p.passive.M_p0_Nm), truth, (jnp.asarray(0.3), jnp.asarray(0.05)))
+    res = F.fit(_short(experiment, 16), start, free=SUBSET, quiet=True)
+    np.testing.assert_allclose(float(res.params.a), float(truth.a), rtol=1e-6)
+    np.testing.assert_allclose(float(res.params.passive.M_p0_Nm), float(truth.passive.M_p0_Nm), rtol=1e-6)
+    for get in (lambda p: p.f_angle.torque_Nm, lambda p: p.recruitment.u, lambda p: p.f_velocity.h1, lambda p: p.f_velocity.thr_deg_per_s):
+        np.testing.assert_array_equal(get(res.params), get(start))
+    assert set(res.standard_errors) == {"a", "M_p0_Nm"}
+    assert res.thr_interval_deg_per_s is None
+
+
+def test_two_line_fit_to_dynamic_truth(experiment, truth):
+    start = F.convert_velocity(truth, "two_line")
+    res = F.fit(experiment, start, velocity="two_line", quiet=True)
+    assert res.params.f_velocity.kind == "two_line" and res.converged, res.message
+    data = F.pack_experiment(experiment)
+    # two lines cannot follow the dynamic factor's slow recovery: better, not exact
+    assert res.loss < 0.9 * float(F._loss_exact(start, data, None))
+    # a stationary point of the exact loss: central differences in the free reals
+    for get in (lambda p: p.a, lambda p: p.f_velocity.h1, lambda p: p.f_velocity.h3_s_per_deg):
+        x = float(get(res.params))
+        h = 1e-6 * max(abs(x), 1e-3)
+        lp = float(F._loss_exact(eqx.tree_at(get, res.params, jnp.asarray(x + h)), data, None))
+        lm = float(F._loss_exact(eqx.tree_at(get, res.params, jnp.asarray(x - h)), data, None))
+        assert abs(lp - lm) / (2 * h) * max(abs(x), 1e-3) < 1e-4 * res.loss + 1e-12
+    # the two-line lines meet near the dynamic threshold, h1 near the dynamic one
+    assert abs(float(res.params.f_velocity.h1) - float(truth.f_velocity.h1)) < 0.05
+
+
+def _short(experiment, n=3):
+    return Experiment(experiment.T_sp_s, experiment.trials[:n])
+
+
+def test_nan_is_an_error_naming_trial_and_row_or_masked(experiment, truth):
+    small = _short(experiment, 16)
+    t = small.trials[2]
+    torque = t.torque_Nm.copy()
+    torque[5] = np.nan
+    bad = Experiment(small.T_sp_s, small.trials[:2] + (t.replace(torque_Nm=torque),) + small.trials[3:])
+    with pytest.raises(InputError, match=rf"trial '{t.name}': row 7 \(sample 5\), column torque_Nm"):
+        F.pack_experiment(bad)
+    masked = F.pack_experiment(bad, drop_nan=True)
+    assert float(masked.mask[2, 5]) == 0.0 and float(masked.mask.sum()) == sum(x.n_samples for x in small.trials) - 1
+    res = F.fit(bad, truth, free=SUBSET, drop_nan=True, quiet=True)
+    assert np.isfinite(res.loss) and res.loss < 1e-20
+
+
+def test_too_short_trial(experiment):
+    t = experiment.trials[0]
+    short = t.replace(t_s=t.t_s[:2], angle_deg=t.angle_deg[:2], torque_Nm=t.torque_Nm[:2], pulse_width_us=t.pulse_width_us[:2])
+    with pytest.raises(InputError, match=f"trial '{t.name}': 2 samples"):
+        F.pack_experiment(Experiment(experiment.T_sp_s, (short,)))
+
+
+def test_unknown_free_name(experiment, truth):
+    with pytest.raises(InputError, match="unknown free parameter"):
+        F.fit(_short(experiment), truth, free={"a", "bogus"}, quiet=True)
+
+
+def test_diverging_fit_reports_and_writes_no_nan(experiment, truth, tmp_path):
+    t = experiment.trials[0]
+    wild = t.replace(angle_deg=np.full_like(t.angle_deg, 1e160))
+    bad = Experiment(experiment.T_sp_s, (wild,) + experiment.trials[1:16])
+    res = F.fit(bad, truth, free=SUBSET, quiet=True)
+    assert not res.converged and "diverged" in res.message
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(res.params))
+    path = tmp_path / "p.json"
+    write_params(path, res.params, fit=res.fit_block())  # allow_nan=False inside: would raise on NaN
+    json.loads(path.read_text())
+
+
+def test_fit_block_round_trip(fitted, tmp_path):
+    block = fitted.fit_block()
+    assert set(block) >= {"loss", "iterations", "converged", "standard_errors", "thr_interval_deg_per_s"}
+    se = block["standard_errors"]
+    assert len(se["f_angle.torque_Nm"]) == 6 and len(se["recruitment.u"]) == 7
+    assert se["recruitment.u"][0] == 0.0 and se["recruitment.u"][-1] == 0.0
+    path = tmp_path / "fit.json"
+    write_params(path, fitted.params, fit=block)
+    params, fit_back = read_param_file(path)
+    assert fit_back == json.loads(json.dumps(block))
+    np.testing.assert_allclose(float(params.a), float(fitted.params.a), rtol=1e-15)
+
+
+def test_output_error_recovers_a_subset(truth):
+    from diffmuscle.protocols import PAPER_LOADS, isometric_burst, loaded_burst
+
+    trials = (isometric_burst(truth, 100.0), loaded_burst(truth, PAPER_LOADS[0], torque_source="plant"),
+              loaded_burst(truth, PAPER_LOADS[1], torque_source="plant"))
+    exp = Experiment(float(truth.T_sp_s), trials)
+    start = eqx.tree_at(lambda p: (p.a, p.f_velocity.h1), truth, (jnp.asarray(0.28), jnp.asarray(0.65)))
+    res = F.fit(exp, start, free={"a", "h1"}, method="output_error", quiet=True)
+    np.testing.assert_allclose(float(res.params.a), float(truth.a), rtol=1e-3)
+    np.testing.assert_allclose(float(res.params.f_velocity.h1), float(truth.f_velocity.h1), rtol=1e-3)
+
+
+def test_cli_fit_writes_params_and_table(experiment, truth, tmp_path, capsys):
+    folder = tmp_path / "exp"
+    write_experiment(folder, _short(experiment, 16))
+    init = tmp_path / "init.json"
+    start = eqx.tree_at(lambda p: p.a, truth, jnp.asarray(0.3))
+    write_params(init, start)
+    out = tmp_path / "fit.json"
+    rc = cli.main(["fit", str(folder), "--out", str(out), "--init", str(init), "--free", ",".join(sorted(SUBSET)), "--quiet"])
+    assert rc == 0
+    params, block = read_param_file(out)
+    np.testing.assert_allclose(float(params.a), float(truth.a), rtol=1e-6)
+    assert block["converged"] and "a" in block["standard_errors"]
+    text = capsys.readouterr().out
+    assert "std. error" in text and "M_p0_Nm" in text
+    assert cli.main(["fit", str(folder), "--out", str(out), "--free", "a,nope", "--init", str(init)]) == 2

@@ -1,0 +1,116 @@
+"""Gauss-Newton covariance: closed forms, the angle-noise sandwich against a
+dense computation, correlation warnings, identifiability, the noise estimate,
+and the fit's Jacobians against finite differences."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from diffmuscle.identify import fit as F
+from diffmuscle.identify import uncertainty as U
+from tests.helpers import make_params
+
+
+def test_linear_regression_closed_form():
+    rng = np.random.default_rng(0)
+    n, p = 200, 3
+    X = rng.standard_normal((n, p))
+    y = X @ np.array([1.0, -2.0, 0.5]) + 0.1 * rng.standard_normal(n)
+    beta = np.linalg.lstsq(X, y, rcond=None)[0]
+    r = X @ beta - y
+    cov = U.gauss_newton_covariance(X[None], r[None], ["b0", "b1", "b2"], n_valid=n)
+    s2 = r @ r / (n - p)
+    np.testing.assert_allclose(cov.cov, s2 * np.linalg.inv(X.T @ X), rtol=1e-10)
+    assert cov.identifiable.all()
+
+
+def test_transpose_bidiagonal_against_dense():
+    rng = np.random.default_rng(1)
+    B, N = 3, 7
+    d0, d1 = rng.standard_normal((B, N)), rng.standard_normal((B, N))
+    y = rng.standard_normal((B, N, 2))
+    for b in range(B):
+        G = np.diag(d0[b]) + np.diag(d1[b, 1:], -1)
+        np.testing.assert_allclose(U.transpose_bidiagonal(d0, d1, y)[b], G.T @ y[b], rtol=1e-12)
+
+
+def test_angle_noise_sandwich_against_dense():
+    rng = np.random.default_rng(2)
+    B, N, p = 2, 30, 3
+    J = rng.standard_normal((B, N, p))
+    r = 0.05 * rng.standard_normal((B, N))
+    d0, d1 = rng.standard_normal((B, N)), rng.standard_normal((B, N))
+    sig = np.array([0.02, 0.05])
+    cov = U.gauss_newton_covariance(J, r, list("abc"), n_valid=B * N, d0=d0, d1=d1, sigma_angle_deg=sig)
+    G = np.zeros((B * N, B * N))
+    for b in range(B):
+        G[b * N : (b + 1) * N, b * N : (b + 1) * N] = sig[b] * (np.diag(d0[b]) + np.diag(d1[b, 1:], -1))
+    Jf = J.reshape(-1, p)
+    s2_m = max(r.ravel() @ r.ravel() / (B * N - p) - np.trace(G @ G.T) / (B * N), 0.0)
+    Sigma = s2_m * np.eye(B * N) + G @ G.T
+    Hi = np.linalg.inv(Jf.T @ Jf)
+    np.testing.assert_allclose(cov.cov, Hi @ Jf.T @ Sigma @ Jf @ Hi, rtol=1e-9)
+    np.testing.assert_allclose(cov.sigma_torque2, s2_m, rtol=1e-12)
+
+
+def test_correlation_warning_and_unidentifiable():
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal(100)
+    J = np.stack([x, x + 1e-4 * rng.standard_normal(100), np.zeros(100), rng.standard_normal(100)], axis=1)
+    r = 0.01 * rng.standard_normal(100)
+    cov = U.gauss_newton_covariance(J[None], r[None], ["p", "q", "dead", "s"], n_valid=100)
+    assert list(cov.identifiable) == [True, True, False, True]
+    assert np.isnan(cov.cov[2]).all()
+    corr = U.correlation(cov.cov)
+    warns = U.correlation_warnings(corr, ["p", "q", "dead", "s"])
+    assert len(warns) == 1 and "p and q" in warns[0]
+
+
+def test_angle_noise_estimate():
+    rng = np.random.default_rng(4)
+    B, N, sd = 6, 400, 0.02
+    clean = np.repeat(np.concatenate([np.full(N // 2, 85.0), np.full(N // 2, 95.0)])[None], B, axis=0)
+    est = U.estimate_angle_noise_deg(clean + sd * rng.standard_normal((B, N)), np.ones((B, N)))
+    assert abs(est - sd) < 0.1 * sd
+    assert U.estimate_angle_noise_deg(clean, np.ones((B, N))) == 0.0
+
+
+def test_fit_jacobians_against_finite_differences():
+    params = F._as_float64(make_params("dynamic"))
+    rng = np.random.default_rng(5)
+    N = 40
+    t = np.arange(N) * 0.1
+    angle = np.stack([90 + 10 * np.sin(2 * np.pi * 0.5 * t), 100 + 3 * t]) + 0.01 * rng.standard_normal((2, N))
+    pw = np.stack([np.full(N, 150.0), np.where(t > 0.5, 200.0, 0.0)])
+    torque = np.zeros((2, N))
+    data = F.FitData(jnp.asarray(angle), jnp.asarray(torque), jnp.asarray(pw), jnp.asarray([True, True]), jnp.ones((2, N)), jnp.asarray(0.3))
+    free = {"a", "h1", "C_p_deg_per_Nm", "f_angle", "recruitment"}
+    layout = F._natural_layout(params, free)
+    theta = F._natural_vector(params, layout)
+    r, J, d0, d1 = (np.asarray(x) for x in F._jacobians(params, data, None, theta, tuple(layout)))
+    residuals = eqx.filter_jit(F.residuals)  # one compilation for all the differences
+    th = np.asarray(theta)
+    for i in range(th.size):
+        h = 1e-6 * max(abs(th[i]), 1e-2)
+        tp, tm = th.copy(), th.copy()
+        tp[i] += h
+        tm[i] -= h
+        rp = np.asarray(residuals(F._set_natural(params, layout, jnp.asarray(tp)), data))
+        rm = np.asarray(residuals(F._set_natural(params, layout, jnp.asarray(tm)), data))
+        np.testing.assert_allclose(J[..., i], (rp - rm) / (2 * h), rtol=1e-5, atol=1e-8)
+    # dr/dphi: the two diagonals, by perturbing one angle sample at a time
+    for b, k in [(0, 5), (1, 20), (0, 39)]:
+        h = 1e-6
+        ap, am = angle.copy(), angle.copy()
+        ap[b, k] += h
+        am[b, k] -= h
+        rp = np.asarray(residuals(params, eqx.tree_at(lambda d: d.angle_deg, data, jnp.asarray(ap))))
+        rm = np.asarray(residuals(params, eqx.tree_at(lambda d: d.angle_deg, data, jnp.asarray(am))))
+        col = (rp - rm) / (2 * h)
+        np.testing.assert_allclose(col[b, k], d0[b, k], rtol=1e-5, atol=1e-9)
+        if k + 1 < N:
+            np.testing.assert_allclose(col[b, k + 1], d1[b, k + 1], rtol=1e-5, atol=1e-9)
+        other = np.delete(col[b], [k, k + 1] if k + 1 < N else [k])
+        assert np.all(np.abs(other) < 1e-9)
