@@ -186,7 +186,7 @@ class ContinuousPlant(AbstractPlant):
             return self.substep(params, load, A, *carry[:3], consts), None
 
         init = (phi, v, s, jnp.ones_like(phi))
-        (phi, v, s, fv), _ = jax.lax.scan(sub, init, None, length=self.n_sub, unroll=min(self.n_sub, 10))
+        (phi, v, s, fv), _ = jax.lax.scan(sub, init, None, length=self.n_sub)
         return phi, v, s, fv
 
     def step(self, params, prepared: SecondOrderLoad, state: ContinuousState, u_prev):
