@@ -965,12 +965,15 @@ def build_controllers(truth, group: Group, cols: dict[str, np.ndarray], plant, d
     global _BUILD
     if _BUILD is None:
         _BUILD = eqx.filter_jit(_build_impl)
-    keys = np.stack([np.unique(cols["model_velocity"], return_inverse=True)[1],
-                     np.unique(cols["model_transform"], return_inverse=True)[1]]
-                    + [cols[k] for k in LOAD_KEYS], axis=1).astype(float)
-    # unique rows through a byte view: one memcmp sort instead of np.unique(axis=0)'s lexsort (15x faster at 1e5 rows)
-    rows = np.ascontiguousarray(keys).view(np.dtype((np.void, keys.dtype.itemsize * keys.shape[1]))).ravel()
-    uniq, inverse = np.unique(rows, return_inverse=True)
+    # one integer code per distinct model: mixed radix over each key column's codes
+    # (constant columns, the common case, skip their sort)
+    codes = np.zeros(len(cols["model_velocity"]), dtype=np.int64)
+    for col in [cols["model_velocity"], cols["model_transform"]] + [cols[k] for k in LOAD_KEYS]:
+        if col.size and np.all(col == col[0]):
+            continue
+        values, inv = np.unique(col, return_inverse=True)
+        codes = codes * len(values) + inv.reshape(-1)
+    uniq, inverse = np.unique(codes, return_inverse=True)
     inverse = inverse.reshape(-1)
     ctrls, refs, order = [], [], []
     for mv in np.unique(cols["model_velocity"]):
@@ -978,8 +981,8 @@ def build_controllers(truth, group: Group, cols: dict[str, np.ndarray], plant, d
             sel = np.nonzero((cols["model_velocity"] == mv) & (cols["model_transform"] == mt))[0]
             if sel.size == 0:
                 continue
-            models = np.unique(inverse[sel])
-            first = np.array([sel[np.argmax(inverse[sel] == m)] for m in models])
+            models, first_in_sel = np.unique(inverse[sel], return_index=True)
+            first = sel[first_in_sel]
             args = [jnp.asarray(cols[k][first], dtype) for k in LOAD_KEYS]
             c, r = _BUILD(truth, *args, group.controller.kind, str(mv), str(mt), group.reference, plant,
                           group.controller.K, group.controller.overshoot)
