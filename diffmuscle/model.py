@@ -2,7 +2,7 @@
 simulator", for the imposed (and isometric) protocol and for the load protocol.
 
 State before sample k: ``(A_{k-1}, A_{k-2}, phi_{k-1}, phi_{k-2}, M_{k-1},
-s_{k-1})``; the step takes ``u_{k-1}`` (and, imposed, ``phi_k``) and returns
+s_{k-1})`` (s as the velocity factor's state, e.g. ``exp(-s/tau)``); the step takes ``u_{k-1}`` (and, imposed, ``phi_k``) and returns
 the state before sample k+1 with the sample's outputs. The response at k
 therefore depends on u_0 .. u_{k-1} only.
 """
@@ -47,7 +47,7 @@ class DiscreteState(NamedTuple):
     phi1_deg: Array
     phi2_deg: Array
     M1_Nm: Array
-    s1_s: Array
+    fv_state1: Array
 
 
 def muscle_torque(params: MuscleParams, activation: Array, angle_deg: Array, fv: Array) -> Array:
@@ -58,7 +58,7 @@ def muscle_torque(params: MuscleParams, activation: Array, angle_deg: Array, fv:
 def _rest_state(params: MuscleParams, phi_deg: Array) -> DiscreteState:
     phi = jnp.asarray(phi_deg, dtype=jnp.result_type(phi_deg, params.a))
     zero = jnp.zeros_like(phi)
-    return DiscreteState(zero, zero, phi, phi, params.passive(phi), jnp.full_like(phi, jnp.inf))
+    return DiscreteState(zero, zero, phi, phi, params.passive(phi), zero + params.f_velocity.rest_state)
 
 
 def init_imposed(params: MuscleParams, angle0_deg: Array) -> DiscreteState:
@@ -75,7 +75,7 @@ def step_imposed(params: MuscleParams, state: DiscreteState, u_prev: Array, angl
     """Steps 2-6 for sample k with the angle ``phi_k`` given; ``u_prev = u_{k-1}``."""
     A = params.activation_step(state.A1, state.A2, u_prev)
     v = (angle_deg - state.phi1_deg) / params.T_sp_s
-    fv, s = params.f_velocity(v, state.s1_s, params.T_sp_s)
+    fv, s = params.f_velocity(v, state.fv_state1, params.T_sp_s)
     M = muscle_torque(params, A, angle_deg, fv)
     new = DiscreteState(A, state.A1, angle_deg, state.phi1_deg, M, s)
     return new, Sample(angle_deg, M, A, v, fv)

@@ -82,26 +82,18 @@ class FAngle(eqx.Module):
         return hinge_interp(angle_deg, self.angle_deg, self.torque_Nm)
 
 
-def _exp_neg_ratio(s: Array, tau: Array) -> Array:
-    """exp(-s/tau) that is 0 at s = +inf with a finite gradient in tau.
-
-    The plain form gives d/dtau = exp(-inf)*inf/tau^2 = nan at s = +inf (the
-    rest state); the double-where keeps both branches finite.
-    """
-    finite = jnp.isfinite(s)
-    safe_s = jnp.where(finite, s, 0.0)
-    return jnp.where(finite, jnp.exp(-safe_s / tau), 0.0)
-
-
 class AbstractVelocityFactor(eqx.Module):
     """Angular-velocity factor fv: the third factor of the muscle torque (eq. 1).
 
-    A factor has one state scalar `s` (the time since the velocity was last
-    above the threshold, for `dynamic`; carried unchanged by the others).
+    A factor has one state scalar, at rest `rest_state` (0). For `dynamic` it
+    is ``E = exp(-s/tau)``, with s the time since the velocity was last above
+    the threshold (MODEL.md's s; s = +inf at rest is E = 0): carrying E
+    instead of s makes each step a multiplication instead of an exp, and
+    keeps gradients finite at rest. The other factors carry it unchanged.
 
     Concrete factors implement:
-    - `__call__(v, s_prev, dt) -> (fv, s)`: the factor at velocity `v` (deg/s)
-      after a step of `dt` seconds from state `s_prev`, and the new state.
+    - `__call__(v, state_prev, dt) -> (fv, state)`: the factor at velocity `v`
+      (deg/s) after a step of `dt` seconds from `state_prev`, and the new state.
       The discrete model calls it with dt = T_sp; the continuous plant with
       the substep h.
     - `pieces(s_prev, dt) -> (lo, hi, c0, c1)`: fv as candidate linear pieces
@@ -126,6 +118,12 @@ class AbstractVelocityFactor(eqx.Module):
     @abc.abstractmethod
     def fallback_velocity(self) -> Array:
         raise NotImplementedError
+
+    @property
+    def rest_state(self) -> float:
+        """The state at rest (long after any movement): 0 (a Python float, so
+        adding it keeps the caller's dtype)."""
+        return 0.0
 
     def solve_by_pieces(self, alpha, beta, K, s_n, h):
         """Solve ``alpha*v + beta = K*fv(v)`` exactly on the pieces of fv.
@@ -225,7 +223,8 @@ class Dynamic(AbstractVelocityFactor):
     If ``v > thr``: ``fv = max(h1 - h2*v, 0)`` and ``s = 0``; otherwise
     ``s = s_prev + dt`` and ``fv = 1 - (1-h1)*exp(-s/tau)``, for every
     ``v <= thr``, lengthening included (MODEL.md's choice). ``s = +inf``
-    (rest) gives fv = 1.
+    (rest) gives fv = 1. The state carried is ``E = exp(-s/tau)``: E = 1
+    after a sample above thr, ``E*exp(-dt/tau)`` after one below, 0 at rest.
 
     **Fields:** `h1` (-), `h2_s_per_deg` (s/deg), `tau_s` (s),
     `thr_deg_per_s` (deg/s), and optionally `h3_s_per_deg` (kept for
@@ -239,28 +238,30 @@ class Dynamic(AbstractVelocityFactor):
     thr_deg_per_s: Array = eqx.field(converter=_array)
     h3_s_per_deg: Array | None = eqx.field(default=None, converter=lambda x: None if x is None else jnp.asarray(x))
 
-    def recovery(self, s: Array) -> Array:
-        """The below-threshold factor ``1 - (1-h1)*exp(-s/tau)``."""
-        return 1.0 - (1.0 - self.h1) * _exp_neg_ratio(s, self.tau_s)
+    def recovery(self, E: Array) -> Array:
+        """The below-threshold factor ``1 - (1-h1)*E``, ``E = exp(-s/tau)``."""
+        return 1.0 - (1.0 - self.h1) * E
 
-    def __call__(self, v, s_prev, dt):
+    def state_from_time(self, s_s: Array) -> Array:
+        """``E = exp(-s/tau)`` for a time s since the last fast movement (inf: 0)."""
+        finite = jnp.isfinite(s_s)
+        return jnp.where(finite, jnp.exp(-jnp.where(finite, s_s, 0.0) / self.tau_s), 0.0)
+
+    def __call__(self, v, E_prev, dt):
         above = v > self.thr_deg_per_s
-        s_below = s_prev + dt
-        fv = jnp.where(
-            above,
-            jnp.maximum(self.h1 - self.h2_s_per_deg * v, 0.0),
-            self.recovery(s_below),
-        )
-        return fv, jnp.where(above, 0.0, s_below)
+        # loop-invariant in a scan (dt and tau fixed): XLA hoists this exp
+        E_below = E_prev * jnp.exp(-dt / self.tau_s)
+        fv = jnp.where(above, jnp.maximum(self.h1 - self.h2_s_per_deg * v, 0.0), self.recovery(E_below))
+        return fv, jnp.where(above, 1.0, E_below)
 
-    def pieces(self, s_prev, dt):
+    def pieces(self, E_prev, dt):
         inf = jnp.inf
         one = jnp.ones_like(self.h1)
         zero = jnp.zeros_like(self.h1)
         thr = self.thr_deg_per_s * one
         lo = jnp.stack([-inf * one, thr, thr])
         hi = jnp.stack([thr, inf * one, inf * one])
-        c0 = jnp.stack([self.recovery(s_prev + dt) * one, self.h1 * one, zero])
+        c0 = jnp.stack([self.recovery(E_prev * jnp.exp(-dt / self.tau_s)) * one, self.h1 * one, zero])
         c1 = jnp.stack([zero, -self.h2_s_per_deg * one, zero])
         return lo, hi, c0, c1
 
@@ -268,10 +269,10 @@ class Dynamic(AbstractVelocityFactor):
     def fallback_velocity(self):
         return self.thr_deg_per_s
 
-    def solve_implicit(self, alpha, inv_alpha, beta, K, s_n, h):
+    def solve_implicit(self, alpha, inv_alpha, beta, K, E_n, h):
         h1, h2, thr = self.h1, self.h2_s_per_deg, self.thr_deg_per_s
-        s_below = s_n + h
-        F = self.recovery(s_below)
+        E_below = E_n * jnp.exp(-h / self.tau_s)
+        F = self.recovery(E_below)
         r0 = (K * F - beta) * inv_alpha  # v <= thr: fv = F
         d1 = alpha + K * h2
         r1 = (K * h1 - beta) / jnp.where(d1 > 0.0, d1, 1.0)  # v > thr: fv = h1 - h2*v
@@ -282,7 +283,7 @@ class Dynamic(AbstractVelocityFactor):
         v = jnp.where(r0 <= thr, r0, jnp.where(ok1, r1, jnp.where(ok2, r2, thr)))
         above = v > thr
         fv = jnp.where(above, jnp.maximum(h1 - h2 * v, 0.0), F)
-        return v, fv, jnp.where(above, 0.0, s_below)
+        return v, fv, jnp.where(above, 1.0, E_below)
 
     @property
     def damping_slope_s_per_deg(self):

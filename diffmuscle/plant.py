@@ -74,13 +74,13 @@ class DiscretePlant(AbstractPlant):
 
 class ContinuousState(NamedTuple):
     """State of the continuous plant at t_{k-1}: activations ``A_{k-1}``,
-    ``A_{k-2}`` and the load's ``phi``, ``v`` and the velocity factor's ``s``."""
+    ``A_{k-2}``, the load's ``phi`` and ``v``, and the velocity factor's state."""
 
     A1: Array
     A2: Array
     phi_deg: Array
     v_deg_per_s: Array
-    s_s: Array
+    fv_state: Array
 
 
 def _implicit_coefficients(params: MuscleParams, load: SecondOrderLoad, phi_n, v_n, h):
@@ -148,7 +148,7 @@ class ContinuousPlant(AbstractPlant):
         phi = self.rest_angle_deg(params, prepared)
         phi = jnp.asarray(phi, jnp.result_type(phi, params.a))
         zero = jnp.zeros_like(phi)
-        return ContinuousState(zero, zero, phi, zero, jnp.full_like(phi, jnp.inf))
+        return ContinuousState(zero, zero, phi, zero, zero + params.f_velocity.rest_state)
 
     def constants(self, params: MuscleParams, load: SecondOrderLoad) -> _SubstepConstants:
         """What the substeps of a trial share: the implicit equation's
@@ -191,7 +191,7 @@ class ContinuousPlant(AbstractPlant):
 
     def step(self, params, prepared: SecondOrderLoad, state: ContinuousState, u_prev):
         # Period k-1 runs at A_{k-1} and ends at t_k with phi_k.
-        phi, v, s, fv = self.substeps(params, prepared, state.A1, state.phi_deg, state.v_deg_per_s, state.s_s)
+        phi, v, s, fv = self.substeps(params, prepared, state.A1, state.phi_deg, state.v_deg_per_s, state.fv_state)
         A = params.activation_step(state.A1, state.A2, u_prev)
         M = muscle_torque(params, A, phi, fv)
         return ContinuousState(A, state.A1, phi, v, s), Sample(phi, M, A, v, fv)

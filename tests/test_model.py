@@ -155,7 +155,7 @@ def test_implicit_residual_is_zero_at_every_substep(kind):
     state = plant.init(p, load)
     residuals, velocities = [], []
     A1 = A2 = 0.0
-    phi, v, s = state.phi_deg, state.v_deg_per_s, state.s_s
+    phi, v, s = state.phi_deg, state.v_deg_per_s, state.fv_state
     for k in range(N):
         (phi, v, s), (res, vs) = period(A1, phi, v, s)
         residuals.append(np.asarray(res)), velocities.append(np.asarray(vs))
@@ -206,7 +206,7 @@ def test_closed_form_solve_equals_the_piecewise_solve(kind, h2):
     alpha = rng.uniform(0.005, 0.2, n)
     beta = rng.uniform(-0.6, 0.3, n)
     K = rng.uniform(0.0, 0.3, n)
-    s = np.where(rng.uniform(size=n) < 0.2, np.inf, rng.uniform(0, 3, n))
+    s = np.where(rng.uniform(size=n) < 0.2, 0.0, np.exp(-rng.uniform(0, 3, n)))  # the factor's state (E for dynamic)
     h = 0.01
     v1, fv1, s1 = jax.vmap(lambda a, b, k, ss: fvel.solve_implicit(a, 1.0 / a, b, k, ss, h))(alpha, beta, K, s)
     v2, fv2, s2 = jax.vmap(lambda a, b, k, ss: fvel.solve_by_pieces(a, b, k, ss, h))(alpha, beta, K, s)

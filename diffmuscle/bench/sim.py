@@ -26,7 +26,18 @@ def add_arguments(p) -> None:
     p.add_argument("--plants", default="discrete,continuous", help="plants to time (default both)")
     p.add_argument("--numpy-max-batch", type=int, default=20000,
                    help="largest batch timed with NumPy; its ns per trial-step is measured on a subsample above this")
-    p.add_argument("--chunk", type=int, default=512, help="trials per lax.map chunk, so the scan carry stays in cache")
+    p.add_argument("--chunk", type=int, default=500, help="trials per lax.map chunk, so the scan carry stays in cache")
+
+
+def _per_trial_spec(params):
+    """True at the leaves `_draw` varies per trial."""
+    spec = jax.tree_util.tree_map(lambda _: False, params)
+    return eqx.tree_at(
+        lambda q: (q.a, q.f_angle.torque_Nm, q.f_velocity.h1, q.f_velocity.tau_s, q.passive.M_p0_Nm, q.passive.C_p_deg_per_Nm),
+        spec, (True,) * 6)
+
+
+_PER_TRIAL = None
 
 
 def _draw(B: int, N: int, seed: int = 0):
@@ -45,7 +56,10 @@ def _draw(B: int, N: int, seed: int = 0):
         (jitter(base.a), jitter(base.f_angle.torque_Nm), jitter(base.f_velocity.h1), jitter(base.f_velocity.tau_s),
          jitter(base.passive.M_p0_Nm), jitter(base.passive.C_p_deg_per_Nm)),
     )
-    params = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (B,) + jnp.shape(x)[1:] if jnp.ndim(x) and jnp.shape(x)[0] == B else (B,) + jnp.shape(x)), params)
+    global _PER_TRIAL
+    _PER_TRIAL = _per_trial_spec(base)
+    params = jax.tree_util.tree_map(lambda x, batched: jnp.asarray(x) if batched else jnp.broadcast_to(jnp.asarray(x), (B,) + jnp.shape(x)),
+                                    params, _PER_TRIAL)
     C = rng.uniform(100, 400, B)
     zeta = rng.choice([1.0, 2.0], B)
     f_n = rng.uniform(1, 4, B)
@@ -86,14 +100,38 @@ def run(args) -> dict:
         plant = DiscretePlant() if kind == "discrete" else ContinuousPlant(10)
         chunk = args.chunk
 
-        def one(x, plant=plant):
-            return load_trial_loss(*x, plant)
+        def chunks(x, B):
+            size = min(chunk, B)
+            if B % size:
+                raise ValueError(f"batch {B} is not a multiple of --chunk {size}")
+            return jax.tree_util.tree_map(lambda a: a.reshape((B // size, size) + a.shape[1:]), x)
 
-        forward = eqx.filter_jit(lambda P, L, U, A, M: jax.lax.map(one, (P, L, U, A, M), batch_size=min(chunk, U.shape[0])))
-        grad = eqx.filter_jit(eqx.filter_grad(lambda P, L, U, A, M: jnp.sum(jax.vmap(lambda *x: load_trial_loss(*x, plant))(P, L, U, A, M))))
+        @eqx.filter_jit
+        def forward(P, shared, L, U, A, M, plant=plant):
+            # lax.map over chunks of `chunk` trials, vmap inside: the scan's carry stays in cache
+            def one(x):
+                p, ld, u, a, m = x
+                return jax.vmap(lambda p, ld, u, a, m: load_trial_loss(eqx.combine(p, shared), ld, u, a, m, plant))(p, ld, u, a, m)
+
+            return jax.lax.map(one, chunks((P, L, U, A, M), U.shape[0])).reshape(-1)
+
+        @eqx.filter_jit
+        def grad(P, shared, L, U, A, M, plant=plant):
+            # the gradient of each trial's loss with respect to its own parameters, chunk by chunk
+            def one(x):
+                p, ld, u, a, m = x
+                total = lambda p: jnp.sum(  # noqa: E731
+                    jax.vmap(lambda p, ld, u, a, m: load_trial_loss(eqx.combine(p, shared), ld, u, a, m, plant))(p, ld, u, a, m))
+                return jax.grad(total)(p)
+
+            return jax.lax.map(one, chunks((P, L, U, A, M), U.shape[0]))
+
         for B in batches:
             params, load, u, angle, torque = _draw(B, N)
-            args_j = (params, load, jnp.asarray(u), jnp.asarray(angle), jnp.asarray(torque))
+            # per-trial values are batched; knots and T_sp are shared, as in the NumPy baseline
+            per_trial = eqx.filter(params, _PER_TRIAL)
+            shared = eqx.filter(shipped_params("cat_soleus_default"), _PER_TRIAL, inverse=True)
+            args_j = (per_trial, shared, load, jnp.asarray(u), jnp.asarray(angle), jnp.asarray(torque))
             out, t_first = _timed(forward, *args_j)
             _, t_run = min((_timed(forward, *args_j) for _ in range(3)), key=lambda r: r[1])
             nb = min(B, args.numpy_max_batch)

@@ -68,7 +68,7 @@ def compensator_activation(params: MuscleParams, load: DiscreteLoad, reference_d
         fv, s = params.f_velocity(v, s, T)
         return s, fv
 
-    s0 = jnp.full((), jnp.inf, dtype=vr.dtype)
+    s0 = jnp.zeros((), vr.dtype) + params.f_velocity.rest_state
     _, fv = jax.lax.scan(fv_step, s0, vr)
     l1, l2, l3 = load.l1, load.l2, load.l3
     Mr = (nxt - l1 * cur - l2 * prev - (1.0 - l1 - l2) * load.phi_nom_deg) / l3
