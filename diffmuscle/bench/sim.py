@@ -24,8 +24,10 @@ def add_arguments(p) -> None:
     p.add_argument("--batches", default="1,1000,100000", help="comma-separated batch sizes (default 1,1000,100000)")
     p.add_argument("--steps", type=int, default=150, help="samples per trial (default 150)")
     p.add_argument("--plants", default="discrete,continuous", help="plants to time (default both)")
-    p.add_argument("--numpy-max-batch", type=int, default=20000,
+    p.add_argument("--numpy-max-batch", type=int, default=100000,
                    help="largest batch timed with NumPy; its ns per trial-step is measured on a subsample above this")
+    p.add_argument("--cpu-devices", type=int, default=None,
+                   help="split the CPU into this many JAX devices, the batch sharded over them (default: one per core)")
     p.add_argument("--chunk", type=int, default=500, help="trials per lax.map chunk, so the scan carry stays in cache")
 
 
@@ -93,6 +95,9 @@ def _timed(fn, *args):
 
 
 def run(args) -> dict:
+    from ..study import use_cpu_devices
+
+    n_dev = use_cpu_devices(args.cpu_devices)
     N = args.steps
     batches = [int(b) for b in args.batches.split(",")]
     results = []
@@ -100,11 +105,25 @@ def run(args) -> dict:
         plant = DiscretePlant() if kind == "discrete" else ContinuousPlant(10)
         chunk = args.chunk
 
-        def chunks(x, B):
+        def sharded(fn, x, B):
+            """Split the batch over the devices (shard_map), and each device's
+            share into chunks of `chunk` trials run one after the other
+            (lax.map), vmapped within a chunk so the scan's carry stays in cache."""
             size = min(chunk, B)
             if B % size:
                 raise ValueError(f"batch {B} is not a multiple of --chunk {size}")
-            return jax.tree_util.tree_map(lambda a: a.reshape((B // size, size) + a.shape[1:]), x)
+            dev = n_dev if (B // size) % n_dev == 0 else 1
+            spec = jax.sharding.PartitionSpec("d")
+
+            def local(xl):
+                n = jax.tree_util.tree_leaves(xl)[0].shape[0]
+                xc = jax.tree_util.tree_map(lambda a: a.reshape((n // size, size) + a.shape[1:]), xl)
+                return jax.tree_util.tree_map(lambda a: a.reshape((n,) + a.shape[2:]), jax.lax.map(fn, xc))
+
+            if dev == 1:
+                return local(x)
+            sub = jax.sharding.Mesh(np.array(jax.devices()[:dev]), ("d",))
+            return jax.shard_map(local, mesh=sub, in_specs=spec, out_specs=spec, check_vma=False)(x)
 
         @eqx.filter_jit
         def forward(P, shared, L, U, A, M, plant=plant):
@@ -113,7 +132,7 @@ def run(args) -> dict:
                 p, ld, u, a, m = x
                 return jax.vmap(lambda p, ld, u, a, m: load_trial_loss(eqx.combine(p, shared), ld, u, a, m, plant))(p, ld, u, a, m)
 
-            return jax.lax.map(one, chunks((P, L, U, A, M), U.shape[0])).reshape(-1)
+            return sharded(one, (P, L, U, A, M), U.shape[0])
 
         @eqx.filter_jit
         def grad(P, shared, L, U, A, M, plant=plant):
@@ -124,7 +143,7 @@ def run(args) -> dict:
                     jax.vmap(lambda p, ld, u, a, m: load_trial_loss(eqx.combine(p, shared), ld, u, a, m, plant))(p, ld, u, a, m))
                 return jax.grad(total)(p)
 
-            return jax.lax.map(one, chunks((P, L, U, A, M), U.shape[0]))
+            return sharded(one, (P, L, U, A, M), U.shape[0])
 
         for B in batches:
             params, load, u, angle, torque = _draw(B, N)
@@ -163,4 +182,4 @@ def run(args) -> dict:
                 + f", max rel diff {agree:.1e}",
                 file=sys.stderr,
             )
-    return {"bench": "sim", "dtype": str(jnp.asarray(1.0).dtype), "results": results}
+    return {"bench": "sim", "dtype": str(jnp.asarray(1.0).dtype), "devices": n_dev, "results": results}
