@@ -1,5 +1,6 @@
 """Calibration of the gradient fit's error bars over many noisy experiments
-(slow: about 20 fits of the full synthetic identification set).
+(20 fits of the full synthetic identification set: about 25 s, so it runs
+by default and CI checks the calibration on every change).
 
 With angle noise sd 0.02 deg and torque noise sd 1 % of the maximal torque,
 the truth must lie within 2 standard errors for about 95 % (at least 85 %)
@@ -40,7 +41,6 @@ def coverage(noise_angle_deg: float, seeds, noise_torque_frac: float = 0.01, tru
     return float(np.mean(z <= 2.0)), {k: np.concatenate(v) for k, v in z_all.items()}, thr_hits / len(seeds)
 
 
-@pytest.mark.slow
 def test_error_bars_calibrated_at_002_deg():
     frac, by_name, thr_frac = coverage(0.02, range(20))
     assert frac >= 0.85, (frac, {k: float(np.mean(v <= 2)) for k, v in by_name.items()})

@@ -65,7 +65,7 @@ def test_dynamic_factor_matches_module():
     rng = np.random.default_rng(1)
     v = rng.choice([-5.0, 0.0, 3.0, 7.9, 8.1, 20.0], 200)
     fvel = Dynamic(0.7, 0.002, 1.0, 8.0)
-    s, ref = np.inf, []
+    s, ref = fvel.rest_state, []  # the module's state E = exp(-s/tau), 0 at rest (s = inf)
     for vk in v:
         fv, s = fvel(vk, s, T)
         ref.append(float(fv))

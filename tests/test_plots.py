@@ -135,17 +135,17 @@ def test_plot_velocity_torque_forms_and_points():
     np.testing.assert_allclose(np.interp(v_meet, v, fv), 1 - 0.03 * v_meet, atol=2e-3)
     va, fa = got["dynamic, v > thr"]
     assert np.all(va > 8.0)
-    want, s = dyn(jnp.asarray(va), jnp.zeros(va.shape), T)
+    want, E = dyn(jnp.asarray(va), jnp.zeros(va.shape), T)
     np.testing.assert_allclose(fa, np.asarray(want), atol=1e-12)
-    assert np.all(np.asarray(s) == 0.0)
+    assert np.all(np.asarray(E) == 1.0)  # the state E = exp(-s/tau): s reset to 0
     vb, fb = got["dynamic, v <= thr, s -> inf"]
     assert np.all(vb <= 8.0) and np.all(fb == 1.0)
-    want, _ = dyn(jnp.asarray(vb), jnp.full(vb.shape, jnp.inf), T)
+    want, _ = dyn(jnp.asarray(vb), jnp.zeros(vb.shape), T)  # E = 0 is s = inf
     np.testing.assert_allclose(fb, np.asarray(want), atol=1e-12)
     vc, fc = got["dynamic, v <= thr, s = 0"]
     np.testing.assert_allclose(fc, 0.6)
     # just after a fast movement (s = 0, one step later s = T) the factor is h1 + (1-h1)*(1-exp(-T/tau)) ~ h1
-    want, _ = dyn(jnp.asarray(vc), jnp.zeros(vc.shape), T)
+    want, _ = dyn(jnp.asarray(vc), jnp.ones(vc.shape), T)  # E = 1 is s = 0
     np.testing.assert_allclose(fc, np.asarray(want), atol=(1 - 0.6) * (1 - np.exp(-T)) + 1e-12)
     plots.close(fig)
     fig = plots.plot_velocity_torque([], [], two_line=tl)  # no points
