@@ -16,8 +16,9 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -242,7 +243,12 @@ def params_to_dict(params: MuscleParams, fit: dict | None = None) -> dict:
     """The MODEL.md JSON object of a parameter set (plus a ``fit`` block)."""
     fvel = params.f_velocity
     if isinstance(fvel, TwoLine):
-        fvd = {"kind": "two_line", "h1": float(fvel.h1), "h2_s_per_deg": float(fvel.h2_s_per_deg), "h3_s_per_deg": float(fvel.h3_s_per_deg)}
+        fvd = {
+            "kind": "two_line",
+            "h1": float(fvel.h1),
+            "h2_s_per_deg": float(fvel.h2_s_per_deg),
+            "h3_s_per_deg": float(fvel.h3_s_per_deg),
+        }
     elif isinstance(fvel, Dynamic):
         fvd = {"kind": "dynamic", "h1": float(fvel.h1), "h2_s_per_deg": float(fvel.h2_s_per_deg)}
         if fvel.h3_s_per_deg is not None:
@@ -314,7 +320,11 @@ def validate_load(spec: Any, w: _Where, field: str) -> dict:
             w.obj(spec, field, req, opt)
             break
     else:
-        raise w.err(field, "must give C_deg_per_Nm, zeta, f_n_hz, phi_nom_deg; or I_Nm_s2_per_deg, B_Nm_s_per_deg, C_deg_per_Nm, phi_nom_deg; or l1, l2, l3, phi_nom_deg")
+        raise w.err(
+            field,
+            "must give C_deg_per_Nm, zeta, f_n_hz, phi_nom_deg; or I_Nm_s2_per_deg, B_Nm_s_per_deg, C_deg_per_Nm, "
+            "phi_nom_deg; or l1, l2, l3, phi_nom_deg",
+        )
     positive = {"C_deg_per_Nm", "zeta", "f_n_hz", "I_Nm_s2_per_deg"}
     for k in sorted(req):
         w.number(spec, k, field, lo=0 if k in positive else None)
@@ -454,7 +464,6 @@ def write_experiment(folder: str | os.PathLike, experiment: Experiment, overwrit
             lines = [f"t_s,{stim_name},angle_deg,torque_Nm"]
             lines += [",".join(_fmt(c[k]) for c in cols) for k in range(t.n_samples)]
             (tmp / t.file).write_text("\n".join(lines) + "\n")
-
 
 
 def shipped_params_path(name: str) -> Path:

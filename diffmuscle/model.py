@@ -2,7 +2,8 @@
 simulator", for the imposed (and isometric) protocol and for the load protocol.
 
 State before sample k: ``(A_{k-1}, A_{k-2}, phi_{k-1}, phi_{k-2}, M_{k-1},
-s_{k-1})`` (s as the velocity factor's state, e.g. ``exp(-s/tau)``); the step takes ``u_{k-1}`` (and, imposed, ``phi_k``) and returns
+s_{k-1})``, with s held as the velocity factor's state (``exp(-s/tau)`` for
+`dynamic`); the step takes ``u_{k-1}`` (and, imposed, ``phi_k``) and returns
 the state before sample k+1 with the sample's outputs. The response at k
 therefore depends on u_0 .. u_{k-1} only.
 """

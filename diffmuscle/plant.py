@@ -158,7 +158,12 @@ class ContinuousPlant(AbstractPlant):
         h = params.T_sp_s / self.n_sub
         alpha = I / h + B + h / C + h / C_p
         return _SubstepConstants(
-            h, alpha, 1.0 / alpha, -I / h, 1.0 / C + 1.0 / C_p, -load.phi_nom_deg / C - params.passive.M_p0_Nm,
+            h,
+            alpha,
+            1.0 / alpha,
+            -I / h,
+            1.0 / C + 1.0 / C_p,
+            -load.phi_nom_deg / C - params.passive.M_p0_Nm,
             HingeCurve.from_knots(params.f_angle.angle_deg, params.f_angle.torque_Nm),
         )
 

@@ -15,8 +15,12 @@ import numpy as np
 
 __all__ = ["rms_against_errors", "rms_heatmap_loads", "study_figures", "close"]
 
-_LOAD_LABELS = {"C_deg_per_Nm": "load compliance C (deg/(N*m))", "zeta": "load damping ratio zeta (-)",
-                "f_n_hz": "load natural frequency f_n (Hz)", "phi_nom_deg": "load nominal angle phi_nom (deg)"}
+_LOAD_LABELS = {
+    "C_deg_per_Nm": "load compliance C (deg/(N*m))",
+    "zeta": "load damping ratio zeta (-)",
+    "f_n_hz": "load natural frequency f_n (Hz)",
+    "phi_nom_deg": "load nominal angle phi_nom (deg)",
+}
 
 
 def _figure(**kw):
@@ -31,7 +35,7 @@ def close(fig) -> None:
 
 
 def _error_label(name: str, unit: str, absolute: bool) -> str:
-    key = name[len("err_"):] if name.startswith("err_") else name
+    key = name[len("err_") :] if name.startswith("err_") else name
     if absolute or unit in ("us",) and key == "recruitment_shift_us":
         return f"error in {key}, plant - model ({unit})"
     return f"relative error in {key}, plant/model - 1 (-)"
@@ -48,9 +52,14 @@ def _binned_mean(x: np.ndarray, y: np.ndarray, n_bins: int = 12):
     return centres, means
 
 
-def rms_against_errors(errors: dict[str, np.ndarray], rms_deg: np.ndarray, controller: np.ndarray,
-                       units: dict[str, str] | None = None, absolute: dict[str, bool] | None = None,
-                       max_points: int = 4000):
+def rms_against_errors(
+    errors: dict[str, np.ndarray],
+    rms_deg: np.ndarray,
+    controller: np.ndarray,
+    units: dict[str, str] | None = None,
+    absolute: dict[str, bool] | None = None,
+    max_points: int = 4000,
+):
     """rms error (deg) against each model error, per controller.
 
     **Arguments:**
@@ -86,7 +95,7 @@ def rms_against_errors(errors: dict[str, np.ndarray], rms_deg: np.ndarray, contr
         ax.set_xlabel(_error_label(name, units.get(name, "-"), absolute.get(name, False)))
         ax.set_ylabel("rms error (deg)")
         ax.grid(alpha=0.3)
-    for ax in axes[len(names):]:
+    for ax in axes[len(names) :]:
         ax.set_visible(False)
     if names:
         axes[0].legend(title="controller", fontsize="small")
@@ -94,8 +103,9 @@ def rms_against_errors(errors: dict[str, np.ndarray], rms_deg: np.ndarray, contr
     return fig
 
 
-def rms_heatmap_loads(x: np.ndarray, y: np.ndarray, rms_deg: np.ndarray, controller: np.ndarray,
-                      x_name: str, y_name: str, n_bins: int = 8):
+def rms_heatmap_loads(
+    x: np.ndarray, y: np.ndarray, rms_deg: np.ndarray, controller: np.ndarray, x_name: str, y_name: str, n_bins: int = 8
+):
     """Mean rms error (deg) over two load factors, one panel per controller.
 
     A factor with at most `n_bins` distinct values (a grid) is used as it
@@ -103,6 +113,7 @@ def rms_heatmap_loads(x: np.ndarray, y: np.ndarray, rms_deg: np.ndarray, control
 
     **Returns:** a `Figure`.
     """
+
     def cells(v):
         u = np.unique(v)
         if u.size <= n_bins:
@@ -141,8 +152,13 @@ def rms_heatmap_loads(x: np.ndarray, y: np.ndarray, rms_deg: np.ndarray, control
     return fig
 
 
-def study_figures(columns: dict[str, np.ndarray], error_names: list[str], load_names: list[str],
-                  units: dict[str, str] | None = None, absolute: dict[str, bool] | None = None) -> dict:
+def study_figures(
+    columns: dict[str, np.ndarray],
+    error_names: list[str],
+    load_names: list[str],
+    units: dict[str, str] | None = None,
+    absolute: dict[str, bool] | None = None,
+) -> dict:
     """The study's figures from its results columns: ``rms_vs_errors`` (if any
     model error varies) and ``rms_loads`` (over the two most varied load
     factors, if two vary; over one against the controllers otherwise).
@@ -171,8 +187,16 @@ def study_figures(columns: dict[str, np.ndarray], error_names: list[str], load_n
 # done by the library's own functions, imported inside each function so that
 # importing this module stays cheap.
 
-__all__ += ["plot_trial", "plot_fit", "plot_velocity_torque", "plot_angle_torque", "plot_burst_responses",
-            "plot_controller_trial", "burst_input", "delayed_reference"]
+__all__ += [
+    "plot_trial",
+    "plot_fit",
+    "plot_velocity_torque",
+    "plot_angle_torque",
+    "plot_burst_responses",
+    "plot_controller_trial",
+    "burst_input",
+    "delayed_reference",
+]
 
 _STIM_LABEL = {"pulse_width_us": "pulse width (us)", "u": "recruitment u (-)"}
 
@@ -285,8 +309,14 @@ def plot_fit(experiment, params, trials: list[str] | None = None, max_columns: i
     return fig
 
 
-def plot_velocity_torque(points_velocity_deg_per_s, points_fv, two_line=None, dynamic=None,
-                         velocity_range_deg_per_s: tuple[float, float] | None = None, n: int = 401):
+def plot_velocity_torque(
+    points_velocity_deg_per_s,
+    points_fv,
+    two_line=None,
+    dynamic=None,
+    velocity_range_deg_per_s: tuple[float, float] | None = None,
+    n: int = 401,
+):
     """The velocity factor (Fig. 10): the (velocity, f_velocity) points of
     eq. (18) with the two-line and the dynamic forms.
 
@@ -341,8 +371,9 @@ def plot_velocity_torque(points_velocity_deg_per_s, points_fv, two_line=None, dy
     return fig
 
 
-def plot_angle_torque(params_list, labels: list[str], points=None, angle_range_deg: tuple[float, float] | None = None,
-                      n: int = 301):
+def plot_angle_torque(
+    params_list, labels: list[str], points=None, angle_range_deg: tuple[float, float] | None = None, n: int = 301
+):
     """The angle-torque relations f_angle (Fig. 9d) of several parameter sets.
 
     **Arguments:**
@@ -389,8 +420,9 @@ def _load_label(spec: dict) -> str:
     return ", ".join(f"{k}={v:.3g}" for k, v in spec.items() if k != "transform")
 
 
-def burst_input(params, pulse_width_us: float | None = None, rest_before_s: float = 1.0, duration_s: float = 5.0,
-                rest_after_s: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+def burst_input(
+    params, pulse_width_us: float | None = None, rest_before_s: float = 1.0, duration_s: float = 5.0, rest_after_s: float = 2.0
+) -> tuple[np.ndarray, np.ndarray]:
     """The stimulation of a burst: ``(t_s, pulse_width_us)``, shape `(N,)`
     each; 0 us (no stimulation) outside the burst, `pulse_width_us` (default
     the recruitment's saturation, its last knot) for `duration_s` after
@@ -402,8 +434,17 @@ def burst_input(params, pulse_width_us: float | None = None, rest_before_s: floa
     return T * np.arange(stim.size), stim
 
 
-def plot_burst_responses(params, loads: list[dict], *, pulse_width_us: float | None = None, rest_before_s: float = 1.0,
-                         duration_s: float = 5.0, rest_after_s: float = 2.0, n_sub: int = 10, labels: list[str] | None = None):
+def plot_burst_responses(
+    params,
+    loads: list[dict],
+    *,
+    pulse_width_us: float | None = None,
+    rest_before_s: float = 1.0,
+    duration_s: float = 5.0,
+    rest_after_s: float = 2.0,
+    n_sub: int = 10,
+    labels: list[str] | None = None,
+):
     """Burst responses against several loads on the continuous plant (Fig. 7).
 
     **Arguments:**

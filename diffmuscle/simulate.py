@@ -86,7 +86,9 @@ def discrete_loop_gain(params: MuscleParams, load: DiscreteLoad, out: Sample) ->
     return load.l3 * drive * slope / params.T_sp_s
 
 
-def simulate_load(params: MuscleParams, load: AnyLoad, u: Array, plant: AbstractPlant = DiscretePlant(), *, unroll: int = 1) -> Sample:
+def simulate_load(
+    params: MuscleParams, load: AnyLoad, u: Array, plant: AbstractPlant = DiscretePlant(), *, unroll: int = 1
+) -> Sample:
     """Load protocol: the muscle drives the load from its rest state.
 
     **Arguments:**
@@ -144,8 +146,16 @@ def _load_trial_loss(params, load, u, angle_deg, torque_Nm, plant, unroll):
     return sse
 
 
-def load_trial_loss(params: MuscleParams, load: AnyLoad, u: Array, angle_deg: Array, torque_Nm: Array,
-                    plant: AbstractPlant = DiscretePlant(), *, unroll: int = 1) -> Array:
+def load_trial_loss(
+    params: MuscleParams,
+    load: AnyLoad,
+    u: Array,
+    angle_deg: Array,
+    torque_Nm: Array,
+    plant: AbstractPlant = DiscretePlant(),
+    *,
+    unroll: int = 1,
+) -> Array:
     """Sum over samples of ``(phi_k - angle_k)^2 + (M_k - torque_k)^2`` for a
     freely simulated load trial (deg^2 and (N*m)^2 summed as they are: weight
     the targets to taste). The sum is accumulated in the scan's carry, so no

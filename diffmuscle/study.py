@@ -343,7 +343,7 @@ def _parse_controllers(source: str, spec: Any) -> tuple[ControllerSpec, ...]:
         if c["kind"] == "compensator" and (c.get("K") is not None or c.get("overshoot") is not None):
             raise _err(source, key, "a compensator takes no K or overshoot")
         name = c.get("name", c["kind"] if mv is None else f"{c['kind']}_{mv}")
-        if not isinstance(name, str) or not name or any(ch in name for ch in ",\n\"") :
+        if not isinstance(name, str) or not name or any(ch in name for ch in ',\n"'):
             raise _err(source, f"{key}.name", f"must be a non-empty string without commas or quotes, got {name!r}")
         out.append(ControllerSpec(name, c["kind"], mv, c.get("K"), c.get("overshoot")))
     names = [c.name for c in out]
@@ -459,7 +459,7 @@ def _plant_value_check(source: str, key: str, factor: Factor, model: dict, loads
         raise _err(source, name, "the plant's piecewise velocity factor has no h1, h2")
     lo_e, hi_e = factor.bounds()
     if key.startswith("load_"):
-        lk = key[len("load_"):]
+        lk = key[len("load_") :]
         if absolute:
             return
         lo_n, _ = loads[lk].bounds()
@@ -479,7 +479,7 @@ def _plant_value_check(source: str, key: str, factor: Factor, model: dict, loads
     if m is None:
         raise _err(source, name, f"the model has no {key}")
     if not absolute and m == 0:
-        raise _err(source, name, f"the model's {key} is 0, so a relative error changes nothing; use \"absolute\": true")
+        raise _err(source, name, f'the model\'s {key} is 0, so a relative error changes nothing; use "absolute": true')
     if absolute:
         lo, hi = m + lo_e, m + hi_e
     else:
@@ -496,8 +496,11 @@ def _plant_value_check(source: str, key: str, factor: Factor, model: dict, loads
     elif key == "thr_deg_per_s" and not lo >= 0:
         bad = "thr_deg_per_s < 0"
     if bad:
-        raise _err(source, name, f"{what} in [{lo_e}, {hi_e}] of the model's {key} = {m} makes the plant's {bad} "
-                   f"(range {lo:.6g} .. {hi:.6g})")
+        raise _err(
+            source,
+            name,
+            f"{what} in [{lo_e}, {hi_e}] of the model's {key} = {m} makes the plant's {bad} (range {lo:.6g} .. {hi:.6g})",
+        )
 
 
 def _resolve_model(source: str, spec: Any, base: Path) -> tuple[str, Path]:
@@ -542,7 +545,11 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
     seeds = d.get("seeds", [0])
     if isinstance(seeds, int) and not isinstance(seeds, bool):
         seeds = [seeds]
-    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
+    ):
         raise _err(source, "seeds", f"must be a non-empty list of integers >= 0, got {seeds!r}")
     if len(set(seeds)) != len(seeds):
         raise _err(source, "seeds", f"duplicate seeds in {seeds}")
@@ -551,8 +558,9 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
         raise _err(source, "draws", f"must be an integer >= 1, got {draws!r}")
 
     loads_d = _check_keys(source, "loads", d.get("loads", {}), set(LOAD_KEYS))
-    loads = {k: dataclasses.replace(_parse_factor(source, f"loads.{k}", loads_d.get(k, _LOAD_DEFAULTS[k])), name=k)
-             for k in LOAD_KEYS}
+    loads = {
+        k: dataclasses.replace(_parse_factor(source, f"loads.{k}", loads_d.get(k, _LOAD_DEFAULTS[k])), name=k) for k in LOAD_KEYS
+    }
     for k in ("C_deg_per_Nm", "zeta", "f_n_hz"):
         lo, _ = loads[k].bounds()
         if not lo > 0:
@@ -577,7 +585,11 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
     plants = _str_list(source, "structure.plant", st.get("plant", ["continuous"]), PLANT_KINDS)
     n_sub = st.get("n_sub", [10])
     n_sub = [n_sub] if isinstance(n_sub, int) and not isinstance(n_sub, bool) else n_sub
-    if not isinstance(n_sub, list) or not n_sub or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in n_sub):
+    if (
+        not isinstance(n_sub, list)
+        or not n_sub
+        or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in n_sub)
+    ):
         raise _err(source, "structure.n_sub", f"must be a non-empty list of integers >= 1, got {n_sub!r}")
     controllers = _parse_controllers(source, d.get("controllers"))
     for c in controllers:
@@ -585,11 +597,31 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
             _check_model_velocity(source, v, model_dict)
     references = _parse_references(source, d.get("references"), base, T_sp)
 
-    canonical = {"format": FORMAT_VERSION, "config": d, "model": model_dict,
-                 "references": [dataclasses.asdict(r) for r in references]}
+    canonical = {
+        "format": FORMAT_VERSION,
+        "config": d,
+        "model": model_dict,
+        "references": [dataclasses.asdict(r) for r in references],
+    }
     digest = hashlib.sha256(json.dumps(canonical, sort_keys=True).encode()).hexdigest()[:16]
-    return StudyConfig(source, model_name, model_dict, f32, tuple(seeds), draws, loads, errors, noise, mv, mt, plants,
-                       tuple(sorted(set(n_sub))), controllers, references, digest)
+    return StudyConfig(
+        source,
+        model_name,
+        model_dict,
+        f32,
+        tuple(seeds),
+        draws,
+        loads,
+        errors,
+        noise,
+        mv,
+        mt,
+        plants,
+        tuple(sorted(set(n_sub))),
+        controllers,
+        references,
+        digest,
+    )
 
 
 def _check_model_velocity(source: str, mv: str, model: dict) -> None:
@@ -714,8 +746,13 @@ def _check_drawn(config: StudyConfig, random_vals: dict[str, dict[int, np.ndarra
             continue
         for vals in random_vals[error_column(k)].values():
             for v in (vals.min(), vals.max()):
-                _plant_value_check(config.source, k, dataclasses.replace(f, grid=(float(v),), dist=None, args=None),
-                                   config.model_dict, config.loads)
+                _plant_value_check(
+                    config.source,
+                    k,
+                    dataclasses.replace(f, grid=(float(v),), dist=None, args=None),
+                    config.model_dict,
+                    config.loads,
+                )
     for k, f in config.loads.items():
         if f.is_random and k != "phi_nom_deg":
             for s, vals in random_vals[k].items():
@@ -760,7 +797,7 @@ def perturb_load(C, zeta, f_n, phi_nom, errors: dict[str, Any], absolute: dict[s
     ``load_*`` errors."""
     vals = {"C_deg_per_Nm": C, "zeta": zeta, "f_n_hz": f_n, "phi_nom_deg": phi_nom}
     for key, e in errors.items():
-        lk = key[len("load_"):]
+        lk = key[len("load_") :]
         vals[lk] = vals[lk] + e if absolute.get(key, False) else vals[lk] * (1.0 + e)
     return vals["C_deg_per_Nm"], vals["zeta"], vals["f_n_hz"], vals["phi_nom_deg"]
 
@@ -840,8 +877,11 @@ class _Progress:
         rate = self.ran / dt if dt > 0 else float("nan")
         eta = (self.total - self.done) / rate if rate > 0 else float("nan")
         pct = 100.0 * self.done / max(self.total, 1)
-        print(f"study: {self.done}/{self.total} trials ({pct:5.1f} %), {rate:,.0f} trials/s, eta {eta:,.0f} s  [{label}]",
-              file=sys.stderr, flush=True)
+        print(
+            f"study: {self.done}/{self.total} trials ({pct:5.1f} %), {rate:,.0f} trials/s, eta {eta:,.0f} s  [{label}]",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def use_cpu_devices(n: int | None = None) -> int:
@@ -905,8 +945,9 @@ def _run_chunk_impl(ctrl_all, refs_all, truth, idx, X, names, seed_draw, plant, 
     def one(c, r, x, sd):
         col = dict(zip(names, x, strict=False))
         p = perturb_plant(truth, {k: col[k] for k in plant_errs}, absolute)
-        C, z, fn, phi = perturb_load(col["C_deg_per_Nm"], col["zeta"], col["f_n_hz"], col["phi_nom_deg"],
-                                     {k: col[k] for k in load_errs}, absolute)
+        C, z, fn, phi = perturb_load(
+            col["C_deg_per_Nm"], col["zeta"], col["f_n_hz"], col["phi_nom_deg"], {k: col[k] for k in load_errs}, absolute
+        )
         load = SecondOrderLoad.from_natural(C, z, fn, phi)
         if has_noise:
             key = jax.random.fold_in(jax.random.key(sd[0]), sd[1])
@@ -984,8 +1025,17 @@ def build_controllers(truth, group: Group, cols: dict[str, np.ndarray], plant, d
             models, first_in_sel = np.unique(inverse[sel], return_index=True)
             first = sel[first_in_sel]
             args = [jnp.asarray(cols[k][first], dtype) for k in LOAD_KEYS]
-            c, r = _BUILD(truth, *args, group.controller.kind, str(mv), str(mt), group.reference, plant,
-                          group.controller.K, group.controller.overshoot)
+            c, r = _BUILD(
+                truth,
+                *args,
+                group.controller.kind,
+                str(mv),
+                str(mt),
+                group.reference,
+                plant,
+                group.controller.K,
+                group.controller.overshoot,
+            )
             ctrls.append(c)
             refs.append(r)
             order.append(models)
@@ -1028,9 +1078,13 @@ def _chunk_dir(out: Path) -> Path:
 
 
 def _empty_results(n_rows: int) -> dict[str, np.ndarray]:
-    return {"done": np.zeros(n_rows, bool), "rms_deg": np.full(n_rows, np.nan),
-            "n_saturated_low": np.zeros(n_rows, np.int64), "n_saturated_high": np.zeros(n_rows, np.int64),
-            "K": np.full(n_rows, np.nan)}
+    return {
+        "done": np.zeros(n_rows, bool),
+        "rms_deg": np.full(n_rows, np.nan),
+        "n_saturated_low": np.zeros(n_rows, np.int64),
+        "n_saturated_high": np.zeros(n_rows, np.int64),
+        "K": np.full(n_rows, np.nan),
+    }
 
 
 def _load_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool) -> dict[str, np.ndarray]:
@@ -1047,7 +1101,8 @@ def _load_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool)
         if not restart:
             raise InputError(
                 f"{out}: holds a study of a different config (hash {state.get('config_hash')}, this config "
-                f"{config.hash}); refusing to resume. Use --restart to discard it and start over, or choose another --out")
+                f"{config.hash}); refusing to resume. Use --restart to discard it and start over, or choose another --out"
+            )
         return res
     if restart:
         return res
@@ -1060,9 +1115,17 @@ def _load_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool)
     return res
 
 
-def run_study(config: StudyConfig, table: Table, out_dir: str | os.PathLike | None = None, *,
-              chunk_rows: int | None = None, max_memory_mb: float = 1024.0, restart: bool = False,
-              progress: bool = True, stop_after_chunks: int | None = None) -> StudyResult:
+def run_study(
+    config: StudyConfig,
+    table: Table,
+    out_dir: str | os.PathLike | None = None,
+    *,
+    chunk_rows: int | None = None,
+    max_memory_mb: float = 1024.0,
+    restart: bool = False,
+    progress: bool = True,
+    stop_after_chunks: int | None = None,
+) -> StudyResult:
     """Run every row of `table` (see the module docstring).
 
     **Arguments:**
@@ -1101,8 +1164,10 @@ def run_study(config: StudyConfig, table: Table, out_dir: str | os.PathLike | No
                 shutil.rmtree(_chunk_dir(out))
             _chunk_dir(out).mkdir(parents=True, exist_ok=True)
             with atomic_file(out / "study_state.json") as tmp:
-                tmp.write_text(dumps_json({"config_hash": config.hash, "n_rows": n_rows, "format": FORMAT_VERSION,
-                                           "source": config.source}) + "\n")
+                tmp.write_text(
+                    dumps_json({"config_hash": config.hash, "n_rows": n_rows, "format": FORMAT_VERSION, "source": config.source})
+                    + "\n"
+                )
         serial = len(list(_chunk_dir(out).glob("chunk_*.npz")))
     else:
         res = _empty_results(n_rows)
@@ -1139,9 +1204,12 @@ def run_study(config: StudyConfig, table: Table, out_dir: str | os.PathLike | No
             n = rows.size
             padded = np.concatenate([rows, np.full(size - n, rows[-1])])  # one shape per group: no retrace
             local = padded - g.start
-            X = np.stack([table.columns[k][padded] for k in LOAD_KEYS]
-                         + [table.columns[error_column(k)][padded] for k in err_names]
-                         + [table.columns["noise_deg"][padded]], axis=1)
+            X = np.stack(
+                [table.columns[k][padded] for k in LOAD_KEYS]
+                + [table.columns[error_column(k)][padded] for k in err_names]
+                + [table.columns["noise_deg"][padded]],
+                axis=1,
+            )
             X = _put(np.asarray(X, dtype), mat_sh)
             sd = np.stack([table.columns["seed"][padded], table.columns["draw"][padded]], axis=1).astype(np.uint32)
             sd = _put(sd, mat_sh)
@@ -1157,8 +1225,14 @@ def run_study(config: StudyConfig, table: Table, out_dir: str | os.PathLike | No
             if out is not None and writer:
                 with atomic_file(_chunk_dir(out) / f"chunk_{serial:06d}.npz") as tmp:
                     with open(tmp, "wb") as f:
-                        np.savez(f, rows=rows, rms_deg=rms.astype(np.float64), n_saturated_low=lo.astype(np.int64),
-                                 n_saturated_high=hi.astype(np.int64), K=np.asarray(K, np.float64))
+                        np.savez(
+                            f,
+                            rows=rows,
+                            rms_deg=rms.astype(np.float64),
+                            n_saturated_low=lo.astype(np.int64),
+                            n_saturated_high=hi.astype(np.int64),
+                            K=np.asarray(K, np.float64),
+                        )
             serial += 1
             n_chunks += 1
             prog.update(n, f"{g.controller.name}/{g.reference.name}/{g.plant}{g.n_sub or ''}")
@@ -1187,18 +1261,22 @@ def summarise(columns: dict[str, np.ndarray], by: tuple[str, ...] = ("controller
         rms = columns["rms_deg"][m]
         fin = rms[np.isfinite(rms)]
         entry = dict(zip(by, key, strict=False))
-        entry.update(n=int(m.sum()), n_finite=int(fin.size),
-                     mean_deg=float(fin.mean()) if fin.size else None,
-                     sd_deg=float(fin.std(ddof=1)) if fin.size > 1 else None,
-                     median_deg=float(np.median(fin)) if fin.size else None,
-                     min_deg=float(fin.min()) if fin.size else None,
-                     max_deg=float(fin.max()) if fin.size else None)
+        entry.update(
+            n=int(m.sum()),
+            n_finite=int(fin.size),
+            mean_deg=float(fin.mean()) if fin.size else None,
+            sd_deg=float(fin.std(ddof=1)) if fin.size > 1 else None,
+            median_deg=float(np.median(fin)) if fin.size else None,
+            min_deg=float(fin.min()) if fin.size else None,
+            max_deg=float(fin.max()) if fin.size else None,
+        )
         out.append(entry)
     return out
 
 
 def format_summary(summary: list[dict], by: tuple[str, ...] = ("controller",)) -> str:
     """A plain-text table of `summarise`'s output."""
+
     def f(x):
         return "-" if x is None else f"{x:.3f}"
 
@@ -1206,16 +1284,20 @@ def format_summary(summary: list[dict], by: tuple[str, ...] = ("controller",)) -
     lines = [head]
     for e in summary:
         bad = "" if e["n_finite"] == e["n"] else f"  ({e['n'] - e['n_finite']} non-finite)"
-        lines.append("".join(f"{e[b]:<14}" for b in by) + f"{e['n']:>8} {f(e['mean_deg']):>8} {f(e['sd_deg']):>8} "
-                     f"{f(e['median_deg']):>8}{bad}")
+        lines.append(
+            "".join(f"{e[b]:<14}" for b in by) + f"{e['n']:>8} {f(e['mean_deg']):>8} {f(e['sd_deg']):>8} "
+            f"{f(e['median_deg']):>8}{bad}"
+        )
     return "\n".join(lines)
 
 
 def varied_columns(config: StudyConfig, columns: dict[str, np.ndarray]) -> list[str]:
     """The factor columns that take more than one value in the study."""
-    names = list(LOAD_KEYS) + [error_column(k) for k in config.errors] + ["noise_deg", "model_velocity",
-                                                                          "model_transform", "plant", "n_sub", "reference",
-                                                                          "seed", "draw"]
+    names = (
+        list(LOAD_KEYS)
+        + [error_column(k) for k in config.errors]
+        + ["noise_deg", "model_velocity", "model_transform", "plant", "n_sub", "reference", "seed", "draw"]
+    )
     return [k for k in names if np.unique(columns[k]).size > 1]
 
 
@@ -1225,8 +1307,7 @@ def write_results(out: str | os.PathLike, config: StudyConfig, result: StudyResu
     figures to `out` (each file atomically). Returns the summary object."""
     out = Path(out)
     cols = result.columns
-    summary = {"config_hash": config.hash, "n_trials": int(cols["row"].size),
-               "by_controller": summarise(cols)}
+    summary = {"config_hash": config.hash, "n_trials": int(cols["row"].size), "by_controller": summarise(cols)}
     if len(config.references) > 1:
         summary["by_controller_reference"] = summarise(cols, ("controller", "reference"))
     summary["varied"] = varied_columns(config, cols)
@@ -1240,8 +1321,12 @@ def write_results(out: str | os.PathLike, config: StudyConfig, result: StudyResu
             n = cols["row"].size
             block = 100_000
             for i in range(0, n, block):
-                parts = [cols[k][i : i + block].astype(str) if cols[k].dtype.kind in "iUb" else
-                         np.char.mod("%.10g", cols[k][i : i + block]) for k in names]
+                parts = [
+                    cols[k][i : i + block].astype(str)
+                    if cols[k].dtype.kind in "iUb"
+                    else np.char.mod("%.10g", cols[k][i : i + block])
+                    for k in names
+                ]
                 lines = parts[0]
                 for p in parts[1:]:
                     lines = np.char.add(np.char.add(lines, ","), p)
@@ -1253,9 +1338,13 @@ def write_results(out: str | os.PathLike, config: StudyConfig, result: StudyResu
     if plots:
         from . import plots as plotmod
 
-        figs = plotmod.study_figures(cols, [error_column(k) for k in config.errors], list(LOAD_KEYS),
-                                     units={error_column(k): ERROR_KEYS[k][1] for k in config.errors},
-                                     absolute={error_column(k): config.errors[k].absolute for k in config.errors})
+        figs = plotmod.study_figures(
+            cols,
+            [error_column(k) for k in config.errors],
+            list(LOAD_KEYS),
+            units={error_column(k): ERROR_KEYS[k][1] for k in config.errors},
+            absolute={error_column(k): config.errors[k].absolute for k in config.errors},
+        )
         with atomic_dir(out / "plots") as tmp:
             for name, fig in figs.items():
                 fig.savefig(tmp / f"{name}.png", dpi=110)

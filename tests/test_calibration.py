@@ -9,7 +9,6 @@ of the parameter estimates (thr excluded: it is reported as an interval)."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from diffmuscle.bench.fit import param_values
 from diffmuscle.identify.fit import fit

@@ -57,15 +57,24 @@ def test_teacher_torque_is_the_imposed_model(truth, experiment, data):
 def test_loss_matches_independent_numpy_residuals(truth, data, experiment):
     start = perturbed_start(truth, 3)
     x = _np_start_vector(start)
-    r_np = np_residuals(x, np.asarray(data.angle_deg), np.asarray(data.torque_Nm), np.asarray(data.stim), np.asarray(data.mask),
-                        float(data.torque_scale_Nm), experiment.T_sp_s, np.asarray(truth.f_angle.angle_deg), np.asarray(truth.recruitment.pulse_width_us))
+    r_np = np_residuals(
+        x,
+        np.asarray(data.angle_deg),
+        np.asarray(data.torque_Nm),
+        np.asarray(data.stim),
+        np.asarray(data.mask),
+        float(data.torque_scale_Nm),
+        experiment.T_sp_s,
+        np.asarray(truth.f_angle.angle_deg),
+        np.asarray(truth.recruitment.pulse_width_us),
+    )
     r = np.asarray(F.residuals(start, data)).ravel()
     np.testing.assert_allclose(r, r_np, rtol=0, atol=1e-12)
 
 
 def test_reparameterisation_roundtrip_and_constraints(truth):
     back = F._from_raw(F._to_raw(truth))
-    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(truth)):
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(truth), strict=False):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
     raw = F._to_raw(truth)
     rng = np.random.default_rng(1)
@@ -135,7 +144,12 @@ def test_free_subset_keeps_the_rest_fixed(experiment, truth):
     res = F.fit(_short(experiment, 16), start, free=SUBSET, quiet=True)
     np.testing.assert_allclose(float(res.params.a), float(truth.a), rtol=1e-6)
     np.testing.assert_allclose(float(res.params.passive.M_p0_Nm), float(truth.passive.M_p0_Nm), rtol=1e-6)
-    for get in (lambda p: p.f_angle.torque_Nm, lambda p: p.recruitment.u, lambda p: p.f_velocity.h1, lambda p: p.f_velocity.thr_deg_per_s):
+    for get in (
+        lambda p: p.f_angle.torque_Nm,
+        lambda p: p.recruitment.u,
+        lambda p: p.f_velocity.h1,
+        lambda p: p.f_velocity.thr_deg_per_s,
+    ):
         np.testing.assert_array_equal(get(res.params), get(start))
     assert set(res.standard_errors) == {"a", "M_p0_Nm"}
     assert res.thr_interval_deg_per_s is None
@@ -217,8 +231,11 @@ def test_fit_block_round_trip(fitted, tmp_path):
 def test_output_error_recovers_a_subset(truth):
     from diffmuscle.protocols import PAPER_LOADS, isometric_burst, loaded_burst
 
-    trials = (isometric_burst(truth, 100.0), loaded_burst(truth, PAPER_LOADS[0], torque_source="plant"),
-              loaded_burst(truth, PAPER_LOADS[1], torque_source="plant"))
+    trials = (
+        isometric_burst(truth, 100.0),
+        loaded_burst(truth, PAPER_LOADS[0], torque_source="plant"),
+        loaded_burst(truth, PAPER_LOADS[1], torque_source="plant"),
+    )
     exp = Experiment(float(truth.T_sp_s), trials)
     start = eqx.tree_at(lambda p: (p.a, p.f_velocity.h1), truth, (jnp.asarray(0.28), jnp.asarray(0.65)))
     res = F.fit(exp, start, free={"a", "h1"}, method="output_error", quiet=True)

@@ -45,7 +45,10 @@ BAD_PARAMS = [
     (lambda d: d.update(extra=1), "unknown field(s) extra"),
     (lambda d: d["passive"].update(C_p=3), "passive: unknown field(s) C_p"),
     (lambda d: d["f_velocity"].pop("tau_s"), "f_velocity: missing field(s) tau_s"),
-    (lambda d: d["recruitment"]["pulse_width_us"].__setitem__(3, 90), "recruitment.pulse_width_us[3]: knots must be strictly increasing"),
+    (
+        lambda d: d["recruitment"]["pulse_width_us"].__setitem__(3, 90),
+        "recruitment.pulse_width_us[3]: knots must be strictly increasing",
+    ),
     (lambda d: d["recruitment"]["u"].__setitem__(2, 0.5), "recruitment.u[3]: knots must be strictly increasing"),
     (lambda d: d["recruitment"]["u"].__setitem__(6, 1.2), "recruitment.u[6]: must lie in [0, 1]"),
     (lambda d: d["f_angle"]["angle_deg"].__setitem__(1, 75), "f_angle.angle_deg[1]: knots must be strictly increasing"),
@@ -85,10 +88,27 @@ def _experiment(n=40):
     trials = (
         Trial("iso_90", "isometric", "iso_90.csv", t, np.full(n, 90.0), np.zeros(n), pulse_width_us=pw),
         Trial("sine", "imposed", "sine.csv", t, 90.0 + 15.0 * np.sin(np.pi * t), np.zeros(n), u=np.full(n, 0.3)),
-        Trial("burst1", "load", "burst1.csv", t, np.zeros(n), np.zeros(n), pulse_width_us=pw,
-              load={"C_deg_per_Nm": 200, "zeta": 1, "f_n_hz": 1, "phi_nom_deg": 85}, plant={"kind": "continuous", "n_sub": 10}),
-        Trial("burst2", "load", "burst2.csv", t, np.zeros(n), np.zeros(n), pulse_width_us=pw,
-              load={"l1": 1.3, "l2": -0.45, "l3": 4.0, "phi_nom_deg": 85}),
+        Trial(
+            "burst1",
+            "load",
+            "burst1.csv",
+            t,
+            np.zeros(n),
+            np.zeros(n),
+            pulse_width_us=pw,
+            load={"C_deg_per_Nm": 200, "zeta": 1, "f_n_hz": 1, "phi_nom_deg": 85},
+            plant={"kind": "continuous", "n_sub": 10},
+        ),
+        Trial(
+            "burst2",
+            "load",
+            "burst2.csv",
+            t,
+            np.zeros(n),
+            np.zeros(n),
+            pulse_width_us=pw,
+            load={"l1": 1.3, "l2": -0.45, "l3": 4.0, "phi_nom_deg": 85},
+        ),
     )
     return simulate_experiment(make_params(), Experiment(0.1, trials))
 
@@ -100,7 +120,7 @@ def test_experiment_round_trip_is_exact(tmp_path):
     io.write_experiment(tmp_path / "b", back)
     for name in ["experiment.json", "iso_90.csv", "sine.csv", "burst1.csv", "burst2.csv"]:
         assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
-    for t0, t1 in zip(exp.trials, back.trials):
+    for t0, t1 in zip(exp.trials, back.trials, strict=False):
         np.testing.assert_array_equal(t0.angle_deg, t1.angle_deg)
         np.testing.assert_array_equal(t0.torque_Nm, t1.torque_Nm)
     assert back.trial("burst1").plant == {"kind": "continuous", "n_sub": 10}
@@ -134,19 +154,40 @@ def _set_row(i, col, value):
 BAD_EXPERIMENTS = [
     (dict(meta_edit=lambda m: m["trials"][2].pop("load")), "trials[2] (burst1): a load trial needs a load"),
     (dict(meta_edit=lambda m: m["trials"][2]["load"].update(zeta=0)), "trials[2] (burst1).load.zeta: must be > 0"),
-    (dict(meta_edit=lambda m: m["trials"][2]["load"].update(C_deg_per_Nm=-1)), "trials[2] (burst1).load.C_deg_per_Nm: must be > 0"),
+    (
+        dict(meta_edit=lambda m: m["trials"][2]["load"].update(C_deg_per_Nm=-1)),
+        "trials[2] (burst1).load.C_deg_per_Nm: must be > 0",
+    ),
     (dict(meta_edit=lambda m: m["trials"][2]["load"].update(f_n_hz=0)), "trials[2] (burst1).load.f_n_hz: must be > 0"),
     (dict(meta_edit=lambda m: m["trials"][2]["load"].update(spring=1)), "trials[2] (burst1).load: unknown field(s) spring"),
     (dict(meta_edit=lambda m: m["trials"][0].update(protocol="isotonic")), "trials[0] (iso_90).protocol: must be one of"),
     (dict(meta_edit=lambda m: m["trials"][0].pop("file")), "trials[0] (iso_90): missing field(s) file"),
     (dict(meta_edit=lambda m: m.update(T_sp=0.1)), "unknown field(s) T_sp"),
     (dict(meta_edit=lambda m: m["trials"][3].update(plant={"kind": "continuous"})), "direct l1, l2, l3 load cannot drive"),
-    (dict(csv_edit=("iso_90.csv", _set_row(5, 0, "0.45"))), "iso_90.csv (trial 'iso_90'): line 6 (sample 4): t_s = 0.45 but must be at k*T_sp = 0.4 s"),
-    (dict(csv_edit=("iso_90.csv", _set_row(7, 1, "-10"))), "iso_90.csv (trial 'iso_90'): line 8 (sample 6), column pulse_width_us: -10.0 < 0"),
-    (dict(csv_edit=("iso_90.csv", _set_row(9, 3, "nan"))), "iso_90.csv (trial 'iso_90'): line 10 (sample 8), column torque_Nm: nan (NaN or infinite)"),
-    (dict(csv_edit=("sine.csv", _set_row(4, 2, "abc"))), "sine.csv (trial 'sine'): line 5 (sample 3), column angle_deg: not a number"),
-    (dict(csv_edit=("sine.csv", lambda ls: [ls[0].replace("torque_Nm", "torque")] + ls[1:])), "sine.csv (trial 'sine'): missing column(s) torque_Nm"),
-    (dict(csv_edit=("sine.csv", _set_row(3, 1, "1.5"))), "sine.csv (trial 'sine'): line 4 (sample 2), column u: 1.5 outside [0, 1]"),
+    (
+        dict(csv_edit=("iso_90.csv", _set_row(5, 0, "0.45"))),
+        "iso_90.csv (trial 'iso_90'): line 6 (sample 4): t_s = 0.45 but must be at k*T_sp = 0.4 s",
+    ),
+    (
+        dict(csv_edit=("iso_90.csv", _set_row(7, 1, "-10"))),
+        "iso_90.csv (trial 'iso_90'): line 8 (sample 6), column pulse_width_us: -10.0 < 0",
+    ),
+    (
+        dict(csv_edit=("iso_90.csv", _set_row(9, 3, "nan"))),
+        "iso_90.csv (trial 'iso_90'): line 10 (sample 8), column torque_Nm: nan (NaN or infinite)",
+    ),
+    (
+        dict(csv_edit=("sine.csv", _set_row(4, 2, "abc"))),
+        "sine.csv (trial 'sine'): line 5 (sample 3), column angle_deg: not a number",
+    ),
+    (
+        dict(csv_edit=("sine.csv", lambda ls: [ls[0].replace("torque_Nm", "torque")] + ls[1:])),
+        "sine.csv (trial 'sine'): missing column(s) torque_Nm",
+    ),
+    (
+        dict(csv_edit=("sine.csv", _set_row(3, 1, "1.5"))),
+        "sine.csv (trial 'sine'): line 4 (sample 2), column u: 1.5 outside [0, 1]",
+    ),
 ]
 
 
@@ -169,13 +210,29 @@ def test_simulate_cli_writes_an_experiment_folder(tmp_path):
     params_path = tmp_path / "p.json"
     io.write_params(params_path, make_params("two_line"))
     out = tmp_path / "sim"
-    assert main(["simulate", "--params", str(params_path), "--experiment", str(folder), "--out", str(out), "--plant", "continuous",
-                 "--n-sub", "20"]) == 2  # burst2 has a direct l1, l2, l3 load
+    assert (
+        main(
+            [
+                "simulate",
+                "--params",
+                str(params_path),
+                "--experiment",
+                str(folder),
+                "--out",
+                str(out),
+                "--plant",
+                "continuous",
+                "--n-sub",
+                "20",
+            ]
+        )
+        == 2
+    )  # burst2 has a direct l1, l2, l3 load
     assert not out.exists()
     assert main(["simulate", "--params", str(params_path), "--experiment", str(folder), "--out", str(out)]) == 0
     sim = io.read_experiment(out)
     want = simulate_experiment(make_params("two_line"), io.read_experiment(folder))
-    for a, b in zip(sim.trials, want.trials):
+    for a, b in zip(sim.trials, want.trials, strict=False):
         np.testing.assert_array_equal(a.torque_Nm, b.torque_Nm)
         np.testing.assert_array_equal(a.angle_deg, b.angle_deg)
     # imposed angles are kept, load angles are simulated

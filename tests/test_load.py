@@ -48,8 +48,10 @@ def test_critically_damped_limit_is_smooth():
         near = [float(x) for x in impulse_invariant(SecondOrderLoad.from_natural(200.0, 1.0 + dz, 2.0, 85.0), T)]
         np.testing.assert_allclose(near, at, rtol=1e-6)
     dl3 = jax.grad(lambda z: impulse_invariant(SecondOrderLoad.from_natural(200.0, z, 2.0, 85.0), T)[2])(1.0)
-    fd = (float(impulse_invariant(SecondOrderLoad.from_natural(200.0, 1.0 + 1e-5, 2.0, 85.0), T)[2])
-          - float(impulse_invariant(SecondOrderLoad.from_natural(200.0, 1.0 - 1e-5, 2.0, 85.0), T)[2])) / 2e-5
+    fd = (
+        float(impulse_invariant(SecondOrderLoad.from_natural(200.0, 1.0 + 1e-5, 2.0, 85.0), T)[2])
+        - float(impulse_invariant(SecondOrderLoad.from_natural(200.0, 1.0 - 1e-5, 2.0, 85.0), T)[2])
+    ) / 2e-5
     assert np.isfinite(float(dl3))
     np.testing.assert_allclose(float(dl3), fd, rtol=1e-5)
 

@@ -9,7 +9,15 @@ import reference_impl as ref
 from helpers import make_params
 from scipy.optimize import brentq
 
-from diffmuscle import ContinuousPlant, DiscretePlant, SecondOrderLoad, StabilityWarning, discretise, simulate_imposed, simulate_load
+from diffmuscle import (
+    ContinuousPlant,
+    DiscretePlant,
+    SecondOrderLoad,
+    StabilityWarning,
+    discretise,
+    simulate_imposed,
+    simulate_load,
+)
 from diffmuscle.plant import substep_residual
 
 N = 120

@@ -61,7 +61,7 @@ def test_plot_trial_data_and_overlay(params):
     ax_s, ax_m, ax_a = fig.axes
     assert ax_s.get_ylabel() == "pulse width (us)" and ax_m.get_ylabel() == "torque (N*m)" and ax_a.get_ylabel() == "angle (deg)"
     assert ax_a.get_xlabel() == "time (s)"
-    (xs, ys), = lines(ax_s)
+    ((xs, ys),) = lines(ax_s)
     np.testing.assert_array_equal(xs, t)
     np.testing.assert_array_equal(ys, pw)
     (_, m_rec), (_, m_sim) = lines(ax_m)
@@ -186,12 +186,14 @@ def static_balance_deg(C, phi_nom, knots_deg, knots_Nm, fv, M_p0, C_p):
 
 
 def test_plot_burst_responses_rest_and_plateau(params):
-    loads = [{"C_deg_per_Nm": 200.0, "zeta": 1.0, "f_n_hz": 2.0, "phi_nom_deg": 85.0},
-             {"C_deg_per_Nm": 100.0, "zeta": 2.0, "f_n_hz": 1.0, "phi_nom_deg": 90.0}]
+    loads = [
+        {"C_deg_per_Nm": 200.0, "zeta": 1.0, "f_n_hz": 2.0, "phi_nom_deg": 85.0},
+        {"C_deg_per_Nm": 100.0, "zeta": 2.0, "f_n_hz": 1.0, "phi_nom_deg": 90.0},
+    ]
     fig = plots.plot_burst_responses(params, loads, rest_before_s=0.5, duration_s=6.0, rest_after_s=0.5, n_sub=4)
     ax_s, ax_a, ax_m = fig.axes
     assert ax_a.get_ylabel() == "angle (deg)" and ax_m.get_ylabel() == "torque (N*m)" and ax_m.get_xlabel() == "time (s)"
-    (t, pw), = lines(ax_s)
+    ((t, pw),) = lines(ax_s)
     np.testing.assert_array_equal(pw[:5], 0.0)
     np.testing.assert_array_equal(pw[5:65], 200.0)  # the saturation knot
     M_p0, C_p = float(params.passive.M_p0_Nm), float(params.passive.C_p_deg_per_Nm)
@@ -225,12 +227,21 @@ def test_plot_controller_trial_delayed_reference():
     r = 90.0 + np.minimum(np.arange(n), 10.0)
     phi = r - 0.5
     u = np.linspace(0, 1, n)
-    res = ClosedLoopTrial(jnp.asarray(phi), jnp.asarray(0.01 * u), jnp.asarray(u), jnp.asarray(50 + 150 * u),
-                          jnp.asarray(u), jnp.asarray(r), jnp.asarray(1.234), jnp.asarray(0), jnp.asarray(0))
+    res = ClosedLoopTrial(
+        jnp.asarray(phi),
+        jnp.asarray(0.01 * u),
+        jnp.asarray(u),
+        jnp.asarray(50 + 150 * u),
+        jnp.asarray(u),
+        jnp.asarray(r),
+        jnp.asarray(1.234),
+        jnp.asarray(0),
+        jnp.asarray(0),
+    )
     fig = plots.plot_controller_trial(res, T_sp_s=0.2, title="B")
     ax_u, ax_m, ax_a, ax_pw = fig.axes
     assert ax_u.get_ylabel() == "u (-)" and ax_pw.get_ylabel() == "pulse width (us)" and ax_a.get_ylabel() == "angle (deg)"
-    (t, uu), = lines(ax_u)
+    ((t, uu),) = lines(ax_u)
     np.testing.assert_allclose(t, 0.2 * np.arange(n))
     np.testing.assert_array_equal(uu, u)
     np.testing.assert_array_equal(lines(ax_pw)[0][1], 50 + 150 * u)
@@ -261,14 +272,27 @@ def study_columns():
     f_n = np.tile(np.tile([1.0, 2.0], n_per // 2), 2)
     rms = 1.0 + 3 * np.abs(err_a) + (ctrl == "B") + 0.001 * C + rng.normal(0, 0.05, 2 * n_per)
     rms[7] = np.nan  # a failed trial is left out
-    return {"controller": ctrl, "err_a": err_a, "err_f_angle_scale": grid, "C_deg_per_Nm": C, "zeta": np.ones(2 * n_per),
-            "f_n_hz": f_n, "phi_nom_deg": np.full(2 * n_per, 85.0), "rms_deg": rms}
+    return {
+        "controller": ctrl,
+        "err_a": err_a,
+        "err_f_angle_scale": grid,
+        "C_deg_per_Nm": C,
+        "zeta": np.ones(2 * n_per),
+        "f_n_hz": f_n,
+        "phi_nom_deg": np.full(2 * n_per, 85.0),
+        "rms_deg": rms,
+    }
 
 
 def test_rms_against_errors_points_and_binned_means(study_columns):
     c = study_columns
-    fig = plots.rms_against_errors({"err_a": c["err_a"], "err_f_angle_scale": c["err_f_angle_scale"]}, c["rms_deg"],
-                                   c["controller"], units={"err_a": "-"}, absolute={})
+    fig = plots.rms_against_errors(
+        {"err_a": c["err_a"], "err_f_angle_scale": c["err_f_angle_scale"]},
+        c["rms_deg"],
+        c["controller"],
+        units={"err_a": "-"},
+        absolute={},
+    )
     ax_a, ax_g = fig.axes[:2]
     assert ax_a.get_ylabel() == "rms error (deg)" and "relative error in a" in ax_a.get_xlabel()
     dots_A, mean_A, dots_B, mean_B = lines(ax_a)

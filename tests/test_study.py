@@ -25,8 +25,12 @@ SMALL = {
     "seeds": [0, 1],
     "draws": 3,
     "loads": {"C_deg_per_Nm": [150, 300], "zeta": 1.0, "f_n_hz": 1.5, "phi_nom_deg": 85},
-    "errors": {"a": {"uniform": [-0.2, 0.2]}, "C_p_deg_per_Nm": {"uniform": [-0.3, 0.3]},
-               "f_angle_scale": [-0.1, 0.1], "load_f_n_hz": {"uniform": [-0.1, 0.1]}},
+    "errors": {
+        "a": {"uniform": [-0.2, 0.2]},
+        "C_p_deg_per_Nm": {"uniform": [-0.3, 0.3]},
+        "f_angle_scale": [-0.1, 0.1],
+        "load_f_n_hz": {"uniform": [-0.1, 0.1]},
+    },
     "structure": {"plant": ["continuous"], "n_sub": [2]},
     "controllers": [{"name": "comp", "kind": "compensator"}, {"name": "pid", "kind": "pid", "K": 0.02}],
     "references": [{"kind": "step", "step_deg": 5, "k0": 5, "N": 40}],
@@ -81,8 +85,11 @@ def test_bad_config_names_the_key(over, needle):
 
 def test_absolute_error_and_reference_csv(tmp_path):
     (tmp_path / "ref.csv").write_text("t_s,offset_deg\n" + "".join(f"{0.1 * k:.1f},{min(k, 10) * 0.5}\n" for k in range(30)))
-    d = dict(SMALL, errors={"h2_s_per_deg": {"values": [-0.001, 0.001], "absolute": True}},
-             references=[{"kind": "csv", "file": "ref.csv"}])
+    d = dict(
+        SMALL,
+        errors={"h2_s_per_deg": {"values": [-0.001, 0.001], "absolute": True}},
+        references=[{"kind": "csv", "file": "ref.csv"}],
+    )
     config = study.parse_config(d, "<test>", tmp_path)
     assert config.errors["h2_s_per_deg"].absolute and config.references[0].N == 30
     assert config.references[0].values[12] == 5.0 and not config.references[0].absolute
@@ -117,8 +124,16 @@ def test_perturb_plant_matches_definitions():
     from tests.helpers import make_params
 
     p = make_params()
-    q = study.perturb_plant(p, {"a": jnp.asarray(0.1), "h2_s_per_deg": jnp.asarray(-0.001), "f_angle_scale": jnp.asarray(-0.2),
-                                "recruitment_shift_us": jnp.asarray(5.0)}, {"h2_s_per_deg": True, "recruitment_shift_us": True})
+    q = study.perturb_plant(
+        p,
+        {
+            "a": jnp.asarray(0.1),
+            "h2_s_per_deg": jnp.asarray(-0.001),
+            "f_angle_scale": jnp.asarray(-0.2),
+            "recruitment_shift_us": jnp.asarray(5.0),
+        },
+        {"h2_s_per_deg": True, "recruitment_shift_us": True},
+    )
     assert float(q.a) == pytest.approx(0.22 * 1.1)
     assert float(q.f_velocity.h2_s_per_deg) == pytest.approx(0.002 - 0.001)
     np.testing.assert_allclose(q.f_angle.torque_Nm, 0.8 * np.asarray(p.f_angle.torque_Nm))
@@ -215,8 +230,9 @@ def test_plots_have_labelled_axes(small):
     from diffmuscle import plots
 
     _, _, result = small
-    figs = plots.study_figures(result.columns, ["err_a", "err_f_angle_scale"], list(study.LOAD_KEYS),
-                               units={"err_a": "-"}, absolute={})
+    figs = plots.study_figures(
+        result.columns, ["err_a", "err_f_angle_scale"], list(study.LOAD_KEYS), units={"err_a": "-"}, absolute={}
+    )
     ax = figs["rms_vs_errors"].axes[0]
     assert ax.get_ylabel() == "rms error (deg)" and "relative error in a" in ax.get_xlabel()
     lines = [ln for ln in ax.get_lines() if ln.get_label() == "comp"]

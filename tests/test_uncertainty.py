@@ -85,7 +85,9 @@ def test_fit_jacobians_against_finite_differences():
     angle = np.stack([90 + 10 * np.sin(2 * np.pi * 0.5 * t), 100 + 3 * t]) + 0.01 * rng.standard_normal((2, N))
     pw = np.stack([np.full(N, 150.0), np.where(t > 0.5, 200.0, 0.0)])
     torque = np.zeros((2, N))
-    data = F.FitData(jnp.asarray(angle), jnp.asarray(torque), jnp.asarray(pw), jnp.asarray([True, True]), jnp.ones((2, N)), jnp.asarray(0.3))
+    data = F.FitData(
+        jnp.asarray(angle), jnp.asarray(torque), jnp.asarray(pw), jnp.asarray([True, True]), jnp.ones((2, N)), jnp.asarray(0.3)
+    )
     free = {"a", "h1", "C_p_deg_per_Nm", "f_angle", "recruitment"}
     layout = F._natural_layout(params, free)
     theta = F._natural_vector(params, layout)

@@ -96,8 +96,15 @@ def _np_start_vector(params):
     fv = params.f_velocity
     lg = lambda p: math.log(p) - math.log1p(-p)  # noqa: E731
     thr = float(fv.thr_deg_per_s) / 10.0
-    head = [lg(float(params.a)), math.log(float(fv.tau_s)), lg(float(fv.h1)), float(fv.h2_s_per_deg) / 0.01,
-            math.log(math.expm1(thr)), float(params.passive.M_p0_Nm) / 0.1, math.log(float(params.passive.C_p_deg_per_Nm))]
+    head = [
+        lg(float(params.a)),
+        math.log(float(fv.tau_s)),
+        lg(float(fv.h1)),
+        float(fv.h2_s_per_deg) / 0.01,
+        math.log(math.expm1(thr)),
+        float(params.passive.M_p0_Nm) / 0.1,
+        math.log(float(params.passive.C_p_deg_per_Nm)),
+    ]
     fa = np.log(np.asarray(params.f_angle.torque_Nm, float))
     rc = np.log(np.diff(np.asarray(params.recruitment.u, float)))
     return np.concatenate([head, fa, rc])
@@ -133,10 +140,17 @@ def _np_to_params(x, template):
 
     a, tau, h1, h2, thr, mp0, cp, fa, u = _np_params(x, template.f_angle.torque_Nm.shape[0], template.recruitment.u.shape[0])
     p = template
-    for get, val in [(lambda q: q.a, a), (lambda q: q.f_velocity.tau_s, tau), (lambda q: q.f_velocity.h1, h1),
-                     (lambda q: q.f_velocity.h2_s_per_deg, h2), (lambda q: q.f_velocity.thr_deg_per_s, thr),
-                     (lambda q: q.passive.M_p0_Nm, mp0), (lambda q: q.passive.C_p_deg_per_Nm, cp),
-                     (lambda q: q.f_angle.torque_Nm, fa), (lambda q: q.recruitment.u, u)]:
+    for get, val in [
+        (lambda q: q.a, a),
+        (lambda q: q.f_velocity.tau_s, tau),
+        (lambda q: q.f_velocity.h1, h1),
+        (lambda q: q.f_velocity.h2_s_per_deg, h2),
+        (lambda q: q.f_velocity.thr_deg_per_s, thr),
+        (lambda q: q.passive.M_p0_Nm, mp0),
+        (lambda q: q.passive.C_p_deg_per_Nm, cp),
+        (lambda q: q.f_angle.torque_Nm, fa),
+        (lambda q: q.recruitment.u, u),
+    ]:
         p = eqx.tree_at(get, p, jnp.asarray(val, jnp.float64))
     return p
 
@@ -152,7 +166,9 @@ def run(args) -> dict:
     truth = read_params(args.truth) if args.truth else shipped_params("cat_soleus_default")
     say = lambda m: print(f"bench fit: {m}", file=sys.stderr, flush=True)  # noqa: E731
     say("simulating the standard synthetic experiment")
-    exp = identification_experiment(truth, noise_angle_deg=args.noise_angle_deg, noise_torque_frac=args.noise_torque_frac, seed=args.seed)
+    exp = identification_experiment(
+        truth, noise_angle_deg=args.noise_angle_deg, noise_torque_frac=args.noise_torque_frac, seed=args.seed
+    )
     start = perturbed_start(truth, args.seed)
     start2 = perturbed_start(truth, args.seed + 1)
     data = F.pack_experiment(exp)
@@ -163,23 +179,36 @@ def run(args) -> dict:
         err, where = worst_relative_error(params, truth)
         thr = float(params.f_velocity.thr_deg_per_s)
         gap = F.velocity_gap(v_rec, thr)
-        out = {"wall_s": wall, "function_evaluations": nfev, "worst_relative_error": err, "worst_parameter": where,
-               "thr_deg_per_s": thr, "thr_in_true_gap": gap == true_gap}
+        out = {
+            "wall_s": wall,
+            "function_evaluations": nfev,
+            "worst_relative_error": err,
+            "worst_parameter": where,
+            "thr_deg_per_s": thr,
+            "thr_in_true_gap": gap == true_gap,
+        }
         out.update(extra or {})
         return out
 
-    figures = {"trials": len(exp.trials), "samples": int(np.asarray(data.mask).sum()),
-               "true_thr_gap_deg_per_s": [true_gap[0], true_gap[1]]}
+    figures = {
+        "trials": len(exp.trials),
+        "samples": int(np.asarray(data.mask).sum()),
+        "true_thr_gap_deg_per_s": [true_gap[0], true_gap[1]],
+    }
     say("gradient fit, first (includes compilation)")
     t0 = time.perf_counter()
     res = F.fit(exp, start, quiet=True)
     t1 = time.perf_counter()
-    figures["gradient_first"] = summarise(res.params, t1 - t0, res.evaluations, {"iterations": res.iterations, "converged": res.converged})
+    figures["gradient_first"] = summarise(
+        res.params, t1 - t0, res.evaluations, {"iterations": res.iterations, "converged": res.converged}
+    )
     say("gradient fit, second (same-shaped data, another start)")
     t0 = time.perf_counter()
     res2 = F.fit(exp, start2, quiet=True)
     t1 = time.perf_counter()
-    figures["gradient_second"] = summarise(res2.params, t1 - t0, res2.evaluations, {"iterations": res2.iterations, "converged": res2.converged})
+    figures["gradient_second"] = summarise(
+        res2.params, t1 - t0, res2.evaluations, {"iterations": res2.iterations, "converged": res2.converged}
+    )
 
     if not args.skip_scipy:
         from scipy.optimize import least_squares
@@ -197,15 +226,21 @@ def run(args) -> dict:
         p_ls = _np_to_params(ls.x, F._as_float64(start))
         figures["scipy_least_squares"] = summarise(p_ls, t1 - t0, int(ls.nfev + ls.njev * x0.size), {"status": int(ls.status)})
     g1, g2 = figures["gradient_first"], figures["gradient_second"]
-    figures["goals"] = {"first_under_10_s_at_1pct": bool(g1["wall_s"] < 10 and g1["worst_relative_error"] < 0.01 and g1["thr_in_true_gap"]),
-                        "second_under_1_s": bool(g2["wall_s"] < 1.0)}
+    figures["goals"] = {
+        "first_under_10_s_at_1pct": bool(g1["wall_s"] < 10 and g1["worst_relative_error"] < 0.01 and g1["thr_in_true_gap"]),
+        "second_under_1_s": bool(g2["wall_s"] < 1.0),
+    }
     if not args.json:
         for key in ("gradient_first", "gradient_second", "scipy_least_squares"):
             if key in figures:
                 f = figures[key]
-                print(f"{key:<22s} wall {f['wall_s']:7.2f} s  evaluations {f['function_evaluations']:6d}  "
-                      f"worst rel. error {f['worst_relative_error']:.2e} ({f['worst_parameter']})  thr {f['thr_deg_per_s']:.4g} "
-                      f"{'in' if f['thr_in_true_gap'] else 'NOT in'} its gap")
+                print(
+                    f"{key:<22s} wall {f['wall_s']:7.2f} s  evaluations {f['function_evaluations']:6d}  "
+                    f"worst rel. error {f['worst_relative_error']:.2e} ({f['worst_parameter']})  thr {f['thr_deg_per_s']:.4g} "
+                    f"{'in' if f['thr_in_true_gap'] else 'NOT in'} its gap"
+                )
         if "scipy_least_squares" in figures:
-            print(f"speed-up of the first gradient fit over scipy: {figures['scipy_least_squares']['wall_s'] / g1['wall_s']:.2f}x")
+            print(
+                f"speed-up of the first gradient fit over scipy: {figures['scipy_least_squares']['wall_s'] / g1['wall_s']:.2f}x"
+            )
     return figures

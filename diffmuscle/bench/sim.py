@@ -24,10 +24,18 @@ def add_arguments(p) -> None:
     p.add_argument("--batches", default="1,1000,100000", help="comma-separated batch sizes (default 1,1000,100000)")
     p.add_argument("--steps", type=int, default=150, help="samples per trial (default 150)")
     p.add_argument("--plants", default="discrete,continuous", help="plants to time (default both)")
-    p.add_argument("--numpy-max-batch", type=int, default=100000,
-                   help="largest batch timed with NumPy; its ns per trial-step is measured on a subsample above this")
-    p.add_argument("--cpu-devices", type=int, default=None,
-                   help="split the CPU into this many JAX devices, the batch sharded over them (default: one per core)")
+    p.add_argument(
+        "--numpy-max-batch",
+        type=int,
+        default=100000,
+        help="largest batch timed with NumPy; its ns per trial-step is measured on a subsample above this",
+    )
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=None,
+        help="split the CPU into this many JAX devices, the batch sharded over them (default: one per core)",
+    )
     p.add_argument("--chunk", type=int, default=500, help="trials per lax.map chunk, so the scan carry stays in cache")
 
 
@@ -36,7 +44,9 @@ def _per_trial_spec(params):
     spec = jax.tree_util.tree_map(lambda _: False, params)
     return eqx.tree_at(
         lambda q: (q.a, q.f_angle.torque_Nm, q.f_velocity.h1, q.f_velocity.tau_s, q.passive.M_p0_Nm, q.passive.C_p_deg_per_Nm),
-        spec, (True,) * 6)
+        spec,
+        (True,) * 6,
+    )
 
 
 _PER_TRIAL = None
@@ -55,13 +65,22 @@ def _draw(B: int, N: int, seed: int = 0):
     params = eqx.tree_at(
         lambda q: (q.a, q.f_angle.torque_Nm, q.f_velocity.h1, q.f_velocity.tau_s, q.passive.M_p0_Nm, q.passive.C_p_deg_per_Nm),
         base,
-        (jitter(base.a), jitter(base.f_angle.torque_Nm), jitter(base.f_velocity.h1), jitter(base.f_velocity.tau_s),
-         jitter(base.passive.M_p0_Nm), jitter(base.passive.C_p_deg_per_Nm)),
+        (
+            jitter(base.a),
+            jitter(base.f_angle.torque_Nm),
+            jitter(base.f_velocity.h1),
+            jitter(base.f_velocity.tau_s),
+            jitter(base.passive.M_p0_Nm),
+            jitter(base.passive.C_p_deg_per_Nm),
+        ),
     )
     global _PER_TRIAL
     _PER_TRIAL = _per_trial_spec(base)
-    params = jax.tree_util.tree_map(lambda x, batched: jnp.asarray(x) if batched else jnp.broadcast_to(jnp.asarray(x), (B,) + jnp.shape(x)),
-                                    params, _PER_TRIAL)
+    params = jax.tree_util.tree_map(
+        lambda x, batched: jnp.asarray(x) if batched else jnp.broadcast_to(jnp.asarray(x), (B,) + jnp.shape(x)),
+        params,
+        _PER_TRIAL,
+    )
     C = rng.uniform(100, 400, B)
     zeta = rng.choice([1.0, 2.0], B)
     f_n = rng.uniform(1, 4, B)
@@ -75,12 +94,20 @@ def _draw(B: int, N: int, seed: int = 0):
 
 def _numpy_params(params, load, discrete):
     p = {
-        "a": np.asarray(params.a), "T": float(np.asarray(params.T_sp_s)[0]), "h1": np.asarray(params.f_velocity.h1),
-        "h2": np.asarray(params.f_velocity.h2_s_per_deg), "tau": np.asarray(params.f_velocity.tau_s),
-        "thr": np.asarray(params.f_velocity.thr_deg_per_s), "M_p0": np.asarray(params.passive.M_p0_Nm),
-        "C_p": np.asarray(params.passive.C_p_deg_per_Nm), "fa_x": np.asarray(params.f_angle.angle_deg)[0],
-        "fa_y": np.asarray(params.f_angle.torque_Nm), "phi_nom": np.asarray(load.phi_nom_deg),
-        "I": np.asarray(load.I_Nm_s2_per_deg), "B": np.asarray(load.B_Nm_s_per_deg), "C": np.asarray(load.C_deg_per_Nm),
+        "a": np.asarray(params.a),
+        "T": float(np.asarray(params.T_sp_s)[0]),
+        "h1": np.asarray(params.f_velocity.h1),
+        "h2": np.asarray(params.f_velocity.h2_s_per_deg),
+        "tau": np.asarray(params.f_velocity.tau_s),
+        "thr": np.asarray(params.f_velocity.thr_deg_per_s),
+        "M_p0": np.asarray(params.passive.M_p0_Nm),
+        "C_p": np.asarray(params.passive.C_p_deg_per_Nm),
+        "fa_x": np.asarray(params.f_angle.angle_deg)[0],
+        "fa_y": np.asarray(params.f_angle.torque_Nm),
+        "phi_nom": np.asarray(load.phi_nom_deg),
+        "I": np.asarray(load.I_Nm_s2_per_deg),
+        "B": np.asarray(load.B_Nm_s_per_deg),
+        "C": np.asarray(load.C_deg_per_Nm),
     }
     if discrete:
         d = jax.vmap(discretise, in_axes=(0, None))(load, p["T"])
@@ -103,13 +130,12 @@ def run(args) -> dict:
     results = []
     for kind in args.plants.split(","):
         plant = DiscretePlant() if kind == "discrete" else ContinuousPlant(10)
-        chunk = args.chunk
 
         def sharded(fn, x, B):
             """Split the batch over the devices (shard_map), and each device's
             share into chunks of `chunk` trials run one after the other
             (lax.map), vmapped within a chunk so the scan's carry stays in cache."""
-            size = min(chunk, B)
+            size = min(args.chunk, B)
             if B % size:
                 raise ValueError(f"batch {B} is not a multiple of --chunk {size}")
             dev = n_dev if (B // size) % n_dev == 0 else 1
@@ -130,7 +156,9 @@ def run(args) -> dict:
             # lax.map over chunks of `chunk` trials, vmap inside: the scan's carry stays in cache
             def one(x):
                 p, ld, u, a, m = x
-                return jax.vmap(lambda p, ld, u, a, m: load_trial_loss(eqx.combine(p, shared), ld, u, a, m, plant))(p, ld, u, a, m)
+                return jax.vmap(lambda p, ld, u, a, m: load_trial_loss(eqx.combine(p, shared), ld, u, a, m, plant))(
+                    p, ld, u, a, m
+                )
 
             return sharded(one, (P, L, U, A, M), U.shape[0])
 
@@ -140,7 +168,8 @@ def run(args) -> dict:
             def one(x):
                 p, ld, u, a, m = x
                 total = lambda p: jnp.sum(  # noqa: E731
-                    jax.vmap(lambda p, ld, u, a, m: load_trial_loss(eqx.combine(p, shared), ld, u, a, m, plant))(p, ld, u, a, m))
+                    jax.vmap(lambda p, ld, u, a, m: load_trial_loss(eqx.combine(p, shared), ld, u, a, m, plant))(p, ld, u, a, m)
+                )
                 return jax.grad(total)(p)
 
             return sharded(one, (P, L, U, A, M), U.shape[0])
@@ -154,16 +183,23 @@ def run(args) -> dict:
             out, t_first = _timed(forward, *args_j)
             _, t_run = min((_timed(forward, *args_j) for _ in range(3)), key=lambda r: r[1])
             nb = min(B, args.numpy_max_batch)
-            p_np = _numpy_params(jax.tree_util.tree_map(lambda x: x[:nb], params), jax.tree_util.tree_map(lambda x: x[:nb], load), kind == "discrete")
+            p_np = _numpy_params(
+                jax.tree_util.tree_map(lambda x, nb=nb: x[:nb], params),
+                jax.tree_util.tree_map(lambda x, nb=nb: x[:nb], load),
+                kind == "discrete",
+            )
             np_fn = numpy_model.discrete_loss if kind == "discrete" else numpy_model.continuous_loss
             t0 = time.perf_counter()
             ref = np_fn(p_np, u[:nb], angle[:nb], torque[:nb])
             t_np = time.perf_counter() - t0
             agree = float(np.max(np.abs(np.asarray(out)[:nb] - ref) / np.maximum(np.abs(ref), 1e-300)))
             row = {
-                "plant": kind, "batch": B, "steps": N,
+                "plant": kind,
+                "batch": B,
+                "steps": N,
                 "diffmuscle_ns_per_trial_step": t_run / (B * N) * 1e9,
-                "numpy_ns_per_trial_step": t_np / (nb * N) * 1e9, "numpy_batch": nb,
+                "numpy_ns_per_trial_step": t_np / (nb * N) * 1e9,
+                "numpy_batch": nb,
                 "speedup_vs_numpy": (t_np / nb) / (t_run / B),
                 "compile_s": max(t_first - t_run, 0.0),
                 "max_rel_diff_vs_numpy": agree,

@@ -32,13 +32,18 @@ def add_arguments(p) -> None:
     p.add_argument("--plant", choices=["discrete", "continuous"], default="discrete", help="plant (default discrete)")
     p.add_argument("--n-sub", type=int, default=10, help="substeps of the continuous plant (default 10)")
     p.add_argument("--n-trials", type=int, default=1_000_000, help="total trials, split over the 4 controllers (default 1e6)")
-    p.add_argument("--numpy-trials", type=int, default=None,
-                   help="NumPy baseline subsample (default 20000 discrete, 2000 continuous)")
+    p.add_argument(
+        "--numpy-trials", type=int, default=None, help="NumPy baseline subsample (default 20000 discrete, 2000 continuous)"
+    )
     p.add_argument("--max-memory-mb", type=float, default=2048.0, help="chunk memory bound in MiB (default 2048)")
     p.add_argument("--chunk-size", type=int, default=None, help="trials per chunk (overrides --max-memory-mb)")
     p.add_argument("--float64", action="store_true", help="run in float64 instead of float32")
-    p.add_argument("--cpu-devices", type=int, default=None,
-                   help="split the CPU into this many JAX devices (default: one per core; the batch is sharded over them)")
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=None,
+        help="split the CPU into this many JAX devices (default: one per core; the batch is sharded over them)",
+    )
 
 
 def bench_config_dict(plant: str, n_sub: int, draws: int, float32: bool) -> dict:
@@ -85,8 +90,17 @@ def _impulse_invariant_np(I, B, C, T):
     return np.real(e1 + e2), np.real(-np.exp((p1 + p2) * T)), np.real(T * g)
 
 
-def numpy_closed_loop(plant: dict, load: dict, ctrl: dict, reference: np.ndarray, noise: np.ndarray, *,
-                      kind: str = "continuous", n_sub: int = 10, T_sp: float = 0.1) -> np.ndarray:
+def numpy_closed_loop(
+    plant: dict,
+    load: dict,
+    ctrl: dict,
+    reference: np.ndarray,
+    noise: np.ndarray,
+    *,
+    kind: str = "continuous",
+    n_sub: int = 10,
+    T_sp: float = 0.1,
+) -> np.ndarray:
     """A vectorised NumPy closed loop (over trials; a Python loop over time),
     written from MODEL.md independently of the JAX code: dynamic velocity
     factor, continuous (implicit Euler, exact piecewise solve) or discrete
@@ -188,12 +202,19 @@ def numpy_inputs(config, table, rows: np.ndarray, ctrl_rows: dict) -> tuple[dict
 
     fv = m["f_velocity"]
     plant = {
-        "a": m["a"] * (1 + err("a")), "h1": fv["h1"] * (1 + err("h1")), "h2": np.full(n, fv["h2_s_per_deg"]),
-        "tau": fv["tau_s"] * (1 + err("tau_s")), "thr": np.full(n, fv["thr_deg_per_s"]),
-        "M_p0": m["passive"]["M_p0_Nm"] * (1 + err("M_p0_Nm")), "C_p": m["passive"]["C_p_deg_per_Nm"] * (1 + err("C_p_deg_per_Nm")),
-        "fa_scale": 1 + err("f_angle_scale"), "rc_shift": err("recruitment_shift_us"),
-        "fa_ang": np.asarray(m["f_angle"]["angle_deg"], float), "fa_tq": np.asarray(m["f_angle"]["torque_Nm"], float),
-        "rc_pw": np.asarray(m["recruitment"]["pulse_width_us"], float), "rc_u": np.asarray(m["recruitment"]["u"], float),
+        "a": m["a"] * (1 + err("a")),
+        "h1": fv["h1"] * (1 + err("h1")),
+        "h2": np.full(n, fv["h2_s_per_deg"]),
+        "tau": fv["tau_s"] * (1 + err("tau_s")),
+        "thr": np.full(n, fv["thr_deg_per_s"]),
+        "M_p0": m["passive"]["M_p0_Nm"] * (1 + err("M_p0_Nm")),
+        "C_p": m["passive"]["C_p_deg_per_Nm"] * (1 + err("C_p_deg_per_Nm")),
+        "fa_scale": 1 + err("f_angle_scale"),
+        "rc_shift": err("recruitment_shift_us"),
+        "fa_ang": np.asarray(m["f_angle"]["angle_deg"], float),
+        "fa_tq": np.asarray(m["f_angle"]["torque_Nm"], float),
+        "rc_pw": np.asarray(m["recruitment"]["pulse_width_us"], float),
+        "rc_u": np.asarray(m["recruitment"]["u"], float),
     }
     if "h2_s_per_deg" in config.errors:
         e = err("h2_s_per_deg")
@@ -208,9 +229,16 @@ def numpy_inputs(config, table, rows: np.ndarray, ctrl_rows: dict) -> tuple[dict
     u_ff = ctrl_rows["u_ff"][rows]
     delayed = np.concatenate([ref[:, :1], ref[:, :1], ref[:, :-2]], axis=1)
     comb = (kind == "combined")[:, None]
-    c = {"c": np.where((kind == "compensator")[:, None], u_ff, np.where(comb, np.clip(u_ff, 0, 1), 0.0)),
-         "r_e": np.where(comb, delayed, ref), "K": ctrl_rows["K"][rows], "z1": ctrl_rows["z1"][rows],
-         "z2": ctrl_rows["z2"][rows], "feedback": kind != "compensator", "rc_pw": plant["rc_pw"], "rc_u": plant["rc_u"]}
+    c = {
+        "c": np.where((kind == "compensator")[:, None], u_ff, np.where(comb, np.clip(u_ff, 0, 1), 0.0)),
+        "r_e": np.where(comb, delayed, ref),
+        "K": ctrl_rows["K"][rows],
+        "z1": ctrl_rows["z1"][rows],
+        "z2": ctrl_rows["z2"][rows],
+        "feedback": kind != "compensator",
+        "rc_pw": plant["rc_pw"],
+        "rc_u": plant["rc_u"],
+    }
     return plant, load, c, ref
 
 
@@ -259,11 +287,15 @@ def run(args) -> dict:
     n = table.n_rows
     N = config.references[0].N
     # small chunks stay in cache (measured fastest on CPU, see the report); the memory bound caps them
-    chunk = args.chunk_size or min(CPU_CHUNK_PER_DEVICE * jax.device_count(),
-                                   chunk_rows_for_memory(N, args.n_sub, args.max_memory_mb, 4 if float32 else 8))
+    chunk = args.chunk_size or min(
+        CPU_CHUNK_PER_DEVICE * jax.device_count(), chunk_rows_for_memory(N, args.n_sub, args.max_memory_mb, 4 if float32 else 8)
+    )
     chunk = min(chunk, draws)
-    print(f"bench study: {n} trials x {N} steps, {args.plant} plant, {'float32' if float32 else 'float64'}, "
-          f"chunks of {chunk}, {jax.device_count()} device(s)", file=sys.stderr)
+    print(
+        f"bench study: {n} trials x {N} steps, {args.plant} plant, {'float32' if float32 else 'float64'}, "
+        f"chunks of {chunk}, {jax.device_count()} device(s)",
+        file=sys.stderr,
+    )
 
     # warm-up: one chunk per controller compiles every closed loop with the main run's shapes
     warm_cfg = parse_config(dict(cfg_d, draws=chunk), "<bench warm-up>")
@@ -291,12 +323,20 @@ def run(args) -> dict:
     steps = n * N
     both = np.isfinite(rms[rows]) & np.isfinite(rms_np)
     figures = {
-        "plant": args.plant, "n_sub": args.n_sub if args.plant == "continuous" else None,
-        "dtype": "float32" if float32 else "float64", "devices": jax.device_count(),
-        "trials": n, "steps_per_trial": N, "chunk_trials": chunk,
-        "seconds": run_s, "trials_per_s": n / run_s, "ns_per_trial_step": 1e9 * run_s / steps,
+        "plant": args.plant,
+        "n_sub": args.n_sub if args.plant == "continuous" else None,
+        "dtype": "float32" if float32 else "float64",
+        "devices": jax.device_count(),
+        "trials": n,
+        "steps_per_trial": N,
+        "chunk_trials": chunk,
+        "seconds": run_s,
+        "trials_per_s": n / run_s,
+        "ns_per_trial_step": 1e9 * run_s / steps,
         "warmup_seconds": warm_s,
-        "numpy_trials": n_np, "numpy_seconds": np_s, "numpy_trials_per_s": n_np / np_s,
+        "numpy_trials": n_np,
+        "numpy_seconds": np_s,
+        "numpy_trials_per_s": n_np / np_s,
         "numpy_ns_per_trial_step": 1e9 * np_s / (n_np * N),
         "speedup_vs_numpy": (n / run_s) / (n_np / np_s),
         "numpy_seconds_for_all_trials": np_s * n / n_np,
@@ -307,10 +347,13 @@ def run(args) -> dict:
         "goal_met": bool(run_s * 1e6 / n < GOALS_S[args.plant]),
         "mean_rms_deg": {c: float(np.nanmean(rms[res.columns["controller"] == c])) for c in ("A", "B", "C", "D")},
     }
-    print(f"bench study: {n} trials in {run_s:.2f} s ({figures['trials_per_s']:,.0f} trials/s, "
-          f"{figures['ns_per_trial_step']:.1f} ns per trial-step; warm-up {warm_s:.1f} s); numpy "
-          f"{figures['numpy_trials_per_s']:,.0f} trials/s ({figures['numpy_ns_per_trial_step']:.0f} ns per trial-step): "
-          f"x{figures['speedup_vs_numpy']:.1f}; goal {GOALS_S[args.plant]} s per million: "
-          f"{'met' if figures['goal_met'] else 'NOT met'} ({figures['seconds_per_million']:.2f} s); "
-          f"max |rms jax - numpy| {figures['max_abs_rms_diff_deg']}", file=sys.stderr)
+    print(
+        f"bench study: {n} trials in {run_s:.2f} s ({figures['trials_per_s']:,.0f} trials/s, "
+        f"{figures['ns_per_trial_step']:.1f} ns per trial-step; warm-up {warm_s:.1f} s); numpy "
+        f"{figures['numpy_trials_per_s']:,.0f} trials/s ({figures['numpy_ns_per_trial_step']:.0f} ns per trial-step): "
+        f"x{figures['speedup_vs_numpy']:.1f}; goal {GOALS_S[args.plant]} s per million: "
+        f"{'met' if figures['goal_met'] else 'NOT met'} ({figures['seconds_per_million']:.2f} s); "
+        f"max |rms jax - numpy| {figures['max_abs_rms_diff_deg']}",
+        file=sys.stderr,
+    )
     return figures

@@ -5,8 +5,11 @@ from __future__ import annotations
 import importlib
 import json
 
-BENCHES = {"sim": "the simulator against a vectorised numpy loop", "fit": "the gradient fit against scipy least_squares",
-           "study": "a million closed-loop trials against a vectorised numpy closed loop"}
+BENCHES = {
+    "sim": "the simulator against a vectorised numpy loop",
+    "fit": "the gradient fit against scipy least_squares",
+    "study": "a million closed-loop trials against a vectorised numpy closed loop",
+}
 
 
 def register(sub) -> None:

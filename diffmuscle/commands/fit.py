@@ -10,13 +10,24 @@ def register(sub) -> None:
     p = sub.add_parser("fit", help="fit the model's parameters to an experiment folder (gradient or classical)")
     p.add_argument("experiment", metavar="DIR", help="experiment folder with experiment.json and trial CSVs")
     p.add_argument("--out", required=True, help="parameter JSON to write, with its fit block (atomically)")
-    p.add_argument("--method", choices=["gradient", "classical"], default="gradient", help="gradient fit (default) or the paper's procedure")
-    p.add_argument("--velocity", choices=["dynamic", "two_line"], default="dynamic", help="velocity factor to fit (default dynamic, eq. 19)")
+    p.add_argument(
+        "--method", choices=["gradient", "classical"], default="gradient", help="gradient fit (default) or the paper's procedure"
+    )
+    p.add_argument(
+        "--velocity", choices=["dynamic", "two_line"], default="dynamic", help="velocity factor to fit (default dynamic, eq. 19)"
+    )
     p.add_argument("--init", help="start from this parameter JSON (default: the classical estimate)")
-    p.add_argument("--free", help="comma-separated free parameters (default all): a,tau_s,h1,h2_s_per_deg,h3_s_per_deg,"
-                   "thr_deg_per_s,M_p0_Nm,C_p_deg_per_Nm,f_angle,recruitment")
-    p.add_argument("--objective", choices=["teacher", "output_error"], default="teacher",
-                   help="teacher forcing on the recorded angles (default) or free simulation of load trials")
+    p.add_argument(
+        "--free",
+        help="comma-separated free parameters (default all): a,tau_s,h1,h2_s_per_deg,h3_s_per_deg,"
+        "thr_deg_per_s,M_p0_Nm,C_p_deg_per_Nm,f_angle,recruitment",
+    )
+    p.add_argument(
+        "--objective",
+        choices=["teacher", "output_error"],
+        default="teacher",
+        help="teacher forcing on the recorded angles (default) or free simulation of load trials",
+    )
     p.add_argument("--angle-noise-deg", type=float, help="angle noise sd for the error bars (default: estimated)")
     p.add_argument("--starts", type=int, default=1, help="number of starts (multi-start; default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the extra starts' perturbations")
@@ -43,10 +54,10 @@ def _table(params, se: dict) -> str:
     rows.append(("M_p0_Nm", float(params.passive.M_p0_Nm), se.get("M_p0_Nm")))
     rows.append(("C_p_deg_per_Nm", float(params.passive.C_p_deg_per_Nm), se.get("C_p_deg_per_Nm")))
     fa_se = se.get("f_angle.torque_Nm") or [None] * len(params.f_angle.torque_Nm)
-    for ang, tq, s in zip(params.f_angle.angle_deg, params.f_angle.torque_Nm, fa_se):
+    for ang, tq, s in zip(params.f_angle.angle_deg, params.f_angle.torque_Nm, fa_se, strict=False):
         rows.append((f"f_angle.torque_Nm @ {float(ang):g} deg", float(tq), s))
     rc_se = se.get("recruitment.u") or [None] * len(params.recruitment.u)
-    for pw, u, s in zip(params.recruitment.pulse_width_us, params.recruitment.u, rc_se):
+    for pw, u, s in zip(params.recruitment.pulse_width_us, params.recruitment.u, rc_se, strict=False):
         rows.append((f"recruitment.u @ {float(pw):g} us", float(u), s))
     width = max(len(r[0]) for r in rows)
     lines = [f"{'parameter':<{width}}  {'value':>12}  {'std. error':>12}"]
@@ -77,8 +88,14 @@ def run(args) -> int:
         res = classical_fit(experiment, velocity=args.velocity, allow_missing=True, drop_nan=args.drop_nan)
         data = gradient.pack_experiment(experiment, drop_nan=args.drop_nan, source=f"{args.experiment}: ")
         value = float(gradient._loss_exact(gradient._as_float64(res.params), data, None))
-        block = {"method": "classical", "loss": value if math.isfinite(value) else None, "iterations": 0,
-                 "converged": True, "standard_errors": {}, "notes": list(res.notes)}
+        block = {
+            "method": "classical",
+            "loss": value if math.isfinite(value) else None,
+            "iterations": 0,
+            "converged": True,
+            "standard_errors": {},
+            "notes": list(res.notes),
+        }
         fv = res.params.f_velocity
         if getattr(fv, "thr_deg_per_s", None) is not None:
             v = gradient.recorded_velocities(data, experiment.T_sp_s)

@@ -31,7 +31,9 @@ def run(args) -> int:
         plant = ContinuousPlant(args.n_sub)
         for t in experiment.trials:
             if t.load is not None and "l1" in t.load:
-                raise InputError(f"{args.experiment}: trial {t.name!r}: a direct l1, l2, l3 load cannot drive the continuous plant")
+                raise InputError(
+                    f"{args.experiment}: trial {t.name!r}: a direct l1, l2, l3 load cannot drive the continuous plant"
+                )
     out = simulate_experiment(params, experiment, plant)
     write_experiment(args.out, out)
     print(f"wrote {len(out.trials)} simulated trials to {args.out}", file=sys.stderr)

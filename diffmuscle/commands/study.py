@@ -16,16 +16,26 @@ from pathlib import Path
 
 def register(sub) -> None:
     p = sub.add_parser("study", help="a robustness study: batched closed-loop trials over loads, model errors and controllers")
-    p.add_argument("config", help="study config JSON (schema: diffmuscle.study module docstring; example: examples/study_small.json)")
+    p.add_argument(
+        "config", help="study config JSON (schema: diffmuscle.study module docstring; example: examples/study_small.json)"
+    )
     p.add_argument("--out", help="output and checkpoint folder (default runs/study-<config name>)")
     p.add_argument("--max-memory-mb", type=float, default=1024.0, help="memory bound of one chunk in MiB (default 1024)")
     p.add_argument("--chunk-size", type=int, help="trials per chunk (overrides --max-memory-mb)")
     p.add_argument("--restart", action="store_true", help="discard an existing checkpoint in --out and start over")
     p.add_argument("--float32", action="store_true", help="run in float32 (faster; the config's float32 key does the same)")
-    p.add_argument("--distributed", action="store_true", help="multi-host: call jax.distributed.initialize() first (its "
-                   "coordinator, process count and id from the environment, as jax documents)")
-    p.add_argument("--cpu-devices", type=int, help="split the CPU into N JAX devices so the sharded batch uses N cores "
-                   "(measured about 2x on a 2-core CPU; the device count must be set before JAX starts)")
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="multi-host: call jax.distributed.initialize() first (its "
+        "coordinator, process count and id from the environment, as jax documents)",
+    )
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        help="split the CPU into N JAX devices so the sharded batch uses N cores "
+        "(measured about 2x on a 2-core CPU; the device count must be set before JAX starts)",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(run=run)
@@ -58,11 +68,20 @@ def run(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"study-{Path(args.config).stem}"
     writer = jax.process_index() == 0
     if not args.quiet:
-        print(f"study {config.source}: {table.n_rows} trials in {len(table.groups)} groups on "
-              f"{jax.device_count()} device(s), {'float32' if config.float32 else 'float64'}; output {out}",
-              file=sys.stderr)
-    result = run_study(config, table, out, chunk_rows=args.chunk_size, max_memory_mb=args.max_memory_mb,
-                       restart=args.restart, progress=not args.quiet)
+        print(
+            f"study {config.source}: {table.n_rows} trials in {len(table.groups)} groups on "
+            f"{jax.device_count()} device(s), {'float32' if config.float32 else 'float64'}; output {out}",
+            file=sys.stderr,
+        )
+    result = run_study(
+        config,
+        table,
+        out,
+        chunk_rows=args.chunk_size,
+        max_memory_mb=args.max_memory_mb,
+        restart=args.restart,
+        progress=not args.quiet,
+    )
     if result.n_resumed and not args.quiet:
         print(f"study: resumed {result.n_resumed} finished trials from {out / 'chunks'}", file=sys.stderr)
     if writer:

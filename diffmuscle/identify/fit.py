@@ -266,7 +266,9 @@ def pack_experiment(experiment: Experiment, *, drop_nan: bool = False, trials=No
     )
 
 
-def pack_load_trials(experiment: Experiment, *, drop_nan: bool = False, torque_scale_Nm=None, source: str = "") -> LoadData | None:
+def pack_load_trials(
+    experiment: Experiment, *, drop_nan: bool = False, torque_scale_Nm=None, source: str = ""
+) -> LoadData | None:
     """The load trials of an experiment as [`LoadData`][] (output error), or None."""
     _check_x64()
     trials = experiment.by_protocol("load")
@@ -276,7 +278,10 @@ def pack_load_trials(experiment: Experiment, *, drop_nan: bool = False, torque_s
     for t in trials:
         load = t.load_model()
         if not isinstance(load, SecondOrderLoad):
-            raise InputError(f"{source}trial {t.name!r}: output-error fitting needs a continuous load (C, zeta, f_n or I, B, C), not l1, l2, l3")
+            raise InputError(
+                f"{source}trial {t.name!r}: output-error fitting needs a continuous load "
+                "(C, zeta, f_n or I, B, C), not l1, l2, l3"
+            )
         loads.append(SecondOrderLoad(load.I_Nm_s2_per_deg, load.B_Nm_s_per_deg, load.C_deg_per_Nm, load.phi_nom_deg))
         n_subs.add(int((t.plant or {}).get("n_sub", 10)))
     if len(n_subs) > 1:
@@ -286,7 +291,17 @@ def pack_load_trials(experiment: Experiment, *, drop_nan: bool = False, torque_s
     ang = np.asarray(data.angle_deg)[np.asarray(data.mask) > 0]
     angle_scale = float(np.std(ang)) if ang.size > 1 and np.std(ang) > 0 else 1.0
     scale = data.torque_scale_Nm if torque_scale_Nm is None else jnp.asarray(torque_scale_Nm)
-    return LoadData(data.angle_deg, data.torque_Nm, data.stim, data.stim_is_pw, data.mask, stacked, scale, jnp.asarray(angle_scale), n_subs.pop())
+    return LoadData(
+        data.angle_deg,
+        data.torque_Nm,
+        data.stim,
+        data.stim_is_pw,
+        data.mask,
+        stacked,
+        scale,
+        jnp.asarray(angle_scale),
+        n_subs.pop(),
+    )
 
 
 # --------------------------------------------------------------------------- the model along recorded angles
@@ -422,7 +437,13 @@ def _to_raw(p: MuscleParams) -> MuscleParams:
     """The unconstrained pytree of a parameter set (same structure)."""
     fv = p.f_velocity
     if isinstance(fv, Dynamic):
-        raw_fv = Dynamic(_logit(fv.h1), fv.h2_s_per_deg / _SCALE_H, jnp.log(fv.tau_s), _inv_softplus(fv.thr_deg_per_s / _SCALE_THR), fv.h3_s_per_deg)
+        raw_fv = Dynamic(
+            _logit(fv.h1),
+            fv.h2_s_per_deg / _SCALE_H,
+            jnp.log(fv.tau_s),
+            _inv_softplus(fv.thr_deg_per_s / _SCALE_THR),
+            fv.h3_s_per_deg,
+        )
     else:
         raw_fv = TwoLine(_logit(fv.h1), fv.h2_s_per_deg / _SCALE_H, fv.h3_s_per_deg / _SCALE_H)
     u = p.recruitment.u
@@ -443,7 +464,13 @@ def _from_raw(r: MuscleParams) -> MuscleParams:
     """The constrained parameter set of an unconstrained pytree."""
     fv = r.f_velocity
     if isinstance(fv, Dynamic):
-        nat_fv = Dynamic(jax.nn.sigmoid(fv.h1), fv.h2_s_per_deg * _SCALE_H, jnp.exp(fv.tau_s), _SCALE_THR * jax.nn.softplus(fv.thr_deg_per_s), fv.h3_s_per_deg)
+        nat_fv = Dynamic(
+            jax.nn.sigmoid(fv.h1),
+            fv.h2_s_per_deg * _SCALE_H,
+            jnp.exp(fv.tau_s),
+            _SCALE_THR * jax.nn.softplus(fv.thr_deg_per_s),
+            fv.h3_s_per_deg,
+        )
     else:
         nat_fv = TwoLine(jax.nn.sigmoid(fv.h1), fv.h2_s_per_deg * _SCALE_H, fv.h3_s_per_deg * _SCALE_H)
     z = r.recruitment.u[1:]
@@ -531,7 +558,7 @@ def _natural_layout(params: MuscleParams, free: Iterable[str]) -> list[tuple[str
 
 def _natural_vector(params, layout):
     parts = []
-    for name, n in layout:
+    for name, _n in layout:
         x = _LEAF[name](params)
         parts.append(x[1:-1] if name == "recruitment" else jnp.reshape(x, (-1,)))
     return jnp.concatenate(parts) if parts else jnp.zeros(0)
@@ -794,7 +821,9 @@ def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk,
     gtol_a, ftol_a = jnp.asarray(gtol, jnp.float64), jnp.asarray(ftol, jnp.float64)
     while total < max_iter:
         steps = min(chunk, max_iter - total)
-        free_new, state, k, f_j, g_j, st_j, n_j = _lbfgs_run(free, state, fixed, data, load_data, temp, jnp.asarray(steps, jnp.int64), gtol_a, ftol_a, opt)
+        free_new, state, k, f_j, g_j, st_j, n_j = _lbfgs_run(
+            free, state, fixed, data, load_data, temp, jnp.asarray(steps, jnp.int64), gtol_a, ftol_a, opt
+        )
         free_new, state = _strong(free_new), _strong(state)
         total += int(k)
         _EVALS[0] += int(n_j)
@@ -818,7 +847,7 @@ def _fit_one(raw0, spec, data, load_data, *, anneal, thr_free, velocities, opts,
     # The surrogate phases only have to bring thr near its gap and the rest near
     # the optimum: a loose tolerance there, the stated one in the exact polish.
     loose = dict(opts, gtol=max(opts["gtol"], _ANNEAL_GTOL), max_iter=min(opts["max_iter"], _ANNEAL_MAX_ITER))
-    for i, temp in enumerate(anneal):
+    for _i, temp in enumerate(anneal):
         raw, k, f, g, how = _run_phase(raw, spec, data, load_data, temp, progress=progress, phase=f"anneal T={temp:.3g}", **loose)
         iters += k
         if how == "diverged":
@@ -929,7 +958,9 @@ def fit(
 
     thr_free = method == "teacher" and "thr_deg_per_s" in free_set
     if anneal is None:
-        anneal = (2.0, 0.5, 0.1, 0.02) if thr_free else ((2.0, 0.5, 0.1) if velocity == "two_line" and method == "teacher" else ())
+        anneal = (
+            (2.0, 0.5, 0.1, 0.02) if thr_free else ((2.0, 0.5, 0.1) if velocity == "two_line" and method == "teacher" else ())
+        )
     if method == "output_error":
         anneal = ()
     v_rec = recorded_velocities(data, experiment.T_sp_s)
@@ -948,7 +979,9 @@ def fit(
             free_part, fixed_part = eqx.partition(raw0, spec)
             free_part = jax.tree.map(lambda x: x + 0.3 * jnp.asarray(rng.standard_normal(np.shape(x))), free_part)
             raw_s = eqx.combine(free_part, fixed_part)
-        raw, iters, f, g, how = _fit_one(raw_s, spec, data, load_data, anneal=anneal, thr_free=thr_free, velocities=v_rec, opts=opts, progress=progress)
+        raw, iters, f, g, how = _fit_one(
+            raw_s, spec, data, load_data, anneal=anneal, thr_free=thr_free, velocities=v_rec, opts=opts, progress=progress
+        )
         total_iters += iters
         params = _from_raw(raw)
         f_exact = float(_loss_exact(params, data, load_data))
@@ -1027,12 +1060,14 @@ def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_
                     sigma[group] = uncertainty.estimate_angle_noise_deg(angle[group], mask[group])
         else:
             sigma = np.full(is_load.shape, float(angle_noise_deg))
-        cov = uncertainty.gauss_newton_covariance(J, r, labels, n_valid=n_valid, d0=d0 * mask, d1=d1 * mask, sigma_angle_deg=sigma)
+        cov = uncertainty.gauss_newton_covariance(
+            J, r, labels, n_valid=n_valid, d0=d0 * mask, d1=d1 * mask, sigma_angle_deg=sigma
+        )
     else:
         cov = uncertainty.gauss_newton_covariance(J.reshape(1, -1, J.shape[-1]), r.reshape(1, -1), labels, n_valid=n_valid)
     sd = cov.standard_errors
     sd = np.where(cov.identifiable, sd, np.nan)
-    for lab, ok in zip(labels, cov.identifiable):
+    for lab, ok in zip(labels, cov.identifiable, strict=False):
         if not ok:
             warnings_out.append(f"parameter {lab} is not identifiable from these data (no standard error)")
     corr = uncertainty.correlation(cov.cov)
