@@ -27,6 +27,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--noise-torque-frac", type=float, default=0.0)
     parser.add_argument("--seed", type=int, default=0, help="seed of the start's perturbation and the noise")
     parser.add_argument("--skip-scipy", action="store_true", help="time only the gradient fit")
+    parser.add_argument(
+        "--compare-seeds",
+        type=int,
+        default=0,
+        help="also compare the classical procedure with the gradient fit on this many noisy experiments "
+        "(angle sd 0.02 deg, torque sd 1 %%): median and worst relative error per parameter",
+    )
 
 
 _NAMES = ("a", "tau_s", "h1", "h2_s_per_deg", "thr_deg_per_s", "M_p0_Nm", "C_p_deg_per_Nm")
@@ -155,6 +162,30 @@ def _np_to_params(x, template):
     return p
 
 
+def compare_classical_gradient(truth, seeds, noise_angle_deg=0.02, noise_torque_frac=0.01) -> dict:
+    """Relative error of each parameter (thr included) for the classical
+    procedure and the gradient fit started from it, on the same noisy
+    experiments: ``{name: {"classical": [median, max], "gradient": [median, max]}}``
+    (curves: the worst knot of each experiment)."""
+    from ..identify.classical import classical_fit
+    from ..identify.fit import fit
+    from ..protocols import identification_experiment
+
+    ref = param_values(truth)
+    errs: dict[str, dict[str, list]] = {k: {"classical": [], "gradient": []} for k in ref}
+    for seed in seeds:
+        exp = identification_experiment(
+            truth, noise_angle_deg=noise_angle_deg, noise_torque_frac=noise_torque_frac, seed=seed
+        )
+        classical = classical_fit(exp).params
+        for method, params in (("classical", classical), ("gradient", fit(exp, classical, quiet=True).params)):
+            got = param_values(params)
+            for k in ref:
+                e = np.abs(got[k] - ref[k]) / np.maximum(np.abs(ref[k]), 1e-3)
+                errs[k][method].append(float(np.max(e)))
+    return {k: {m: [float(np.median(v)), float(np.max(v))] for m, v in d.items()} for k, d in errs.items()}
+
+
 def run(args) -> dict:
     import jax
 
@@ -243,4 +274,12 @@ def run(args) -> dict:
             print(
                 f"speed-up of the first gradient fit over scipy: {figures['scipy_least_squares']['wall_s'] / g1['wall_s']:.2f}x"
             )
+    if args.compare_seeds:
+        say(f"classical vs gradient on {args.compare_seeds} noisy experiments")
+        table = compare_classical_gradient(truth, range(args.compare_seeds))
+        figures["classical_vs_gradient"] = table
+        print(f"{'parameter':20s} {'classical median / max':>24s} {'gradient median / max':>24s}")
+        for k, d in table.items():
+            c, g = d["classical"], d["gradient"]
+            print(f"{k:20s} {c[0]:11.2%} / {c[1]:8.2%} {g[0]:11.2%} / {g[1]:8.2%}")
     return figures
