@@ -1,0 +1,48 @@
+"""`diffmuscle control`: the printed figures equal the library's closed loop; bad input exits 2 and writes nothing."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from diffmuscle import ContinuousPlant, SecondOrderLoad, io
+from diffmuscle.cli import main
+from diffmuscle.control import build_controller, closed_loop, paper_reference
+
+LOAD = "C=200,zeta=2,f_n=1,phi_nom=95"
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("control") / "model.json"
+    io.write_params(path, io.shipped_params())
+    return path
+
+
+def test_control_cli_matches_the_library(model_path, tmp_path, capsys):
+    out = tmp_path / "trial"
+    assert main(["control", "--model", str(model_path), "--load", LOAD, "--controller", "pid", "--K", "0.02", "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    params = io.shipped_params()
+    load = SecondOrderLoad.from_natural(200.0, 2.0, 1.0, 95.0)
+    r = paper_reference(float(ContinuousPlant().rest_angle_deg(params, load)))
+    want = closed_loop(build_controller("pid", params, load, r, K=0.02), params, load, r)
+    assert summary["rms_deg"] == pytest.approx(float(want.rms_deg), rel=1e-12)
+    assert summary["K"] == pytest.approx(0.02)
+    with open(out / "trial.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == r.shape[0]
+    np.testing.assert_allclose([float(row["angle_deg"]) for row in rows], np.asarray(want.angle_deg), rtol=0, atol=1e-12)
+    np.testing.assert_allclose([float(row["reference_deg"]) for row in rows], np.asarray(r), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "load, message",
+    [("C=200,zeta=0,f_n=1,phi_nom=95", "zeta"), ("C=-5,zeta=1,f_n=1,phi_nom=95", "C"), ("C=200,zeta=1", "phi_nom")],
+)
+def test_control_cli_refuses_bad_loads(model_path, tmp_path, capsys, load, message):
+    out = tmp_path / "trial"
+    assert main(["control", "--model", str(model_path), "--load", load, "--controller", "pid", "--K", "0.02", "--out", str(out)]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
