@@ -22,7 +22,24 @@ def model_path(tmp_path_factory):
 
 def test_control_cli_matches_the_library(model_path, tmp_path, capsys):
     out = tmp_path / "trial"
-    assert main(["control", "--model", str(model_path), "--load", LOAD, "--controller", "pid", "--K", "0.02", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "control",
+                "--model",
+                str(model_path),
+                "--load",
+                LOAD,
+                "--controller",
+                "pid",
+                "--K",
+                "0.02",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     summary = json.loads(capsys.readouterr().out)
     params = io.shipped_params()
     load = SecondOrderLoad.from_natural(200.0, 2.0, 1.0, 95.0)
@@ -33,16 +50,41 @@ def test_control_cli_matches_the_library(model_path, tmp_path, capsys):
     with open(out / "trial.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == r.shape[0]
-    np.testing.assert_allclose([float(row["angle_deg"]) for row in rows], np.asarray(want.angle_deg), rtol=0, atol=1e-12)
-    np.testing.assert_allclose([float(row["reference_deg"]) for row in rows], np.asarray(r), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        [float(row["angle_deg"]) for row in rows], np.asarray(want.angle_deg), rtol=0, atol=1e-12
+    )
+    np.testing.assert_allclose(
+        [float(row["reference_deg"]) for row in rows], np.asarray(r), rtol=0, atol=1e-12
+    )
 
 
 @pytest.mark.parametrize(
     "load, message",
-    [("C=200,zeta=0,f_n=1,phi_nom=95", "zeta"), ("C=-5,zeta=1,f_n=1,phi_nom=95", "C"), ("C=200,zeta=1", "phi_nom")],
+    [
+        ("C=200,zeta=0,f_n=1,phi_nom=95", "zeta"),
+        ("C=-5,zeta=1,f_n=1,phi_nom=95", "C"),
+        ("C=200,zeta=1", "phi_nom"),
+    ],
 )
 def test_control_cli_refuses_bad_loads(model_path, tmp_path, capsys, load, message):
     out = tmp_path / "trial"
-    assert main(["control", "--model", str(model_path), "--load", load, "--controller", "pid", "--K", "0.02", "--out", str(out)]) == 2
+    assert (
+        main(
+            [
+                "control",
+                "--model",
+                str(model_path),
+                "--load",
+                load,
+                "--controller",
+                "pid",
+                "--K",
+                "0.02",
+                "--out",
+                str(out),
+            ]
+        )
+        == 2
+    )
     assert message in capsys.readouterr().err
     assert not out.exists()
