@@ -39,6 +39,7 @@ __all__ = [
     "dumps_json",
     "shipped_params",
     "shipped_params_path",
+    "read_reference_csv",
 ]
 
 CSV_COLUMNS = ("t_s", "pulse_width_us", "angle_deg", "torque_Nm")
@@ -400,6 +401,49 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: b
             r = int(out[0])
             raise InputError(f"{label}: line {r + 2} (sample {r}), column u: {data[r, 1]} outside [0, 1]")
     return {"t_s": data[:, 0], stim: data[:, 1], "angle_deg": data[:, 2], "torque_Nm": data[:, 3]}
+
+
+def read_reference_csv(path: str | os.PathLike, T_sp_s: float, value_columns: tuple[str, ...] = ("angle_deg",)):
+    """A reference trajectory CSV: a header ``t_s`` and one of `value_columns`,
+    rows at ``t_s = k*T_sp_s``, at least 3 samples (the controllers act two
+    samples late).
+
+    **Returns:** ``(values, column)``: the values, shape `(N,)`, and which
+    column held them.
+    """
+    path = Path(path)
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    wanted = " or ".join(value_columns)
+    if not rows:
+        raise InputError(f"{path}: empty file (expected a header t_s, {wanted})")
+    header = [h.strip() for h in rows[0]]
+    present = [c for c in value_columns if c in header]
+    if "t_s" not in header or len(present) != 1 or len(header) != 2:
+        raise InputError(f"{path}: header must be t_s and one of {wanted}, got {', '.join(header)}")
+    it, iv = header.index("t_s"), header.index(present[0])
+    values = []
+    for r, row in enumerate(rows[1:]):
+        where = f"{path}: line {r + 2} (sample {r})"
+        if len(row) != 2:
+            raise InputError(f"{where}: {len(row)} values, header has 2")
+        try:
+            t, x = float(row[it]), float(row[iv])
+        except ValueError:
+            raise InputError(f"{where}: not a number: {row!r}") from None
+        if not (math.isfinite(t) and math.isfinite(x)):
+            raise InputError(f"{where}: NaN or infinite value")
+        if abs(t - r * T_sp_s) > _T_TOL:
+            raise InputError(f"{where}: t_s = {t} but must be at k*T_sp = {r * T_sp_s:g} s")
+        values.append(x)
+    if len(values) < 3:
+        raise InputError(
+            f"{path}: a reference needs at least 3 samples (the controllers act two samples late), got {len(values)}"
+        )
+    return np.asarray(values), present[0]
 
 
 def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None, allow_nan: bool = False) -> Experiment:

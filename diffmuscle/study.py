@@ -78,7 +78,6 @@ Conventions chosen here (documented, so results are comparable):
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
 import json
@@ -92,7 +91,7 @@ from typing import Any
 
 import numpy as np
 
-from .io import InputError, atomic_dir, atomic_file, dumps_json, params_from_dict, shipped_params_path
+from .io import InputError, atomic_dir, atomic_file, dumps_json, params_from_dict, read_reference_csv, shipped_params_path
 
 __all__ = [
     "StudyConfig",
@@ -354,33 +353,10 @@ def _parse_controllers(source: str, spec: Any) -> tuple[ControllerSpec, ...]:
 
 
 def _read_reference_csv(source: str, key: str, path: Path, T_sp: float) -> tuple[tuple[float, ...], bool]:
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.reader(f))
-    except FileNotFoundError:
-        raise _err(source, key, f"reference file {path} not found") from None
-    if not rows:
-        raise InputError(f"{path}: empty file (expected a header t_s, angle_deg|offset_deg)")
-    header = [h.strip() for h in rows[0]]
-    if len(header) != 2 or header[0] != "t_s" or header[1] not in ("angle_deg", "offset_deg"):
-        raise InputError(f"{path}: header must be 't_s,angle_deg' or 't_s,offset_deg', got {','.join(header)}")
-    vals = []
-    for r, row in enumerate(rows[1:]):
-        line = r + 2
-        if len(row) != 2:
-            raise InputError(f"{path}: row {line}: {len(row)} values, expected 2")
-        try:
-            t, x = float(row[0]), float(row[1])
-        except ValueError:
-            raise InputError(f"{path}: row {line}: not a number: {row!r}") from None
-        if not (math.isfinite(t) and math.isfinite(x)):
-            raise InputError(f"{path}: row {line}: NaN or infinite value")
-        if abs(t - r * T_sp) > 1e-6:
-            raise InputError(f"{path}: row {line}: t_s = {t} but sample {r} must be at {r * T_sp:g} s")
-        vals.append(x)
-    if len(vals) < 3:
-        raise InputError(f"{path}: a reference needs at least 3 samples, got {len(vals)}")
-    return tuple(vals), header[1] == "angle_deg"
+    if not path.exists():
+        raise _err(source, key, f"reference file {path} not found")
+    values, column = read_reference_csv(path, T_sp, ("angle_deg", "offset_deg"))
+    return tuple(float(v) for v in values), column == "angle_deg"
 
 
 def _parse_references(source: str, spec: Any, base: Path, T_sp: float) -> tuple[ReferenceSpec, ...]:

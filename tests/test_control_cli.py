@@ -50,12 +50,8 @@ def test_control_cli_matches_the_library(model_path, tmp_path, capsys):
     with open(out / "trial.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == r.shape[0]
-    np.testing.assert_allclose(
-        [float(row["angle_deg"]) for row in rows], np.asarray(want.angle_deg), rtol=0, atol=1e-12
-    )
-    np.testing.assert_allclose(
-        [float(row["reference_deg"]) for row in rows], np.asarray(r), rtol=0, atol=1e-12
-    )
+    np.testing.assert_allclose([float(row["angle_deg"]) for row in rows], np.asarray(want.angle_deg), rtol=0, atol=1e-12)
+    np.testing.assert_allclose([float(row["reference_deg"]) for row in rows], np.asarray(r), rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -94,7 +94,7 @@ def test_absolute_error_and_reference_csv(tmp_path):
     assert config.errors["h2_s_per_deg"].absolute and config.references[0].N == 30
     assert config.references[0].values[12] == 5.0 and not config.references[0].absolute
     (tmp_path / "bad.csv").write_text("t_s,offset_deg\n0.0,0\n0.2,1\n0.3,1\n")
-    with pytest.raises(InputError, match="row 3: t_s = 0.2"):
+    with pytest.raises(InputError, match=r"line 3 \(sample 1\): t_s = 0.2"):
         study.parse_config(dict(d, references=[{"kind": "csv", "file": "bad.csv"}]), "<test>", tmp_path)
 
 

@@ -174,9 +174,7 @@ def compare_classical_gradient(truth, seeds, noise_angle_deg=0.02, noise_torque_
     ref = param_values(truth)
     errs: dict[str, dict[str, list]] = {k: {"classical": [], "gradient": []} for k in ref}
     for seed in seeds:
-        exp = identification_experiment(
-            truth, noise_angle_deg=noise_angle_deg, noise_torque_frac=noise_torque_frac, seed=seed
-        )
+        exp = identification_experiment(truth, noise_angle_deg=noise_angle_deg, noise_torque_frac=noise_torque_frac, seed=seed)
         classical = classical_fit(exp).params
         for method, params in (("classical", classical), ("gradient", fit(exp, classical, quiet=True).params)):
             got = param_values(params)

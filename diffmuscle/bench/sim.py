@@ -36,7 +36,9 @@ def add_arguments(p) -> None:
         default=None,
         help="split the CPU into this many JAX devices, the batch sharded over them (default: one per core)",
     )
-    p.add_argument("--chunk", type=int, default=2500, help="trials per lax.map chunk, so the scan carry stays in cache (default 2500)")
+    p.add_argument(
+        "--chunk", type=int, default=2500, help="trials per lax.map chunk, so the scan carry stays in cache (default 2500)"
+    )
 
 
 def _per_trial_spec(params):

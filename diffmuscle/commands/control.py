@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import sys
@@ -102,40 +101,10 @@ def convert_velocity(params, kind: str | None, source: str):
 
 
 def read_reference(path: str, T_sp: float):
-    """A CSV with columns t_s, angle_deg at t_s = k*T_sp."""
-    import numpy as np
+    """A CSV with columns t_s, angle_deg at t_s = k*T_sp (`io.read_reference_csv`)."""
+    from ..io import read_reference_csv
 
-    from ..io import InputError
-
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.reader(f))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    if not rows:
-        raise InputError(f"{path}: empty file (expected a header t_s, angle_deg)")
-    header = [h.strip() for h in rows[0]]
-    for col in ("t_s", "angle_deg"):
-        if col not in header:
-            raise InputError(f"{path}: missing column {col}; header is {', '.join(header)}")
-    it, ia = header.index("t_s"), header.index("angle_deg")
-    data = []
-    for r, row in enumerate(rows[1:]):
-        line = r + 2
-        if len(row) != len(header):
-            raise InputError(f"{path}: row {line}: {len(row)} values, header has {len(header)}")
-        try:
-            t, a = float(row[it]), float(row[ia])
-        except ValueError:
-            raise InputError(f"{path}: row {line}: not a number") from None
-        if not (math.isfinite(t) and math.isfinite(a)):
-            raise InputError(f"{path}: row {line}: NaN or infinite value")
-        if abs(t - r * T_sp) > 1e-6:
-            raise InputError(f"{path}: row {line}: t_s = {t} but sample {r} must be at k*T_sp = {r * T_sp:g} s")
-        data.append(a)
-    if len(data) < 3:
-        raise InputError(f"{path}: needs at least 3 samples (the controllers act two samples late), got {len(data)}")
-    return np.asarray(data)
+    return read_reference_csv(path, T_sp)[0]
 
 
 def run(args) -> int:
