@@ -32,9 +32,17 @@ __all__ = ["AbstractPlant", "DiscretePlant", "ContinuousPlant", "ContinuousState
 
 
 class AbstractPlant(eqx.Module):
-    """Interface of a plant; see the module docstring."""
+    """Interface of a plant; see the module docstring.
+
+    `checkpoint_steps`: whether a scan over samples should rematerialise
+    each step in reverse mode (`jax.checkpoint`) instead of storing its
+    intermediates. Measured on CPU: it halves the gradient's cost for the
+    continuous plant, whose substeps would all be stored, and doubles it
+    for the discrete model.
+    """
 
     kind: ClassVar[str]
+    checkpoint_steps: ClassVar[bool] = False
 
     @abc.abstractmethod
     def prepare(self, params: MuscleParams, load: AnyLoad):
@@ -127,6 +135,7 @@ class ContinuousPlant(AbstractPlant):
     """
 
     kind: ClassVar[str] = "continuous"
+    checkpoint_steps: ClassVar[bool] = True
     n_sub: int = eqx.field(default=10, static=True)
 
     def __check_init__(self):

@@ -141,6 +141,9 @@ def _load_trial_loss(params, load, u, angle_deg, torque_Nm, plant, unroll):
         state, out = plant.step(params, prepared, state, u_prev)
         return (state, sse + (out.angle_deg - phi_rec) ** 2 + (out.torque_Nm - M_rec) ** 2), None
 
+    if plant.checkpoint_steps:
+        body = jax.checkpoint(body)
+
     init = (plant.init(params, prepared), jnp.zeros((), jnp.result_type(params.a, u)))
     (_, sse), _ = jax.lax.scan(body, init, (previous_inputs(u), angle_deg, torque_Nm), unroll=unroll)
     return sse

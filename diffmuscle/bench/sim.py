@@ -30,6 +30,8 @@ def add_arguments(p) -> None:
         default=100000,
         help="largest batch timed with NumPy; its ns per trial-step is measured on a subsample above this",
     )
+    p.add_argument("--grad-chunk", type=int, default=2500, help="trials per chunk for the gradient (default 2500)")
+    p.add_argument("--grad-max-batch", type=int, default=100000, help="largest batch whose gradient is timed (default 100000)")
     p.add_argument(
         "--cpu-devices",
         type=int,
@@ -133,11 +135,11 @@ def run(args) -> dict:
     for kind in args.plants.split(","):
         plant = DiscretePlant() if kind == "discrete" else ContinuousPlant(10)
 
-        def sharded(fn, x, B):
+        def sharded(fn, x, B, chunk):
             """Split the batch over the devices (shard_map), and each device's
             share into chunks of `chunk` trials run one after the other
             (lax.map), vmapped within a chunk so the scan's carry stays in cache."""
-            size = min(args.chunk, B)
+            size = min(chunk, B)
             if B % size:
                 raise ValueError(f"batch {B} is not a multiple of --chunk {size}")
             dev = n_dev if (B // size) % n_dev == 0 else 1
@@ -162,7 +164,7 @@ def run(args) -> dict:
                     p, ld, u, a, m
                 )
 
-            return sharded(one, (P, L, U, A, M), U.shape[0])
+            return sharded(one, (P, L, U, A, M), U.shape[0], args.chunk)
 
         @eqx.filter_jit
         def grad(P, shared, L, U, A, M, plant=plant):
@@ -174,7 +176,7 @@ def run(args) -> dict:
                 )
                 return jax.grad(total)(p)
 
-            return sharded(one, (P, L, U, A, M), U.shape[0])
+            return sharded(one, (P, L, U, A, M), U.shape[0], args.grad_chunk)
 
         for B in batches:
             params, load, u, angle, torque = _draw(B, N)
@@ -206,7 +208,7 @@ def run(args) -> dict:
                 "compile_s": max(t_first - t_run, 0.0),
                 "max_rel_diff_vs_numpy": agree,
             }
-            if B <= 1000:
+            if B <= args.grad_max_batch:
                 _, g_first = _timed(grad, *args_j)
                 _, g_run = min((_timed(grad, *args_j) for _ in range(3)), key=lambda r: r[1])
                 row["grad_over_forward"] = g_run / t_run
