@@ -97,6 +97,8 @@ def _scan(
             out = None
         return (pstate, cstate, u_plant, acc), out
 
+    if plant.checkpoint_steps:  # reverse mode recomputes a sample rather than storing its substeps
+        body = jax.checkpoint(body)
     n = reference_deg.shape[0]
     izero = jnp.zeros((), jnp.int32)
     acc0 = (zero, izero, izero)
