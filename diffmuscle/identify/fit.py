@@ -119,7 +119,6 @@ _TWO_LINE_FV_PER_DEG_S = 0.01
 _N_THR_CANDIDATES = 64
 _ANNEAL_GTOL = 1e-7
 _ANNEAL_MAX_ITER = 200
-_EVALS = [0]  # value-and-gradient evaluations of the current fit (reported in FitResult)
 
 
 # --------------------------------------------------------------------------- data
@@ -779,10 +778,15 @@ def _gap_candidates(velocities: np.ndarray, thr: float, k: int = _N_THR_CANDIDAT
 
 
 class _Progress:
+    """Progress on stderr (fits longer than a second) and the count of
+    value-and-gradient evaluations of one `fit` call (one object per call,
+    so concurrent fits do not share it)."""
+
     def __init__(self, quiet: bool):
         self.quiet = quiet
         self.t0 = time.perf_counter()
         self.shown = False
+        self.evaluations = 0
 
     def __call__(self, phase: str, it: int, value: float, gnorm: float):
         if self.quiet:
@@ -826,7 +830,7 @@ def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk,
         )
         free_new, state = _strong(free_new), _strong(state)
         total += int(k)
-        _EVALS[0] += int(n_j)
+        progress.evaluations += int(n_j)
         f, g, stalled = float(f_j), float(g_j), bool(st_j)
         finite = math.isfinite(f) and all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(free_new))
         if not finite:
@@ -969,7 +973,6 @@ def fit(
     raw0 = _to_raw(init)
     spec = _filter_spec(raw0, free_set)
     rng = np.random.default_rng(seed)
-    _EVALS[0] = 0
     best = None
     total_iters = 0
     for start in range(max(1, int(n_starts))):
@@ -1022,7 +1025,7 @@ def fit(
         params=params,
         loss=f_final,
         iterations=total_iters,
-        evaluations=_EVALS[0],
+        evaluations=progress.evaluations,
         converged=bool(converged),
         standard_errors=se,
         thr_interval_deg_per_s=thr_interval,
