@@ -2,6 +2,8 @@
 
 import copy
 import json
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -261,3 +263,14 @@ def test_atomic_dir_keeps_old_output_when_writing_fails(tmp_path):
             raise RuntimeError("crash mid-write")
     assert [p.name for p in target.iterdir()] == ["old.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_atomic_outputs_get_the_usual_permissions(tmp_path):
+    old = os.umask(0o022)
+    try:
+        io.write_params(tmp_path / "p.json", make_params())
+        io.write_experiment(tmp_path / "exp", _experiment())
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "p.json").stat().st_mode) == 0o644
+    assert stat.S_IMODE((tmp_path / "exp").stat().st_mode) == 0o755
