@@ -184,6 +184,15 @@ def run(args) -> dict:
             per_trial = eqx.filter(params, _PER_TRIAL)
             shared = eqx.filter(shipped_params("cat_soleus_default"), _PER_TRIAL, inverse=True)
             args_j = (per_trial, shared, load, jnp.asarray(u), jnp.asarray(angle), jnp.asarray(torque))
+            if n_dev > 1 and (B // min(args.chunk, B)) % n_dev == 0:
+                # lay the batch out over the devices once, as a study does, so the
+                # timed calls do not copy it between devices
+                mesh = jax.sharding.Mesh(np.array(jax.devices()), ("d",))
+                rows = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("d"))
+                every = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+                args_j = tuple(
+                    jax.device_put(a, every if i == 1 else rows) for i, a in enumerate(args_j)
+                )
             out, t_first = _timed(forward, *args_j)
             _, t_run = min((_timed(forward, *args_j) for _ in range(3)), key=lambda r: r[1])
             nb = min(B, args.numpy_max_batch)
