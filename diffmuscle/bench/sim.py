@@ -190,9 +190,7 @@ def run(args) -> dict:
                 mesh = jax.sharding.Mesh(np.array(jax.devices()), ("d",))
                 rows = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("d"))
                 every = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-                args_j = tuple(
-                    jax.device_put(arr, every if i == 1 else rows) for i, arr in enumerate(args_j)
-                )
+                args_j = tuple(jax.device_put(arr, every if i == 1 else rows) for i, arr in enumerate(args_j))
             out, t_first = _timed(forward, *args_j)
             _, t_run = min((_timed(forward, *args_j) for _ in range(3)), key=lambda r: r[1])
             nb = min(B, args.numpy_max_batch)
