@@ -22,13 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"diffmuscle.commands.{name}")
-        except ModuleNotFoundError as e:
-            if e.name != f"diffmuscle.commands.{name}":
-                raise
-            continue
-        module.register(sub)
+        importlib.import_module(f"diffmuscle.commands.{name}").register(sub)
     return parser
 
 

@@ -16,12 +16,7 @@ def register(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks (ratios against baselines run in the same process)")
     bsub = p.add_subparsers(dest="bench", required=True, metavar="NAME")
     for name, help_text in BENCHES.items():
-        try:
-            module = importlib.import_module(f"diffmuscle.bench.{name}")
-        except ModuleNotFoundError as e:
-            if e.name != f"diffmuscle.bench.{name}":
-                raise
-            continue
+        module = importlib.import_module(f"diffmuscle.bench.{name}")
         bp = bsub.add_parser(name, help=help_text)
         bp.add_argument("--json", action="store_true", help="print the figures as JSON on stdout")
         module.add_arguments(bp)
