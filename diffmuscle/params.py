@@ -242,11 +242,6 @@ class Dynamic(AbstractVelocityFactor):
         """The below-threshold factor ``1 - (1-h1)*E``, ``E = exp(-s/tau)``."""
         return 1.0 - (1.0 - self.h1) * E
 
-    def state_from_time(self, s_s: Array) -> Array:
-        """``E = exp(-s/tau)`` for a time s since the last fast movement (inf: 0)."""
-        finite = jnp.isfinite(s_s)
-        return jnp.where(finite, jnp.exp(-jnp.where(finite, s_s, 0.0) / self.tau_s), 0.0)
-
     def __call__(self, v, E_prev, dt):
         above = v > self.thr_deg_per_s
         # loop-invariant in a scan (dt and tau fixed): XLA hoists this exp

@@ -26,9 +26,9 @@ from . import model
 from ._piecewise import HingeCurve
 from .load import AnyLoad, DiscreteLoad, SecondOrderLoad, discretise
 from .model import Sample, muscle_torque
-from .params import AbstractVelocityFactor, MuscleParams
+from .params import MuscleParams
 
-__all__ = ["AbstractPlant", "DiscretePlant", "ContinuousPlant", "ContinuousState", "implicit_velocity", "substep_residual"]
+__all__ = ["AbstractPlant", "DiscretePlant", "ContinuousPlant", "ContinuousState", "substep_residual"]
 
 
 class AbstractPlant(eqx.Module):
@@ -99,12 +99,6 @@ def _implicit_coefficients(params: MuscleParams, load: SecondOrderLoad, phi_n, v
     alpha = I / h + B + h / C + h / C_p
     beta = -I * v_n / h + (phi_n - load.phi_nom_deg) / C - params.passive.M_p0_Nm + phi_n / C_p
     return alpha, beta
-
-
-def implicit_velocity(fvel: AbstractVelocityFactor, alpha, beta, K, s_n, h):
-    """Solve ``alpha*v + beta = K*fv(v)`` exactly, piece by piece (see
-    `AbstractVelocityFactor.solve_by_pieces`). **Returns:** ``(v, fv, s)``."""
-    return fvel.solve_by_pieces(alpha, beta, K, s_n, h)
 
 
 def substep_residual(params: MuscleParams, load: SecondOrderLoad, A, phi_n, v_n, s_n, h, v):
