@@ -96,22 +96,23 @@ class AbstractVelocityFactor(eqx.Module):
       (deg/s) after a step of `dt` seconds from `state_prev`, and the new state.
       The discrete model calls it with dt = T_sp; the continuous plant with
       the substep h.
-    - `pieces(s_prev, dt) -> (lo, hi, c0, c1)`: fv as candidate linear pieces
+    - `pieces(state_prev, dt) -> (lo, hi, c0, c1)`: fv as candidate linear pieces
       `c0 + c1*v` on `lo < v <= hi` (arrays of shape `(P,)`), used by the
       continuous plant's exact implicit solve. A piece counts where it lies
       in its interval and is the active one (it equals ``__call__``).
     - `fallback_velocity`: the velocity used when no piece holds a root
       (the jump of `dynamic` at its threshold).
+    - optionally `solve_implicit`, a closed form of `solve_by_pieces`.
     """
 
     kind: ClassVar[str]
 
     @abc.abstractmethod
-    def __call__(self, v: Array, s_prev: Array, dt: Array) -> tuple[Array, Array]:
+    def __call__(self, v: Array, state_prev: Array, dt: Array) -> tuple[Array, Array]:
         raise NotImplementedError
 
     @abc.abstractmethod
-    def pieces(self, s_prev: Array, dt: Array) -> tuple[Array, Array, Array, Array]:
+    def pieces(self, state_prev: Array, dt: Array) -> tuple[Array, Array, Array, Array]:
         raise NotImplementedError
 
     @property
