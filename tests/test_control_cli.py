@@ -20,26 +20,15 @@ def model_path(tmp_path_factory):
     return path
 
 
+def _run_pid(model_path, load, out):
+    """`diffmuscle control` with a fixed-gain PID; returns the exit status."""
+    args = ["control", "--model", str(model_path), "--load", load, "--controller", "pid", "--K", "0.02", "--out", str(out)]
+    return main(args)
+
+
 def test_control_cli_matches_the_library(model_path, tmp_path, capsys):
     out = tmp_path / "trial"
-    assert (
-        main(
-            [
-                "control",
-                "--model",
-                str(model_path),
-                "--load",
-                LOAD,
-                "--controller",
-                "pid",
-                "--K",
-                "0.02",
-                "--out",
-                str(out),
-            ]
-        )
-        == 0
-    )
+    assert _run_pid(model_path, LOAD, out) == 0
     summary = json.loads(capsys.readouterr().out)
     params = io.shipped_params()
     load = SecondOrderLoad.from_natural(200.0, 2.0, 1.0, 95.0)
@@ -64,23 +53,6 @@ def test_control_cli_matches_the_library(model_path, tmp_path, capsys):
 )
 def test_control_cli_refuses_bad_loads(model_path, tmp_path, capsys, load, message):
     out = tmp_path / "trial"
-    assert (
-        main(
-            [
-                "control",
-                "--model",
-                str(model_path),
-                "--load",
-                load,
-                "--controller",
-                "pid",
-                "--K",
-                "0.02",
-                "--out",
-                str(out),
-            ]
-        )
-        == 2
-    )
+    assert _run_pid(model_path, load, out) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()

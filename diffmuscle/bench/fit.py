@@ -224,20 +224,15 @@ def run(args) -> dict:
         "samples": int(np.asarray(data.mask).sum()),
         "true_thr_gap_deg_per_s": [true_gap[0], true_gap[1]],
     }
-    say("gradient fit, first (includes compilation)")
-    t0 = time.perf_counter()
-    res = F.fit(exp, start, quiet=True)
-    t1 = time.perf_counter()
-    figures["gradient_first"] = summarise(
-        res.params, t1 - t0, res.evaluations, {"iterations": res.iterations, "converged": res.converged}
-    )
-    say("gradient fit, second (same-shaped data, another start)")
-    t0 = time.perf_counter()
-    res2 = F.fit(exp, start2, quiet=True)
-    t1 = time.perf_counter()
-    figures["gradient_second"] = summarise(
-        res2.params, t1 - t0, res2.evaluations, {"iterations": res2.iterations, "converged": res2.converged}
-    )
+    for key, init, what in (
+        ("gradient_first", start, "first (includes compilation)"),
+        ("gradient_second", start2, "second (same-shaped data, another start)"),
+    ):
+        say(f"gradient fit, {what}")
+        t0 = time.perf_counter()
+        res = F.fit(exp, init, quiet=True)
+        wall = time.perf_counter() - t0
+        figures[key] = summarise(res.params, wall, res.evaluations, {"iterations": res.iterations, "converged": res.converged})
 
     if not args.skip_scipy:
         from scipy.optimize import least_squares
