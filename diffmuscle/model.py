@@ -75,7 +75,7 @@ def init_load(params: MuscleParams, load: DiscreteLoad) -> DiscreteState:
 def step_imposed(params: MuscleParams, state: DiscreteState, u_prev: Array, angle_deg: Array) -> tuple[DiscreteState, Sample]:
     """Steps 2-6 for sample k with the angle ``phi_k`` given; ``u_prev = u_{k-1}``."""
     A = params.activation_step(state.A1, state.A2, u_prev)
-    v = (angle_deg - state.phi1_deg) / params.T_sp_s
+    v = (angle_deg - state.phi1_deg) * (1.0 / params.T_sp_s)  # a loop-invariant reciprocal, as in Passive
     fv, s = params.f_velocity(v, state.fv_state1, params.T_sp_s)
     M = muscle_torque(params, A, angle_deg, fv)
     new = DiscreteState(A, state.A1, angle_deg, state.phi1_deg, M, s)

@@ -16,7 +16,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
 
-from ._piecewise import hinge_interp
+from ._piecewise import HingeCurve, hinge_interp
 
 __all__ = [
     "Recruitment",
@@ -80,6 +80,11 @@ class FAngle(eqx.Module):
     def __call__(self, angle_deg: Array) -> Array:
         """f_angle(angle) in N*m (any shape)."""
         return hinge_interp(angle_deg, self.angle_deg, self.torque_Nm)
+
+    def hinges(self) -> HingeCurve:
+        """The same curve with its hinge coefficients computed once (see
+        [`MuscleParams.with_hinges`][])."""
+        return HingeCurve.from_knots(self.angle_deg, self.torque_Nm)
 
 
 class AbstractVelocityFactor(eqx.Module):
@@ -336,7 +341,10 @@ class Passive(eqx.Module):
     C_p_deg_per_Nm: Array = eqx.field(converter=_array)
 
     def __call__(self, angle_deg: Array) -> Array:
-        return self.M_p0_Nm - angle_deg / self.C_p_deg_per_Nm
+        # A product with the reciprocal, not a quotient: inside a scan the
+        # reciprocal is loop-invariant, and reverse mode then transposes a
+        # product at every sample instead of a division.
+        return self.M_p0_Nm - angle_deg * (1.0 / self.C_p_deg_per_Nm)
 
 
 class MuscleParams(eqx.Module):
@@ -346,7 +354,8 @@ class MuscleParams(eqx.Module):
     - `T_sp_s`: stimulus period = time step (s).
     - `a`: activation pole of eq. (2), 0 < a < 1.
     - `recruitment`: [`Recruitment`][].
-    - `f_angle`: [`FAngle`][].
+    - `f_angle`: [`FAngle`][] (inside a simulation loop, its `HingeCurve`;
+      see [`with_hinges`][]).
     - `f_velocity`: a velocity factor ([`TwoLine`][], [`Dynamic`][],
       [`PiecewiseVelocity`][]).
     - `passive`: [`Passive`][].
@@ -357,9 +366,19 @@ class MuscleParams(eqx.Module):
     T_sp_s: Array = eqx.field(converter=_array)
     a: Array = eqx.field(converter=_array)
     recruitment: Recruitment
-    f_angle: FAngle
+    f_angle: FAngle | HingeCurve
     f_velocity: AbstractVelocityFactor
     passive: Passive
+
+    def with_hinges(self) -> MuscleParams:
+        """The same parameters with `f_angle` as a precomputed `HingeCurve`
+        (the same function of the angle). Simulators call this once before
+        their scan so the loop does no knot arithmetic: in reverse mode that
+        arithmetic would otherwise be transposed at every sample (measured:
+        the gradient of a discrete trial loss about 20 % cheaper)."""
+        if isinstance(self.f_angle, HingeCurve):
+            return self
+        return eqx.tree_at(lambda p: p.f_angle, self, self.f_angle.hinges())
 
     @property
     def f_an_hz(self) -> Array:

@@ -167,7 +167,7 @@ class ContinuousPlant(AbstractPlant):
             -I / h,
             1.0 / C + 1.0 / C_p,
             -load.phi_nom_deg / C - params.passive.M_p0_Nm,
-            HingeCurve.from_knots(params.f_angle.angle_deg, params.f_angle.torque_Nm),
+            params.with_hinges().f_angle,
         )
 
     def substep(self, params, load: SecondOrderLoad, A, phi, v, s, consts: _SubstepConstants | None = None):

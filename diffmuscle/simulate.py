@@ -35,6 +35,8 @@ def previous_inputs(u: Array) -> Array:
 
 @eqx.filter_jit
 def _simulate_imposed(params, angle_deg, u, unroll):
+    params = params.with_hinges()
+
     def body(state, x):
         return model.step_imposed(params, state, *x)
 
@@ -65,6 +67,7 @@ def simulate_imposed(params: MuscleParams, angle_deg: Array, u: Array, *, unroll
 
 @eqx.filter_jit
 def _simulate_load(params, load, u, plant, unroll):
+    params = params.with_hinges()
     prepared = plant.prepare(params, load)
 
     def body(state, u_prev):
@@ -133,6 +136,7 @@ def _warn_unstable(params, load, plant, out):
 
 @eqx.filter_jit
 def _load_trial_loss(params, load, u, angle_deg, torque_Nm, plant, unroll):
+    params = params.with_hinges()
     prepared = plant.prepare(params, load)
 
     def body(carry, x):

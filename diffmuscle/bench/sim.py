@@ -30,7 +30,12 @@ def add_arguments(p) -> None:
         default=100000,
         help="largest batch timed with NumPy; its ns per trial-step is measured on a subsample above this",
     )
-    p.add_argument("--grad-chunk", type=int, default=2500, help="trials per chunk for the gradient (default 2500)")
+    p.add_argument(
+        "--grad-chunk",
+        type=int,
+        default=1000,
+        help="trials per chunk for the gradient (default 1000: its stored residuals then stay in cache)",
+    )
     p.add_argument("--grad-max-batch", type=int, default=100000, help="largest batch whose gradient is timed (default 100000)")
     p.add_argument(
         "--cpu-devices",

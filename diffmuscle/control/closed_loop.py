@@ -71,6 +71,7 @@ def _scan(
     plant: AbstractPlant,
     full: bool,
 ):
+    plant_params = plant_params.with_hinges()
     prepared = plant.prepare(plant_params, plant_load)
     c, r_e = controller.schedule(reference_deg)
     r_score = delayed(reference_deg, 2)

@@ -379,6 +379,7 @@ def teacher_torque(params: MuscleParams, angle_deg: Array, u: Array, temp=0.0) -
 def _output_error_residuals(params: MuscleParams, data: LoadData) -> Array:
     plant = ContinuousPlant(data.n_sub)
     u = _stimulus_u(params, data.stim, data.stim_is_pw)
+    params = params.with_hinges()
 
     def one(load, u_trial):
         state = plant.init(params, load)
