@@ -84,9 +84,9 @@ def init_load(params: MuscleParams, load: DiscreteLoad) -> LoadState:
     """At rest at the static equilibrium of the discrete load, gain l3/(1-l1-l2):
     ``phi_{-1} = phi_{-2}`` there, ``M_{-1}`` the passive torque, and ``phi_0``
     from the load (8) as every later sample's angle."""
-    phi = _rest_state(params, load.rest_angle_deg(params.passive.M_p0_Nm, params.passive.C_p_deg_per_Nm))
-    phi_rest = phi.phi1_deg
-    return LoadState(phi, load.step(phi_rest, phi_rest, params.passive(phi_rest)))
+    muscle = _rest_state(params, load.rest_angle_deg(params.passive.M_p0_Nm, params.passive.C_p_deg_per_Nm))
+    phi_rest = muscle.phi1_deg
+    return LoadState(muscle, load.step(phi_rest, phi_rest, params.passive(phi_rest)))
 
 
 def step_imposed(params: MuscleParams, state: DiscreteState, u_prev: Array, angle_deg: Array) -> tuple[DiscreteState, Sample]:

@@ -25,16 +25,6 @@ T = 0.1
 
 
 @pytest.fixture(scope="module")
-def truth():
-    return make_params("dynamic")
-
-
-@pytest.fixture(scope="module")
-def exp(truth):
-    return identification_experiment(truth)
-
-
-@pytest.fixture(scope="module")
 def result(exp):
     return classical_fit(exp)
 

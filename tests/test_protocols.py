@@ -30,16 +30,6 @@ def f_angle(phi):
     return np.interp(phi, FA_ANG, FA_TQ)
 
 
-@pytest.fixture(scope="module")
-def truth():
-    return make_params("dynamic")
-
-
-@pytest.fixture(scope="module")
-def exp(truth):
-    return identification_experiment(truth)
-
-
 def by_prefix(exp, prefix):
     return [t for t in exp.trials if t.name.startswith(prefix)]
 
