@@ -16,7 +16,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
 
-from ._piecewise import HingeCurve, hinge_interp
+from ._piecewise import HingeCurve, hinge_interp, relu
 
 __all__ = [
     "Recruitment",
@@ -181,10 +181,7 @@ class TwoLine(AbstractVelocityFactor):
     h3_s_per_deg: Array = eqx.field(converter=_array)
 
     def __call__(self, v, s_prev, dt):
-        line = jnp.maximum(
-            jnp.maximum(1.0 - self.h3_s_per_deg * v, self.h1 - self.h2_s_per_deg * v),
-            0.0,
-        )
+        line = relu(jnp.maximum(1.0 - self.h3_s_per_deg * v, self.h1 - self.h2_s_per_deg * v))
         return jnp.where(v <= 0.0, 1.0, line), s_prev
 
     def pieces(self, s_prev, dt):
@@ -252,7 +249,7 @@ class Dynamic(AbstractVelocityFactor):
         above = v > self.thr_deg_per_s
         # loop-invariant in a scan (dt and tau fixed): XLA hoists this exp
         E_below = E_prev * jnp.exp(-dt / self.tau_s)
-        fv = jnp.where(above, jnp.maximum(self.h1 - self.h2_s_per_deg * v, 0.0), self.recovery(E_below))
+        fv = jnp.where(above, relu(self.h1 - self.h2_s_per_deg * v), self.recovery(E_below))
         return fv, jnp.where(above, 1.0, E_below)
 
     def pieces(self, E_prev, dt):
@@ -283,7 +280,7 @@ class Dynamic(AbstractVelocityFactor):
         # r0 <= thr < r1, r2 and r1, r2 cannot both hold: the order is the smallest root.
         v = jnp.where(r0 <= thr, r0, jnp.where(ok1, r1, jnp.where(ok2, r2, thr)))
         above = v > thr
-        fv = jnp.where(above, jnp.maximum(h1 - h2 * v, 0.0), F)
+        fv = jnp.where(above, relu(h1 - h2 * v), F)
         return v, fv, jnp.where(above, 1.0, E_below)
 
     @property
