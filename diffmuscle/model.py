@@ -21,11 +21,22 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 from jax import Array
+from jax.ad_checkpoint import checkpoint_name
 
 from .load import DiscreteLoad
 from .params import MuscleParams
 
-__all__ = ["Sample", "DiscreteState", "LoadState", "muscle_torque", "init_imposed", "step_imposed", "init_load", "step_load"]
+__all__ = [
+    "Sample",
+    "DiscreteState",
+    "LoadState",
+    "SAVED_IN_REVERSE",
+    "muscle_torque",
+    "init_imposed",
+    "step_imposed",
+    "init_load",
+    "step_load",
+]
 
 
 class Sample(NamedTuple):
@@ -64,9 +75,16 @@ class LoadState(NamedTuple):
     phi_deg: Array
 
 
+# The values a reverse pass over a scan of steps keeps per sample (with
+# `SAVED_IN_REVERSE` as a `jax.checkpoint` policy); the rest of the step is
+# recomputed from them and the carry. Named here, where they are computed.
+SAVED_IN_REVERSE = ("f_angle", "fv", "torque")
+
+
 def muscle_torque(params: MuscleParams, activation: Array, angle_deg: Array, fv: Array) -> Array:
     """Eqs. (1), (5), (6): ``A*f_angle(phi)*fv + M_p0 - phi/C_p`` in N*m."""
-    return activation * params.f_angle(angle_deg) * fv + params.passive(angle_deg)
+    f_angle = checkpoint_name(params.f_angle(angle_deg), "f_angle")
+    return checkpoint_name(activation * f_angle * checkpoint_name(fv, "fv") + params.passive(angle_deg), "torque")
 
 
 def _rest_state(params: MuscleParams, phi_deg: Array) -> DiscreteState:

@@ -35,10 +35,11 @@ class AbstractPlant(eqx.Module):
     """Interface of a plant; see the module docstring.
 
     `checkpoint_steps`: whether a scan over samples should rematerialise
-    each step in reverse mode (`jax.checkpoint`) instead of storing its
-    intermediates. Measured on CPU: it halves the gradient's cost for the
-    continuous plant, whose substeps would all be stored, and doubles it
-    for the discrete model.
+    each step entirely in reverse mode (`jax.checkpoint`) instead of storing
+    its intermediates. Measured on CPU: it halves the gradient's cost for
+    the continuous plant, whose substeps would all be stored, and doubles
+    it for the discrete model, which instead keeps the carry and the values
+    named in `model.SAVED_IN_REVERSE` per sample.
     """
 
     kind: ClassVar[str]

@@ -147,6 +147,13 @@ def _load_trial_loss(params, load, u, angle_deg, torque_Nm, plant, unroll):
 
     if plant.checkpoint_steps:
         body = jax.checkpoint(body)
+    else:
+        # Reverse mode keeps the carry and model.SAVED_IN_REVERSE per sample
+        # (8 values, not the ~36 JAX stores otherwise) and recomputes the rest
+        # of the step. For large batches those stored values, not the
+        # arithmetic, set the gradient's cost: they leave the cache.
+        policy = jax.checkpoint_policies.save_only_these_names(*model.SAVED_IN_REVERSE)
+        body = jax.checkpoint(body, policy=policy, prevent_cse=False)
 
     init = (plant.init(params, prepared), jnp.zeros((), jnp.result_type(params.a, u)))
     (_, sse), _ = jax.lax.scan(body, init, (previous_inputs(u), angle_deg, torque_Nm), unroll=unroll)

@@ -12,6 +12,7 @@ import pytest
 from helpers import make_params
 
 from diffmuscle import ContinuousPlant, DiscretePlant, SecondOrderLoad, simulate_imposed, simulate_load
+from diffmuscle.simulate import load_trial_loss
 
 N = 80
 K = np.arange(N)
@@ -77,6 +78,59 @@ def test_grad_of_discrete_load_trial_matches_finite_differences():
         return jnp.sum(simulate_load(q, load, u, DiscretePlant()).angle_deg ** 2)
 
     assert _check_grad_fd(loss, p) >= 8  # u is given, so the recruitment knots do not enter
+
+
+def _trial_loss_case(kind, plant):
+    p = make_params(kind)
+    load = SecondOrderLoad.from_natural(100.0, 2.0, 1.0, 85.0)
+    u = 0.3 * p.recruitment(PW)
+    sim = simulate_load(p, load, u, plant)
+    angle = np.asarray(sim.angle_deg) + 0.4 * np.sin(0.7 * K)
+    torque = 1.05 * np.asarray(sim.torque_Nm) + 0.01
+    return p, load, u, angle, torque
+
+
+@pytest.mark.parametrize("plant", [DiscretePlant(), ContinuousPlant(10)], ids=["discrete", "continuous"])
+@pytest.mark.parametrize("kind", ["dynamic", "two_line"])
+def test_grad_of_load_trial_loss_matches_finite_differences_and_the_stored_trajectory(kind, plant):
+    # load_trial_loss stores no trajectory and recomputes most of each step in
+    # reverse mode; its gradient must equal the one through simulate_load's
+    # stored trajectory, and central differences.
+    p, load, u, angle, torque = _trial_loss_case(kind, plant)
+
+    def loss(both):
+        return load_trial_loss(*both, u, angle, torque, plant)
+
+    def loss_from_trajectory(both):
+        out = simulate_load(*both, u, plant)
+        return jnp.sum((out.angle_deg - angle) ** 2 + (out.torque_Nm - torque) ** 2)
+
+    np.testing.assert_allclose(loss((p, load)), loss_from_trajectory((p, load)), rtol=1e-13)
+    g, g_traj = (jax.flatten_util.ravel_pytree(jax.grad(f)((p, load)))[0] for f in (loss, loss_from_trajectory))
+    np.testing.assert_allclose(g, g_traj, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(g_traj))))
+    assert _check_grad_fd(loss, (p, load)) >= 10  # muscle and load parameters; u is given
+
+
+def _stored_per_sample(jaxpr, n_samples):
+    """The values the forward scans over `n_samples` stack for reverse mode."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan" and not eqn.params["reverse"] and eqn.params["length"] == n_samples:
+            count += len(eqn.outvars) - eqn.params["num_carry"]
+        for sub in eqn.params.values():
+            inner = getattr(sub, "jaxpr", sub)
+            if hasattr(inner, "eqns"):
+                count += _stored_per_sample(inner, n_samples)
+    return count
+
+
+def test_reverse_mode_of_the_discrete_trial_loss_keeps_the_carry_and_three_values_per_sample():
+    # model.SAVED_IN_REVERSE as the checkpoint policy: at most the carry's 6
+    # values (state and sum) and f_angle, fv and the torque per sample,
+    # instead of the ~24 intermediates JAX would store.
+    p, load, u, angle, torque = _trial_loss_case("dynamic", DiscretePlant())
+    jaxpr = jax.make_jaxpr(jax.grad(lambda q: load_trial_loss(q, load, u, angle, torque)))(p)
+    assert 3 <= _stored_per_sample(jaxpr.jaxpr, N) <= 9
 
 
 def _batch(trees):
