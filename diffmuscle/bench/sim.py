@@ -46,6 +46,12 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--chunk", type=int, default=2500, help="trials per lax.map chunk, so the scan carry stays in cache (default 2500)"
     )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="timed calls of the forward pass and of the gradient, alternated; the minimum of each counts (default 5)",
+    )
 
 
 def _per_trial_spec(params):
@@ -197,7 +203,17 @@ def run(args) -> dict:
                 every = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
                 args_j = tuple(jax.device_put(arr, every if i == 1 else rows) for i, arr in enumerate(args_j))
             out, t_first = _timed(forward, *args_j)
-            _, t_run = min((_timed(forward, *args_j) for _ in range(3)), key=lambda r: r[1])
+            timed_grad = B <= args.grad_max_batch
+            if timed_grad:
+                _, g_first = _timed(grad, *args_j)
+            # The forward pass and the gradient alternate, so that a slow spell
+            # of a shared machine falls on both: the ratio is of the two minima.
+            t_runs, g_runs = [], []
+            for _ in range(args.repeats):
+                t_runs.append(_timed(forward, *args_j)[1])
+                if timed_grad:
+                    g_runs.append(_timed(grad, *args_j)[1])
+            t_run = min(t_runs)
             nb = min(B, args.numpy_max_batch)
             p_np = _numpy_params(
                 jax.tree_util.tree_map(lambda x, nb=nb: x[:nb], params),
@@ -220,9 +236,8 @@ def run(args) -> dict:
                 "compile_s": max(t_first - t_run, 0.0),
                 "max_rel_diff_vs_numpy": agree,
             }
-            if B <= args.grad_max_batch:
-                _, g_first = _timed(grad, *args_j)
-                _, g_run = min((_timed(grad, *args_j) for _ in range(3)), key=lambda r: r[1])
+            if timed_grad:
+                g_run = min(g_runs)
                 row["grad_over_forward"] = g_run / t_run
                 row["grad_compile_s"] = max(g_first - g_run, 0.0)
             results.append(row)
