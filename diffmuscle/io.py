@@ -1,28 +1,28 @@
 """Reading and writing parameter sets and experiment folders (MODEL.md "Files").
 
-Every check raises `InputError` naming the file, trial, field or row. Every
-write is atomic: a file is written to a temporary name and renamed; a folder
-is built as a temporary sibling and renamed into place, so a failed run
-leaves nothing half-written.
+Every check raises `InputError` naming the file, trial, field or row;
+messages never show a file's text. Every write is atomic
+(`diffmuscle.outputs.atomic_file` / `atomic_dir`): a file is written to a
+temporary name and renamed; a folder is built as a temporary sibling and
+renamed into place, so a failed run leaves nothing half-written. A trial's
+``file`` is a plain file name inside its experiment folder, unique among
+the trials (`diffmuscle.outputs.check_trial_file`), on reading and on writing.
 """
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import math
 import os
 import re
-import shutil
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .experiment import PROTOCOLS, Experiment, Trial
+from .outputs import InputError, TrialFiles, atomic_dir, atomic_file, check_inside, check_trial_files
 from .params import Dynamic, FAngle, MuscleParams, Passive, PiecewiseVelocity, Recruitment, TwoLine
 
 __all__ = [
@@ -44,62 +44,6 @@ __all__ = [
 
 CSV_COLUMNS = ("t_s", "pulse_width_us", "angle_deg", "torque_Nm")
 _T_TOL = 1e-6  # s: how far a row's t_s may sit from k*T_sp (CSV rounding)
-
-
-class InputError(ValueError):
-    """Bad input: the message names the file, trial, field or row."""
-
-
-# --------------------------------------------------------------------------- atomic writes
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-@contextlib.contextmanager
-def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside `path`; rename it to `path` on success."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it 0600; give it the usual mode
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-@contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Path]:
-    """Yield a temporary folder beside `path`; move it to `path` on success.
-
-    An existing `path` is replaced only once the new folder is complete.
-    """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise InputError(f"{path}: exists")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    try:
-        yield tmp
-        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700; give it the usual mode
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
-            os.replace(path, old / "x")
-            os.replace(tmp, path)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
 
 
 def dumps_json(obj: Any) -> str:
@@ -362,19 +306,22 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: b
             rows = list(csv.reader(f))
     except FileNotFoundError:
         raise InputError(f"{where}: file {path} not found") from None
+    expected = "expected a header t_s, pulse_width_us (or u), angle_deg, torque_Nm"
     if not rows:
-        raise InputError(f"{label}: empty file (expected a header t_s, pulse_width_us|u, angle_deg, torque_Nm)")
+        raise InputError(f"{label}: empty file ({expected})")
+    # Messages name columns by what was expected and by position, never by the
+    # file's own text: whatever file a trial names must not leak into a message.
     header = [h.strip() for h in rows[0]]
     stim = "u" if "u" in header else "pulse_width_us"
     needed = ("t_s", stim, "angle_deg", "torque_Nm")
     missing = [c for c in needed if c not in header]
     if missing:
-        raise InputError(f"{label}: missing column(s) {', '.join(missing)}; header is {', '.join(header)}")
+        raise InputError(f"{label}: missing column(s) {', '.join(missing)} ({expected})")
     if "u" in header and "pulse_width_us" in header:
         raise InputError(f"{label}: give either a u or a pulse_width_us column, not both")
-    unknown = [c for c in header if c not in needed]
+    unknown = [str(j + 1) for j, c in enumerate(header) if c not in needed]
     if unknown:
-        raise InputError(f"{label}: unknown column(s) {', '.join(unknown)}")
+        raise InputError(f"{label}: unknown column(s) at position {', '.join(unknown)} of the header ({expected}, only)")
     idx = [header.index(c) for c in needed]
     data = np.empty((len(rows) - 1, 4))
     for r, row in enumerate(rows[1:]):
@@ -386,7 +333,7 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: b
                 # allow_nan: an empty cell is a missing sample (NaN), left for the caller to mask
                 data[r, j] = float(row[i]) if (row[i].strip() or not allow_nan or j == 0) else math.nan
             except ValueError:
-                raise InputError(f"{label}: line {line} (sample {r}), column {needed[j]}: not a number: {row[i]!r}") from None
+                raise InputError(f"{label}: line {line} (sample {r}), column {needed[j]}: not a number") from None
     if data.shape[0] < 1:
         raise InputError(f"{label}: no samples")
     bad = np.nonzero(~np.isfinite(data[:, :1] if allow_nan else data))
@@ -431,7 +378,8 @@ def read_reference_csv(path: str | os.PathLike, T_sp_s: float, value_columns: tu
     header = [h.strip() for h in rows[0]]
     present = [c for c in value_columns if c in header]
     if "t_s" not in header or len(present) != 1 or len(header) != 2:
-        raise InputError(f"{path}: header must be t_s and one of {wanted}, got {', '.join(header)}")
+        # the file's own header is not shown: messages never echo a file's text
+        raise InputError(f"{path}: header must be t_s and one of {wanted} ({len(header)} column(s) found)")
     it, iv = header.index("t_s"), header.index(present[0])
     values = []
     for r, row in enumerate(rows[1:]):
@@ -441,7 +389,7 @@ def read_reference_csv(path: str | os.PathLike, T_sp_s: float, value_columns: tu
         try:
             t, x = float(row[it]), float(row[iv])
         except ValueError:
-            raise InputError(f"{where}: not a number: {row!r}") from None
+            raise InputError(f"{where}: not a number") from None
         if not (math.isfinite(t) and math.isfinite(x)):
             raise InputError(f"{where}: NaN or infinite value")
         if abs(t - r * T_sp_s) > _T_TOL:
@@ -471,7 +419,7 @@ def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None, allo
         raise InputError(f"{jpath}: T_sp_s = {T} s disagrees with the parameters' T_sp_s = {T_sp_s} s")
     if not isinstance(d["trials"], list) or not d["trials"]:
         raise w.err("trials", "must be a non-empty list")
-    trials, names = [], set()
+    trials, names, files = [], set(), TrialFiles(str(jpath))
     for i, td in enumerate(d["trials"]):
         name = td.get("name", f"#{i}") if isinstance(td, dict) else f"#{i}"
         field = f"trials[{i}] ({name})"
@@ -479,6 +427,7 @@ def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None, allo
         if name in names:
             raise w.err(field, f"duplicate trial name {name!r}")
         names.add(name)
+        files.add(field, td["file"])  # a plain name inside the folder, not another trial's
         if td["protocol"] not in PROTOCOLS:
             raise w.err(f"{field}.protocol", f"must be one of {', '.join(PROTOCOLS)}, got {td['protocol']!r}")
         if td["protocol"] == "load" and "load" not in td:
@@ -489,7 +438,8 @@ def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None, allo
         plant = validate_plant(td["plant"], w, f"{field}.plant") if "plant" in td else None
         if plant is not None and plant["kind"] == "continuous" and load is not None and "l1" in load:
             raise w.err(f"{field}.plant", "a direct l1, l2, l3 load cannot drive the continuous plant")
-        cols = _read_trial_csv(folder / td["file"], T, f"{jpath}: {field}", name, allow_nan)
+        path = check_inside(folder, td["file"], f"{jpath}: {field}.file")
+        cols = _read_trial_csv(path, T, f"{jpath}: {field}", name, allow_nan)
         trials.append(Trial(name=name, protocol=td["protocol"], file=td["file"], load=load, plant=plant, **cols))
     return Experiment(T, tuple(trials))
 
@@ -498,8 +448,18 @@ def _fmt(x: float) -> str:
     return repr(float(x))
 
 
-def write_experiment(folder: str | os.PathLike, experiment: Experiment, overwrite: bool = True) -> None:
-    """Write an experiment folder atomically (a temporary folder, then rename)."""
+def write_experiment(
+    folder: str | os.PathLike, experiment: Experiment, overwrite: bool = True, command: str | None = None
+) -> None:
+    """Write an experiment folder atomically (a temporary folder, then rename).
+
+    Every trial's ``file`` must be a plain file name, unique among the
+    trials (`diffmuscle.outputs.check_trial_files`); this is checked before
+    anything is written. `overwrite`: an existing `folder` is replaced
+    (callers decide whether it may be: `diffmuscle.outputs.claim_output`).
+    `command`: write that command's manifest into the folder.
+    """
+    check_trial_files(((f"trial {t.name!r}", t.file) for t in experiment.trials), str(folder))
     meta = {"T_sp_s": float(experiment.T_sp_s), "trials": []}
     for t in experiment.trials:
         td = {"name": t.name, "protocol": t.protocol, "file": t.file}
@@ -508,7 +468,7 @@ def write_experiment(folder: str | os.PathLike, experiment: Experiment, overwrit
         if t.plant is not None:
             td["plant"] = t.plant
         meta["trials"].append(td)
-    with atomic_dir(folder, overwrite=overwrite) as tmp:
+    with atomic_dir(folder, overwrite=overwrite, command=command) as tmp:
         (tmp / "experiment.json").write_text(dumps_json(meta) + "\n")
         for t in experiment.trials:
             stim_name, stim = ("u", t.u) if t.u is not None else ("pulse_width_us", t.pulse_width_us)
