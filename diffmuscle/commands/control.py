@@ -6,6 +6,8 @@ import json
 import math
 import sys
 
+from ..outputs import add_force
+
 _LOAD_KEYS = {"C": "C_deg_per_Nm", "zeta": "zeta", "f_n": "f_n_hz", "phi_nom": "phi_nom_deg"}
 # two_line -> dynamic: the defaults for what the two-line factor does not have
 TWO_LINE_TO_DYNAMIC_TAU_S = 1.0  # Table I: tau 0.9-1.1 s
@@ -38,7 +40,12 @@ def register(sub) -> None:
     )
     p.add_argument("--K", type=float, help="PID gain (u per deg) instead of the paper's tuning rule")
     p.add_argument("--overshoot", type=float, help="tuning target (default 0.20 pid, 0.10 combined)")
-    p.add_argument("--out", help="folder to write trial.csv and summary.json into (atomically)")
+    p.add_argument(
+        "--out",
+        help="folder to write trial.csv and summary.json into, atomically: a new path, or this command's earlier "
+        "output (see --force)",
+    )
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -112,9 +119,13 @@ def run(args) -> int:
     import numpy as np
 
     from ..control import PID, Combined, build_controller, closed_loop, paper_reference
-    from ..io import InputError, atomic_dir, dumps_json, read_params
+    from ..io import InputError, dumps_json, read_params
+    from ..outputs import claim_output
     from ..plant import ContinuousPlant, DiscretePlant
 
+    target = None
+    if args.out is not None:
+        target = claim_output(args.out, "control", args.force, inputs=[args.model, args.plant, args.reference])
     model = convert_velocity(read_params(args.model), args.velocity, args.model)
     plant_params = read_params(args.plant) if args.plant else model
     if abs(float(plant_params.T_sp_s) - float(model.T_sp_s)) > 1e-12:
@@ -156,7 +167,7 @@ def run(args) -> int:
         summary.update(K=float(ctrl.gains.K), z1=float(ctrl.gains.z1), z2=float(ctrl.gains.z2))
     if not math.isfinite(summary["rms_deg"]):
         raise InputError(f"the closed loop produced a non-finite angle (rms {summary['rms_deg']}); the plant ran away")
-    if args.out:
+    if target is not None:
         t = np.arange(reference.shape[0]) * float(model.T_sp_s)
         cols = {
             "t_s": t,
@@ -168,7 +179,7 @@ def run(args) -> int:
         }
         cols = {k: np.asarray(v, dtype=float) for k, v in cols.items()}
         lines = [",".join(cols)] + [",".join(repr(float(c[k])) for c in cols.values()) for k in range(t.size)]
-        with atomic_dir(args.out) as tmp:
+        with target.folder() as tmp:
             (tmp / "trial.csv").write_text("\n".join(lines) + "\n")
             (tmp / "summary.json").write_text(dumps_json(summary) + "\n")
         print(f"diffmuscle control: wrote {args.out}/trial.csv", file=sys.stderr)

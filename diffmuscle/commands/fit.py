@@ -5,11 +5,18 @@ from __future__ import annotations
 import math
 import sys
 
+from ..outputs import add_force
+
 
 def register(sub) -> None:
     p = sub.add_parser("fit", help="fit the model's parameters to an experiment folder (gradient or classical)")
     p.add_argument("experiment", metavar="DIR", help="experiment folder with experiment.json and trial CSVs")
-    p.add_argument("--out", required=True, help="parameter JSON to write, with its fit block (atomically)")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="parameter JSON to write, with its fit block, atomically: a new path, or an earlier output of this "
+        "command (a parameter file whose fit block has method gradient or classical; see --force)",
+    )
     p.add_argument(
         "--method", choices=["gradient", "classical"], default="gradient", help="gradient fit (default) or the paper's procedure"
     )
@@ -34,6 +41,7 @@ def register(sub) -> None:
     p.add_argument("--max-iter", type=int, default=3000, help="L-BFGS steps per phase (default 3000)")
     p.add_argument("--drop-nan", action="store_true", help="mask NaN or missing samples instead of failing")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -70,7 +78,10 @@ def run(args) -> int:
 
     from ..identify import fit as gradient
     from ..io import InputError, read_experiment, read_params, write_params
+    from ..outputs import claim_output
 
+    # checked before the fit runs: a refused --out costs nothing
+    target = claim_output(args.out, "fit", args.force, kind="file", inputs=[args.experiment, args.init])
     init = read_params(args.init) if args.init else None
     experiment = read_experiment(args.experiment, T_sp_s=None if init is None else float(init.T_sp_s), allow_nan=args.drop_nan)
     free = None
@@ -101,7 +112,7 @@ def run(args) -> int:
             v = gradient.recorded_velocities(data, experiment.T_sp_s)
             lo, hi = gradient.velocity_gap(v, float(fv.thr_deg_per_s))
             block["thr_interval_deg_per_s"] = [lo if math.isfinite(lo) else 0.0, hi]
-        write_params(args.out, res.params, fit=block)
+        write_params(target.path, res.params, fit=block)
         print(_table(res.params, {}))
         for note in res.notes:
             print(f"note: {note}", file=sys.stderr)
@@ -126,7 +137,7 @@ def run(args) -> int:
         raise InputError(f"{args.experiment}: {e}") from None
     if not all(bool(jnp.all(jnp.isfinite(x))) for x in (result.params.a, result.params.f_angle.torque_Nm)):
         raise InputError("the fit produced non-finite parameters; nothing written")
-    write_params(args.out, result.params, fit=result.fit_block())
+    write_params(target.path, result.params, fit=result.fit_block())
     print(_table(result.params, result.standard_errors))
     if result.thr_interval_deg_per_s is not None:
         lo, hi = result.thr_interval_deg_per_s

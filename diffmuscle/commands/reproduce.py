@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+from ..outputs import add_force
+
 CSV_COLUMNS = (
     "controller",
     "trial",
@@ -48,7 +50,11 @@ def register(sub) -> None:
         "print Table II beside the paper's with the pairwise sign tests, and write results and figures.",
     )
     p.add_argument("--quick", action="store_true", help="a smaller run (8 loads x 3 plants; under 30 s)")
-    p.add_argument("--out", help="output folder (default runs/reproduce-<timestamp>/); replaced atomically")
+    p.add_argument(
+        "--out",
+        help="output folder (default runs/reproduce-<timestamp>/), written atomically: a new path, or this "
+        "command's earlier output (see --force)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and the perturbations (default 0)")
     p.add_argument(
         "--model-transform",
@@ -57,6 +63,7 @@ def register(sub) -> None:
         "impulse-invariant transform, whose static gain is 0.6-0.97 C)",
     )
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -126,15 +133,17 @@ def make_figures(result) -> dict:
 
 
 def write_outputs(result, out: str | Path, figures: bool = True, progress=None) -> Path:
-    """Write everything into `out` atomically (a failure leaves no folder, or
-    the previous one untouched). **Returns:** the folder."""
+    """Write everything into the folder `out` atomically, with the manifest
+    of ``diffmuscle reproduce`` (a failure leaves no folder, or the previous
+    one untouched). An existing `out` is replaced: check it first with
+    `diffmuscle.outputs.claim_output`. **Returns:** the folder."""
     from .. import plots
     from ..io import atomic_dir, dumps_json, write_params
     from ..reproduce import format_table
 
     say = progress or (lambda msg: None)
     out = Path(out)
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, command="reproduce") as tmp:
         (tmp / "results.json").write_text(dumps_json(result.to_json()) + "\n")
         (tmp / "results.csv").write_text(results_csv(result))
         (tmp / "table.txt").write_text(format_table(result) + "\n")
@@ -155,6 +164,7 @@ def write_outputs(result, out: str | Path, figures: bool = True, progress=None) 
 
 
 def run(args) -> int:
+    from ..outputs import claim_output
     from ..reproduce import ReproduceConfig, format_table, run_reproduce
 
     t0 = time.perf_counter()
@@ -167,10 +177,11 @@ def run(args) -> int:
         changes["model_transform"] = args.model_transform
     cfg = ReproduceConfig.quick_config(args.seed, **changes) if args.quick else ReproduceConfig.full(args.seed, **changes)
     out = Path(args.out) if args.out else Path("runs") / f"reproduce-{time.strftime('%Y%m%d-%H%M%S')}"
+    target = claim_output(out, "reproduce", args.force)
     say(f"{'quick' if args.quick else 'full'} run, seed {args.seed}, output {out}")
     result = run_reproduce(cfg, progress=say)
     print(format_table(result))
-    write_outputs(result, out, figures=not args.no_figures, progress=say)
+    write_outputs(result, target.path, figures=not args.no_figures, progress=say)
     say(
         f"wrote {out}/ (results.json, results.csv, table.txt, parameter files{', figures' if not args.no_figures else ''}) "
         f"in {time.perf_counter() - t0:.1f} s"

@@ -1,6 +1,9 @@
 """`diffmuscle study CONFIG.json`: a robustness study (see `diffmuscle.study`).
 
-Writes to ``--out`` (default ``runs/study-<config name>``): ``chunks/`` and
+Writes to ``--out`` (default ``runs/study-<config name>``), which must be
+new or an earlier output of this command (its manifest
+``.diffmuscle-output.json`` names ``study``; see `diffmuscle.outputs`):
+the manifest first, then ``chunks/`` and
 ``study_state.json`` (the checkpoint, after every chunk), then
 ``results.npz`` and ``results.csv`` (one row per trial: every factor,
 rms_deg, the saturation counts and K), ``summary.json`` (per controller n,
@@ -13,13 +16,19 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from ..outputs import add_force
+
 
 def register(sub) -> None:
     p = sub.add_parser("study", help="a robustness study: batched closed-loop trials over loads, model errors and controllers")
     p.add_argument(
         "config", help="study config JSON (schema: diffmuscle.study module docstring; example: examples/study_small.json)"
     )
-    p.add_argument("--out", help="output and checkpoint folder (default runs/study-<config name>)")
+    p.add_argument(
+        "--out",
+        help="output and checkpoint folder (default runs/study-<config name>): a new path, or this command's "
+        "earlier output, which it resumes (see --force)",
+    )
     p.add_argument("--max-memory-mb", type=float, default=1024.0, help="memory bound of one chunk in MiB (default 1024)")
     p.add_argument("--chunk-size", type=int, help="trials per chunk (overrides --max-memory-mb)")
     p.add_argument("--restart", action="store_true", help="discard an existing checkpoint in --out and start over")
@@ -38,6 +47,7 @@ def register(sub) -> None:
     )
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -47,6 +57,7 @@ def run(args) -> int:
     import jax
 
     from ..io import InputError
+    from ..outputs import claim_output
     from ..study import build_table, format_summary, read_config, run_study, write_results
 
     if args.cpu_devices:
@@ -64,9 +75,12 @@ def run(args) -> int:
         config = dataclasses.replace(config, float32=True, hash=config.hash + "-f32")
     # the CLI turns x64 on; a float32 study switches it off before any array is built
     jax.config.update("jax_enable_x64", not config.float32)
-    table = build_table(config)
     out = Path(args.out) if args.out else Path("runs") / f"study-{Path(args.config).stem}"
+    target = claim_output(out, "study", args.force, inputs=[args.config])
+    table = build_table(config)
     writer = jax.process_index() == 0
+    if writer:
+        target.mark()  # the folder is filled in place: mark it now, so a resumed run knows it
     if not args.quiet:
         print(
             f"study {config.source}: {table.n_rows} trials in {len(table.groups)} groups on "

@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+from ..outputs import add_force
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -22,7 +24,11 @@ def register(sub) -> None:
     p.add_argument(
         "--truth", required=True, help="parameter JSON (MODEL.md format), or the name of a shipped set (e.g. cat_soleus_default)"
     )
-    p.add_argument("--out", required=True, help="output experiment folder (written atomically; replaced if it exists)")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="output experiment folder, written atomically: a new path, or this command's earlier output (see --force)",
+    )
     p.add_argument("--noise-angle-deg", type=float, default=0.0, help="sd of the angle noise on load trials, deg (default 0)")
     p.add_argument(
         "--noise-torque-frac", type=float, default=0.0, help="sd of the torque noise as a fraction of max f_angle (default 0)"
@@ -31,6 +37,7 @@ def register(sub) -> None:
     p.add_argument("--n-sub", type=int, default=10, help="continuous-plant substeps per stimulus period (default 10)")
     p.add_argument("--torque-source", choices=["model", "plant"], default="model", help="torque of load trials (default model)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -48,7 +55,10 @@ def _read_truth(spec: str):
 
 def run(args) -> int:
     from ..io import InputError, write_experiment
+    from ..outputs import claim_output
     from ..protocols import identification_experiment
+
+    target = claim_output(args.out, "synth", args.force, inputs=[args.truth])
 
     if args.noise_angle_deg < 0:
         raise InputError(f"--noise-angle-deg must be >= 0, got {args.noise_angle_deg}")
@@ -75,7 +85,7 @@ def run(args) -> int:
         )
     except ValueError as e:
         raise InputError(f"{args.truth}: {e}") from None
-    write_experiment(args.out, experiment)
+    write_experiment(target.path, experiment, command="synth")
     n = sum(t.n_samples for t in experiment.trials)
     if not args.quiet:
         print(f"wrote {len(experiment.trials)} trials ({n} samples) to {args.out}", file=sys.stderr)
