@@ -1,0 +1,413 @@
+"""The output rule (diffmuscle.outputs, issue 12): nothing a user has is lost,
+nothing is written outside --out, trial files stay inside their folder.
+
+Each refusal happens before any computation, so the commands run in-process
+(`cli.main`) and cost little; the reruns and --force runs use the cheapest
+commands (simulate on a tiny experiment, control with a 6-sample reference).
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import make_params
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from diffmuscle import io, outputs
+from diffmuscle.cli import main
+from diffmuscle.experiment import Experiment, Trial
+from diffmuscle.outputs import MANIFEST_NAME, InputError, check_trial_file, check_trial_files, claim_output
+
+REPO = Path(__file__).resolve().parent.parent
+SECRET = "root:x:0:0:the-secret-line"
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def snapshot(folder: Path) -> dict[str, str]:
+    """Every entry under `folder` (dot files too, links not followed): its
+    relative path -> a hash of its bytes, 'dir', or its link target."""
+    out = {}
+    for root, dirs, files in os.walk(folder):
+        for name in dirs + files:
+            p = Path(root) / name
+            rel = str(p.relative_to(folder))
+            if p.is_symlink():
+                out[rel] = "link:" + os.readlink(p)
+            elif p.is_dir():
+                out[rel] = "dir"
+            else:
+                out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def tiny_experiment(files=("iso.csv", "burst.csv")) -> Experiment:
+    """Two short trials (6 samples): isometric and imposed (named burst)."""
+    n = 6
+    t = np.arange(n) * 0.1
+    pw = np.full(n, 120.0)
+    return Experiment(
+        0.1,
+        (
+            Trial("iso", "isometric", files[0], t, np.full(n, 100.0), np.zeros(n), pulse_width_us=pw),
+            Trial("burst", "imposed", files[1], t, np.linspace(90.0, 95.0, n), np.zeros(n), pulse_width_us=pw),
+        ),
+    )
+
+
+@pytest.fixture
+def work(tmp_path):
+    """A workspace: params.json, an experiment folder exp/, a reference CSV
+    and a user's folder d/ holding thesis.txt."""
+    io.write_params(tmp_path / "params.json", make_params())
+    io.write_experiment(tmp_path / "exp", tiny_experiment())
+    (tmp_path / "ref.csv").write_text("t_s,angle_deg\n" + "".join(f"{k * 0.1!r},95.0\n" for k in range(6)))
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "thesis.txt").write_text("three years of work\n")
+    return tmp_path
+
+
+def simulate_args(w: Path, out) -> list[str]:
+    return ["simulate", "--params", str(w / "params.json"), "--experiment", str(w / "exp"), "--out", str(out)]
+
+
+def control_args(w: Path, out) -> list[str]:
+    return [
+        "control",
+        "--model",
+        str(w / "params.json"),
+        "--load",
+        "C=200,zeta=2,f_n=1,phi_nom=95",
+        "--controller",
+        "pid",
+        "--K",
+        "0.02",
+        "--reference",
+        str(w / "ref.csv"),
+        "--plant-kind",
+        "discrete",
+        "--out",
+        str(out),
+    ]
+
+
+def refused(capsys, argv, *names) -> str:
+    """Run the command; it must exit 2 with a message naming each of `names`."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    for name in names:
+        assert str(name) in err, err
+    return err
+
+
+# --------------------------------------------------------------------------- existing outputs
+
+
+def folder_commands(w: Path, out) -> dict[str, list[str]]:
+    return {
+        "simulate": simulate_args(w, out),
+        "synth": ["synth", "--truth", "cat_soleus_default", "--out", str(out), "--quiet"],
+        "control": control_args(w, out),
+        "reproduce": ["reproduce", "--quick", "--no-figures", "--out", str(out)],
+    }
+
+
+@pytest.mark.parametrize("command", ["simulate", "synth", "control", "reproduce"])
+def test_a_foreign_folder_survives_every_folder_command(work, capsys, command):
+    before = snapshot(work)
+    refused(capsys, folder_commands(work, work / "d")[command], work / "d", "--force")
+    assert snapshot(work) == before  # thesis.txt byte-identical, no temporary left anywhere
+    # another command's output is refused too, and named
+    (work / "d" / MANIFEST_NAME).write_text(json.dumps({"command": "bench", "version": "0"}))
+    before = snapshot(work)
+    refused(capsys, folder_commands(work, work / "d")[command], "output of diffmuscle bench")
+    assert snapshot(work) == before
+
+
+@pytest.mark.parametrize("command", ["simulate", "control"])
+def test_rerun_on_own_output_and_force(work, capsys, command):
+    args = {"simulate": simulate_args, "control": control_args}[command]
+    out = work / "out"
+    others = {k: v for k, v in snapshot(work).items()}
+    assert main(args(work, out)) == 0
+    assert json.loads((out / MANIFEST_NAME).read_text())["command"] == command
+    first = snapshot(out)
+    assert main(args(work, out)) == 0  # its own earlier output: replaced, same content
+    assert snapshot(out) == first
+    after = snapshot(work)
+    assert {k: v for k, v in after.items() if not k.startswith("out")} == others  # nothing outside --out
+    # --force replaces a foreign folder
+    assert main([*args(work, work / "d"), "--force"]) == 0
+    assert not (work / "d" / "thesis.txt").exists()
+    assert snapshot(work / "d") == first
+    capsys.readouterr()
+
+
+def test_simulate_does_not_turn_a_users_file_into_a_folder(work, capsys):
+    (work / "f.json").write_text('{"mine": 1}\n')
+    before = snapshot(work)
+    refused(capsys, simulate_args(work, work / "f.json"), work / "f.json", "a file, not a folder")
+    assert snapshot(work) == before
+    assert main([*simulate_args(work, work / "f.json"), "--force"]) == 0
+    assert (work / "f.json" / MANIFEST_NAME).is_file()
+
+
+def test_study_refuses_a_folder_it_did_not_write(work, capsys):
+    d = work / "d"
+    (d / "results.csv").write_text("my,results\n")
+    (d / "plots").mkdir()
+    (d / "plots" / "fig.png").write_bytes(b"\x89PNG mine")
+    before = snapshot(work)
+    refused(capsys, ["study", str(REPO / "examples" / "study_small.json"), "--out", str(d), "--quiet"], d)
+    assert snapshot(work) == before
+    # its own folder (marked when a run starts) and --force are accepted: the library's claim
+    assert claim_output(d, "study", force=True).replaces.startswith("a folder that")
+    own = work / "own"
+    claim_output(own, "study").mark()
+    assert claim_output(own, "study").replaces == "the earlier output of diffmuscle study"
+    with pytest.raises(InputError, match="output of diffmuscle study, not of synth"):
+        claim_output(own, "synth")
+
+
+def test_study_marks_its_folder_and_resumes_it(tmp_path, capsys):
+    config = {
+        "model": "cat_soleus_default",
+        "loads": {"C_deg_per_Nm": 200, "zeta": 1, "f_n_hz": 1, "phi_nom_deg": 85},
+        "structure": {"plant": ["discrete"]},
+        "controllers": [{"name": "B", "kind": "compensator"}],
+        "references": [{"name": "step", "kind": "step", "N": 20}],
+    }
+    (tmp_path / "c.json").write_text(json.dumps(config))
+    argv = ["study", str(tmp_path / "c.json"), "--out", str(tmp_path / "o"), "--no-plots", "--quiet"]
+    assert main(argv) == 0
+    assert outputs.read_manifest(tmp_path / "o")["command"] == "study"
+    first = (tmp_path / "o" / "results.csv").read_bytes()
+    assert main(argv) == 0  # its own folder: resumed
+    assert (tmp_path / "o" / "results.csv").read_bytes() == first
+    capsys.readouterr()
+
+
+def test_out_dot_and_its_parents_are_refused_without_leftovers(work, capsys, monkeypatch):
+    monkeypatch.chdir(work / "d")
+    before = snapshot(work)
+    for out in (".", "..", str(work)):
+        for force in ([], ["--force"]):
+            refused(capsys, ["synth", "--truth", "cat_soleus_default", "--out", out, "--quiet", *force], "current folder")
+    assert snapshot(work) == before  # no ..*.old/ folder, thesis.txt intact
+    with pytest.raises(InputError, match="current folder"):
+        with outputs.atomic_dir(".") as tmp:
+            (tmp / "x").write_text("x")
+    assert snapshot(work) == before
+
+
+def test_out_may_not_be_or_hold_an_input(work, capsys):
+    before = snapshot(work)
+    refused(capsys, [*simulate_args(work, work), "--force"], "contains the input")
+    refused(capsys, [*simulate_args(work, work / "exp"), "--force"], "is the input")
+    assert snapshot(work) == before
+
+
+def test_fit_refuses_before_fitting(work, capsys, monkeypatch):
+    (work / "mine.json").write_text('{"notes": "mine"}\n')
+    before = snapshot(work)
+    fit = ["fit", str(work / "exp"), "--quiet", "--out"]
+    refused(capsys, [*fit, str(work / "mine.json")], work / "mine.json", "did not write")
+    io.write_params(work / "plain.json", make_params())  # a parameter file, but no fit wrote it
+    before = snapshot(work)
+    refused(capsys, [*fit, str(work / "plain.json")], "plain.json")
+    refused(capsys, [*fit, str(work / "d"), "--force"], "is a folder, not a file")
+    refused(capsys, [*fit, str(work / "exp" / "iso.csv" / "fit.json")], "is not a folder")
+    assert snapshot(work) == before
+    # fit's own output (a parameter file with a fit block) may be replaced
+    io.write_params(work / "fit.json", make_params(), fit={"method": "classical", "loss": 1.0})
+    assert claim_output(work / "fit.json", "fit", kind="file").replaces == "the earlier output of diffmuscle fit"
+    # a folder it cannot write in is refused before the fit (root ignores modes: simulate that)
+    monkeypatch.setattr(outputs.os, "access", lambda path, mode: False)
+    refused(capsys, [*fit, str(work / "new.json")], "cannot write in the folder")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_fit_refuses_a_read_only_folder(work, capsys):
+    ro = work / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        refused(capsys, ["fit", str(work / "exp"), "--quiet", "--out", str(ro / "fit.json")], "cannot write in the folder")
+    finally:
+        ro.chmod(0o755)
+
+
+def test_library_claims(tmp_path):
+    assert claim_output(tmp_path / "new", "synth").replaces is None
+    (tmp_path / "empty").mkdir()
+    assert claim_output(tmp_path / "empty", "synth").replaces == "an empty folder"
+    (tmp_path / "link").symlink_to(tmp_path / "empty")
+    with pytest.raises(InputError, match="symbolic link"):
+        claim_output(tmp_path / "link", "synth")
+    out = outputs.claim_output(tmp_path / "o", "reproduce")
+    with out.folder() as tmp:
+        (tmp / "a.txt").write_text("a")
+    assert outputs.read_manifest(tmp_path / "o")["command"] == "reproduce"
+    assert claim_output(tmp_path / "o", "reproduce").replaces.startswith("the earlier output")
+
+
+def test_a_failed_swap_puts_the_old_folder_back(tmp_path, monkeypatch):
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "old.txt").write_text("old")
+    real = os.replace
+    calls = []
+
+    def flaky(src, dst):
+        calls.append(dst)
+        if len(calls) == 2:  # the new folder moving in
+            raise OSError(28, "No space left on device")
+        return real(src, dst)
+
+    monkeypatch.setattr(outputs.os, "replace", flaky)
+    with pytest.raises(OSError):
+        with outputs.atomic_dir(tmp_path / "o") as tmp:
+            (tmp / "new.txt").write_text("new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]
+    assert [p.name for p in (tmp_path / "o").iterdir()] == ["old.txt"]
+
+
+def test_the_module_is_pure_of_jax():
+    tree = ast.parse((REPO / "diffmuscle" / "outputs.py").read_text())
+    imported = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            imported |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            imported.add(node.module.split(".")[0])
+    assert not imported & {"jax", "jaxlib", "equinox", "optax", "numpy"}
+
+
+# --------------------------------------------------------------------------- trial files
+
+BAD_FILES = ["../../victim.txt", "{abs}", "sub/x.csv", "..", ".", "", "a\\b.csv", "c:x.csv", "Experiment.JSON", MANIFEST_NAME]
+
+
+def _point_trial_at(folder: Path, i: int, name: str) -> None:
+    meta = json.loads((folder / "experiment.json").read_text())
+    meta["trials"][i]["file"] = name
+    (folder / "experiment.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("name", BAD_FILES)
+def test_a_trial_file_must_be_a_plain_name(work, name):
+    victim = work / "victim.txt"
+    victim.write_text(SECRET + "\n")
+    name = name.replace("{abs}", str(victim))
+    _point_trial_at(work / "exp", 1, name)
+    with pytest.raises(InputError) as e:
+        io.read_experiment(work / "exp")
+    assert "trials[1] (burst).file" in str(e.value)
+    assert SECRET not in str(e.value)
+    # and the writer refuses it before writing anything
+    with pytest.raises(InputError, match="trial 'burst'"):
+        io.write_experiment(work / "w", tiny_experiment(("iso.csv", name)))
+    assert not (work / "w").exists()
+    assert victim.read_text() == SECRET + "\n"
+
+
+def test_simulate_never_writes_outside_out(work, capsys):
+    victim = work / "victim.txt"
+    victim.write_text(SECRET + "\n")
+    _point_trial_at(work / "exp", 1, "../victim.txt")
+    before = snapshot(work)
+    err = refused(capsys, simulate_args(work, work / "out"), "trials[1] (burst).file", "../victim.txt")
+    assert SECRET not in err
+    assert snapshot(work) == before
+
+
+def test_a_link_out_of_the_folder_is_refused(work):
+    (work / "outside.csv").write_text((work / "exp" / "burst.csv").read_text())
+    (work / "exp" / "burst.csv").unlink()
+    (work / "exp" / "burst.csv").symlink_to(work / "outside.csv")
+    with pytest.raises(InputError, match=r"trials\[1\] \(burst\).file: .*symbolic link leading out"):
+        io.read_experiment(work / "exp")
+    # a link to a file inside the folder is fine
+    (work / "exp" / "burst.csv").unlink()
+    (work / "exp" / "copy.csv").write_text((work / "outside.csv").read_text())
+    (work / "exp" / "burst.csv").symlink_to("copy.csv")
+    assert io.read_experiment(work / "exp").trial("burst").n_samples == 6
+
+
+@pytest.mark.parametrize("second", ["iso.csv", "ISO.csv"])
+def test_two_trials_may_not_share_a_file(work, second):
+    _point_trial_at(work / "exp", 1, second)
+    with pytest.raises(InputError, match=r"trials\[1\] \(burst\).file: .* is also the file of trials\[0\] \(iso\)"):
+        io.read_experiment(work / "exp")
+    with pytest.raises(InputError, match="is also the file of trial 'iso'"):
+        io.write_experiment(work / "w", tiny_experiment(("iso.csv", second)))
+    assert not (work / "w").exists()
+
+
+def test_messages_never_echo_a_files_text(work):
+    text = (work / "exp" / "burst.csv").read_text().splitlines()
+    (work / "exp" / "burst.csv").write_text("\n".join([SECRET, *text[1:]]) + "\n")
+    with pytest.raises(InputError, match="missing column") as e:
+        io.read_experiment(work / "exp")
+    assert SECRET not in str(e.value)
+    (work / "exp" / "burst.csv").write_text("\n".join([text[0] + "," + SECRET, *text[1:]]) + "\n")
+    with pytest.raises(InputError, match="unknown column") as e:
+        io.read_experiment(work / "exp")
+    assert SECRET not in str(e.value)
+    (work / "exp" / "burst.csv").write_text("\n".join([text[0], "0.0,zqsecret,x,0", *text[2:]]) + "\n")
+    with pytest.raises(InputError, match="not a number") as e:
+        io.read_experiment(work / "exp")
+    assert "zqsecret" not in str(e.value)
+    (work / "ref.csv").write_text(SECRET + "\n0.0,1\n")
+    with pytest.raises(InputError, match="header must be") as e:
+        io.read_reference_csv(work / "ref.csv", 0.1)
+    assert SECRET not in str(e.value)
+
+
+# A name is accepted only if it is one path component naming a new entry of its
+# folder, not the folder's own files; built from path syntax, always refused.
+_path_like = st.one_of(
+    st.text(max_size=30),
+    st.builds(
+        lambda a, sep, b: a + sep + b,
+        st.text(max_size=10),
+        st.sampled_from(["/", "\\", "../", "..\\", "/..", ":", "\x00", "\n"]),
+        st.text(max_size=10),
+    ),
+    st.sampled_from(["", ".", "..", " ", "experiment.json", "EXPERIMENT.json", MANIFEST_NAME]),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_path_like)
+def test_trial_file_rule_property(name):
+    try:
+        check_trial_file(name, "t")
+    except InputError as e:
+        assert "t:" in str(e)
+        return
+    assert Path(name).parts == (name,) and os.path.basename(name) == name
+    assert name not in ("", ".", "..") and not os.path.isabs(name)
+    assert not any(c in name for c in "/\\:\x00")
+    assert name.casefold() not in ("experiment.json", MANIFEST_NAME)
+    assert (Path("/x") / name).resolve().parent == Path("/x").resolve()
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.sampled_from(["a.csv", "A.csv", "b.csv", "B.CSV", "c.csv"]), min_size=1, max_size=5))
+def test_trial_files_unique_property(names):
+    pairs = [(f"trials[{i}]", n) for i, n in enumerate(names)]
+    unique = len({n.casefold() for n in names}) == len(names)
+    if unique:
+        check_trial_files(pairs, "e")
+    else:
+        with pytest.raises(InputError, match="is also the file of"):
+            check_trial_files(pairs, "e")
