@@ -23,6 +23,10 @@ of the run and fails early with an `InputError` naming the key):
    changed config (its hash) is refused unless ``restart=True``.
 4. `summarise(columns)`: per controller n, mean, sd, median of rms_deg.
 
+One run at a time per output folder (`study_lock`); a chunk is named by its
+row range and stamped with the config hash, and one that is truncated,
+corrupt or of another config is named in a warning and run again.
+
 Config schema (JSON object; every key optional unless marked)::
 
     {"model": "cat_soleus_default" | "path/to/params.json",
@@ -78,14 +82,21 @@ Conventions chosen here (documented, so results are comparable):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import hashlib
 import json
 import math
 import os
+import re
+import shutil
+import socket
 import sys
 import time
+import zipfile
 import zlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -108,6 +119,10 @@ __all__ = [
     "chunk_rows_for_memory",
     "use_cpu_devices",
     "run_study",
+    "study_lock",
+    "StudyBusyError",
+    "StudyResult",
+    "chunk_name",
     "summarise",
     "format_summary",
     "ERROR_KEYS",
@@ -825,9 +840,16 @@ def chunk_rows_for_memory(N: int, n_sub: int, max_memory_mb: float, itemsize: in
 
 
 def plan_chunks(pending: np.ndarray, chunk_rows: int) -> list[np.ndarray]:
-    """Split the pending row indices of one group into chunks of at most
-    `chunk_rows` rows."""
-    return [pending[i : i + chunk_rows] for i in range(0, pending.size, chunk_rows)]
+    """Split the pending row indices of one group (sorted, shape ``(n,)``)
+    into chunks of at most `chunk_rows` consecutive rows: a run of pending
+    rows is cut where a finished row interrupts it, so every chunk is one
+    row range and its file name (`chunk_name`) says exactly which rows it
+    holds."""
+    pending = np.asarray(pending)
+    if pending.size == 0:
+        return []
+    cuts = np.nonzero(np.diff(pending) != 1)[0] + 1
+    return [run[i : i + chunk_rows] for run in np.split(pending, cuts) for i in range(0, run.size, chunk_rows)]
 
 
 # --------------------------------------------------------------------------- running
@@ -1039,18 +1061,125 @@ def _controller_gain(ctrl) -> Any:
 
 @dataclasses.dataclass
 class StudyResult:
-    """What `run_study` returns: the table's columns plus ``rms_deg``,
+    """What `run_study` returns: the table's columns plus ``rms_deg`` (deg),
     ``n_saturated_low``, ``n_saturated_high`` and ``K`` (NaN for a
-    compensator), and the run's timing."""
+    compensator), and the run's timing (s). `summary` is `write_results`'s summary when
+    `run_study` wrote the results (``write=True``), else None."""
 
     columns: dict[str, np.ndarray]
     n_run: int
     n_resumed: int
     seconds: float
+    summary: dict | None = None
+
+
+# --------------------------------------------------------------------------- checkpoint files
+#
+# An output folder of a study holds (besides the results of `write_results`):
+#   study_state.json      {"config_hash", "n_rows", "format", "chunk_format", "source"}
+#   study.lock            while a run is in progress (see `study_lock`)
+#   chunks/rows_AAAAAAA-BBBBBBB.npz
+#                         rows A..B (inclusive, contiguous, one group) of one
+#                         config: arrays chunk_format, config_hash, n_rows,
+#                         rows, rms_deg, n_saturated_low, n_saturated_high, K.
+# A chunk's name is its row range, so a recomputed chunk can only replace a
+# chunk of the same rows; its config hash is inside, so a chunk of another
+# config (a folder two runs wrote into) is never taken for this one.
+
+CHUNK_FORMAT = 2
+STATE_FILE = "study_state.json"
+RESULT_FILES = ("results.npz", "results.csv", "summary.json", "config.json")
+PLOT_FILES = ("rms_vs_errors.png", "rms_loads.png")  # the names `plots.study_figures` can return
+_CHUNK_RE = re.compile(r"rows_(\d{7,})-(\d{7,})\.npz")
+_LEGACY_CHUNK_RE = re.compile(r"chunk_\d{6,}\.npz")  # format 1: a serial number, no config hash
+_RESULT_KEYS = ("rms_deg", "n_saturated_low", "n_saturated_high", "K")
+_MAX_NAMED = 10  # bad chunks named one by one; the rest are counted in one line
 
 
 def _chunk_dir(out: Path) -> Path:
     return out / "chunks"
+
+
+def chunk_name(first: int, last: int) -> str:
+    """The file name of the chunk of rows ``first..last`` (inclusive)."""
+    return f"rows_{first:07d}-{last:07d}.npz"
+
+
+def _warn(msg: str) -> None:
+    """One line on stderr (not `warnings.warn`: no source-line echo)."""
+    print(f"study: warning: {msg}", file=sys.stderr, flush=True)
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write `arrays` as an uncompressed ``.npz`` atomically and
+    reproducibly: fixed zip timestamps (np.savez stamps the current time,
+    so equal arrays would give different bytes), fsync before the rename."""
+    with atomic_file(path) as tmp:
+        with open(tmp, "wb") as fh:
+            with zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+                for name, a in arrays.items():
+                    info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                    with zf.open(info, "w", force_zip64=True) as f:
+                        np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def _write_chunk(out: Path, config: StudyConfig, n_rows: int, rows: np.ndarray, values: dict[str, np.ndarray]) -> Path:
+    """Write the chunk of the contiguous `rows` with its result `values`
+    (each of shape ``(rows.size,)``), stamped with the config hash."""
+    path = _chunk_dir(out) / chunk_name(int(rows[0]), int(rows[-1]))
+    _write_npz(
+        path,
+        {
+            "chunk_format": np.asarray(CHUNK_FORMAT),
+            "config_hash": np.asarray(config.hash),
+            "n_rows": np.asarray(n_rows),
+            "rows": np.asarray(rows, np.int64),
+            "rms_deg": np.asarray(values["rms_deg"], np.float64),
+            "n_saturated_low": np.asarray(values["n_saturated_low"], np.int64),
+            "n_saturated_high": np.asarray(values["n_saturated_high"], np.int64),
+            "K": np.asarray(values["K"], np.float64),
+        },
+    )
+    return path
+
+
+def _read_chunk(path: Path, config_hash: str, n_rows: int) -> tuple[np.ndarray, dict[str, np.ndarray]] | str:
+    """The rows and results of a chunk file, or why it cannot be used (a
+    short phrase for the warning)."""
+    m = _CHUNK_RE.fullmatch(path.name)
+    if m is None:
+        return "not a chunk name"
+    first, last = int(m.group(1)), int(m.group(2))
+    if not first <= last < n_rows:
+        return f"rows {first}..{last} are not within this study's {n_rows} rows"
+    try:
+        # anything np.load or a damaged zip member can raise (BadZipFile,
+        # EOFError, ValueError, OSError, zlib.error, ...) means the same
+        # here: the file is not a chunk we wrote; name it and recompute
+        # (our own file object: np.load leaks the one it opens when the zip is bad)
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
+            missing = [k for k in ("chunk_format", "config_hash", "n_rows", "rows", *_RESULT_KEYS) if k not in z.files]
+            if missing:
+                return f"not a chunk of format {CHUNK_FORMAT} (no {', '.join(missing)})"
+            if z["chunk_format"].shape != () or int(z["chunk_format"]) != CHUNK_FORMAT:
+                return f"chunk format {z['chunk_format']!s}, expected {CHUNK_FORMAT}"
+            h = str(z["config_hash"])
+            if h != config_hash:
+                return f"written by another config (hash {h}, this study {config_hash})"
+            if z["n_rows"].shape != () or int(z["n_rows"]) != n_rows:
+                return f"written for a study of {int(z['n_rows'])} rows, this one has {n_rows}"
+            rows = z["rows"]
+            if rows.dtype.kind not in "iu" or not np.array_equal(rows, np.arange(first, last + 1)):
+                return f"its rows do not match its name ({first}..{last})"
+            values = {k: z[k] for k in _RESULT_KEYS}
+    except Exception as e:  # see the comment above
+        return f"unreadable ({type(e).__name__}: truncated or corrupt)"
+    for k, v in values.items():
+        if v.shape != rows.shape or v.dtype.kind not in ("f" if k in ("rms_deg", "K") else "iu"):
+            return f"its {k} has shape {v.shape} and dtype {v.dtype}, expected ({rows.size},) numbers"
+    return rows, values
 
 
 def _empty_results(n_rows: int) -> dict[str, np.ndarray]:
@@ -1063,15 +1192,85 @@ def _empty_results(n_rows: int) -> dict[str, np.ndarray]:
     }
 
 
-def _load_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool) -> dict[str, np.ndarray]:
-    """Finished rows from an output folder's chunks (empty if none)."""
+def _remove(path: Path) -> None:
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        pass
+
+
+def _is_own_temp(name: str, finals: tuple[str, ...] | re.Pattern) -> bool:
+    """Whether `name` is an `atomic_file`/`atomic_dir` temporary of one of
+    our files (``.NAME.XXXXXX.tmp``, or ``.old`` for a replaced folder),
+    left by a run killed mid-write; `finals` are our files' names."""
+    if not (name.startswith(".") and name.endswith((".tmp", ".old"))):
+        return False
+    base = name[1:].rsplit(".", 2)[0]
+    return bool(finals.fullmatch(base)) if isinstance(finals, re.Pattern) else base in finals
+
+
+def _discard_study_files(out: Path) -> list[str]:
+    """``--restart``: delete what a study wrote to `out` (its chunks, its
+    results and figures, their temporaries), and nothing else; a folder
+    left empty is removed. Returns the names deleted (relative to `out`)."""
+    gone = []
+    cdir = _chunk_dir(out)
+    if cdir.is_dir():
+        for f in cdir.iterdir():
+            own = _CHUNK_RE.fullmatch(f.name) or _LEGACY_CHUNK_RE.fullmatch(f.name) or _is_own_temp(f.name, _CHUNK_RE)
+            if own and f.is_file() and not f.is_symlink():
+                _remove(f)
+                gone.append(f"chunks/{f.name}")
+        with contextlib.suppress(OSError):
+            cdir.rmdir()  # only if empty: a user's file in it stays, and so does the folder
+    for name in RESULT_FILES:
+        f = out / name
+        if f.is_file() and not f.is_symlink():
+            _remove(f)
+            gone.append(name)
+    pdir = out / "plots"
+    if pdir.is_dir() and not pdir.is_symlink():
+        for name in PLOT_FILES:
+            f = pdir / name
+            if f.is_file() and not f.is_symlink():
+                _remove(f)
+                gone.append(f"plots/{name}")
+        with contextlib.suppress(OSError):
+            pdir.rmdir()
+    return gone
+
+
+def _remove_stale_temps(out: Path) -> None:
+    """Temporaries of a run killed mid-write (only ours, by name)."""
+    for d, finals in ((_chunk_dir(out), _CHUNK_RE), (out, (*RESULT_FILES, STATE_FILE, "plots"))):
+        if not d.is_dir():
+            continue
+        for f in d.iterdir():
+            if _is_own_temp(f.name, finals) and not f.is_symlink():
+                if f.is_dir():
+                    shutil.rmtree(f, ignore_errors=True)
+                else:
+                    _remove(f)
+
+
+def _load_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool, writer: bool = True) -> dict[str, np.ndarray]:
+    """Finished rows from an output folder's chunks (none if there is no
+    checkpoint, or with `restart`). Refuses (`InputError`) a folder whose
+    ``study_state.json`` is of another config unless `restart`. A chunk that
+    cannot be used (truncated, corrupt, of another config, of the old
+    serial-numbered format) is named in a one-line warning on stderr,
+    deleted (if `writer`) and its rows are run again."""
     res = _empty_results(n_rows)
-    state_path = out / "study_state.json"
+    state_path = out / STATE_FILE
     if not state_path.exists():
         return res
     try:
         state = json.loads(state_path.read_text())
-    except json.JSONDecodeError:
+        if not isinstance(state, dict):
+            raise ValueError("not an object")
+    except (ValueError, UnicodeDecodeError, OSError):
+        if restart:
+            return res
         raise InputError(f"{state_path}: unreadable checkpoint state; use --restart to start over") from None
     if state.get("config_hash") != config.hash or state.get("n_rows") != n_rows:
         if not restart:
@@ -1082,13 +1281,201 @@ def _load_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool)
         return res
     if restart:
         return res
-    for f in sorted(_chunk_dir(out).glob("chunk_*.npz")):
-        with np.load(f) as z:
-            rows = z["rows"]
-            for k in ("rms_deg", "n_saturated_low", "n_saturated_high", "K"):
-                res[k][rows] = z[k]
-            res["done"][rows] = True
+    cdir = _chunk_dir(out)
+    bad: list[str] = []
+    files = sorted(cdir.iterdir()) if cdir.is_dir() else []
+    for f in files:
+        if _LEGACY_CHUNK_RE.fullmatch(f.name):
+            got = "an old serial-numbered chunk without a config hash"
+        elif _CHUNK_RE.fullmatch(f.name):
+            got = _read_chunk(f, config.hash, n_rows) if f.is_file() else "not a file"
+        else:
+            continue  # not ours: left alone
+        if isinstance(got, str):
+            bad.append(f"{f}: {got}")
+            if writer and f.is_file() and not f.is_symlink():
+                _remove(f)
+            continue
+        rows, values = got
+        for k in _RESULT_KEYS:
+            res[k][rows] = values[k]
+        res["done"][rows] = True
+    for line in bad[:_MAX_NAMED]:
+        _warn(f"{line}; ignoring it, its rows run again")
+    if len(bad) > _MAX_NAMED:
+        _warn(f"and {len(bad) - _MAX_NAMED} more unusable chunks in {cdir}; their rows run again")
     return res
+
+
+# --------------------------------------------------------------------------- one run per folder
+
+LOCK_FILE = "study.lock"
+_HELD: dict[str, _FolderLock] = {}  # resolved folder -> the lock this process holds on it
+
+
+class StudyBusyError(InputError):
+    """Another live run holds the folder's lock (the CLI exits 2)."""
+
+
+def _flock(fd: int) -> bool | None:
+    """Try an exclusive, non-blocking ``flock`` on `fd`: True if taken,
+    False if another open file holds it, None if the file system (or the
+    OS) has no flock, where the pid in the file decides instead."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+    except OSError as e:
+        if e.errno in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EINVAL, errno.ENOSYS):
+            return None
+        raise
+
+
+def _read_holder(fd: int) -> dict:
+    """The lock file's ``{"pid", "host"}`` (empty if unreadable: a lock
+    being written, or damaged)."""
+    try:
+        data = json.loads(os.pread(fd, 4096, 0).decode())
+        if isinstance(data, dict) and isinstance(data.get("pid"), int):
+            return data
+    except (ValueError, UnicodeDecodeError, OSError):
+        pass
+    return {}
+
+
+def _pid_alive(holder: dict) -> bool:
+    """Whether the lock's process may still run (unknown host: assume so)."""
+    if not holder:
+        return False
+    if holder.get("host") != socket.gethostname():
+        return True
+    try:
+        os.kill(holder["pid"], 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    try:
+        a, b = os.fstat(fd), os.stat(path)
+    except FileNotFoundError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+class _FolderLock:
+    """The lock of one output folder held by this process (see `study_lock`)."""
+
+    def __init__(self, folder: Path, path: Path, fd: int, made_folder: bool):
+        self.folder, self.path, self.fd, self.made_folder = folder, path, fd, made_folder
+        self.depth = 1
+
+    def release(self) -> None:
+        try:
+            if _same_file(self.fd, self.path) and _read_holder(self.fd).get("pid") == os.getpid():
+                _remove(self.path)  # while still flock-ed: a waiter then sees a new file, not this one
+        finally:
+            os.close(self.fd)
+        if self.made_folder:
+            with contextlib.suppress(OSError):
+                self.folder.rmdir()  # nothing was written: leave no empty folder behind
+
+
+def _busy(folder: Path, path: Path, holder: dict) -> StudyBusyError:
+    who = f"pid {holder['pid']} on {holder.get('host', '?')}" if holder else "a process that has not written its pid yet"
+    return StudyBusyError(
+        f"{folder}: another study is running in this folder ({who}; lock {path}). "
+        f"Wait for it to finish or choose another --out; if that process no longer exists, delete {path}"
+    )
+
+
+def _acquire(folder: Path) -> _FolderLock:
+    made = not folder.exists()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"{folder}: cannot create the output folder ({e.strerror})") from None
+    path = folder / LOCK_FILE
+    me = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    for _ in range(10):
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            created = True
+        except FileExistsError:
+            try:
+                fd = os.open(path, os.O_RDWR)
+            except FileNotFoundError:
+                continue  # released in between: try to create it again
+            created = False
+        except OSError as e:
+            raise InputError(f"{path}: cannot create the lock file ({e.strerror})") from None
+        got = _flock(fd)
+        if got is False:
+            # held: by a live run, or by one that took over a stale lock (or our
+            # fresh file) an instant before us; either way it is not ours
+            holder = _read_holder(fd)
+            os.close(fd)
+            raise _busy(folder, path, holder)
+        if not _same_file(fd, path):
+            os.close(fd)  # removed (released) between our open and flock: start over
+            continue
+        if not created:
+            holder = _read_holder(fd)
+            if got is None and _pid_alive(holder):
+                os.close(fd)
+                raise _busy(folder, path, holder)
+            # flock taken on an existing file: its creator's process has ended
+            # (the kernel drops a flock with the process, SIGKILL included)
+            what = f"pid {holder['pid']}, no longer running" if holder else "empty or damaged"
+            _warn(f"{path}: taking over a stale lock ({what})")
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (me + "\n").encode(), 0)
+        os.fsync(fd)
+        return _FolderLock(folder, path, fd, made and created)
+    raise InputError(f"{path}: could not take the lock (it keeps changing); is another study starting here?")
+
+
+@contextlib.contextmanager
+def study_lock(folder: str | os.PathLike) -> Iterator[Path]:
+    """Hold the exclusive lock of a study's output folder for the block.
+
+    Protocol: the lock is the file ``FOLDER/study.lock``, created with
+    ``O_CREAT | O_EXCL`` and holding ``{"pid", "host", "started"}`` (JSON);
+    the holder also keeps an exclusive ``flock`` on it, which the kernel
+    drops when the process ends however it ends. A second run finds the
+    file, fails to take the flock and raises `StudyBusyError` (an
+    `InputError`: exit 2) naming the folder and the holder's pid. A lock
+    whose flock is free is stale (its process died, e.g. SIGKILL): it is
+    taken over, with a one-line warning. Where flock is unavailable (some
+    network file systems) a lock is stale when its pid no longer exists on
+    this host. On leaving the block (normally, on an error or
+    KeyboardInterrupt) the file is removed, and so is the folder if this
+    lock created it and it is still empty. Re-entrant within a process.
+
+    Yields the folder.
+    """
+    folder = Path(folder)
+    key = str(folder.resolve())
+    held = _HELD.get(key)
+    if held is not None:
+        held.depth += 1
+    else:
+        held = _HELD[key] = _acquire(folder)
+    try:
+        yield folder
+    finally:
+        held.depth -= 1
+        if held.depth == 0:
+            del _HELD[key]
+            held.release()
 
 
 def run_study(
@@ -1101,22 +1488,44 @@ def run_study(
     restart: bool = False,
     progress: bool = True,
     stop_after_chunks: int | None = None,
+    write: bool = False,
+    plots: bool = True,
 ) -> StudyResult:
     """Run every row of `table` (see the module docstring).
 
     **Arguments:**
     - `config`, `table`: from `parse_config` / `build_table`.
-    - `out_dir`: checkpoint folder (``chunks/`` and ``study_state.json``);
-      None runs without checkpoints.
+    - `out_dir`: checkpoint folder (``chunks/``, ``study_state.json``; see
+      "checkpoint files" in the source); None runs without checkpoints.
+      The folder is locked (`study_lock`) for the whole run.
     - `chunk_rows`: trials per chunk; default from `max_memory_mb` (MiB).
       Rounded up to a multiple of the device count.
-    - `restart`: discard a checkpoint (of this or another config).
+    - `restart`: discard a checkpoint (of this or another config): delete
+      the chunks and results a study wrote there, nothing else.
     - `stop_after_chunks`: stop after this many chunks (tests of resume).
+    - `write`, `plots`: also `write_results` to `out_dir` (with figures if
+      `plots`) before the folder's lock is released; the summary is then in
+      ``result.summary``.
 
     **Returns:** a [`StudyResult`][].
 
     x64 must already be set as wanted (``config.float32`` means off).
     """
+    import jax
+
+    if out_dir is None:
+        return _run_study(config, table, None, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks)
+    out = Path(out_dir)
+    writer = jax.process_index() == 0
+    with study_lock(out) if writer else contextlib.nullcontext():
+        result = _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks)
+        if write and writer:
+            result.summary = write_results(out, config, result, plots=plots)
+    return result
+
+
+def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks) -> StudyResult:
+    """`run_study`'s work, with `out` (a Path or None) already locked."""
     import jax
     import jax.numpy as jnp
     from jax.sharding import NamedSharding, PartitionSpec
@@ -1129,25 +1538,35 @@ def run_study(
         raise RuntimeError("run_study: float64 study needs jax_enable_x64 (or set float32 in the config)")
     truth = _get_truth(config, dtype)
     n_rows = table.n_rows
-    out = Path(out_dir) if out_dir is not None else None
     writer = jax.process_index() == 0
     if out is not None:
-        res = _load_checkpoint(out, config, n_rows, restart)
-        if writer:
-            if restart and _chunk_dir(out).exists():
-                import shutil
+        res = _load_checkpoint(out, config, n_rows, restart, writer)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
 
-                shutil.rmtree(_chunk_dir(out))
+            # every process must read the same finished rows (they run the same
+            # chunks, collectively) before process 0 writes anything new
+            multihost_utils.sync_global_devices("diffmuscle study: checkpoint read")
+        if writer:
+            _remove_stale_temps(out)
+            if restart and (out / STATE_FILE).exists():
+                _discard_study_files(out)
             _chunk_dir(out).mkdir(parents=True, exist_ok=True)
-            with atomic_file(out / "study_state.json") as tmp:
+            with atomic_file(out / STATE_FILE) as tmp:
                 tmp.write_text(
-                    dumps_json({"config_hash": config.hash, "n_rows": n_rows, "format": FORMAT_VERSION, "source": config.source})
+                    dumps_json(
+                        {
+                            "config_hash": config.hash,
+                            "n_rows": n_rows,
+                            "format": FORMAT_VERSION,
+                            "chunk_format": CHUNK_FORMAT,
+                            "source": config.source,
+                        }
+                    )
                     + "\n"
                 )
-        serial = len(list(_chunk_dir(out).glob("chunk_*.npz")))
     else:
         res = _empty_results(n_rows)
-        serial = 0
     n_resumed = int(res["done"].sum())
     mesh = _mesh()
     n_dev = mesh.devices.size
@@ -1193,29 +1612,18 @@ def run_study(
             rms, lo, hi = run_chunk(ctrl_all, refs_all, truth, idx, X, names, sd, plant, absolute, has_noise)
             rms, lo, hi = _gather(rms)[:n], _gather(lo)[:n], _gather(hi)[:n]
             K = Kvals[ctrl_of_row[local[:n]]] if Kvals is not None else np.full(n, np.nan)
-            res["rms_deg"][rows] = rms
-            res["n_saturated_low"][rows] = lo
-            res["n_saturated_high"][rows] = hi
-            res["K"][rows] = K
+            values = {"rms_deg": rms, "n_saturated_low": lo, "n_saturated_high": hi, "K": K}
+            for k, v in values.items():
+                res[k][rows] = v
             res["done"][rows] = True
             if out is not None and writer:
-                with atomic_file(_chunk_dir(out) / f"chunk_{serial:06d}.npz") as tmp:
-                    with open(tmp, "wb") as f:
-                        np.savez(
-                            f,
-                            rows=rows,
-                            rms_deg=rms.astype(np.float64),
-                            n_saturated_low=lo.astype(np.int64),
-                            n_saturated_high=hi.astype(np.int64),
-                            K=np.asarray(K, np.float64),
-                        )
-            serial += 1
+                _write_chunk(out, config, n_rows, rows, values)
             n_chunks += 1
             prog.update(n, f"{g.controller.name}/{g.reference.name}/{g.plant}{g.n_sub or ''}")
             if stop_after_chunks is not None and n_chunks >= stop_after_chunks:
                 raise KeyboardInterrupt(f"stopped after {n_chunks} chunks")
     columns = dict(table.columns)
-    for k in ("rms_deg", "n_saturated_low", "n_saturated_high", "K"):
+    for k in _RESULT_KEYS:
         columns[k] = res[k]
     return StudyResult(columns, n_rows - n_resumed, n_resumed, time.perf_counter() - t0)
 
@@ -1280,16 +1688,15 @@ def varied_columns(config: StudyConfig, columns: dict[str, np.ndarray]) -> list[
 def write_results(out: str | os.PathLike, config: StudyConfig, result: StudyResult, plots: bool = True) -> dict:
     """Write ``results.npz`` (every column), ``results.csv`` (the same, one
     row per trial), ``summary.json``, ``config.json`` and, if `plots`, PNG
-    figures to `out` (each file atomically). Returns the summary object."""
+    figures to `out` (each file atomically; the npz byte-reproducible).
+    Returns the summary object."""
     out = Path(out)
     cols = result.columns
     summary = {"config_hash": config.hash, "n_trials": int(cols["row"].size), "by_controller": summarise(cols)}
     if len(config.references) > 1:
         summary["by_controller_reference"] = summarise(cols, ("controller", "reference"))
     summary["varied"] = varied_columns(config, cols)
-    with atomic_file(out / "results.npz") as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **cols)
+    _write_npz(out / "results.npz", cols)
     names = list(cols)
     with atomic_file(out / "results.csv") as tmp:
         with open(tmp, "w", newline="") as f:

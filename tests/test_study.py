@@ -188,7 +188,7 @@ def test_resume_after_interrupt_loses_nothing(small, tmp_path):
     out = tmp_path / "run"
     with pytest.raises(KeyboardInterrupt):
         study.run_study(config, table, out, chunk_rows=10, progress=False, stop_after_chunks=2)
-    assert len(list((out / "chunks").glob("chunk_*.npz"))) == 2
+    assert len(list((out / "chunks").glob("rows_*.npz"))) == 2
     # resume with another chunk size: only the missing rows run
     res = study.run_study(config, table, out, chunk_rows=7, progress=False)
     assert res.n_resumed == 20 and res.n_run == table.n_rows - 20

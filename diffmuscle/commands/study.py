@@ -4,8 +4,9 @@ Writes to ``--out`` (default ``runs/study-<config name>``): ``chunks/`` and
 ``study_state.json`` (the checkpoint, after every chunk), then
 ``results.npz`` and ``results.csv`` (one row per trial: every factor,
 rms_deg, the saturation counts and K), ``summary.json`` (per controller n,
-mean, sd, median rms), ``config.json`` and ``plots/*.png``. Rerunning the
-same command resumes; a changed config is refused unless ``--restart``.
+mean, sd, median rms), ``config.json`` and ``plots/*.png``. Rerunning the same command resumes; a changed config is
+refused unless ``--restart``, which deletes only the study's own files. One
+run at a time per folder: ``study.lock`` (a second run exits 2).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def run(args) -> int:
     import jax
 
     from ..io import InputError
-    from ..study import build_table, format_summary, read_config, run_study, write_results
+    from ..study import build_table, format_summary, read_config, run_study
 
     if args.cpu_devices:
         from ..study import use_cpu_devices
@@ -81,11 +82,13 @@ def run(args) -> int:
         max_memory_mb=args.max_memory_mb,
         restart=args.restart,
         progress=not args.quiet,
+        write=True,  # the results too, while the folder is still locked
+        plots=not args.no_plots,
     )
     if result.n_resumed and not args.quiet:
         print(f"study: resumed {result.n_resumed} finished trials from {out / 'chunks'}", file=sys.stderr)
     if writer:
-        summary = write_results(out, config, result, plots=not args.no_plots)
+        summary = result.summary
         print(format_summary(summary["by_controller"]))
         if not args.quiet:
             print(f"study: {result.n_run} trials run in {result.seconds:.1f} s; results in {out}", file=sys.stderr)
