@@ -21,7 +21,9 @@ of the run and fails early with an `InputError` naming the key):
    ``NamedSharding``); after every chunk its results are written atomically
    to ``out_dir/chunks/``. A rerun resumes from the finished chunks; a
    changed config (its hash) is refused unless ``restart=True``.
-4. `summarise(columns)`: per controller n, mean, sd, median of rms_deg.
+4. `summarise(columns)`: per controller n, n_diverged, mean, sd, median of
+   rms_deg. A trial whose closed loop diverges (a non-finite rms) has
+   ``status`` ``diverged`` (else ``ok``) and an empty rms cell in the CSV.
 
 One run at a time per output folder (`study_lock`); a chunk is named by its
 row range and stamped with the config hash, and one that is truncated,
@@ -124,6 +126,7 @@ __all__ = [
     "StudyResult",
     "chunk_name",
     "summarise",
+    "csv_cells",
     "format_summary",
     "ERROR_KEYS",
     "LOAD_KEYS",
@@ -1061,9 +1064,11 @@ def _controller_gain(ctrl) -> Any:
 
 @dataclasses.dataclass
 class StudyResult:
-    """What `run_study` returns: the table's columns plus ``rms_deg`` (deg),
-    ``n_saturated_low``, ``n_saturated_high`` and ``K`` (NaN for a
-    compensator), and the run's timing (s). `summary` is `write_results`'s summary when
+    """What `run_study` returns: the table's columns plus ``status`` (``ok``,
+    or ``diverged`` where the closed loop gave a non-finite rms), ``rms_deg``
+    (deg; NaN where diverged), ``n_saturated_low``, ``n_saturated_high`` and
+    ``K`` (the controller gain; NaN where it does not apply: a compensator),
+    and the run's timing (s). `summary` is `write_results`'s summary when
     `run_study` wrote the results (``write=True``), else None."""
 
     columns: dict[str, np.ndarray]
@@ -1623,7 +1628,11 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
             if stop_after_chunks is not None and n_chunks >= stop_after_chunks:
                 raise KeyboardInterrupt(f"stopped after {n_chunks} chunks")
     columns = dict(table.columns)
-    for k in _RESULT_KEYS:
+    finite = np.isfinite(res["rms_deg"])
+    columns["status"] = np.where(finite, "ok", "diverged")
+    # a diverged trial's rms is missing, not a number: NaN here, an empty cell in the CSV
+    columns["rms_deg"] = np.where(finite, res["rms_deg"], np.nan)
+    for k in _RESULT_KEYS[1:]:
         columns[k] = res[k]
     return StudyResult(columns, n_rows - n_resumed, n_resumed, time.perf_counter() - t0)
 
@@ -1632,8 +1641,10 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
 
 
 def summarise(columns: dict[str, np.ndarray], by: tuple[str, ...] = ("controller",)) -> list[dict]:
-    """Per value of the `by` columns: n, n_finite, mean, sd (ddof 1), median,
-    min and max of ``rms_deg`` over the finite trials. Ordered as first seen."""
+    """Per value of the `by` columns: n (trials), n_finite and n_diverged
+    (trials whose rms is finite / is not), and the mean, sd (ddof 1),
+    median, min and max of ``rms_deg`` (deg) over the finite trials (None
+    where there are none). Ordered as first seen."""
     keys = np.stack([columns[b].astype(str) for b in by], axis=1)
     seen = []
     for row in map(tuple, keys):
@@ -1648,6 +1659,7 @@ def summarise(columns: dict[str, np.ndarray], by: tuple[str, ...] = ("controller
         entry.update(
             n=int(m.sum()),
             n_finite=int(fin.size),
+            n_diverged=int(m.sum() - fin.size),
             mean_deg=float(fin.mean()) if fin.size else None,
             sd_deg=float(fin.std(ddof=1)) if fin.size > 1 else None,
             median_deg=float(np.median(fin)) if fin.size else None,
@@ -1659,7 +1671,8 @@ def summarise(columns: dict[str, np.ndarray], by: tuple[str, ...] = ("controller
 
 
 def format_summary(summary: list[dict], by: tuple[str, ...] = ("controller",)) -> str:
-    """A plain-text table of `summarise`'s output."""
+    """A plain-text table of `summarise`'s output (diverged trials counted
+    after their row)."""
 
     def f(x):
         return "-" if x is None else f"{x:.3f}"
@@ -1667,12 +1680,25 @@ def format_summary(summary: list[dict], by: tuple[str, ...] = ("controller",)) -
     head = "".join(f"{b:<14}" for b in by) + f"{'n':>8} {'mean':>8} {'sd':>8} {'median':>8}  (rms, deg)"
     lines = [head]
     for e in summary:
-        bad = "" if e["n_finite"] == e["n"] else f"  ({e['n'] - e['n_finite']} non-finite)"
+        n_bad = e.get("n_diverged", e["n"] - e["n_finite"])
+        bad = f"  ({n_bad} diverged)" if n_bad else ""
         lines.append(
             "".join(f"{e[b]:<14}" for b in by) + f"{e['n']:>8} {f(e['mean_deg']):>8} {f(e['sd_deg']):>8} "
             f"{f(e['median_deg']):>8}{bad}"
         )
     return "\n".join(lines)
+
+
+def csv_cells(col: np.ndarray) -> np.ndarray:
+    """A column's CSV cells (strings): integers, booleans and strings as
+    they are, floats with 10 significant digits, and an empty cell for a
+    non-finite float (a diverged rms, a K that does not apply): the CSV
+    holds numbers or empty cells, never ``nan`` or ``inf``."""
+    if col.dtype.kind in "iuUb":
+        return col.astype(str)
+    col = np.asarray(col, np.float64)
+    finite = np.isfinite(col)
+    return np.where(finite, np.char.mod("%.10g", np.where(finite, col, 0.0)), "")
 
 
 def varied_columns(config: StudyConfig, columns: dict[str, np.ndarray]) -> list[str]:
@@ -1686,13 +1712,20 @@ def varied_columns(config: StudyConfig, columns: dict[str, np.ndarray]) -> list[
 
 
 def write_results(out: str | os.PathLike, config: StudyConfig, result: StudyResult, plots: bool = True) -> dict:
-    """Write ``results.npz`` (every column), ``results.csv`` (the same, one
-    row per trial), ``summary.json``, ``config.json`` and, if `plots`, PNG
-    figures to `out` (each file atomically; the npz byte-reproducible).
-    Returns the summary object."""
+    """Write ``results.npz`` (every column; NaN marks a missing float: the
+    rms of a diverged trial, K of a compensator), ``results.csv`` (the same,
+    one row per trial; an empty cell where the npz has NaN, see `csv_cells`),
+    ``summary.json`` (`summarise` per controller, ``n_diverged`` in all),
+    ``config.json`` and, if `plots`, PNG figures to `out` (each file
+    atomically; the npz byte-reproducible). Returns the summary object."""
     out = Path(out)
     cols = result.columns
-    summary = {"config_hash": config.hash, "n_trials": int(cols["row"].size), "by_controller": summarise(cols)}
+    summary = {
+        "config_hash": config.hash,
+        "n_trials": int(cols["row"].size),
+        "n_diverged": int(np.sum(~np.isfinite(cols["rms_deg"]))),
+        "by_controller": summarise(cols),
+    }
     if len(config.references) > 1:
         summary["by_controller_reference"] = summarise(cols, ("controller", "reference"))
     summary["varied"] = varied_columns(config, cols)
@@ -1704,18 +1737,13 @@ def write_results(out: str | os.PathLike, config: StudyConfig, result: StudyResu
             n = cols["row"].size
             block = 100_000
             for i in range(0, n, block):
-                parts = [
-                    cols[k][i : i + block].astype(str)
-                    if cols[k].dtype.kind in "iUb"
-                    else np.char.mod("%.10g", cols[k][i : i + block])
-                    for k in names
-                ]
+                parts = [csv_cells(cols[k][i : i + block]) for k in names]
                 lines = parts[0]
                 for p in parts[1:]:
                     lines = np.char.add(np.char.add(lines, ","), p)
                 f.write("\n".join(lines.tolist()) + "\n")
     with atomic_file(out / "summary.json") as tmp:
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     with atomic_file(out / "config.json") as tmp:
         tmp.write_text(dumps_json({"source": config.source, "hash": config.hash, "model": config.model_dict}) + "\n")
     if plots:

@@ -3,11 +3,13 @@ row range and stamped with the config hash, validated on load (truncated,
 corrupt, foreign chunks named and run again); one run per folder (the lock
 file, a stale lock taken over); ``--restart`` deleting only the study's own
 files; kill -9 and resume byte-identical to an uninterrupted run (a real
-subprocess)."""
+subprocess); diverged trials as a status and empty cells, never nan/inf."""
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import os
 import shutil
 import signal
@@ -373,3 +375,53 @@ def test_sigkill_and_resume_is_byte_identical(tmp_path):
     assert "results.csv" in a and "results.npz" in a and study.LOCK_FILE not in b
     for name in a:
         assert a[name][1] == b[name][1], f"{name} differs"
+
+
+# --------------------------------------------------------------------------- diverged trials
+
+
+def test_diverged_rows_have_a_status_and_empty_cells(full, tmp_path, monkeypatch):
+    """Issue: a diverged row wrote inf, a compensator row nan for K. Rows of
+    the larger load diverge here (inf for the compensator, nan for the PID),
+    by a wrapper around the compiled closed loop."""
+    config, table, rms = full
+    real = study._get_run_chunk()
+
+    def diverging(ctrl_all, refs_all, truth, idx, X, *rest):
+        r, lo, hi = real(ctrl_all, refs_all, truth, idx, X, *rest)
+        big = np.asarray(X)[:, 0] == 300.0  # X's first column is C_deg_per_Nm
+        bad = np.inf if study._controller_gain(ctrl_all) is None else np.nan
+        return np.where(big, bad, np.asarray(r)), lo, hi
+
+    monkeypatch.setattr(study, "_RUN_CHUNK", diverging)
+    out = tmp_path / "d"
+    res = run(config, out, write=True, plots=True)
+    c = res.columns
+    big = c["C_deg_per_Nm"] == 300.0
+    assert list(np.unique(c["status"][big])) == ["diverged"] and list(np.unique(c["status"][~big])) == ["ok"]
+    assert np.all(np.isnan(c["rms_deg"][big])) and np.array_equal(c["rms_deg"][~big], rms[~big])
+    s = res.summary
+    assert s["n_diverged"] == 8 and [e["n_diverged"] for e in s["by_controller"]] == [4, 4]
+    assert [e["n_finite"] for e in s["by_controller"]] == [4, 4]
+    assert "(4 diverged)" in study.format_summary(s["by_controller"])
+    summary_text = (out / "summary.json").read_text()
+    assert "NaN" not in summary_text and "Infinity" not in summary_text
+    with open(out / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == table.n_rows
+    for r in rows:
+        for k, v in r.items():
+            assert v.lower() not in ("nan", "inf", "-inf", "infinity"), (k, v)
+            if k in ("rms_deg", "K") and v:
+                assert math.isfinite(float(v))
+        assert (r["rms_deg"] == "") == (r["status"] == "diverged")
+        assert (r["K"] == "") == (r["controller_kind"] == "compensator")
+        if r["controller_kind"] == "pid":
+            assert float(r["K"]) == 0.02
+    text = (out / "results.csv").read_text().lower()
+    assert "nan" not in text and "inf" not in text
+    # a resume reads the diverged rows back from their chunks: the same files
+    first = (out / "results.csv").read_bytes()
+    monkeypatch.setattr(study, "_RUN_CHUNK", None)
+    res2 = run(config, out, write=True, plots=False)
+    assert res2.n_run == 0 and (out / "results.csv").read_bytes() == first

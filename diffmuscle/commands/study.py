@@ -3,8 +3,10 @@
 Writes to ``--out`` (default ``runs/study-<config name>``): ``chunks/`` and
 ``study_state.json`` (the checkpoint, after every chunk), then
 ``results.npz`` and ``results.csv`` (one row per trial: every factor,
-rms_deg, the saturation counts and K), ``summary.json`` (per controller n,
-mean, sd, median rms), ``config.json`` and ``plots/*.png``. Rerunning the same command resumes; a changed config is
+status ``ok``/``diverged``, rms_deg, the saturation counts and K; empty
+cells where a value is missing or does not apply), ``summary.json`` (per
+controller n, n_diverged, mean, sd, median rms), ``config.json`` and
+``plots/*.png``. Rerunning the same command resumes; a changed config is
 refused unless ``--restart``, which deletes only the study's own files. One
 run at a time per folder: ``study.lock`` (a second run exits 2).
 """
