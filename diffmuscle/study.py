@@ -1297,18 +1297,21 @@ def _load_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool,
         else:
             continue  # not ours: left alone
         if isinstance(got, str):
-            bad.append(f"{f}: {got}")
-            if writer and f.is_file() and not f.is_symlink():
-                _remove(f)
+            bad.append((f, got))
             continue
         rows, values = got
         for k in _RESULT_KEYS:
             res[k][rows] = values[k]
         res["done"][rows] = True
-    for line in bad[:_MAX_NAMED]:
-        _warn(f"{line}; ignoring it, its rows run again")
+    for i, (f, why) in enumerate(bad):
+        if writer and f.is_file() and not f.is_symlink():
+            _remove(f)  # ours by its name; its rows get a new chunk if no other chunk holds them
+        if i < _MAX_NAMED:
+            m = _CHUNK_RE.fullmatch(f.name)
+            covered = m is not None and int(m.group(2)) < n_rows and res["done"][int(m.group(1)) : int(m.group(2)) + 1].all()
+            _warn(f"{f}: {why}; " + ("deleted (its rows are in other chunks)" if covered else "deleted, its rows run again"))
     if len(bad) > _MAX_NAMED:
-        _warn(f"and {len(bad) - _MAX_NAMED} more unusable chunks in {cdir}; their rows run again")
+        _warn(f"and {len(bad) - _MAX_NAMED} more unusable chunks in {cdir}; deleted, their rows run again")
     return res
 
 

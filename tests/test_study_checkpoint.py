@@ -188,6 +188,20 @@ def test_old_serial_chunk_is_ignored_with_a_warning(full, tmp_path, capsys):
     np.testing.assert_array_equal(res.columns["rms_deg"], rms)
 
 
+def test_bad_chunk_over_rows_held_elsewhere_runs_nothing(full, tmp_path, capsys):
+    config, _, rms = full
+    out = tmp_path / "d"
+    run(config, out)
+    stray = out / "chunks" / study.chunk_name(0, 1)  # e.g. `truncate -s 0` on a name that was not there
+    stray.write_bytes(b"")
+    capsys.readouterr()
+    res = run(config, out)
+    err = capsys.readouterr().err
+    assert str(stray) in err and "its rows are in other chunks" in err
+    assert res.n_run == 0 and not stray.exists() and chunk_names(out) == NAMES
+    np.testing.assert_array_equal(res.columns["rms_deg"], rms)
+
+
 def test_many_bad_chunks_are_counted_not_listed(tmp_path, capsys):
     config = tiny(draws=12)  # 48 rows
     out = tmp_path / "d"
