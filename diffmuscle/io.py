@@ -4,17 +4,40 @@ Every check raises `InputError` naming the file, trial, field or row. Every
 write is atomic: a file is written to a temporary name and renamed; a folder
 is built as a temporary sibling and renamed into place, so a failed run
 leaves nothing half-written.
+
+Files are UTF-8 (a byte-order mark, as spreadsheets write it, is accepted);
+a JSON object may not repeat a key. Limits on reading, checked before a file
+is parsed or a value used (README, "Limits on input"):
+
+- sizes: a JSON file at most `MAX_JSON_BYTES` (8 MiB), nested at most
+  `MAX_JSON_DEPTH` (32) levels; a CSV file at most `MAX_CSV_BYTES` (64 MiB);
+- curves: at most `MAX_KNOTS` (1000) knots each (recruitment, f_angle,
+  piecewise f_velocity);
+- values (far outside any muscle the model describes; they refuse what
+  would overflow a simulation, such as a compliance of 1e-310, a stiffness
+  of 1e310 N*m/deg): `T_sp_s` in [1e-4, 10] s; angles (knots, `phi_nom_deg`,
+  CSV angles) within +-`MAX_ABS_ANGLE_DEG` (1e4 deg); torques (f_angle
+  knots, `M_p0_Nm`, CSV torques) within +-`MAX_ABS_TORQUE_NM` (1e4 N*m);
+  pulse widths (knots, CSV) at most `MAX_PULSE_WIDTH_US` (1e5 us);
+  compliances (`C_p_deg_per_Nm`, a load's `C_deg_per_Nm`) at least
+  `MIN_COMPLIANCE_DEG_PER_NM` (1e-3 deg/(N*m)); `h2_s_per_deg` and
+  `h3_s_per_deg` within +-`MAX_ABS_SLOPE_S_PER_DEG` (10 s/deg); a piecewise
+  factor at most `MAX_VELOCITY_FACTOR` (10); a load's `f_n_hz` and `zeta`
+  at most `MAX_LOAD_F_N_HZ` (1e3 Hz) and `MAX_LOAD_ZETA` (1e3); a plant's
+  `n_sub` at most `MAX_N_SUB` (1000).
 """
 
 from __future__ import annotations
 
 import contextlib
 import csv
+import io as _stdio
 import json
 import math
 import os
 import re
 import shutil
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -40,10 +63,32 @@ __all__ = [
     "shipped_params",
     "shipped_params_path",
     "read_reference_csv",
+    "read_json",
+    "MAX_JSON_BYTES",
+    "MAX_CSV_BYTES",
+    "MAX_KNOTS",
 ]
 
 CSV_COLUMNS = ("t_s", "pulse_width_us", "angle_deg", "torque_Nm")
 _T_TOL = 1e-6  # s: how far a row's t_s may sit from k*T_sp (CSV rounding)
+
+# Limits on reading (module docstring). A parameter file of 2e6 knots took
+# over 10 minutes and 7.5 GB before any check ran: sizes are refused first.
+MAX_JSON_BYTES = 8 * 2**20  # a parameter set of 1000-knot curves is about 60 kB
+MAX_JSON_DEPTH = 32  # MODEL.md's formats nest 3 levels
+MAX_CSV_BYTES = 64 * 2**20  # about 10^6 samples: a day of recording at 10 Hz
+MAX_KNOTS = 1000
+T_SP_RANGE_S = (1e-4, 10.0)
+MAX_ABS_ANGLE_DEG = 1e4
+MAX_ABS_TORQUE_NM = 1e4
+MAX_PULSE_WIDTH_US = 1e5
+MIN_COMPLIANCE_DEG_PER_NM = 1e-3
+MAX_ABS_SLOPE_S_PER_DEG = 10.0
+MAX_VELOCITY_FACTOR = 10.0
+MAX_LOAD_F_N_HZ = 1e3
+MAX_LOAD_ZETA = 1e3
+MAX_N_SUB = 1000
+_MAX_NAME = 200  # characters of a trial name
 
 
 class InputError(ValueError):
@@ -108,7 +153,118 @@ def dumps_json(obj: Any) -> str:
     return re.sub(r"\[\s+([-0-9.eE+,\s]+?)\s+\]", lambda m: "[" + re.sub(r",\s+", ", ", m.group(1)) + "]", text)
 
 
+# --------------------------------------------------------------------------- reading files
+
+
+def _short(x: Any, limit: int = 60) -> str:
+    """``repr(x)`` cut to `limit` characters, for messages (a value may be a
+    megabyte-long list)."""
+    text = repr(x)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _read_text(path: Path, limit: int, what: str, where: str | None = None) -> str:
+    """The text of a UTF-8 file (a leading byte-order mark dropped).
+
+    The file must be a regular file of at most `limit` bytes; both are
+    checked before it is read. Messages start with `where` (default the
+    path) and name `what` the file should be; they never quote its content.
+    """
+    where = str(path) if where is None else where
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:
+        raise InputError(f"{where}: no such file" if where == str(path) else f"{where}: file {path} not found") from None
+    except OSError as e:
+        raise InputError(f"{where}: cannot read {path}: {e.strerror}") from None
+    if stat.S_ISDIR(info.st_mode):
+        raise InputError(f"{where}: {path} is a folder, expected {what}")
+    if not stat.S_ISREG(info.st_mode):
+        # a FIFO or a device would block or never end
+        raise InputError(f"{where}: {path} is not a regular file, expected {what}")
+    if info.st_size > limit:
+        raise InputError(f"{where}: {path} has {info.st_size} bytes, more than the {limit} bytes allowed for {what}")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
+    except OSError as e:
+        raise InputError(f"{where}: cannot read {path}: {e.strerror}") from None
+    if len(data) > limit:  # it grew while being read
+        raise InputError(f"{where}: {path} has more than the {limit} bytes allowed for {what}")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        raise InputError(f"{where}: {path} is not UTF-8 text (invalid byte at offset {e.start}, line {line})") from None
+
+
+class _DuplicateKey(Exception):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
+    d = {}
+    for key, value in pairs:
+        if key in d:
+            raise _DuplicateKey(key)
+        d[key] = value
+    return d
+
+
+def _depth(x: Any) -> int:
+    """Nesting depth of decoded JSON (a scalar is 0), without recursion."""
+    deepest, stack = 0, [(x, 0)]
+    while stack:
+        node, level = stack.pop()
+        if isinstance(node, dict):
+            node = node.values()
+        elif not isinstance(node, list):
+            continue
+        deepest = max(deepest, level + 1)
+        stack.extend((child, level + 1) for child in node)
+    return deepest
+
+
+def read_json(path: str | os.PathLike, what: str = "a JSON file") -> Any:
+    """Read a JSON file under the module's limits: at most `MAX_JSON_BYTES`,
+    UTF-8 (a BOM is accepted), no key repeated within an object, nested at
+    most `MAX_JSON_DEPTH` levels. Raises `InputError` naming the file (and
+    the line, column or key)."""
+    path = Path(path)
+    text = _read_text(path, MAX_JSON_BYTES, what)
+    try:
+        d = json.loads(text, object_pairs_hook=_unique_keys)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: invalid JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
+    except _DuplicateKey as e:
+        raise InputError(f"{path}: duplicate key {_short(e.args[0])} in one JSON object") from None
+    except RecursionError:
+        raise InputError(f"{path}: JSON nested too deeply (at most {MAX_JSON_DEPTH} levels)") from None
+    except ValueError as e:  # e.g. an integer of more than 4300 digits
+        raise InputError(f"{path}: invalid JSON: {e}") from None
+    if _depth(d) > MAX_JSON_DEPTH:
+        raise InputError(f"{path}: JSON nested too deeply (at most {MAX_JSON_DEPTH} levels)")
+    return d
+
+
+def _read_csv_rows(path: Path, what: str, where: str | None = None) -> list[list[str]]:
+    """The rows of a CSV file read under the module's limits (`_read_text`)."""
+    where = str(path) if where is None else where
+    reader = csv.reader(_stdio.StringIO(_read_text(path, MAX_CSV_BYTES, what, where), newline=""))
+    try:
+        return list(reader)
+    except csv.Error as e:  # a field over csv.field_size_limit(), a NUL byte, ...
+        raise InputError(f"{where}: {path}: line {reader.line_num}: not valid CSV ({e})") from None
+
+
 # --------------------------------------------------------------------------- validation helpers
+
+
+def _as_float(x: int | float) -> float:
+    try:
+        return float(x)
+    except OverflowError:  # an integer beyond the float range
+        return math.inf
 
 
 class _Where:
@@ -135,8 +291,11 @@ class _Where:
         name = f"{field}.{key}" if field else key
         x = d[key]
         if isinstance(x, bool) or not isinstance(x, (int, float)):
-            raise self.err(name, f"must be a number, got {x!r}")
-        x = float(x)
+            raise self.err(name, f"must be a number, got {_short(x)}")
+        try:
+            x = float(x)
+        except OverflowError:  # an integer beyond the float range
+            raise self.err(name, "must be finite, got an integer beyond the float range") from None
         if not math.isfinite(x):
             raise self.err(name, f"must be finite, got {x}")
         if lo is not None and (x <= lo if lo_open else x < lo):
@@ -145,14 +304,23 @@ class _Where:
             raise self.err(name, f"must be {'<' if hi_open else '<='} {hi}, got {x}")
         return x
 
-    def numbers(self, d: dict, key: str, field: str, min_len: int = 2) -> np.ndarray:
+    def numbers(self, d: dict, key: str, field: str, min_len: int = 2, lo=None, hi=None) -> np.ndarray:
+        """A list of `min_len` to `MAX_KNOTS` finite numbers in [lo, hi]."""
         name = f"{field}.{key}"
         xs = d[key]
         if not isinstance(xs, list) or len(xs) < min_len:
             raise self.err(name, f"must be a list of at least {min_len} numbers")
+        if len(xs) > MAX_KNOTS:
+            raise self.err(name, f"{len(xs)} knots, more than the {MAX_KNOTS} allowed")
         for i, x in enumerate(xs):
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
-                raise self.err(f"{name}[{i}]", f"must be a finite number, got {x!r}")
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(_as_float(x)):
+                raise self.err(f"{name}[{i}]", f"must be a finite number, got {_short(x)}")
+            if (lo is not None and x < lo) or (hi is not None and x > hi):
+                if lo is None or hi is None:
+                    want = f"be <= {hi:g}" if lo is None else f"be >= {lo:g}"
+                else:
+                    want = f"lie in [{lo:g}, {hi:g}]"
+                raise self.err(f"{name}[{i}]", f"must {want}, got {float(x):g}")
         return np.asarray(xs, dtype=float)
 
     def increasing(self, xs: np.ndarray, name: str):
@@ -178,11 +346,11 @@ def params_from_dict(d: Any, source: str = "<parameters>") -> MuscleParams:
     """
     w = _Where(source)
     w.obj(d, "parameters", {"T_sp_s", "a", "recruitment", "f_angle", "f_velocity", "passive"}, {"fit"})
-    T = w.number(d, "T_sp_s", "", lo=0)
+    T = w.number(d, "T_sp_s", "", lo=T_SP_RANGE_S[0], hi=T_SP_RANGE_S[1], lo_open=False, hi_open=False)
     a = w.number(d, "a", "", lo=0, hi=1)
 
     rc = w.obj(d["recruitment"], "recruitment", {"pulse_width_us", "u"})
-    pw = w.numbers(rc, "pulse_width_us", "recruitment")
+    pw = w.numbers(rc, "pulse_width_us", "recruitment", hi=MAX_PULSE_WIDTH_US)
     u = w.numbers(rc, "u", "recruitment")
     if pw.shape != u.shape:
         raise w.err("recruitment", f"pulse_width_us has {pw.size} knots, u has {u.size}")
@@ -198,8 +366,8 @@ def params_from_dict(d: Any, source: str = "<parameters>") -> MuscleParams:
         raise w.err("recruitment.u", f"must run from 0 at threshold to 1 at saturation, got {u[0]} .. {u[-1]}")
 
     fa = w.obj(d["f_angle"], "f_angle", {"angle_deg", "torque_Nm"})
-    ang = w.numbers(fa, "angle_deg", "f_angle")
-    tq = w.numbers(fa, "torque_Nm", "f_angle")
+    ang = w.numbers(fa, "angle_deg", "f_angle", lo=-MAX_ABS_ANGLE_DEG, hi=MAX_ABS_ANGLE_DEG)
+    tq = w.numbers(fa, "torque_Nm", "f_angle", hi=MAX_ABS_TORQUE_NM)
     if ang.shape != tq.shape:
         raise w.err("f_angle", f"angle_deg has {ang.size} knots, torque_Nm has {tq.size}")
     w.increasing(ang, "f_angle.angle_deg")
@@ -217,7 +385,7 @@ def params_from_dict(d: Any, source: str = "<parameters>") -> MuscleParams:
     w.obj(fvd, "f_velocity", req, opt)
     if kind == "piecewise":
         vk = w.numbers(fvd, "velocity_deg_per_s", "f_velocity")
-        fk = w.numbers(fvd, "factor", "f_velocity")
+        fk = w.numbers(fvd, "factor", "f_velocity", hi=MAX_VELOCITY_FACTOR)
         if vk.shape != fk.shape:
             raise w.err("f_velocity", "velocity_deg_per_s and factor differ in length")
         if vk[0] < 0:
@@ -228,8 +396,9 @@ def params_from_dict(d: Any, source: str = "<parameters>") -> MuscleParams:
         fvel = PiecewiseVelocity(vk, fk)
     else:
         h1 = w.number(fvd, "h1", "f_velocity", lo=0, hi=1)
-        h2 = w.number(fvd, "h2_s_per_deg", "f_velocity")
-        h3 = w.number(fvd, "h3_s_per_deg", "f_velocity") if "h3_s_per_deg" in fvd else None
+        slope = dict(lo=-MAX_ABS_SLOPE_S_PER_DEG, hi=MAX_ABS_SLOPE_S_PER_DEG, lo_open=False, hi_open=False)
+        h2 = w.number(fvd, "h2_s_per_deg", "f_velocity", **slope)
+        h3 = w.number(fvd, "h3_s_per_deg", "f_velocity", **slope) if "h3_s_per_deg" in fvd else None
         if kind == "two_line":
             if h3 <= h2:
                 raise w.err("f_velocity.h3_s_per_deg", f"must exceed h2_s_per_deg ({h2}) so the lines meet at v > 0, got {h3}")
@@ -240,7 +409,13 @@ def params_from_dict(d: Any, source: str = "<parameters>") -> MuscleParams:
             fvel = Dynamic(h1, h2, tau, thr, h3)
 
     ps = w.obj(d["passive"], "passive", {"M_p0_Nm", "C_p_deg_per_Nm"})
-    passive = Passive(w.number(ps, "M_p0_Nm", "passive"), w.number(ps, "C_p_deg_per_Nm", "passive", lo=0))
+    if isinstance(ps["C_p_deg_per_Nm"], (int, float)) and not isinstance(ps["C_p_deg_per_Nm"], bool):
+        # kept apart from the floor below so that 0 and negative values read "must be > 0"
+        w.number(ps, "C_p_deg_per_Nm", "passive", lo=0)
+    passive = Passive(
+        w.number(ps, "M_p0_Nm", "passive", lo=-MAX_ABS_TORQUE_NM, hi=MAX_ABS_TORQUE_NM, lo_open=False, hi_open=False),
+        w.number(ps, "C_p_deg_per_Nm", "passive", lo=MIN_COMPLIANCE_DEG_PER_NM, lo_open=False),
+    )
     return MuscleParams(T, a, Recruitment(pw, u), FAngle(ang, tq), fvel, passive)
 
 
@@ -280,20 +455,10 @@ def params_to_dict(params: MuscleParams, fit: dict | None = None) -> dict:
     return d
 
 
-def _load_json(path: Path) -> Any:
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: invalid JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
-
-
 def read_param_file(path: str | os.PathLike) -> tuple[MuscleParams, dict | None]:
     """Read a parameter JSON file: the parameters and its ``fit`` block (or None)."""
     path = Path(path)
-    d = _load_json(path)
+    d = read_json(path, "a parameter JSON file")
     params = params_from_dict(d, str(path))
     return params, d.get("fit")
 
@@ -339,8 +504,19 @@ def validate_load(spec: Any, w: _Where, field: str) -> dict:
         w.number(spec, k, field, lo=0 if k in positive else None)
     if "B_Nm_s_per_deg" in spec:
         w.number(spec, "B_Nm_s_per_deg", field, lo=0)
+    # the limits of reading (module docstring), after the sign checks above so
+    # that 0 or a negative value still reads "must be > 0"
+    limits = {
+        "C_deg_per_Nm": dict(lo=MIN_COMPLIANCE_DEG_PER_NM, lo_open=False),
+        "zeta": dict(hi=MAX_LOAD_ZETA, hi_open=False),
+        "f_n_hz": dict(hi=MAX_LOAD_F_N_HZ, hi_open=False),
+        "phi_nom_deg": dict(lo=-MAX_ABS_ANGLE_DEG, hi=MAX_ABS_ANGLE_DEG, lo_open=False, hi_open=False),
+    }
+    for k, bounds in limits.items():
+        if k in spec:
+            w.number(spec, k, field, **bounds)
     if "transform" in spec and spec["transform"] not in ("impulse", "gain_matched"):
-        raise w.err(f"{field}.transform", f"must be impulse or gain_matched, got {spec['transform']!r}")
+        raise w.err(f"{field}.transform", f"must be impulse or gain_matched, got {_short(spec['transform'])}")
     if "l1" in spec and abs(1.0 - spec["l1"] - spec["l2"]) < 1e-15:
         raise w.err(field, "l1 + l2 = 1: the discrete load has no static equilibrium")
     return spec
@@ -349,19 +525,16 @@ def validate_load(spec: Any, w: _Where, field: str) -> dict:
 def validate_plant(spec: Any, w: _Where, field: str) -> dict:
     w.obj(spec, field, {"kind"}, {"n_sub"})
     if spec["kind"] not in ("discrete", "continuous"):
-        raise w.err(f"{field}.kind", f"must be discrete or continuous, got {spec['kind']!r}")
-    if "n_sub" in spec and (not isinstance(spec["n_sub"], int) or isinstance(spec["n_sub"], bool) or spec["n_sub"] < 1):
-        raise w.err(f"{field}.n_sub", f"must be a positive integer, got {spec['n_sub']!r}")
+        raise w.err(f"{field}.kind", f"must be discrete or continuous, got {_short(spec['kind'])}")
+    n_sub = spec.get("n_sub", 1)
+    if not isinstance(n_sub, int) or isinstance(n_sub, bool) or not 1 <= n_sub <= MAX_N_SUB:
+        raise w.err(f"{field}.n_sub", f"must be an integer from 1 to {MAX_N_SUB}, got {_short(n_sub)}")
     return spec
 
 
 def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: bool = False) -> dict[str, np.ndarray]:
     label = f"{path} (trial {name!r})"
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.reader(f))
-    except FileNotFoundError:
-        raise InputError(f"{where}: file {path} not found") from None
+    rows = _read_csv_rows(path, "a trial CSV file", where)
     if not rows:
         raise InputError(f"{label}: empty file (expected a header t_s, pulse_width_us|u, angle_deg, torque_Nm)")
     header = [h.strip() for h in rows[0]]
@@ -393,6 +566,14 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: b
     if bad[0].size:
         r, j = int(bad[0][0]), int(bad[1][0])
         raise InputError(f"{label}: line {r + 2} (sample {r}), column {needed[j]}: {data[r, j]} (NaN or infinite)")
+    for j, bound, unit in ((2, MAX_ABS_ANGLE_DEG, "deg"), (3, MAX_ABS_TORQUE_NM, "N*m")):
+        # NaN (an empty cell under allow_nan) compares False: it is not out of range
+        far = np.nonzero(np.abs(data[:, j]) > bound)[0]
+        if far.size:
+            r = int(far[0])
+            raise InputError(
+                f"{label}: line {r + 2} (sample {r}), column {needed[j]}: {data[r, j]:g} is beyond +-{bound:g} {unit}"
+            )
     k = np.arange(data.shape[0])
     off = np.nonzero(np.abs(data[:, 0] - k * T_sp) > _T_TOL)[0]
     if off.size:
@@ -403,6 +584,12 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: b
         if neg.size:
             r = int(neg[0])
             raise InputError(f"{label}: line {r + 2} (sample {r}), column pulse_width_us: {data[r, 1]} < 0")
+        long = np.nonzero(data[:, 1] > MAX_PULSE_WIDTH_US)[0]
+        if long.size:
+            r = int(long[0])
+            raise InputError(
+                f"{label}: line {r + 2} (sample {r}), column pulse_width_us: {data[r, 1]:g} > {MAX_PULSE_WIDTH_US:g} us"
+            )
     else:
         out = np.nonzero((data[:, 1] < 0) | (data[:, 1] > 1))[0]
         if out.size:
@@ -420,11 +607,7 @@ def read_reference_csv(path: str | os.PathLike, T_sp_s: float, value_columns: tu
     column held them.
     """
     path = Path(path)
-    try:
-        with open(path, newline="") as f:
-            rows = list(csv.reader(f))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
+    rows = _read_csv_rows(path, "a reference CSV file")
     wanted = " or ".join(value_columns)
     if not rows:
         raise InputError(f"{path}: empty file (expected a header t_s, {wanted})")
@@ -441,9 +624,11 @@ def read_reference_csv(path: str | os.PathLike, T_sp_s: float, value_columns: tu
         try:
             t, x = float(row[it]), float(row[iv])
         except ValueError:
-            raise InputError(f"{where}: not a number: {row!r}") from None
+            raise InputError(f"{where}: not a number: {_short(row)}") from None
         if not (math.isfinite(t) and math.isfinite(x)):
             raise InputError(f"{where}: NaN or infinite value")
+        if abs(x) > MAX_ABS_ANGLE_DEG:
+            raise InputError(f"{where}: {present[0]} = {x:g} is beyond +-{MAX_ABS_ANGLE_DEG:g}")
         if abs(t - r * T_sp_s) > _T_TOL:
             raise InputError(f"{where}: t_s = {t} but must be at k*T_sp = {r * T_sp_s:g} s")
         values.append(x)
@@ -463,10 +648,10 @@ def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None, allo
     """
     folder = Path(folder)
     jpath = folder / "experiment.json"
-    d = _load_json(jpath)
+    d = read_json(jpath, "an experiment.json file")
     w = _Where(str(jpath))
     w.obj(d, "experiment", {"T_sp_s", "trials"})
-    T = w.number(d, "T_sp_s", "", lo=0)
+    T = w.number(d, "T_sp_s", "", lo=T_SP_RANGE_S[0], hi=T_SP_RANGE_S[1], lo_open=False, hi_open=False)
     if T_sp_s is not None and abs(T - T_sp_s) > 1e-12:
         raise InputError(f"{jpath}: T_sp_s = {T} s disagrees with the parameters' T_sp_s = {T_sp_s} s")
     if not isinstance(d["trials"], list) or not d["trials"]:
@@ -474,13 +659,20 @@ def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None, allo
     trials, names = [], set()
     for i, td in enumerate(d["trials"]):
         name = td.get("name", f"#{i}") if isinstance(td, dict) else f"#{i}"
+        if not isinstance(name, str) or not name.strip() or len(name) > _MAX_NAME or not name.isprintable():
+            # messages name trials by their name: it must print on one line
+            raise w.err(
+                f"trials[{i}].name", f"must be a non-empty string of at most {_MAX_NAME} printable characters, got {_short(name)}"
+            )
         field = f"trials[{i}] ({name})"
         w.obj(td, field, {"name", "protocol", "file"}, {"load", "plant"})
+        if not isinstance(td["file"], str):
+            raise w.err(f"{field}.file", f"must be a string (a CSV file name in the folder), got {_short(td['file'])}")
         if name in names:
             raise w.err(field, f"duplicate trial name {name!r}")
         names.add(name)
         if td["protocol"] not in PROTOCOLS:
-            raise w.err(f"{field}.protocol", f"must be one of {', '.join(PROTOCOLS)}, got {td['protocol']!r}")
+            raise w.err(f"{field}.protocol", f"must be one of {', '.join(PROTOCOLS)}, got {_short(td['protocol'])}")
         if td["protocol"] == "load" and "load" not in td:
             raise w.err(field, "a load trial needs a load")
         if td["protocol"] != "load" and "load" in td:

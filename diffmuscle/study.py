@@ -91,7 +91,16 @@ from typing import Any
 
 import numpy as np
 
-from .io import InputError, atomic_dir, atomic_file, dumps_json, params_from_dict, read_reference_csv, shipped_params_path
+from .io import (
+    InputError,
+    atomic_dir,
+    atomic_file,
+    dumps_json,
+    params_from_dict,
+    read_json,
+    read_reference_csv,
+    shipped_params_path,
+)
 
 __all__ = [
     "StudyConfig",
@@ -507,10 +516,7 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
     base = Path(base_dir)
     _check_keys(source, "config", d, _TOP_KEYS)
     model_name, model_path = _resolve_model(source, d.get("model"), base)
-    try:
-        model_dict = json.loads(model_path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"{model_path}: invalid JSON at line {e.lineno}: {e.msg}") from None
+    model_dict = read_json(model_path, "a parameter JSON file")
     params_from_dict(model_dict, str(model_path))  # validates; raises InputError
     model_dict = {k: v for k, v in model_dict.items() if k != "fit"}
     T_sp = float(model_dict["T_sp_s"])
@@ -617,12 +623,7 @@ def read_config(path: str | os.PathLike) -> StudyConfig:
     """Read and validate a study config JSON file (relative paths in it are
     relative to its folder)."""
     path = Path(path)
-    try:
-        d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: invalid JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
+    d = read_json(path, "a study config JSON file")
     return parse_config(d, str(path), path.parent)
 
 
