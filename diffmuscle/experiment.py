@@ -8,6 +8,7 @@ trials. Reading and writing them is `diffmuscle.io`; this module has no I/O.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any
 
 import jax.numpy as jnp
@@ -18,7 +19,16 @@ from .params import MuscleParams
 from .plant import AbstractPlant, ContinuousPlant, DiscretePlant
 from .simulate import simulate_imposed, simulate_load
 
-__all__ = ["PROTOCOLS", "Trial", "Experiment", "load_from_spec", "plant_from_spec", "simulate_trial", "simulate_experiment"]
+__all__ = [
+    "PROTOCOLS",
+    "Trial",
+    "Experiment",
+    "load_from_spec",
+    "plant_from_spec",
+    "simulate_trial",
+    "simulate_experiment",
+    "non_finite_samples",
+]
 
 PROTOCOLS = ("isometric", "imposed", "load")
 
@@ -110,11 +120,18 @@ class Experiment:
 
 def simulate_trial(params: MuscleParams, trial: Trial, plant: AbstractPlant | None = None) -> Trial:
     """Simulate a trial with its own inputs; returns it with the simulated
-    torque and (load trials) angle. `plant` overrides the trial's own plant."""
+    torque and (load trials) angle. `plant` overrides the trial's own plant.
+
+    A warning of the simulation (a `StabilityWarning`) is issued again with
+    the trial's name in front, so that a user of many trials knows which."""
     u = trial.recruitment(params)
     if trial.protocol == "load":
         chosen = plant if plant is not None else plant_from_spec(trial.plant)
-        out = simulate_load(params, trial.load_model(), u, chosen)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            out = simulate_load(params, trial.load_model(), u, chosen)
+        for w in caught:
+            warnings.warn(f"trial {trial.name!r}: {w.message}", w.category, stacklevel=2)
         angle = np.asarray(out.angle_deg, dtype=float)
     else:
         out = simulate_imposed(params, jnp.asarray(trial.angle_deg), u)
@@ -128,3 +145,21 @@ def simulate_experiment(params: MuscleParams, experiment: Experiment, plant: Abs
     if not np.isclose(float(params.T_sp_s), experiment.T_sp_s, rtol=0, atol=1e-12):
         raise ValueError(f"T_sp_s disagrees: parameters {float(params.T_sp_s)} s, experiment {experiment.T_sp_s} s")
     return Experiment(experiment.T_sp_s, tuple(simulate_trial(params, t, plant) for t in experiment.trials))
+
+
+def non_finite_samples(experiment: Experiment) -> list[tuple[str, str, int]]:
+    """Where an experiment holds NaN or infinite numbers: one
+    ``(trial name, column, first sample index)`` per trial that does (its
+    first such column), in trial order; empty if every number is finite.
+    A simulation that diverged shows here before anything is written."""
+    found = []
+    for t in experiment.trials:
+        for column in ("angle_deg", "torque_Nm", "pulse_width_us", "u"):
+            x = getattr(t, column)
+            if x is None:
+                continue
+            bad = np.flatnonzero(~np.isfinite(np.asarray(x, dtype=float)))
+            if bad.size:
+                found.append((t.name, column, int(bad[0])))
+                break
+    return found

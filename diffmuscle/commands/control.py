@@ -44,7 +44,7 @@ def register(sub) -> None:
 
 def parse_load(text: str):
     """``C=200,zeta=2,f_n=3,phi_nom=85[,transform=..]`` -> SecondOrderLoad."""
-    from ..io import InputError
+    from ..io import InputError, _Where, validate_load
     from ..load import SecondOrderLoad
 
     values, transform = {}, "impulse"
@@ -73,6 +73,8 @@ def parse_load(text: str):
     for k in ("C", "zeta", "f_n"):
         if values[k] <= 0:
             raise InputError(f"--load: {k} must be > 0, got {values[k]}")
+    # the limits an experiment file's load is read with (io module docstring)
+    validate_load({_LOAD_KEYS[k]: v for k, v in values.items()}, _Where("--load"), "load")
     return SecondOrderLoad.from_natural(values["C"], values["zeta"], values["f_n"], values["phi_nom"], transform)
 
 
@@ -112,7 +114,7 @@ def run(args) -> int:
     import numpy as np
 
     from ..control import PID, Combined, build_controller, closed_loop, paper_reference
-    from ..io import InputError, atomic_dir, dumps_json, read_params
+    from ..io import MAX_N_SUB, InputError, atomic_dir, dumps_json, read_params
     from ..plant import ContinuousPlant, DiscretePlant
 
     model = convert_velocity(read_params(args.model), args.velocity, args.model)
@@ -122,13 +124,15 @@ def run(args) -> int:
             f"{args.plant}: T_sp_s = {float(plant_params.T_sp_s)} s disagrees with the model's {float(model.T_sp_s)} s"
         )
     load = parse_load(args.load)
-    if args.n_sub < 1:
-        raise InputError(f"--n-sub must be >= 1, got {args.n_sub}")
+    if not 1 <= args.n_sub <= MAX_N_SUB:
+        raise InputError(f"--n-sub must be from 1 to {MAX_N_SUB}, got {args.n_sub}")
     plant = ContinuousPlant(args.n_sub) if args.plant_kind == "continuous" else DiscretePlant()
     if args.controller == "compensator" and (args.K is not None or args.overshoot is not None):
         raise InputError("--K and --overshoot apply to the pid and combined controllers")
     if args.K is not None and not (math.isfinite(args.K) and args.K >= 0):
         raise InputError(f"--K must be a finite number >= 0, got {args.K}")
+    if args.overshoot is not None and not (math.isfinite(args.overshoot) and args.overshoot > 0):
+        raise InputError(f"--overshoot must be a finite fraction > 0, got {args.overshoot}")
 
     if args.reference:
         reference = jnp.asarray(read_reference(args.reference, float(model.T_sp_s)))
@@ -167,6 +171,10 @@ def run(args) -> int:
             "reference_deg": trial.reference_deg,
         }
         cols = {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+        for k, c in cols.items():
+            bad = np.flatnonzero(~np.isfinite(c))
+            if bad.size:
+                raise InputError(f"the closed loop produced a non-finite {k} at sample {int(bad[0])}; nothing written")
         lines = [",".join(cols)] + [",".join(repr(float(c[k])) for c in cols.values()) for k in range(t.size)]
         with atomic_dir(args.out) as tmp:
             (tmp / "trial.csv").write_text("\n".join(lines) + "\n")

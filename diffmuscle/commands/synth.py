@@ -3,6 +3,7 @@ simulated from a known parameter set, with optional measurement noise."""
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -47,15 +48,17 @@ def _read_truth(spec: str):
 
 
 def run(args) -> int:
-    from ..io import InputError, write_experiment
+    from ..experiment import non_finite_samples
+    from ..io import MAX_N_SUB, InputError, write_experiment
     from ..protocols import identification_experiment
 
-    if args.noise_angle_deg < 0:
-        raise InputError(f"--noise-angle-deg must be >= 0, got {args.noise_angle_deg}")
-    if args.noise_torque_frac < 0:
-        raise InputError(f"--noise-torque-frac must be >= 0, got {args.noise_torque_frac}")
-    if args.n_sub < 1:
-        raise InputError(f"--n-sub must be >= 1, got {args.n_sub}")
+    # not (x >= 0): NaN fails every comparison
+    if not (math.isfinite(args.noise_angle_deg) and args.noise_angle_deg >= 0):
+        raise InputError(f"--noise-angle-deg must be a finite number >= 0, got {args.noise_angle_deg}")
+    if not (math.isfinite(args.noise_torque_frac) and args.noise_torque_frac >= 0):
+        raise InputError(f"--noise-torque-frac must be a finite number >= 0, got {args.noise_torque_frac}")
+    if not 1 <= args.n_sub <= MAX_N_SUB:
+        raise InputError(f"--n-sub must be from 1 to {MAX_N_SUB}, got {args.n_sub}")
     truth = _read_truth(args.truth)
     t0 = time.perf_counter()
 
@@ -75,6 +78,10 @@ def run(args) -> int:
         )
     except ValueError as e:
         raise InputError(f"{args.truth}: {e}") from None
+    bad = non_finite_samples(experiment)
+    if bad:
+        listed = ", ".join(f"{name!r} ({column}, sample {k})" for name, column, k in bad[:5])
+        raise InputError(f"{args.truth}: the simulation produced NaN or infinite values in trial(s) {listed}; nothing written")
     write_experiment(args.out, experiment)
     n = sum(t.n_samples for t in experiment.trials)
     if not args.quiet:
