@@ -10,6 +10,7 @@ same command resumes; a changed config is refused unless ``--restart``.
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -57,8 +58,8 @@ def run(args) -> int:
         jax.distributed.initialize()
     if args.chunk_size is not None and args.chunk_size < 1:
         raise InputError(f"--chunk-size must be >= 1, got {args.chunk_size}")
-    if args.max_memory_mb <= 0:
-        raise InputError(f"--max-memory-mb must be > 0, got {args.max_memory_mb}")
+    if not (math.isfinite(args.max_memory_mb) and args.max_memory_mb > 0):  # NaN fails every comparison
+        raise InputError(f"--max-memory-mb must be a finite number > 0, got {args.max_memory_mb}")
     config = read_config(args.config)
     if args.float32 and not config.float32:
         config = dataclasses.replace(config, float32=True, hash=config.hash + "-f32")
