@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import sys
+import warnings
 
 
 def register(sub) -> None:
@@ -16,7 +17,15 @@ def register(sub) -> None:
     p.add_argument(
         "--velocity", choices=["dynamic", "two_line"], default="dynamic", help="velocity factor to fit (default dynamic, eq. 19)"
     )
-    p.add_argument("--init", help="start from this parameter JSON (default: the classical estimate)")
+    p.add_argument(
+        "--init",
+        help="start from this parameter JSON (default: the classical estimate). The fit keeps its recruitment "
+        "pulse-width knots and fits u at them, so they must span the recorded pulse widths: a start whose knots lie "
+        "far outside them (no recorded width within the knots, or the widths reaching beyond an end knot by more "
+        "than half the knots' span: identify.checks.FAR_BEYOND_SPAN) is refused (exit 2); one slightly outside, or "
+        "any start when "
+        "--free leaves out recruitment, gets a warning",
+    )
     p.add_argument(
         "--free",
         help="comma-separated free parameters (default all): a,tau_s,h1,h2_s_per_deg,h3_s_per_deg,"
@@ -28,7 +37,7 @@ def register(sub) -> None:
         default="teacher",
         help="teacher forcing on the recorded angles (default) or free simulation of load trials",
     )
-    p.add_argument("--angle-noise-deg", type=float, help="angle noise sd for the error bars (default: estimated)")
+    p.add_argument("--angle-noise-deg", type=float, help="angle noise sd for the error bars, deg > 0 (default: estimated)")
     p.add_argument("--starts", type=int, default=1, help="number of starts (multi-start; default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the extra starts' perturbations")
     p.add_argument("--max-iter", type=int, default=3000, help="L-BFGS steps per phase (default 3000)")
@@ -65,6 +74,23 @@ def _table(params, se: dict) -> str:
     return "\n".join(lines)
 
 
+def _check_start_knots(args, init, experiment, free) -> None:
+    """Refuse or warn about a start whose recruitment knots do not span the
+    recorded pulse widths (see --init and `identify.checks`)."""
+    from ..identify.checks import recruitment_knots_problem
+    from ..io import InputError
+
+    problem = recruitment_knots_problem(init.recruitment, experiment)
+    if problem is None:
+        return
+    severity, sentence = problem
+    fixed = free is not None and "recruitment" not in free
+    if severity == "far" and not fixed:
+        raise InputError(f"--init {args.init}: {sentence}; nothing fitted")
+    note = "; recruitment is not in --free, so the curve is used as given" if fixed else ""
+    warnings.warn(f"--init {args.init}: {sentence}{note}", stacklevel=2)
+
+
 def run(args) -> int:
     import jax.numpy as jnp
 
@@ -81,6 +107,8 @@ def run(args) -> int:
             raise InputError(f"--free: unknown parameter(s) {', '.join(unknown)}; choose from {', '.join(gradient.FREE_NAMES)}")
     if args.starts < 1:
         raise InputError(f"--starts must be >= 1, got {args.starts}")
+    if args.angle_noise_deg is not None and not (math.isfinite(args.angle_noise_deg) and args.angle_noise_deg > 0):
+        raise InputError(f"--angle-noise-deg must be a finite number > 0, got {args.angle_noise_deg}")
 
     if args.method == "classical":
         from ..identify.classical import classical_fit
@@ -108,6 +136,8 @@ def run(args) -> int:
         print(f"wrote {args.out} (classical, loss {value:.4g})", file=sys.stderr)
         return 0
 
+    if init is not None:
+        _check_start_knots(args, init, experiment, free)
     try:
         result = gradient.fit(
             experiment,
