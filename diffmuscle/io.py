@@ -177,6 +177,8 @@ def _read_text(path: Path, limit: int, what: str, where: str | None = None) -> s
         raise InputError(f"{where}: no such file" if where == str(path) else f"{where}: file {path} not found") from None
     except OSError as e:
         raise InputError(f"{where}: cannot read {path}: {e.strerror}") from None
+    except ValueError:  # a NUL character in the name
+        raise InputError(f"{where}: {_short(str(path))} is not a valid file name") from None
     if stat.S_ISDIR(info.st_mode):
         raise InputError(f"{where}: {path} is a folder, expected {what}")
     if not stat.S_ISREG(info.st_mode):

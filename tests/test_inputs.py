@@ -178,6 +178,7 @@ def test_a_csv_field_beyond_the_csv_modules_limit_is_refused(folder):
         (lambda ts: ts[0].update(file=123), ["trials[0] (iso).file: must be a string"]),
         (lambda ts: ts[1].update(name=["load1"]), ["trials[1].name: must be a non-empty string"]),
         (lambda ts: ts[0].update(file="."), ["trials[0] (iso): ", "is a folder"]),
+        (lambda ts: ts[0].update(file="iso\x00.csv"), ["trials[0] (iso)"]),
         (lambda ts: ts[1].update(plant={"kind": "continuous", "n_sub": 10**9}), ["trials[1] (load1).plant.n_sub"]),
     ],
 )
@@ -245,13 +246,17 @@ def test_study_max_memory_must_be_a_finite_positive_number(tmp_path, capsys, val
     assert rc == 2 and "--max-memory-mb must be a finite number > 0" in capsys.readouterr().err
 
 
-def test_nan_noise_and_tiny_loads_on_the_command_line_are_refused(tmp_path, capsys):
+def test_nan_noise_tiny_loads_and_stray_n_sub_on_the_command_line_are_refused(tmp_path, capsys):
     assert cli.main(["synth", "--truth", "cat_soleus_default", "--out", str(tmp_path / "s"), "--noise-angle-deg", "nan"]) == 2
     assert "--noise-angle-deg must be a finite number >= 0" in capsys.readouterr().err
     model = str(_params_file(tmp_path))
     load = "C=1e-310,zeta=1,f_n=2,phi_nom=85"
     assert cli.main(["control", "--model", model, "--load", load, "--controller", "compensator"]) == 2
     assert "--load: load.C_deg_per_Nm: must be >= 0.001" in capsys.readouterr().err
+    load = "C=200,zeta=1,f_n=2,phi_nom=85"
+    argv = ["control", "--model", model, "--load", load, "--controller", "compensator", "--plant-kind", "discrete"]
+    assert cli.main([*argv, "--n-sub", "3"]) == 2
+    assert "--n-sub applies to --plant-kind continuous" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
 
 

@@ -21,7 +21,9 @@ def register(sub) -> None:
     p.add_argument("--model", required=True, help="the controller's model: parameter JSON (MODEL.md format)")
     p.add_argument("--plant", help="the plant's parameter JSON (default: the model)")
     p.add_argument("--plant-kind", choices=["continuous", "discrete"], default="continuous", help="plant (default continuous)")
-    p.add_argument("--n-sub", type=int, default=10, help="continuous plant substeps per stimulus period (default 10)")
+    p.add_argument(
+        "--n-sub", type=int, help="continuous plant substeps per stimulus period (default 10); only with --plant-kind continuous"
+    )
     p.add_argument(
         "--load", required=True, help="C=..,zeta=..,f_n=..,phi_nom=.. (deg/(N*m), -, Hz, deg) [,transform=impulse|gain_matched]"
     )
@@ -124,9 +126,12 @@ def run(args) -> int:
             f"{args.plant}: T_sp_s = {float(plant_params.T_sp_s)} s disagrees with the model's {float(model.T_sp_s)} s"
         )
     load = parse_load(args.load)
-    if not 1 <= args.n_sub <= MAX_N_SUB:
-        raise InputError(f"--n-sub must be from 1 to {MAX_N_SUB}, got {args.n_sub}")
-    plant = ContinuousPlant(args.n_sub) if args.plant_kind == "continuous" else DiscretePlant()
+    if args.n_sub is not None and args.plant_kind != "continuous":
+        raise InputError("--n-sub applies to --plant-kind continuous only")
+    n_sub = 10 if args.n_sub is None else args.n_sub
+    if not 1 <= n_sub <= MAX_N_SUB:
+        raise InputError(f"--n-sub must be from 1 to {MAX_N_SUB}, got {n_sub}")
+    plant = ContinuousPlant(n_sub) if args.plant_kind == "continuous" else DiscretePlant()
     if args.controller == "compensator" and (args.K is not None or args.overshoot is not None):
         raise InputError("--K and --overshoot apply to the pid and combined controllers")
     if args.K is not None and not (math.isfinite(args.K) and args.K >= 0):
@@ -154,7 +159,7 @@ def run(args) -> int:
         "n_saturated_high": int(trial.n_saturated_high),
         "n_samples": int(reference.shape[0]),
         "plant_kind": plant.kind,
-        "n_sub": args.n_sub if plant.kind == "continuous" else None,
+        "n_sub": n_sub if plant.kind == "continuous" else None,
     }
     if isinstance(ctrl, (PID, Combined)):
         summary.update(K=float(ctrl.gains.K), z1=float(ctrl.gains.z1), z2=float(ctrl.gains.z2))

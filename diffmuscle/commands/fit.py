@@ -74,6 +74,19 @@ def _table(params, se: dict) -> str:
     return "\n".join(lines)
 
 
+def _refuse_non_finite(params, method: str) -> None:
+    """InputError naming the first NaN or infinite parameter (nothing is written)."""
+    import jax
+    import numpy as np
+
+    from ..io import InputError
+
+    for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+        if not np.all(np.isfinite(np.asarray(leaf, dtype=float))):
+            name = jax.tree_util.keystr(path).lstrip(".")
+            raise InputError(f"the {method} fit produced a non-finite {name}; nothing written")
+
+
 def _check_start_knots(args, init, experiment, free) -> None:
     """Refuse or warn about a start whose recruitment knots do not span the
     recorded pulse widths (see --init and `identify.checks`)."""
@@ -92,8 +105,6 @@ def _check_start_knots(args, init, experiment, free) -> None:
 
 
 def run(args) -> int:
-    import jax.numpy as jnp
-
     from ..identify import fit as gradient
     from ..io import InputError, read_experiment, read_params, write_params
 
@@ -129,6 +140,7 @@ def run(args) -> int:
             v = gradient.recorded_velocities(data, experiment.T_sp_s)
             lo, hi = gradient.velocity_gap(v, float(fv.thr_deg_per_s))
             block["thr_interval_deg_per_s"] = [lo if math.isfinite(lo) else 0.0, hi]
+        _refuse_non_finite(res.params, "classical")
         write_params(args.out, res.params, fit=block)
         print(_table(res.params, {}))
         for note in res.notes:
@@ -154,8 +166,7 @@ def run(args) -> int:
         )
     except InputError as e:
         raise InputError(f"{args.experiment}: {e}") from None
-    if not all(bool(jnp.all(jnp.isfinite(x))) for x in (result.params.a, result.params.f_angle.torque_Nm)):
-        raise InputError("the fit produced non-finite parameters; nothing written")
+    _refuse_non_finite(result.params, "gradient")
     write_params(args.out, result.params, fit=result.fit_block())
     print(_table(result.params, result.standard_errors))
     if result.thr_interval_deg_per_s is not None:
