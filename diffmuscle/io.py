@@ -167,37 +167,38 @@ def _read_text(path: Path, limit: int, what: str, where: str | None = None) -> s
     """The text of a UTF-8 file (a leading byte-order mark dropped).
 
     The file must be a regular file of at most `limit` bytes; both are
-    checked before it is read. Messages start with `where` (default the
-    path) and name `what` the file should be; they never quote its content.
+    checked before it is read. Messages start with `where` (say the
+    experiment.json field naming the file), then the path, and name `what`
+    the file should be; they never quote its content.
     """
-    where = str(path) if where is None else where
+    prefix = str(path) if where is None or where == str(path) else f"{where}: {path}"
     try:
         info = os.stat(path)
     except FileNotFoundError:
-        raise InputError(f"{where}: no such file" if where == str(path) else f"{where}: file {path} not found") from None
+        raise InputError(f"{prefix}: no such file") from None
     except OSError as e:
-        raise InputError(f"{where}: cannot read {path}: {e.strerror}") from None
+        raise InputError(f"{prefix}: cannot read: {e.strerror}") from None
     except ValueError:  # a NUL character in the name
-        raise InputError(f"{where}: {_short(str(path))} is not a valid file name") from None
+        raise InputError(f"{where or path}: {_short(str(path))} is not a valid file name") from None
     if stat.S_ISDIR(info.st_mode):
-        raise InputError(f"{where}: {path} is a folder, expected {what}")
+        raise InputError(f"{prefix}: a folder, expected {what}")
     if not stat.S_ISREG(info.st_mode):
         # a FIFO or a device would block or never end
-        raise InputError(f"{where}: {path} is not a regular file, expected {what}")
+        raise InputError(f"{prefix}: not a regular file, expected {what}")
     if info.st_size > limit:
-        raise InputError(f"{where}: {path} has {info.st_size} bytes, more than the {limit} bytes allowed for {what}")
+        raise InputError(f"{prefix}: {info.st_size} bytes, more than the {limit} bytes allowed for {what}")
     try:
         with open(path, "rb") as f:
             data = f.read(limit + 1)
     except OSError as e:
-        raise InputError(f"{where}: cannot read {path}: {e.strerror}") from None
+        raise InputError(f"{prefix}: cannot read: {e.strerror}") from None
     if len(data) > limit:  # it grew while being read
-        raise InputError(f"{where}: {path} has more than the {limit} bytes allowed for {what}")
+        raise InputError(f"{prefix}: more than the {limit} bytes allowed for {what}")
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         line = data.count(b"\n", 0, e.start) + 1
-        raise InputError(f"{where}: {path} is not UTF-8 text (invalid byte at offset {e.start}, line {line})") from None
+        raise InputError(f"{prefix}: not UTF-8 text (invalid byte at offset {e.start}, line {line})") from None
 
 
 class _DuplicateKey(Exception):
@@ -256,7 +257,8 @@ def _read_csv_rows(path: Path, what: str, where: str | None = None) -> list[list
     try:
         return list(reader)
     except csv.Error as e:  # a field over csv.field_size_limit(), a NUL byte, ...
-        raise InputError(f"{where}: {path}: line {reader.line_num}: not valid CSV ({e})") from None
+        prefix = str(path) if where == str(path) else f"{where}: {path}"
+        raise InputError(f"{prefix}: line {reader.line_num}: not valid CSV ({e})") from None
 
 
 # --------------------------------------------------------------------------- validation helpers
@@ -381,8 +383,8 @@ def params_from_dict(d: Any, source: str = "<parameters>") -> MuscleParams:
     if not isinstance(fvd, dict) or "kind" not in fvd:
         raise w.err("f_velocity", "must be an object with a kind (two_line, dynamic or piecewise)")
     kind = fvd["kind"]
-    if kind not in _VELOCITY_FIELDS:
-        raise w.err("f_velocity.kind", f"must be one of {', '.join(_VELOCITY_FIELDS)}, got {kind!r}")
+    if not isinstance(kind, str) or kind not in _VELOCITY_FIELDS:
+        raise w.err("f_velocity.kind", f"must be one of {', '.join(_VELOCITY_FIELDS)}, got {_short(kind)}")
     req, opt = _VELOCITY_FIELDS[kind]
     w.obj(fvd, "f_velocity", req, opt)
     if kind == "piecewise":
