@@ -23,7 +23,9 @@ def register(sub) -> None:
     p.add_argument("--model", required=True, help="the controller's model: parameter JSON (MODEL.md format)")
     p.add_argument("--plant", help="the plant's parameter JSON (default: the model)")
     p.add_argument("--plant-kind", choices=["continuous", "discrete"], default="continuous", help="plant (default continuous)")
-    p.add_argument("--n-sub", type=int, default=10, help="continuous plant substeps per stimulus period (default 10)")
+    p.add_argument(
+        "--n-sub", type=int, help="continuous plant substeps per stimulus period (default 10); only with --plant-kind continuous"
+    )
     p.add_argument(
         "--load", required=True, help="C=..,zeta=..,f_n=..,phi_nom=.. (deg/(N*m), -, Hz, deg) [,transform=impulse|gain_matched]"
     )
@@ -51,7 +53,7 @@ def register(sub) -> None:
 
 def parse_load(text: str):
     """``C=200,zeta=2,f_n=3,phi_nom=85[,transform=..]`` -> SecondOrderLoad."""
-    from ..io import InputError
+    from ..io import InputError, _Where, validate_load
     from ..load import SecondOrderLoad
 
     values, transform = {}, "impulse"
@@ -80,6 +82,8 @@ def parse_load(text: str):
     for k in ("C", "zeta", "f_n"):
         if values[k] <= 0:
             raise InputError(f"--load: {k} must be > 0, got {values[k]}")
+    # the limits an experiment file's load is read with (io module docstring)
+    validate_load({_LOAD_KEYS[k]: v for k, v in values.items()}, _Where("--load"), "load")
     return SecondOrderLoad.from_natural(values["C"], values["zeta"], values["f_n"], values["phi_nom"], transform)
 
 
@@ -119,7 +123,7 @@ def run(args) -> int:
     import numpy as np
 
     from ..control import PID, Combined, build_controller, closed_loop, paper_reference
-    from ..io import InputError, dumps_json, read_params
+    from ..io import MAX_N_SUB, InputError, dumps_json, read_params
     from ..outputs import claim_output
     from ..plant import ContinuousPlant, DiscretePlant
 
@@ -133,13 +137,18 @@ def run(args) -> int:
             f"{args.plant}: T_sp_s = {float(plant_params.T_sp_s)} s disagrees with the model's {float(model.T_sp_s)} s"
         )
     load = parse_load(args.load)
-    if args.n_sub < 1:
-        raise InputError(f"--n-sub must be >= 1, got {args.n_sub}")
-    plant = ContinuousPlant(args.n_sub) if args.plant_kind == "continuous" else DiscretePlant()
+    if args.n_sub is not None and args.plant_kind != "continuous":
+        raise InputError("--n-sub applies to --plant-kind continuous only")
+    n_sub = 10 if args.n_sub is None else args.n_sub
+    if not 1 <= n_sub <= MAX_N_SUB:
+        raise InputError(f"--n-sub must be from 1 to {MAX_N_SUB}, got {n_sub}")
+    plant = ContinuousPlant(n_sub) if args.plant_kind == "continuous" else DiscretePlant()
     if args.controller == "compensator" and (args.K is not None or args.overshoot is not None):
         raise InputError("--K and --overshoot apply to the pid and combined controllers")
     if args.K is not None and not (math.isfinite(args.K) and args.K >= 0):
         raise InputError(f"--K must be a finite number >= 0, got {args.K}")
+    if args.overshoot is not None and not (math.isfinite(args.overshoot) and args.overshoot > 0):
+        raise InputError(f"--overshoot must be a finite fraction > 0, got {args.overshoot}")
 
     if args.reference:
         reference = jnp.asarray(read_reference(args.reference, float(model.T_sp_s)))
@@ -161,7 +170,7 @@ def run(args) -> int:
         "n_saturated_high": int(trial.n_saturated_high),
         "n_samples": int(reference.shape[0]),
         "plant_kind": plant.kind,
-        "n_sub": args.n_sub if plant.kind == "continuous" else None,
+        "n_sub": n_sub if plant.kind == "continuous" else None,
     }
     if isinstance(ctrl, (PID, Combined)):
         summary.update(K=float(ctrl.gains.K), z1=float(ctrl.gains.z1), z2=float(ctrl.gains.z2))
@@ -178,6 +187,10 @@ def run(args) -> int:
             "reference_deg": trial.reference_deg,
         }
         cols = {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+        for k, c in cols.items():
+            bad = np.flatnonzero(~np.isfinite(c))
+            if bad.size:
+                raise InputError(f"the closed loop produced a non-finite {k} at sample {int(bad[0])}; nothing written")
         lines = [",".join(cols)] + [",".join(repr(float(c[k])) for c in cols.values()) for k in range(t.size)]
         with target.folder() as tmp:
             (tmp / "trial.csv").write_text("\n".join(lines) + "\n")
