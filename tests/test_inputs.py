@@ -177,7 +177,7 @@ def test_a_csv_field_beyond_the_csv_modules_limit_is_refused(folder):
     [
         (lambda ts: ts[0].update(file=123), ["trials[0] (iso).file: must be a string"]),
         (lambda ts: ts[1].update(name=["load1"]), ["trials[1].name: must be a non-empty string"]),
-        (lambda ts: ts[0].update(file="."), ["trials[0] (iso): ", "a folder, expected a trial CSV file"]),
+        (lambda ts: ts[0].update(file="."), ["trials[0] (iso)", "must be a plain file name"]),
         (lambda ts: ts[0].update(file="iso\x00.csv"), ["trials[0] (iso)"]),
         (lambda ts: ts[1].update(plant={"kind": "continuous", "n_sub": 10**9}), ["trials[1] (load1).plant.n_sub"]),
     ],
