@@ -245,11 +245,15 @@ class Dynamic(AbstractVelocityFactor):
         """The below-threshold factor ``1 - (1-h1)*E``, ``E = exp(-s/tau)``."""
         return 1.0 - (1.0 - self.h1) * E
 
+    def above(self, v: Array) -> Array:
+        """The above-threshold factor ``max(h1 - h2*v, 0)`` at velocity `v` (deg/s)."""
+        return relu(self.h1 - self.h2_s_per_deg * v)
+
     def __call__(self, v, E_prev, dt):
         above = v > self.thr_deg_per_s
         # loop-invariant in a scan (dt and tau fixed): XLA hoists this exp
         E_below = E_prev * jnp.exp(-dt / self.tau_s)
-        fv = jnp.where(above, relu(self.h1 - self.h2_s_per_deg * v), self.recovery(E_below))
+        fv = jnp.where(above, self.above(v), self.recovery(E_below))
         return fv, jnp.where(above, 1.0, E_below)
 
     def pieces(self, E_prev, dt):

@@ -75,7 +75,8 @@ from ..load import SecondOrderLoad
 from ..params import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
 from ..plant import ContinuousPlant
 from ..simulate import previous_inputs
-from . import uncertainty
+from . import newton, uncertainty
+from .likelihood import branch_log_contributions, branch_log_likelihood
 
 __all__ = [
     "FREE_NAMES",
@@ -971,6 +972,8 @@ def fit(
     v_rec = recorded_velocities(data, experiment.T_sp_s)
     opts = dict(max_iter=max_iter, gtol=gtol, ftol=ftol, chunk=chunk, memory_size=memory_size)
 
+    if thr_free and velocity == "dynamic":
+        return _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_deg, progress, n_starts, seed)
     raw0 = _to_raw(init)
     spec = _filter_spec(raw0, free_set)
     rng = np.random.default_rng(seed)
@@ -1088,3 +1091,319 @@ def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_
         else:
             se[name] = float(seg[0])
     return se, corr, labels, cov
+
+
+# --------------------------------------------------------------------------- global thr, second-order fits, errors in variables
+#
+# The dynamic factor's thr is searched globally: the exact teacher loss is
+# piecewise constant in thr, so a profile over the gaps between recorded
+# velocities (every other free parameter re-fitted by Levenberg-Marquardt
+# for each candidate, the candidates vmapped) finds the best gap. With angle
+# noise the fit then maximises the errors-in-variables likelihood of
+# `likelihood.branch_log_likelihood`, where thr is smooth, and its Hessian
+# gives the standard errors of every parameter, thr included.
+
+_PROFILE_COARSE = 48  # candidate gaps in the coarse pass (at quantiles of the recorded velocities)
+_PROFILE_FINE = 24  # gaps either side of each of the best coarse candidates
+_PROFILE_ITERS = 12  # Levenberg-Marquardt steps per candidate
+_POLISH_ITERS = 200
+_RHO_PRIOR_SD = 4.0  # weak N(0, 4^2) prior on log rho: identifiable when no sample lies near thr
+_NOISE_FREE_DEG = 1e-6  # angle noise below this: the velocities are exact (teacher least squares)
+_EXACT_RMS = 1e-7  # normalised rms torque residual below this: noise-free data
+
+
+def _flatten(tree) -> Array:
+    leaves = jax.tree.leaves(tree)
+    return jnp.concatenate([jnp.ravel(x) for x in leaves]) if leaves else jnp.zeros(0)
+
+
+def _unflatten(x: Array, template):
+    leaves, treedef = jax.tree.flatten(template)
+    out, i = [], 0
+    for leaf in leaves:
+        out.append(jnp.reshape(x[i : i + leaf.size], leaf.shape))
+        i += leaf.size
+    return jax.tree.unflatten(treedef, out)
+
+
+def _params_at(x, template, fixed, thr):
+    """The parameter set of flat unconstrained values `x` (the free leaves of
+    `template`'s structure) with the threshold set to `thr` (deg/s)."""
+    p = _from_raw(eqx.combine(_unflatten(x, template), fixed))
+    return eqx.tree_at(_LEAF["thr_deg_per_s"], p, thr)
+
+
+def _ls_residuals(x, template, fixed, data, thr):
+    return residuals(_params_at(x, template, fixed, thr), data).ravel()
+
+
+def _ls_value(x, template, fixed, data, thr):
+    return 0.5 * jnp.sum(_ls_residuals(x, template, fixed, data, thr) ** 2)
+
+
+@eqx.filter_jit
+def _profile_thr(x0s, thrs, template, fixed, data, max_iter: int):
+    """Levenberg-Marquardt from each start `x0s[i]` at the fixed threshold
+    `thrs[i]`, all candidates as one vmapped program.
+
+    **Returns:** a `newton.NewtonResult` with a leading candidate axis.
+    """
+    model = newton.least_squares_model(_ls_residuals)
+
+    def one(x0, thr):
+        return newton.damped_newton(model, _ls_value, x0, template, fixed, data, thr, max_iter=max_iter)
+
+    return jax.vmap(one)(x0s, thrs)
+
+
+def _eiv_split(xf):
+    return xf[:-3], xf[-3], xf[-2], xf[-1]
+
+
+def _eiv_contributions(xf, template, fixed, data, sigma_v):
+    """Per-sample log-likelihood of the flat vector ``[x, thr, log sigma_M, log rho]``, `(B, N)`."""
+    x, thr, log_sM, log_rho = _eiv_split(xf)
+    p = _params_at(x, template, fixed, thr)
+    u = _stimulus_u(p, data.stim, data.stim_is_pw)
+    return branch_log_contributions(p, data.angle_deg, data.torque_Nm, u, data.mask, sigma_v, jnp.exp(log_sM), log_rho)
+
+
+def _eiv_penalty(xf, *_):
+    return 0.5 * (xf[-1] / _RHO_PRIOR_SD) ** 2
+
+
+def _eiv_nll(xf, template, fixed, data, sigma_v):
+    return -jnp.sum(_eiv_contributions(xf, template, fixed, data, sigma_v)) + _eiv_penalty(xf)
+
+
+@eqx.filter_jit
+def _eiv_fit(xf0, template, fixed, data, sigma_v, max_iter: int):
+    model = newton.outer_product_model(_eiv_contributions, _eiv_penalty)
+    return newton.damped_newton(model, _eiv_nll, xf0, template, fixed, data, sigma_v, max_iter=max_iter, gtol=1e-9)
+
+
+def _eiv_nll_natural(theta, params, layout, data, sigma_v):
+    """The same likelihood in natural units ``[free parameters, thr, log sigma_M, log rho]``."""
+    p = _set_natural(params, layout, theta[:-3])
+    p = eqx.tree_at(_LEAF["thr_deg_per_s"], p, theta[-3])
+    u = _stimulus_u(p, data.stim, data.stim_is_pw)
+    ll = branch_log_likelihood(p, data.angle_deg, data.torque_Nm, u, data.mask, sigma_v, jnp.exp(theta[-2]), theta[-1])
+    return -ll + 0.5 * (theta[-1] / _RHO_PRIOR_SD) ** 2
+
+
+@eqx.filter_jit
+def _eiv_hessian(theta, params, layout, data, sigma_v):
+    layout = list(layout)
+    return jax.hessian(_eiv_nll_natural)(theta, params, layout, data, sigma_v)
+
+
+def _velocity_sd(data: FitData, measured: np.ndarray, sigma_angle_deg: float, T_sp_s: float) -> Array:
+    """sd (deg/s) of each recorded velocity (4): ``sqrt(2)*sigma/T`` in trials
+    whose angles are measured (load trials), 0 in imposed ones and at k = 0."""
+    B, N = data.angle_deg.shape
+    sv = np.zeros((B, N))
+    sv[measured, 1:] = math.sqrt(2.0) * sigma_angle_deg / T_sp_s
+    return jnp.asarray(sv)
+
+
+def _thr_candidates(velocities: np.ndarray) -> np.ndarray:
+    """Midpoints of every gap between distinct positive recorded velocities
+    (and one beyond the largest), sorted: each stands for its whole gap."""
+    v = np.unique(np.round(velocities[velocities > 0], 12))
+    if v.size == 0:
+        return np.array([1.0])
+    mids = 0.5 * (v[1:] + v[:-1])
+    return np.concatenate([[0.5 * v[0]], mids, [v[-1] + max(1.0, 0.05 * v[-1])]])
+
+
+def _global_thr(x0, template, fixed, data, velocities, progress):
+    """The best gap for thr: a coarse profile at quantiles of the candidate
+    gaps, then every gap around the best coarse ones, each with the other
+    parameters re-fitted. **Returns:** ``(thr, x, profile)`` with `profile`
+    the candidates and their converged loss, for the multimodality check."""
+    cand = _thr_candidates(velocities)
+    if cand.size > _PROFILE_COARSE:
+        idx = np.unique(np.round(np.linspace(0, cand.size - 1, _PROFILE_COARSE)).astype(int))
+    else:
+        idx = np.arange(cand.size)
+    idx = np.pad(idx, (0, _PROFILE_COARSE - idx.size), mode="edge")
+    x0s = jnp.broadcast_to(x0, (idx.size, x0.size))
+    res = _profile_thr(x0s, jnp.asarray(cand[idx]), template, fixed, data, _PROFILE_ITERS)
+    f = np.asarray(res.f)
+    f = np.where(np.isfinite(f), f, np.inf)
+    progress("thr profile (coarse)", int(np.max(np.asarray(res.n_iter))), float(f.min()), float("nan"))
+    order = np.argsort(f)
+    seen = {int(i) for i in idx}
+    fine, starts = [], []
+    for j in order[:2]:
+        c = int(idx[j])
+        lo, hi = max(0, c - _PROFILE_FINE // 2), min(cand.size, c + _PROFILE_FINE // 2 + 1)
+        for i in range(lo, hi):
+            if i not in seen:
+                seen.add(i)
+                fine.append(i)
+                starts.append(np.asarray(res.x[j]))
+    all_idx, all_f, all_x = list(idx), list(f), [np.asarray(x) for x in res.x]
+    for k in range(0, len(fine), _PROFILE_COARSE):
+        part, xs = fine[k : k + _PROFILE_COARSE], starts[k : k + _PROFILE_COARSE]
+        n = len(part)
+        part = part + [part[-1]] * (_PROFILE_COARSE - n)
+        xs = xs + [xs[-1]] * (_PROFILE_COARSE - n)
+        r2 = _profile_thr(jnp.asarray(np.stack(xs)), jnp.asarray(cand[part]), template, fixed, data, _PROFILE_ITERS)
+        f2 = np.asarray(r2.f)
+        all_idx += part[:n]
+        all_f += list(np.where(np.isfinite(f2[:n]), f2[:n], np.inf))
+        all_x += [np.asarray(x) for x in r2.x[:n]]
+    best = int(np.argmin(all_f))
+    progress("thr profile (fine)", len(all_idx), float(all_f[best]), float("nan"))
+    return float(cand[all_idx[best]]), jnp.asarray(all_x[best]), (cand[np.asarray(all_idx)], np.asarray(all_f))
+
+
+def _measured_trials(experiment: Experiment, data: FitData) -> np.ndarray:
+    is_load = np.array([t.protocol == "load" for t in experiment.trials])
+    return is_load if is_load.shape[0] == data.angle_deg.shape[0] else np.zeros(data.angle_deg.shape[0], bool)
+
+
+def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_deg, progress, n_starts, seed) -> FitResult:
+    """The dynamic factor with thr free, by teacher forcing: the global
+    profile over thr, the Levenberg-Marquardt polish, and with angle noise
+    the errors-in-variables maximum likelihood (module comment above)."""
+    warnings_out: list[str] = []
+    measured = _measured_trials(experiment, data)
+    if angle_noise_deg is None:
+        mask = np.asarray(data.mask)
+        sigma_angle = uncertainty.estimate_angle_noise_deg(np.asarray(data.angle_deg)[measured], mask[measured]) if measured.any() else 0.0
+    else:
+        sigma_angle = float(angle_noise_deg)
+    raw0 = _strong(_to_raw(init))
+    spec = _filter_spec(raw0, free_set - {"thr_deg_per_s"})
+    template, fixed = eqx.partition(raw0, spec)
+    rng = np.random.default_rng(seed)
+    best = None
+    iters = 0
+    for start in range(max(1, int(n_starts))):
+        x0 = _flatten(template)
+        if start:
+            x0 = x0 + 0.3 * jnp.asarray(rng.standard_normal(x0.shape))
+        thr, x, profile = _global_thr(x0, template, fixed, data, v_rec, progress)
+        lo, hi = velocity_gap(v_rec, thr)
+        thr = 0.5 * (lo + hi) if (hi is not None and math.isfinite(lo)) else thr
+        res = _profile_thr(x[None], jnp.asarray([thr], jnp.float64), template, fixed, data, _POLISH_ITERS)
+        iters += int(res.n_iter[0]) + _PROFILE_ITERS * profile[0].size
+        f = float(res.f[0])
+        if best is None or f < best[1]:
+            best = (res.x[0], f, thr, bool(res.converged[0]), float(res.gnorm[0]), profile)
+    x, f_ls, thr, converged, gnorm, (cand, prof) = best
+    progress("least squares", iters, 2 * f_ls / float(data.n_valid), gnorm)
+    # a second gap within a hair of the best: the data cannot tell them apart
+    near = cand[(prof <= f_ls * (1 + 1e-3) + 1e-12) & (np.abs(cand - thr) > 1e-9)]
+    far = [c for c in near if velocity_gap(v_rec, float(c)) != velocity_gap(v_rec, thr)]
+    if far and sigma_angle <= _NOISE_FREE_DEG:
+        warnings_out.append(
+            f"the thr profile is flat or multimodal: gaps at {', '.join(f'{c:.3g}' for c in sorted(far)[:5])} deg/s fit "
+            f"within 0.1 % of the best ({thr:.4g} deg/s)"
+        )
+
+    # torques fitted to rounding: noise-free data, for which the likelihood degenerates (sigma_M -> 0)
+    exact = math.sqrt(2.0 * f_ls / float(data.n_valid)) < _EXACT_RMS
+    eiv = sigma_angle > _NOISE_FREE_DEG and bool(measured.any()) and not exact
+    log_sM = log_rho = None
+    if eiv:
+        sigma_v = _velocity_sd(data, measured, sigma_angle, experiment.T_sp_s)
+        sM0 = math.sqrt(max(2.0 * f_ls / float(data.n_valid), 1e-16)) * float(data.torque_scale_Nm)
+        xf0 = jnp.concatenate([x, jnp.asarray([thr, math.log(sM0), 0.0])])
+        r = _eiv_fit(xf0, template, fixed, data, sigma_v, _POLISH_ITERS)
+        iters += int(r.n_iter)
+        progress("errors in variables", iters, float(r.f), float(r.gnorm))
+        x, thr_j, log_sM, log_rho = _eiv_split(r.x)
+        thr = float(thr_j)
+        converged, gnorm = bool(r.converged), float(r.gnorm)
+    params = _params_at(x, template, fixed, jnp.asarray(thr, jnp.float64))
+    f_final = float(_loss_exact(params, data, None))
+    if not math.isfinite(f_final):
+        raise RuntimeError("the fit diverged (non-finite loss)")
+    message = (
+        f"converged: {'errors-in-variables likelihood' if eiv else 'least squares'}, gradient max-norm {gnorm:.2e}"
+        if converged
+        else f"not converged: gradient max-norm {gnorm:.2e} after {iters} iterations"
+    )
+    progress.done(message)
+
+    if eiv:
+        layout = _natural_layout(params, free_set)
+        labels = _labels(layout) + ["thr_deg_per_s"]
+        theta = jnp.concatenate([_natural_vector(params, layout), jnp.asarray([thr, float(log_sM), float(log_rho)])])
+        H = np.asarray(_eiv_hessian(theta, params, tuple(layout), data, sigma_v))
+        cov_full = _inverse_curvature(H)
+        cov = cov_full[:-2, :-2]
+        sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+        ok = np.isfinite(sd) & (np.diag(cov) > 0)
+        for lab, good in zip(labels, ok, strict=True):
+            if not good:
+                warnings_out.append(f"parameter {lab} is not identifiable from these data (no standard error)")
+        sd = np.where(ok, sd, np.nan)
+        corr = uncertainty.correlation(cov)
+        warnings_out.extend(uncertainty.correlation_warnings(corr, labels))
+        se = _se_dict(layout, sd[:-1])
+        se["thr_deg_per_s"] = float(sd[-1])
+        lo, hi = velocity_gap(v_rec, thr)
+        half = 1.96 * float(sd[-1]) if math.isfinite(sd[-1]) else math.inf
+        thr_interval = (max(0.0, min(lo, thr - half)), max(hi if hi is not None else thr, thr + half))
+        sM2 = (math.exp(float(log_sM)) / float(data.torque_scale_Nm)) ** 2
+        covariance = uncertainty.Covariance(tuple(labels), cov, ok, sM2, np.where(measured, sigma_angle, 0.0))
+    else:
+        se, corr, labels, covariance = _standard_errors(params, data, None, free_set, experiment, angle_noise_deg, warnings_out)
+        thr_interval = velocity_gap(v_rec, thr)
+        if not math.isfinite(thr_interval[0]):
+            thr_interval = (0.0, thr_interval[1])
+    return FitResult(
+        params=params,
+        loss=f_final,
+        iterations=iters,
+        evaluations=iters,
+        converged=bool(converged),
+        standard_errors=se,
+        thr_interval_deg_per_s=thr_interval,
+        correlation=corr,
+        correlation_labels=tuple(labels),
+        warnings=tuple(warnings_out),
+        message=message,
+        method="teacher",
+        covariance=covariance,
+    )
+
+
+def _inverse_curvature(H: np.ndarray) -> np.ndarray:
+    """Inverse of a Hessian in natural units, scaled to unit diagonal first
+    (C_p is ~1e3, h2 ~1e-3); directions of non-positive curvature get an
+    infinite variance instead of a negative one."""
+    d = np.sqrt(np.abs(np.diag(H)))
+    d = np.where(d > 0, d, 1.0)
+    Hs = H / np.outer(d, d)
+    w, V = np.linalg.eigh(Hs)
+    tol = 1e-12 * max(float(np.max(np.abs(w))), 1e-300)
+    inv_w = np.where(w > tol, 1.0 / np.where(w > tol, w, 1.0), np.inf)
+    with np.errstate(invalid="ignore"):
+        C = (V * inv_w) @ V.T
+    C = np.where(np.isfinite(C), C, np.nan)
+    bad = ~(w > tol)
+    if bad.any():
+        # a direction the data do not fix: every parameter it touches loses its SE
+        touched = np.any(np.abs(V[:, bad]) > 1e-6, axis=1)
+        C[touched, :] = np.nan
+        C[:, touched] = np.nan
+    return C / np.outer(d, d)
+
+
+def _se_dict(layout, sd) -> dict:
+    se, i = {}, 0
+    for name, n in layout:
+        seg = sd[i : i + n]
+        i += n
+        if name == "f_angle":
+            se["f_angle.torque_Nm"] = [float(x) for x in seg]
+        elif name == "recruitment":
+            se["recruitment.u"] = [0.0] + [float(x) for x in seg] + [0.0]
+        else:
+            se[name] = float(seg[0])
+    return se

@@ -1,0 +1,152 @@
+"""Damped second-order minimisation of a smooth function of a flat vector.
+
+One loop serves both objectives of the fit: a sum of squares (the
+Gauss-Newton model ``J^T J``, i.e. Levenberg-Marquardt) and a negative
+log-likelihood (its exact Hessian). With some 25 free parameters a
+second-order step needs tens of iterations where L-BFGS needed hundreds.
+
+The loop is a `lax.while_loop`, so it is jit-compiled once and can be
+`vmap`ped over many starts or many fixed values of another parameter (the
+profile over thr): under `vmap` each lane stops moving when it has
+converged.
+
+Step: solve ``(H + lam*D) d = -g`` with ``D = diag(max(diag(H), eps))``
+(Marquardt's scaling, which makes the damping invariant to the parameters'
+units); accept when the value decreases (then ``lam /= 3``), else
+``lam *= 4`` and retry from the same point. A non-finite trial value counts
+as no decrease, so the loop never steps into a region where the model
+diverges.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+__all__ = ["NewtonResult", "damped_newton", "least_squares_model", "outer_product_model", "hessian_model"]
+
+
+class NewtonResult(eqx.Module):
+    """Result of [`damped_newton`][]: the point `x`, its value `f`, the
+    gradient's max-norm `gnorm`, the iterations `n_iter` and `converged`
+    (gradient below `gtol`, or a relative decrease below `ftol` at a point
+    where no damped step lowers the value)."""
+
+    x: Array
+    f: Array
+    gnorm: Array
+    n_iter: Array
+    converged: Array
+
+
+def least_squares_model(residual_fn: Callable[..., Array]) -> Callable[..., tuple[Array, Array, Array]]:
+    """``(f, g, H)`` of ``f = 0.5*sum(r^2)`` with the Gauss-Newton
+    ``H = J^T J`` (J by forward mode: one pass with a tangent per parameter)."""
+
+    def model(x, *args):
+        r = residual_fn(x, *args).ravel()
+        J = jax.jacfwd(lambda y: residual_fn(y, *args).ravel())(x)
+        return 0.5 * jnp.sum(r**2), J.T @ r, J.T @ J
+
+    return model
+
+
+def outer_product_model(contributions_fn: Callable[..., Array], penalty_fn: Callable[..., Array]):
+    """``(f, g, H)`` of ``f = -sum(c) + penalty`` with the outer-product
+    (BHHH) curvature ``H = J^T J + hess(penalty)``, ``J = dc/dx`` by forward
+    mode. For a likelihood in prediction-error form (``c_k = log
+    p(y_k | y_<k)``) the scores of the ``c_k`` are martingale differences, so
+    ``J^T J`` estimates the Fisher information without a second derivative."""
+
+    def model(x, *args):
+        c = contributions_fn(x, *args).ravel()
+        J = jax.jacfwd(lambda y: contributions_fn(y, *args).ravel())(x)
+        pf, pg = jax.value_and_grad(penalty_fn)(x, *args)
+        pH = jax.hessian(penalty_fn)(x, *args)
+        return -jnp.sum(c) + pf, -jnp.sum(J, axis=0) + pg, J.T @ J + pH
+
+    return model
+
+
+def hessian_model(value_fn: Callable[..., Array]) -> Callable[..., tuple[Array, Array, Array]]:
+    """``(f, g, H)`` of a scalar function with its exact Hessian (forward over reverse)."""
+
+    def model(x, *args):
+        f, g = jax.value_and_grad(value_fn)(x, *args)
+        H = jax.jacfwd(jax.grad(value_fn))(x, *args)
+        return f, g, 0.5 * (H + H.T)
+
+    return model
+
+
+def damped_newton(
+    model: Callable[..., tuple[Array, Array, Array]],
+    value_fn: Callable[..., Array],
+    x0: Array,
+    *args,
+    max_iter: int = 100,
+    gtol: float = 1e-10,
+    ftol: float = 1e-14,
+    lam0: float = 1e-3,
+    max_tries: int = 30,
+) -> NewtonResult:
+    """Minimise `value_fn` from `x0` with damped Newton steps on `model`.
+
+    **Arguments:**
+    - `model(x, *args) -> (f, g, H)`: value, gradient `(P,)`, curvature `(P, P)`.
+    - `value_fn(x, *args) -> f`: the same value alone (for trial steps).
+    - `x0`: start, shape `(P,)`.
+    - `max_iter`: outer iterations (one `model` evaluation each), at most.
+    - `gtol`: stop when ``max|g| <= gtol*max(1, |f|)``.
+    - `ftol`: stop when a nearly undamped step lowers `f` by less than ``ftol*max(1, |f|)``.
+    - `max_tries`: damping increases (x4) per iteration before giving up.
+
+    **Returns:** a [`NewtonResult`][]. Traceable: jit or vmap it from outside.
+    """
+    dtype = x0.dtype
+
+    def small_grad(f, g):
+        return jnp.max(jnp.abs(g), initial=0.0) <= gtol * jnp.maximum(1.0, jnp.abs(f))
+
+    # how: 0 running, 1 gradient below gtol, 2 decrease below ftol, 3 no damped
+    # step lowers the value (at a kink or at the rounding floor)
+    def cond(c):
+        return (c[4] < max_iter) & (c[5] == 0)
+
+    def body(c):
+        x, _, _, lam, it, _ = c
+        f, g, H = model(x, *args)
+        d = jnp.maximum(jnp.diag(H), 1e-12 * jnp.maximum(jnp.max(jnp.diag(H), initial=0.0), 1e-300))
+        converged = small_grad(f, g)
+
+        def try_cond(t):
+            lam_t, f_t, _, k = t
+            return ~converged & ~(jnp.isfinite(f_t) & (f_t < f)) & (k < max_tries)
+
+        def try_body(t):
+            lam_t, _, _, k = t
+            lam_t = jnp.where(k > 0, 4.0 * lam_t, lam_t)
+            step = -jnp.linalg.solve(H + lam_t * jnp.diag(d), g)
+            x_t = x + jnp.where(jnp.isfinite(step), step, 0.0)
+            return lam_t, value_fn(x_t, *args), x_t, k + 1
+
+        lam_t, f_t, x_t, _ = jax.lax.while_loop(try_cond, try_body, (lam, jnp.asarray(jnp.inf, dtype), x, 0))
+        better = jnp.isfinite(f_t) & (f_t < f)
+        x_new = jnp.where(better, x_t, x)
+        f_new = jnp.where(better, f_t, f)
+        tiny = better & (lam_t <= 1.0) & (f - f_t <= ftol * jnp.maximum(1.0, jnp.abs(f)))
+        how = jnp.where(converged, 1, jnp.where(tiny, 2, jnp.where(better, 0, 3)))
+        lam_new = jnp.where(better, jnp.maximum(lam_t / 3.0, 1e-12), lam_t)
+        gnorm = jnp.max(jnp.abs(g), initial=0.0)
+        return x_new, f_new, gnorm, lam_new, it + 1, how
+
+    inf = jnp.asarray(jnp.inf, dtype)
+    init = (x0, inf, inf, jnp.asarray(lam0, dtype), jnp.asarray(0), jnp.asarray(0))
+    x, f, gnorm, lam, it, how = jax.lax.while_loop(cond, body, init)
+    # gnorm is the gradient at the last point where the model was evaluated
+    converged = (how == 1) | (how == 2) | ((how == 3) & (gnorm <= 1e3 * gtol * jnp.maximum(1.0, jnp.abs(f))))
+    return NewtonResult(x, f, gnorm, it, converged)
