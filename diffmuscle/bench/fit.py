@@ -10,6 +10,13 @@ residuals (a loop over samples, vectorised over trials) in the same
 unconstrained coordinates. Figures: wall time, function evaluations, worst
 relative parameter error (thr excluded, reported as in/out of its gap; a
 parameter whose truth is 0 is compared with 1e-3 of its unit).
+
+``--calibration``: the error bars' calibration over a truth family
+(`truths.truth_family`): mean and sd of z = (estimate - truth)/SE and 2-SE
+coverage per parameter, thr's interval coverage, fit time and share
+converged (`calibration`, in `bench.calibration`). ``--recovery``: the
+noise-free recovery check over the family (`recovery`). Both are fits of
+the current estimator, `identify.fit.fit(..., velocity="dynamic")`.
 """
 
 from __future__ import annotations
@@ -23,8 +30,16 @@ import numpy as np
 
 def add_arguments(parser) -> None:
     parser.add_argument("--truth", help="truth parameter JSON (default: shipped cat_soleus_default)")
-    parser.add_argument("--noise-angle-deg", type=float, default=0.0)
-    parser.add_argument("--noise-torque-frac", type=float, default=0.0)
+    parser.add_argument(
+        "--noise-angle-deg",
+        type=float,
+        nargs="+",
+        default=None,
+        help="angle noise sd (deg) of load trials (default 0; --calibration: 0.02, and one table per value given)",
+    )
+    parser.add_argument(
+        "--noise-torque-frac", type=float, default=None, help="torque noise sd / max f_angle (default 0; --calibration: 0.01)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the start's perturbation and the noise")
     parser.add_argument("--skip-scipy", action="store_true", help="time only the gradient fit")
     parser.add_argument(
@@ -34,6 +49,18 @@ def add_arguments(parser) -> None:
         help="also compare the classical procedure with the gradient fit on this many noisy experiments "
         "(angle sd 0.02 deg, torque sd 1 %%): median and worst relative error per parameter",
     )
+    parser.add_argument(
+        "--calibration",
+        action="store_true",
+        help="calibration of the error bars over family truths x noise seeds (z-scores, 2-SE coverage)",
+    )
+    parser.add_argument(
+        "--recovery", action="store_true", help="noise-free recovery over family truths (all within 1 %%, thr in its gap)"
+    )
+    parser.add_argument("--n-truths", type=int, default=5, help="family truths for --calibration/--recovery (default 5)")
+    parser.add_argument("--n-seeds", type=int, default=4, help="noise seeds per truth for --calibration (default 4)")
+    parser.add_argument("--family-seed", type=int, default=0, help="seed of the truth family (default 0)")
+    parser.add_argument("--corners", action="store_true", help="start the family with its corner truths (truths.CORNERS)")
 
 
 _NAMES = ("a", "tau_s", "h1", "h2_s_per_deg", "thr_deg_per_s", "M_p0_Nm", "C_p_deg_per_Nm")
@@ -184,10 +211,46 @@ def compare_classical_gradient(truth, seeds, noise_angle_deg=0.02, noise_torque_
     return {k: {m: [float(np.median(v)), float(np.max(v))] for m, v in d.items()} for k, d in errs.items()}
 
 
-def run(args) -> dict:
+def run_family(args) -> dict:
+    """``--calibration`` and/or ``--recovery``: the figures as a dict."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from ..truths import truth_family
+
+    say = lambda m: print(f"bench fit: {m}", file=sys.stderr, flush=True)  # noqa: E731
+    say(f"sampling {args.n_truths} family truths (seed {args.family_seed}{', corners first' if args.corners else ''})")
+    family = truth_family(args.n_truths, args.family_seed, corners=args.corners)
+    figures: dict = {"family_seed": args.family_seed, "n_truths": args.n_truths, "corners": bool(args.corners)}
+    if args.recovery:
+        say("noise-free recovery")
+        rec = recovery(family, progress=say)
+        figures["recovery"] = rec.to_dict()
+        if not args.json:
+            print(rec.format())
+    if args.calibration:
+        angles = args.noise_angle_deg if args.noise_angle_deg is not None else [0.02]
+        torque = 0.01 if args.noise_torque_frac is None else args.noise_torque_frac
+        figures["calibration"] = []
+        for sd in angles:
+            say(f"calibration at angle sd {sd:g} deg, torque sd {100 * torque:g} %: {args.n_truths} x {args.n_seeds} fits")
+            table = calibration(family, range(args.n_seeds), noise_angle_deg=sd, noise_torque_frac=torque, progress=say)
+            figures["calibration"].append(table.to_dict())
+            if not args.json:
+                print(table.format())
+    return figures
+
+
+def run(args) -> dict:
+    if args.calibration or args.recovery:
+        return run_family(args)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if args.noise_angle_deg is not None and len(args.noise_angle_deg) > 1:
+        raise SystemExit("bench fit: --noise-angle-deg takes one value unless --calibration")
+    args.noise_angle_deg = 0.0 if args.noise_angle_deg is None else args.noise_angle_deg[0]
+    args.noise_torque_frac = 0.0 if args.noise_torque_frac is None else args.noise_torque_frac
     from ..identify import fit as F
     from ..io import read_params, shipped_params
     from ..protocols import identification_experiment
@@ -276,3 +339,7 @@ def run(args) -> dict:
             c, g = d["classical"], d["gradient"]
             print(f"{k:20s} {c[0]:11.2%} / {c[1]:8.2%} {g[0]:11.2%} / {g[1]:8.2%}")
     return figures
+
+
+# The calibration harness lives in its own module; importable from here too.
+from .calibration import CalibrationTable, RecoveryTable, calibration, recovery  # noqa: E402, F401
