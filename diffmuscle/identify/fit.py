@@ -1156,20 +1156,24 @@ def _profile_thr(x0s, thrs, template, fixed, data, max_iter: int):
     return jax.vmap(one)(x0s, thrs)
 
 
+_N_NUISANCE = 3  # log sigma_M, log rho, logit q after thr in the likelihood's vector
+
+
 def _eiv_split(xf):
-    return xf[:-3], xf[-3], xf[-2], xf[-1]
+    return xf[:-4], xf[-4], xf[-3], xf[-2], xf[-1]
 
 
 def _eiv_contributions(xf, template, fixed, data, sigma_v):
-    """Per-sample log-likelihood of the flat vector ``[x, thr, log sigma_M, log rho]``, `(B, N)`."""
-    x, thr, log_sM, log_rho = _eiv_split(xf)
+    """Per-sample log-likelihood of the flat vector ``[x, thr, log sigma_M, log rho, logit q]``, `(B, N)`."""
+    x, thr, log_sM, log_rho, logit_q = _eiv_split(xf)
     p = _params_at(x, template, fixed, thr)
     u = _stimulus_u(p, data.stim, data.stim_is_pw)
-    return branch_log_contributions(p, data.angle_deg, data.torque_Nm, u, data.mask, sigma_v, jnp.exp(log_sM), log_rho)
+    return branch_log_contributions(p, data.angle_deg, data.torque_Nm, u, data.mask, sigma_v, jnp.exp(log_sM), log_rho, logit_q)
 
 
 def _eiv_penalty(xf, *_):
-    return 0.5 * (xf[-1] / _RHO_PRIOR_SD) ** 2
+    # weak priors on the point mass's nuisance parameters keep them identifiable without samples near thr
+    return 0.5 * (xf[-2] / _RHO_PRIOR_SD) ** 2 + 0.5 * (xf[-1] / _RHO_PRIOR_SD) ** 2
 
 
 def _eiv_nll(xf, template, fixed, data, sigma_v):
@@ -1183,12 +1187,72 @@ def _eiv_fit(xf0, template, fixed, data, sigma_v, max_iter: int):
 
 
 def _eiv_nll_natural(theta, params, layout, data, sigma_v):
-    """The same likelihood in natural units ``[free parameters, thr, log sigma_M, log rho]``."""
-    p = _set_natural(params, layout, theta[:-3])
-    p = eqx.tree_at(_LEAF["thr_deg_per_s"], p, theta[-3])
+    """The same likelihood in natural units ``[free parameters, thr, log sigma_M, log rho, logit q]``."""
+    p = _set_natural(params, layout, theta[:-4])
+    p = eqx.tree_at(_LEAF["thr_deg_per_s"], p, theta[-4])
     u = _stimulus_u(p, data.stim, data.stim_is_pw)
-    ll = branch_log_likelihood(p, data.angle_deg, data.torque_Nm, u, data.mask, sigma_v, jnp.exp(theta[-2]), theta[-1])
-    return -ll + 0.5 * (theta[-1] / _RHO_PRIOR_SD) ** 2
+    c = branch_log_contributions(p, data.angle_deg, data.torque_Nm, u, data.mask, sigma_v, jnp.exp(theta[-3]), theta[-2], theta[-1])
+    return -jnp.sum(c) + _eiv_penalty(theta)
+
+
+@eqx.filter_jit
+def _eiv_nll_along(thetas, params, layout, data, sigma_v):
+    """The likelihood at each row of `thetas` (natural units), vmapped."""
+    layout = list(layout)
+    return jax.vmap(lambda th: _eiv_nll_natural(th, params, layout, data, sigma_v))(thetas)
+
+
+_CHI2_95 = 3.841458820694124  # 95 % quantile of chi-square with one degree of freedom
+_THR_PROFILE_POINTS = 41
+
+
+def _thr_profile_interval(theta, H, i_thr, se_thr, gap, params, layout, data, sigma_v) -> tuple[float, float]:
+    """95 % interval for thr from the likelihood ratio along the profile ridge.
+
+    The other parameters follow thr along ``d = -H_oo^{-1} H_o,thr`` (the
+    profile of the local quadratic model), while the likelihood itself is
+    evaluated exactly along that line, so a one-sided wall (an imposed
+    trial's exact velocity) or an asymmetric profile shows in the interval.
+    The interval is ``{thr: 2*(NLL - NLL_min) <= chi2_1(0.95)}`` around the
+    best point, and never narrower than the recorded gap that holds thr.
+    """
+    n = theta.size
+    others = np.array([j for j in range(n) if j != i_thr])
+    direction = np.zeros(n)
+    direction[i_thr] = 1.0
+    H_oo = H[np.ix_(others, others)]
+    direction[others] = -np.linalg.lstsq(H_oo, H[others, i_thr], rcond=1e-12)[0]
+    lo_gap, hi_gap = gap
+    width = (hi_gap - lo_gap) if (hi_gap is not None and math.isfinite(lo_gap)) else 0.0
+    half = 4.0 * se_thr if math.isfinite(se_thr) and se_thr > 0 else 2.0
+    half = max(half, 2.0 * width, 0.05)
+    deltas = np.linspace(-half, half, _THR_PROFILE_POINTS)
+    thetas = np.asarray(theta)[None, :] + deltas[:, None] * direction[None, :]
+    nll = np.asarray(_eiv_nll_along(jnp.asarray(thetas), params, layout, data, sigma_v))
+    nll = np.where(np.isfinite(nll), nll, np.inf)
+    thr0 = float(theta[i_thr])
+    best = int(np.argmin(nll))
+    inside = 2.0 * (nll - nll[best]) <= _CHI2_95
+    j_lo = best
+    while j_lo > 0 and inside[j_lo - 1]:
+        j_lo -= 1
+    j_hi = best
+    while j_hi < deltas.size - 1 and inside[j_hi + 1]:
+        j_hi += 1
+
+    def crossing(j_in, j_out):
+        # linear interpolation of 2*dNLL to the chi-square level between two grid points
+        a, b = 2.0 * (nll[j_in] - nll[best]), 2.0 * (nll[j_out] - nll[best])
+        if not math.isfinite(b) or b <= a:
+            return deltas[j_in]
+        return deltas[j_in] + (deltas[j_out] - deltas[j_in]) * (_CHI2_95 - a) / (b - a)
+
+    d_lo = crossing(j_lo, j_lo - 1) if j_lo > 0 else deltas[0]
+    d_hi = crossing(j_hi, j_hi + 1) if j_hi < deltas.size - 1 else deltas[-1]
+    lo, hi = thr0 + d_lo, thr0 + d_hi
+    if hi_gap is not None and math.isfinite(lo_gap):
+        lo, hi = min(lo, lo_gap), max(hi, hi_gap)
+    return max(0.0, float(lo)), float(hi)
 
 
 @eqx.filter_jit
@@ -1311,11 +1375,11 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
     if eiv:
         sigma_v = _velocity_sd(data, measured, sigma_angle, experiment.T_sp_s)
         sM0 = math.sqrt(max(2.0 * f_ls / float(data.n_valid), 1e-16)) * float(data.torque_scale_Nm)
-        xf0 = jnp.concatenate([x, jnp.asarray([thr, math.log(sM0), 0.0])])
+        xf0 = jnp.concatenate([x, jnp.asarray([thr, math.log(sM0), 0.0, 0.0])])
         r = _eiv_fit(xf0, template, fixed, data, sigma_v, _POLISH_ITERS)
         iters += int(r.n_iter)
         progress("errors in variables", iters, float(r.f), float(r.gnorm))
-        x, thr_j, log_sM, log_rho = _eiv_split(r.x)
+        x, thr_j, log_sM, log_rho, logit_q = _eiv_split(r.x)
         thr = float(thr_j)
         converged, gnorm = bool(r.converged), float(r.gnorm)
     params = _params_at(x, template, fixed, jnp.asarray(thr, jnp.float64))
@@ -1332,10 +1396,10 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
     if eiv:
         layout = _natural_layout(params, free_set)
         labels = _labels(layout) + ["thr_deg_per_s"]
-        theta = jnp.concatenate([_natural_vector(params, layout), jnp.asarray([thr, float(log_sM), float(log_rho)])])
+        theta = jnp.concatenate([_natural_vector(params, layout), jnp.asarray([thr, float(log_sM), float(log_rho), float(logit_q)])])
         H = np.asarray(_eiv_hessian(theta, params, tuple(layout), data, sigma_v))
         cov_full = _inverse_curvature(H)
-        cov = cov_full[:-2, :-2]
+        cov = cov_full[:-_N_NUISANCE, :-_N_NUISANCE]
         sd = np.sqrt(np.clip(np.diag(cov), 0, None))
         ok = np.isfinite(sd) & (np.diag(cov) > 0)
         for lab, good in zip(labels, ok, strict=True):
@@ -1346,9 +1410,9 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
         warnings_out.extend(uncertainty.correlation_warnings(corr, labels))
         se = _se_dict(layout, sd[:-1])
         se["thr_deg_per_s"] = float(sd[-1])
-        lo, hi = velocity_gap(v_rec, thr)
-        half = 1.96 * float(sd[-1]) if math.isfinite(sd[-1]) else math.inf
-        thr_interval = (max(0.0, min(lo, thr - half)), max(hi if hi is not None else thr, thr + half))
+        thr_interval = _thr_profile_interval(
+            np.asarray(theta), H, len(labels) - 1, float(sd[-1]), velocity_gap(v_rec, thr), params, tuple(layout), data, sigma_v
+        )
         sM2 = (math.exp(float(log_sM)) / float(data.torque_scale_Nm)) ** 2
         covariance = uncertainty.Covariance(tuple(labels), cov, ok, sM2, np.where(measured, sigma_angle, 0.0))
     else:

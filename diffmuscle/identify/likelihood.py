@@ -25,7 +25,10 @@ velocities of a load trial are a continuum plus a point mass at exactly
 locally flat continuum of density ``g`` and a point mass ``pi`` at thr,
 ``P(above | v_rec) = Phi(z) / (1 + rho*phi(z))``, ``z = (v_rec - thr)/sigma_v``,
 ``rho = pi/(g*sigma_v)`` (dimensionless, estimated with the rest: ``rho = 0``
-is the flat prior). Without angle noise (``sigma_v = 0``) the switch is the
+is the flat prior). Sliding chatters within a period, so a sample of a
+sliding period can also end just above thr: a share ``q`` of the point mass
+(estimated too) is counted above, ``P(above) = (Phi(z) + rho*q*phi(z)) /
+(1 + rho*phi(z))``. Without angle noise (``sigma_v = 0``) the switch is the
 model's own ``v > thr``, and the likelihood is teacher forcing's least squares.
 
 Approximations, stated: the velocity errors of consecutive samples are
@@ -65,18 +68,20 @@ def activation(params: MuscleParams, u: Array) -> Array:
     return A.T
 
 
-def upper_branch_log_probs(v_rec: Array, thr: Array, sigma_v: Array, log_rho: Array) -> tuple[Array, Array]:
+def upper_branch_log_probs(v_rec: Array, thr: Array, sigma_v: Array, log_rho: Array, logit_q: Array = 0.0) -> tuple[Array, Array]:
     """``(log P(v > thr | v_rec), log P(v <= thr | v_rec))`` elementwise.
 
     `v_rec` (deg/s), `sigma_v` (deg/s, 0 for an exact velocity) broadcast
     together; `log_rho` the log of the point mass at thr relative to the
-    continuum (module docstring; ``-inf`` or very negative for a flat prior).
+    continuum (module docstring; very negative for a flat prior); `logit_q`
+    the logit of the share of that point mass that lies just above thr.
     """
     z = (v_rec - thr) / jnp.maximum(sigma_v, _SIGMA_V_FLOOR)
     point = log_rho + norm.logpdf(z)
     log_den = jax.nn.softplus(point)  # log(1 + rho*phi(z))
-    log_up = norm.logcdf(z) - log_den
-    log_down = jnp.logaddexp(norm.logcdf(-z), point) - log_den
+    log_q, log_1mq = jax.nn.log_sigmoid(logit_q), jax.nn.log_sigmoid(-logit_q)
+    log_up = jnp.logaddexp(norm.logcdf(z), point + log_q) - log_den
+    log_down = jnp.logaddexp(norm.logcdf(-z), point + log_1mq) - log_den
     return log_up, log_down
 
 
@@ -94,6 +99,7 @@ def branch_log_contributions(
     sigma_v_deg_per_s: Array,
     sigma_M_Nm: Array,
     log_rho: Array,
+    logit_q: Array = 0.0,
 ) -> Array:
     """Log-likelihood of the recorded torques, the branch histories summed out,
     in prediction-error form: ``c[b, k] = log p(M_k | M_0..M_{k-1})`` of trial b.
@@ -104,7 +110,8 @@ def branch_log_contributions(
       each sample's stimulation, `mask` 1 where a torque enters.
     - `sigma_v_deg_per_s`: `(B, N)`, sd of each recorded velocity (0 exact).
     - `sigma_M_Nm`: torque noise sd (scalar).
-    - `log_rho`: the point mass at thr (see `upper_branch_log_probs`).
+    - `log_rho`, `logit_q`: the point mass at thr and its share just above
+      it (see `upper_branch_log_probs`).
 
     **Returns:** `c` of shape `(B, N)` (0 at masked samples); its sum is the log-likelihood.
     """
@@ -118,7 +125,7 @@ def branch_log_contributions(
     gain = activation(params, u) * params.f_angle(angle_deg)
     passive = params.passive(angle_deg)
     up = fvel.above(v)
-    log_up, log_down = upper_branch_log_probs(v, fvel.thr_deg_per_s, sigma_v_deg_per_s, log_rho)
+    log_up, log_down = upper_branch_log_probs(v, fvel.thr_deg_per_s, sigma_v_deg_per_s, log_rho, logit_q)
     # factor of each clock state: 0 = above thr now, c = 1..N-1 samples since, inf (never)
     clock_s = jnp.arange(1, N, dtype=angle_deg.dtype) * T
     below = fvel.recovery(jnp.exp(-clock_s / fvel.tau_s))
