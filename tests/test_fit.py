@@ -87,24 +87,6 @@ def test_reparameterisation_roundtrip_and_constraints(truth):
     assert np.all(np.asarray(p.f_angle.torque_Nm) > 0)
 
 
-def test_surrogate_gives_thr_a_gradient_and_tends_to_the_exact_model(truth, data):
-    @eqx.filter_jit
-    def l_thr(thr, temp):
-        return F.loss(eqx.tree_at(lambda p: p.f_velocity.thr_deg_per_s, truth, thr), data, temp)
-
-    grad = eqx.filter_jit(jax.grad(l_thr))
-    thr = jnp.asarray(9.0)
-    g_exact = grad(thr, jnp.asarray(0.0))
-    assert float(g_exact) == 0.0  # piecewise constant: the reason for the surrogate
-    g = float(grad(thr, jnp.asarray(0.5)))
-    h = 1e-5
-    fd = (float(l_thr(thr + h, jnp.asarray(0.5))) - float(l_thr(thr - h, jnp.asarray(0.5)))) / (2 * h)
-    assert g != 0.0 and abs(g - fd) <= 1e-6 * abs(fd) + 1e-14
-    exact = float(l_thr(thr, jnp.asarray(0.0)))
-    gaps = [abs(float(l_thr(thr, jnp.asarray(t))) - exact) for t in (0.1, 0.01, 1e-4)]
-    assert gaps[0] > gaps[1] > gaps[2] and gaps[2] < 1e-6 * exact
-
-
 def test_noise_free_fit_recovers_truth_from_perturbed_start(fitted, truth, experiment, data):
     res = fitted
     assert res.converged, res.message

@@ -3,17 +3,17 @@ and against teacher forcing's Gaussian likelihood when the velocities are exact.
 
 import itertools
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.stats import norm as sp_norm
 
 from diffmuscle.identify.fit import teacher_torque
-from diffmuscle.identify.likelihood import branch_log_likelihood, upper_branch_log_probs
+from diffmuscle.identify.likelihood import branch_log_likelihood, log_density_slope, upper_branch_probability, velocity_prior
 from diffmuscle.io import shipped_params
 from diffmuscle.params import Dynamic
-
-import equinox as eqx
 
 
 def _truth(h2):
@@ -22,7 +22,7 @@ def _truth(h2):
     return eqx.tree_at(lambda q: q.f_velocity, p, Dynamic(fv.h1, h2, fv.tau_s, 6.3, fv.h3_s_per_deg))
 
 
-def _brute(params, angle, torque, u, mask, sv, sM, log_rho):
+def _brute(params, angle, torque, u, mask, p_up, sM):
     """Sum over all 2^N branch sequences of one trial, in NumPy."""
     T = float(params.T_sp_s)
     fv = params.f_velocity
@@ -38,9 +38,6 @@ def _brute(params, angle, torque, u, mask, sv, sM, log_rho):
         A1, A2 = A[k], A1
     g = A * np.asarray(params.f_angle(jnp.asarray(angle)))
     pas = np.asarray(params.passive(jnp.asarray(angle)))
-    z = (v - thr) / np.maximum(sv, 1e-9)
-    rho = np.exp(log_rho)
-    p_up = sp_norm.cdf(z) / (1 + rho * sp_norm.pdf(z))
     total = 0.0
     for seq in itertools.product([0, 1], repeat=n):
         prob, like, s = 1.0, 1.0, np.inf
@@ -72,12 +69,13 @@ def test_matches_brute_force_over_branch_histories(h2):
     sv[0] = 0.0
     torque = rng.normal(0.1, 0.02, n)
     sM = 0.01
-    for log_rho in (-40.0, 0.7):
-        got = branch_log_likelihood(
-            params, *(jnp.asarray(x)[None] for x in (angle, torque, u, mask, sv)), jnp.asarray(sM), jnp.asarray(log_rho)
-        )
-        want = _brute(params, angle, torque, u, mask, sv, sM, log_rho)
-        np.testing.assert_allclose(float(got), want, rtol=1e-10)
+    v = np.concatenate([[0.0], np.diff(angle)]) / 0.1
+    prior = velocity_prior(v[None], sv[None], np.ones((1, n)))
+    p_up = np.asarray(upper_branch_probability(prior, jnp.asarray(v)[None], params.f_velocity.thr_deg_per_s))[0]
+    assert np.all((p_up > 0) & (p_up < 1) | (sv == 0))
+    got = branch_log_likelihood(params, *(jnp.asarray(x)[None] for x in (angle, torque, u, mask)), prior, jnp.asarray(sM))
+    want = _brute(params, angle, torque, u, mask, p_up, sM)
+    np.testing.assert_allclose(float(got), want, rtol=1e-10)
 
 
 def test_exact_velocities_give_teacher_forcing_gaussian():
@@ -92,16 +90,48 @@ def test_exact_velocities_give_teacher_forcing_gaussian():
     model, _ = teacher_torque(params, jnp.asarray(angle), jnp.asarray(u))
     r = (torque - np.asarray(model)) / sM
     want = np.sum(mask * (-np.log(sM) - 0.5 * np.log(2 * np.pi) - 0.5 * r**2))
-    got = branch_log_likelihood(
-        params, *(jnp.asarray(x) for x in (angle, torque, u, mask)), jnp.zeros((B, n)), jnp.asarray(sM), jnp.asarray(-60.0)
-    )
+    v = np.concatenate([np.zeros((B, 1)), np.diff(angle, axis=1)], axis=1) / 0.1
+    prior = velocity_prior(v, np.zeros((B, n)), mask)
+    got = branch_log_likelihood(params, *(jnp.asarray(x) for x in (angle, torque, u, mask)), prior, jnp.asarray(sM))
     np.testing.assert_allclose(float(got), want, rtol=1e-12)
 
 
-def test_branch_probabilities():
-    v = jnp.linspace(-3, 3, 13)
-    lu, ld = upper_branch_log_probs(v, 0.5, 0.7, jnp.log(2.0))
-    z = (np.asarray(v) - 0.5) / 0.7
-    den = 1 + 2.0 * sp_norm.pdf(z)
-    np.testing.assert_allclose(np.exp(lu), sp_norm.cdf(z) / den, rtol=1e-12)
-    np.testing.assert_allclose(np.exp(lu) + np.exp(ld), 1.0, rtol=1e-12)
+def test_tilted_prior_against_the_exact_posterior_and_continuous_in_thr():
+    # true velocities thinning out as they rise (density ~ exp(-0.15 v) on [0, 40]): a flat prior
+    # sends too many recorded velocities above thr
+    rng = np.random.default_rng(2)
+    lam, sd, thr = 0.15, 0.7, 8.0
+    true = -np.log(1 - rng.uniform(size=4000) * (1 - np.exp(-lam * 40))) / lam
+    v_rec = true + rng.normal(0, sd, true.size)
+    probe = np.linspace(5.0, 11.0, 25)
+    # the probes ride along masked out: they get a probability but do not enter the density
+    v_all = np.concatenate([v_rec, probe])[None]
+    mask = np.concatenate([np.ones(v_rec.size), np.zeros(probe.size)])[None]
+    prior = velocity_prior(v_all, np.full(v_all.shape, sd), mask)
+    np.testing.assert_allclose(float(log_density_slope(prior, thr)), -lam, atol=0.05)
+    grid = np.linspace(0, 40, 80001)
+    dens = np.exp(-lam * grid)
+
+    def exact_posterior(x):
+        w = dens * sp_norm.pdf(x, grid, sd)
+        return w[grid > thr].sum() / w.sum()
+
+    want = np.array([exact_posterior(x) for x in probe])
+    got = np.asarray(upper_branch_probability(prior, jnp.asarray(v_all), thr))[0, v_rec.size :]
+    flat = sp_norm.cdf((probe - thr) / sd)
+    assert np.max(np.abs(got - want)) < 0.02, np.c_[probe, got, want, flat]
+    assert np.max(np.abs(flat - want)) > 0.04
+    # an atom at thr, all of it below (q -> 0), pulls P(above) down near thr and nowhere up
+    at_thr = np.asarray(upper_branch_probability(prior, jnp.asarray(v_all), thr, jnp.log(2.0), -30.0))[0, v_rec.size :]
+    assert np.all(at_thr <= got + 1e-12) and np.any(at_thr < got - 0.05)
+    # smooth in thr: the derivative against central differences
+    v = jnp.asarray(v_all)
+    f = lambda t: upper_branch_probability(prior, v, t, jnp.log(0.5), 0.3)[0]  # noqa: E731
+    t0, h = 7.37, 1e-6
+    fd = (np.asarray(f(t0 + h)) - np.asarray(f(t0 - h))) / (2 * h)
+    np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(jnp.asarray(t0))), fd, atol=1e-6)
+    p_all = np.asarray(f(t0))
+    assert np.all((p_all >= 0) & (p_all <= 1))
+    # exact velocities switch at the model's own v > thr
+    exact = velocity_prior(v_all, np.zeros(v_all.shape), mask)
+    np.testing.assert_array_equal(np.asarray(upper_branch_probability(exact, v, 5.0)), (v_all > 5.0).astype(float))

@@ -1,4 +1,4 @@
-"""Gradient fit of the muscle model to an experiment (issue 3).
+"""Gradient fit of the muscle model to an experiment.
 
 One loss over all trials: the trials are padded to a common length with a
 mask and simulated together (the scan runs over time with the trials as a
@@ -25,30 +25,44 @@ reparameterisations resolved inside the loss, never clipping: ``a`` and
 recruitment knots as ``u = [0, cumsum(softmax(z))]`` (monotone from 0 to 1);
 ``h2``, ``h3`` and ``M_p0`` are free reals (scaled to order one).
 
-**The threshold.** The dynamic factor switches at ``thr``; with recorded
-angles the exact loss is piecewise constant in ``thr`` (it changes only when
-``thr`` crosses a recorded velocity), so its gradient is zero. The fit runs
-on a smooth surrogate, the switch ``v > thr`` replaced by
-``sigmoid((v - thr)/T)`` (and the state ``s`` carried as ``E = exp(-s/tau)``
-so that a blend of "reset" and "keep counting" is defined), with the
-temperature ``T`` (deg/s) annealed towards 0. It then evaluates the *exact*
-loss at the midpoint of every gap between neighbouring recorded velocities
-near the surrogate's ``thr``, keeps the best gap and polishes the other
-parameters with the exact model at that ``thr``. The result reports
-``thr_interval_deg_per_s = [lo, hi]``, the gap, instead of a standard error.
-The two-line factor's ``max`` of lines is smoothed the same way
-(``T*0.01`` in factor units) during the anneal. The reported fit, its loss
-and standard errors use the exact model.
+**The threshold (dynamic factor, teacher forcing).** The switch at ``thr``
+makes the exact least-squares loss piecewise constant in ``thr``: it changes
+only when ``thr`` crosses a recorded velocity. The fit searches it
+globally: every gap between distinct recorded velocities is a candidate; a
+coarse pass fits the other parameters by Levenberg-Marquardt at 32
+candidates spread over the recorded range, a fine pass at every gap around
+the two best, all candidates of a pass as one vmapped program
+(`newton.damped_newton`), then the best gap is polished.
 
-**Optimiser.** optax L-BFGS with a zoom line search. The whole step (value,
-gradient, update, apply) runs inside one `eqx.filter_jit`, a
-`lax.while_loop` of up to `chunk` steps, with the data, the fixed parameters
-and the temperature passed as arguments: a second fit of same-shaped data
-compiles nothing. A run stops when the gradient norm in the unconstrained
-coordinates is below `gtol`, or when an iteration lowers the loss by less
-than ``ftol*|loss|`` (the line search found nothing better), or after
-`max_iter` steps; a fit that stops on a stall with a large gradient or on
-the step limit is reported ``converged=False``.
+**Angle noise: errors in variables.** Recorded angles are measurements:
+their noise makes the velocities (4) noisy, and near ``thr`` a sample takes
+the wrong branch and resets the recovery clock for the rest of its trial.
+When the load trials' angle noise (estimated from the angles, or
+`angle_noise_deg`) is not zero, the fit maximises the likelihood of
+`likelihood.branch_log_contributions`, which sums over every branch history
+(a forward recursion over the recovery clock) with each sample's
+probability of the upper branch from an empirical-Bayes prior of the true
+velocities. That likelihood is smooth in ``thr``; its maximum (damped
+Newton with the outer-product curvature, from the least-squares fit) gives
+every parameter, thr included, and its exact Hessian the standard errors.
+``thr_interval_deg_per_s`` is then a 95 % likelihood-ratio interval along
+the profile ridge (never narrower than the gap holding thr); without noise
+it is that gap, and thr has no standard error.
+
+**Optimiser.** Teacher-forcing fits of the dynamic factor with thr free
+use the second-order loop of `newton` (tens of iterations). Other fits
+(thr fixed, two_line, output error) use optax L-BFGS with a zoom line
+search. The whole step (value, gradient, update, apply) runs inside one
+`eqx.filter_jit`, a `lax.while_loop` of up to `chunk` steps, with the data,
+the fixed parameters and the temperature passed as arguments: a second fit
+of same-shaped data compiles nothing. A run stops when the gradient norm
+in the unconstrained coordinates is below `gtol`, or when an iteration
+lowers the loss by less than ``ftol*|loss|`` (the line search found nothing
+better), or after `max_iter` steps; a fit that stops on a stall with a
+large gradient or on the step limit is reported ``converged=False``. The
+two_line factor's ``max`` of lines is smoothed during an anneal
+(``T*0.01`` in factor units); the reported fit, its loss and standard
+errors use the exact model.
 """
 
 from __future__ import annotations
@@ -76,7 +90,7 @@ from ..params import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLin
 from ..plant import ContinuousPlant
 from ..simulate import previous_inputs
 from . import newton, uncertainty
-from .likelihood import branch_log_contributions, branch_log_likelihood
+from .likelihood import branch_log_contributions, velocity_prior
 
 __all__ = [
     "FREE_NAMES",
@@ -117,7 +131,6 @@ _SCALE_MP0 = 0.1  # N*m
 _SCALE_THR = 10.0  # deg/s
 # Smooth-max temperature of the two-line factor per deg/s of surrogate temperature.
 _TWO_LINE_FV_PER_DEG_S = 0.01
-_N_THR_CANDIDATES = 64
 _ANNEAL_GTOL = 1e-7
 _ANNEAL_MAX_ITER = 200
 
@@ -307,13 +320,6 @@ def pack_load_trials(
 # --------------------------------------------------------------------------- the model along recorded angles
 
 
-def _switch(v: Array, thr: Array, temp: Array) -> Array:
-    """``v > thr`` as 0/1, or ``sigmoid((v - thr)/temp)`` for ``temp > 0``."""
-    smooth = temp > 0
-    safe = jnp.where(smooth, temp, 1.0)  # double-where: no 1/0 in the unused branch
-    return jnp.where(smooth, jax.nn.sigmoid((v - thr) / safe), (v > thr).astype(v.dtype))
-
-
 def _smax(x: Array, y: Array, temp: Array) -> Array:
     """``max(x, y)``, or the smooth ``max + temp*log1p(exp(-|x-y|/temp))``."""
     smooth = temp > 0
@@ -330,7 +336,8 @@ def teacher_torque(params: MuscleParams, angle_deg: Array, u: Array, temp=0.0) -
     """Torque (N*m) of the imposed model along recorded angles, batched.
 
     **Arguments:** `angle_deg`, `u` of shape `(B, N)`; `temp` (deg/s) the
-    surrogate temperature (0: the exact model, equal to `simulate_imposed`).
+    two_line factor's smoothing temperature (0: the exact model, equal to
+    `simulate_imposed`; the dynamic factor is always exact).
 
     **Returns:** ``(torque_Nm, velocity_deg_per_s)``, both `(B, N)`.
     """
@@ -343,22 +350,19 @@ def teacher_torque(params: MuscleParams, angle_deg: Array, u: Array, temp=0.0) -
     u_prev = previous_inputs(u)
 
     if isinstance(fvel, Dynamic):
-        decay = jnp.exp(-T / fvel.tau_s)
+        # the model's own factor (params.Dynamic), state E = exp(-s/tau); no surrogate:
+        # thr is searched over gaps and, with angle noise, through `likelihood`
 
         def body(carry, x):
-            A1, A2, E = carry[0], carry[1], carry[2]
-            up, vk = x[0], x[1]
-            A = 2.0 * a * A1 - a * a * A2 + (1.0 - a) ** 2 * up
-            w = _switch(vk, fvel.thr_deg_per_s, temp)
-            E_below = E * decay
-            fv = w * jnp.maximum(fvel.h1 - fvel.h2_s_per_deg * vk, 0.0) + (1.0 - w) * (1.0 - (1.0 - fvel.h1) * E_below)
-            # E = exp(-s/tau): 1 after a sample above threshold (s = 0), decaying below it.
-            E_new = w + (1.0 - w) * E_below
-            return jnp.stack([A, A1, E_new]), jnp.stack([A, fv])
+            A1, A2, E = carry
+            up, vk = x
+            A = params.activation_step(A1, A2, up)
+            fv, E = fvel(vk, E, T)
+            return (A, A1, E), (A, fv)
 
-        init = jnp.zeros((3, angle_deg.shape[0]), angle_deg.dtype)  # A = 0 and s = +inf (E = 0) at rest
-        _, out = jax.lax.scan(body, init, jnp.stack([u_prev.T, v.T], axis=1))
-        A, fv = out[:, 0].T, out[:, 1].T
+        zero = jnp.zeros(angle_deg.shape[0], angle_deg.dtype)
+        _, (A, fv) = jax.lax.scan(body, (zero, zero, zero), (u_prev.T, v.T))  # A = 0 and s = +inf (E = 0) at rest
+        A, fv = A.T, fv.T
     elif isinstance(fvel, TwoLine):
 
         def body(carry, up):
@@ -643,16 +647,6 @@ def _loss_exact(params, data, load_data):
 
 
 @eqx.filter_jit
-def _loss_over_thr(params, data, thr):
-    """Exact teacher-forcing loss for each threshold in `thr` (shape `(K,)`)."""
-
-    def one(t):
-        return loss(eqx.tree_at(_LEAF["thr_deg_per_s"], params, t), data, 0.0)
-
-    return jax.vmap(one)(thr)
-
-
-@eqx.filter_jit
 def _jacobians(params, data, load_data, theta, layout):
     """Residuals, their Jacobian in natural units and the two diagonals of
     ``dr/dphi`` (teacher trials), all at the exact model."""
@@ -762,20 +756,6 @@ def velocity_gap(velocities: np.ndarray, thr: float) -> tuple[float, float | Non
     return lo, hi
 
 
-def _gap_candidates(velocities: np.ndarray, thr: float, k: int = _N_THR_CANDIDATES) -> np.ndarray:
-    """Midpoints of the `k` gaps between distinct recorded velocities nearest
-    to `thr` (positive velocities only: a threshold at or below 0 would call
-    every hold 'shortening')."""
-    v = np.unique(velocities[velocities > 0])
-    if v.size < 2:
-        return np.full(k, thr)
-    mids = 0.5 * (v[1:] + v[:-1])
-    mids = np.concatenate([[0.5 * v[0]], mids, [v[-1] * 1.05 + 1.0]])
-    order = np.argsort(np.abs(mids - thr))[:k]
-    out = mids[np.sort(order)]
-    return np.pad(out, (0, k - out.size), mode="edge")
-
-
 # --------------------------------------------------------------------------- the fit
 
 
@@ -846,44 +826,18 @@ def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk,
     return eqx.combine(free, fixed), total, f, g, "max_iter"
 
 
-def _fit_one(raw0, spec, data, load_data, *, anneal, thr_free, velocities, opts, progress):
-    """One start: the anneal (surrogate), the gap search for thr, the exact polish."""
+def _fit_one(raw0, spec, data, load_data, *, anneal, opts, progress):
+    """One start: the anneal (two_line's smoothed max), then the exact model."""
     raw, iters = raw0, 0
-    how = "stalled"
-    # The surrogate phases only have to bring thr near its gap and the rest near
-    # the optimum: a loose tolerance there, the stated one in the exact polish.
+    # the anneal phases only bring the fit near the optimum: a loose tolerance there
     loose = dict(opts, gtol=max(opts["gtol"], _ANNEAL_GTOL), max_iter=min(opts["max_iter"], _ANNEAL_MAX_ITER))
-    for _i, temp in enumerate(anneal):
+    for temp in anneal:
         raw, k, f, g, how = _run_phase(raw, spec, data, load_data, temp, progress=progress, phase=f"anneal T={temp:.3g}", **loose)
         iters += k
         if how == "diverged":
             return raw, iters, f, g, how
-    if thr_free:
-        # The exact loss has zero gradient in thr, so L-BFGS (fresh memory) never
-        # moves it: the same filter spec, hence no second compilation.
-        spec_exact = spec
-        for _ in range(3):
-            params = _from_raw(raw)
-            thr = float(params.f_velocity.thr_deg_per_s)
-            cand = _gap_candidates(velocities, thr)
-            losses = np.asarray(_loss_over_thr(_strong(params), data, jnp.asarray(cand, jnp.float64)))
-            best = float(np.min(losses))
-            # ties (same gap) are broken towards the surrogate's own thr
-            ok = np.nonzero(losses <= best * (1 + 1e-12) + 1e-300)[0]
-            new_thr = float(cand[ok[np.argmin(np.abs(cand[ok] - thr))]])
-            lo, hi = velocity_gap(velocities, new_thr)
-            new_thr = 0.5 * (lo + hi) if (hi is not None and math.isfinite(lo)) else new_thr
-            changed = velocity_gap(velocities, thr) != (lo, hi)
-            params = eqx.tree_at(_LEAF["thr_deg_per_s"], params, jnp.asarray(new_thr, jnp.float64))
-            raw = _to_raw(params)
-            raw, k, f, g, how = _run_phase(raw, spec_exact, data, load_data, 0.0, progress=progress, phase="exact polish", **opts)
-            iters += k
-            if how == "diverged" or not changed:
-                break
-    else:
-        raw, k, f, g, how = _run_phase(raw, spec, data, load_data, 0.0, progress=progress, phase="exact", **opts)
-        iters += k
-    return raw, iters, f, g, how
+    raw, k, f, g, how = _run_phase(raw, spec, data, load_data, 0.0, progress=progress, phase="exact", **opts)
+    return raw, iters + k, f, g, how
 
 
 def fit(
@@ -919,14 +873,16 @@ def fit(
       ``"output_error"`` (load trials simulated on the continuous plant; no
       surrogate for thr there: it is fitted as an ordinary parameter).
     - `drop_nan`: mask NaN samples instead of raising `InputError`.
-    - `angle_noise_deg`: angle noise sd for the error bars; None estimates it
-      (`uncertainty.estimate_angle_noise_deg`).
+    - `angle_noise_deg`: sd (deg) of the noise of the recorded (load-trial)
+      angles, used by the errors-in-variables likelihood and the error bars;
+      None estimates it from the angles (`uncertainty.estimate_angle_noise_deg`);
+      0 says they are exact (teacher least squares).
     - `n_starts`: starts; the first is `init`, the others perturb its
       unconstrained values by N(0, 0.3^2) (seeded by `seed`); the lowest loss wins.
     - `max_iter`, `gtol`, `ftol`, `chunk`, `memory_size`: per phase, see the
       module docstring ("Optimiser").
-    - `anneal`: the surrogate temperatures (deg/s), default
-      ``(2, 0.5, 0.1, 0.02)`` when thr is free (two_line: ``(2, 0.5, 0.1)``).
+    - `anneal`: the two_line factor's smoothing temperatures (deg/s),
+      default ``(2, 0.5, 0.1)`` (none for the dynamic factor).
     - `quiet`: no progress on stderr (shown only for fits longer than 1 s).
 
     **Returns:** a [`FitResult`][].
@@ -964,9 +920,7 @@ def fit(
 
     thr_free = method == "teacher" and "thr_deg_per_s" in free_set
     if anneal is None:
-        anneal = (
-            (2.0, 0.5, 0.1, 0.02) if thr_free else ((2.0, 0.5, 0.1) if velocity == "two_line" and method == "teacher" else ())
-        )
+        anneal = (2.0, 0.5, 0.1) if velocity == "two_line" and method == "teacher" else ()
     if method == "output_error":
         anneal = ()
     v_rec = recorded_velocities(data, experiment.T_sp_s)
@@ -986,9 +940,7 @@ def fit(
             free_part, fixed_part = eqx.partition(raw0, spec)
             free_part = jax.tree.map(lambda x: x + 0.3 * jnp.asarray(rng.standard_normal(np.shape(x))), free_part)
             raw_s = eqx.combine(free_part, fixed_part)
-        raw, iters, f, g, how = _fit_one(
-            raw_s, spec, data, load_data, anneal=anneal, thr_free=thr_free, velocities=v_rec, opts=opts, progress=progress
-        )
+        raw, iters, f, g, how = _fit_one(raw_s, spec, data, load_data, anneal=anneal, opts=opts, progress=progress)
         total_iters += iters
         params = _from_raw(raw)
         f_exact = float(_loss_exact(params, data, load_data))
@@ -1013,12 +965,7 @@ def fit(
     }[how]
     progress.done(message)
 
-    # thr interval from the recorded velocities (4) at the fitted model
-    thr_interval = None
-    if thr_free:
-        thr_interval = velocity_gap(v_rec, float(params.f_velocity.thr_deg_per_s))
-        if not math.isfinite(thr_interval[0]):
-            thr_interval = (0.0, thr_interval[1])
+    thr_interval = None  # thr is free only in the dynamic teacher fit, returned above
 
     if how == "diverged" or not math.isfinite(f_final):
         # no error bars around a start the fit could not leave
@@ -1103,9 +1050,9 @@ def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_
 # `likelihood.branch_log_likelihood`, where thr is smooth, and its Hessian
 # gives the standard errors of every parameter, thr included.
 
-_PROFILE_COARSE = 48  # candidate gaps in the coarse pass (at quantiles of the recorded velocities)
-_PROFILE_FINE = 24  # gaps either side of each of the best coarse candidates
-_PROFILE_ITERS = 12  # Levenberg-Marquardt steps per candidate
+_PROFILE_COARSE = 32  # candidate gaps in the coarse pass (at quantiles of the recorded velocities)
+_PROFILE_FINE = 16  # gaps either side of each of the best coarse candidates
+_PROFILE_ITERS = 8  # Levenberg-Marquardt steps per candidate
 _POLISH_ITERS = 200
 _RHO_PRIOR_SD = 4.0  # weak N(0, 4^2) prior on log rho: identifiable when no sample lies near thr
 _NOISE_FREE_DEG = 1e-6  # angle noise below this: the velocities are exact (teacher least squares)
@@ -1157,56 +1104,59 @@ def _profile_thr(x0s, thrs, template, fixed, data, max_iter: int):
 
 
 _N_NUISANCE = 3  # log sigma_M, log rho, logit q after thr in the likelihood's vector
+_LOG_RHO_PRIOR = (0.0, 4.0)  # the atom at thr relative to the continuum: weak, N(0, 4^2) on log rho
+_LOGIT_Q_PRIOR_SD = 2.0
 
 
 def _eiv_split(xf):
     return xf[:-4], xf[-4], xf[-3], xf[-2], xf[-1]
 
 
-def _eiv_contributions(xf, template, fixed, data, sigma_v):
+def _eiv_contributions(xf, template, fixed, data, prior):
     """Per-sample log-likelihood of the flat vector ``[x, thr, log sigma_M, log rho, logit q]``, `(B, N)`."""
     x, thr, log_sM, log_rho, logit_q = _eiv_split(xf)
     p = _params_at(x, template, fixed, thr)
     u = _stimulus_u(p, data.stim, data.stim_is_pw)
-    return branch_log_contributions(p, data.angle_deg, data.torque_Nm, u, data.mask, sigma_v, jnp.exp(log_sM), log_rho, logit_q)
+    return branch_log_contributions(p, data.angle_deg, data.torque_Nm, u, data.mask, prior, jnp.exp(log_sM), log_rho, logit_q)
 
 
 def _eiv_penalty(xf, *_):
-    # weak priors on the point mass's nuisance parameters keep them identifiable without samples near thr
-    return 0.5 * (xf[-2] / _RHO_PRIOR_SD) ** 2 + 0.5 * (xf[-1] / _RHO_PRIOR_SD) ** 2
+    # weak priors keep the atom's two nuisance parameters identifiable when no sample lies near thr
+    mu, sd = _LOG_RHO_PRIOR
+    return 0.5 * ((xf[-2] - mu) / sd) ** 2 + 0.5 * (xf[-1] / _LOGIT_Q_PRIOR_SD) ** 2
 
 
-def _eiv_nll(xf, template, fixed, data, sigma_v):
-    return -jnp.sum(_eiv_contributions(xf, template, fixed, data, sigma_v)) + _eiv_penalty(xf)
+def _eiv_nll(xf, template, fixed, data, prior):
+    return -jnp.sum(_eiv_contributions(xf, template, fixed, data, prior)) + _eiv_penalty(xf)
 
 
 @eqx.filter_jit
-def _eiv_fit(xf0, template, fixed, data, sigma_v, max_iter: int):
+def _eiv_fit(xf0, template, fixed, data, prior, max_iter: int):
     model = newton.outer_product_model(_eiv_contributions, _eiv_penalty)
-    return newton.damped_newton(model, _eiv_nll, xf0, template, fixed, data, sigma_v, max_iter=max_iter, gtol=1e-9)
+    return newton.damped_newton(model, _eiv_nll, xf0, template, fixed, data, prior, max_iter=max_iter, gtol=1e-9)
 
 
-def _eiv_nll_natural(theta, params, layout, data, sigma_v):
-    """The same likelihood in natural units ``[free parameters, thr, log sigma_M, log rho, logit q]``."""
+def _eiv_nll_natural(theta, params, layout, data, prior):
+    """The same objective in natural units ``[free parameters, thr, log sigma_M, log rho, logit q]``."""
     p = _set_natural(params, layout, theta[:-4])
     p = eqx.tree_at(_LEAF["thr_deg_per_s"], p, theta[-4])
     u = _stimulus_u(p, data.stim, data.stim_is_pw)
-    c = branch_log_contributions(p, data.angle_deg, data.torque_Nm, u, data.mask, sigma_v, jnp.exp(theta[-3]), theta[-2], theta[-1])
+    c = branch_log_contributions(p, data.angle_deg, data.torque_Nm, u, data.mask, prior, jnp.exp(theta[-3]), theta[-2], theta[-1])
     return -jnp.sum(c) + _eiv_penalty(theta)
 
 
 @eqx.filter_jit
-def _eiv_nll_along(thetas, params, layout, data, sigma_v):
+def _eiv_nll_along(thetas, params, layout, data, prior):
     """The likelihood at each row of `thetas` (natural units), vmapped."""
     layout = list(layout)
-    return jax.vmap(lambda th: _eiv_nll_natural(th, params, layout, data, sigma_v))(thetas)
+    return jax.vmap(lambda th: _eiv_nll_natural(th, params, layout, data, prior))(thetas)
 
 
 _CHI2_95 = 3.841458820694124  # 95 % quantile of chi-square with one degree of freedom
 _THR_PROFILE_POINTS = 41
 
 
-def _thr_profile_interval(theta, H, i_thr, se_thr, gap, params, layout, data, sigma_v) -> tuple[float, float]:
+def _thr_profile_interval(theta, H, i_thr, se_thr, gap, params, layout, data, prior) -> tuple[float, float]:
     """95 % interval for thr from the likelihood ratio along the profile ridge.
 
     The other parameters follow thr along ``d = -H_oo^{-1} H_o,thr`` (the
@@ -1228,7 +1178,7 @@ def _thr_profile_interval(theta, H, i_thr, se_thr, gap, params, layout, data, si
     half = max(half, 2.0 * width, 0.05)
     deltas = np.linspace(-half, half, _THR_PROFILE_POINTS)
     thetas = np.asarray(theta)[None, :] + deltas[:, None] * direction[None, :]
-    nll = np.asarray(_eiv_nll_along(jnp.asarray(thetas), params, layout, data, sigma_v))
+    nll = np.asarray(_eiv_nll_along(jnp.asarray(thetas), params, layout, data, prior))
     nll = np.where(np.isfinite(nll), nll, np.inf)
     thr0 = float(theta[i_thr])
     best = int(np.argmin(nll))
@@ -1256,9 +1206,9 @@ def _thr_profile_interval(theta, H, i_thr, se_thr, gap, params, layout, data, si
 
 
 @eqx.filter_jit
-def _eiv_hessian(theta, params, layout, data, sigma_v):
+def _eiv_hessian(theta, params, layout, data, prior):
     layout = list(layout)
-    return jax.hessian(_eiv_nll_natural)(theta, params, layout, data, sigma_v)
+    return jax.hessian(_eiv_nll_natural)(theta, params, layout, data, prior)
 
 
 def _velocity_sd(data: FitData, measured: np.ndarray, sigma_angle_deg: float, T_sp_s: float) -> Array:
@@ -1336,7 +1286,9 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
     measured = _measured_trials(experiment, data)
     if angle_noise_deg is None:
         mask = np.asarray(data.mask)
-        sigma_angle = uncertainty.estimate_angle_noise_deg(np.asarray(data.angle_deg)[measured], mask[measured]) if measured.any() else 0.0
+        sigma_angle = (
+            uncertainty.estimate_angle_noise_deg(np.asarray(data.angle_deg)[measured], mask[measured]) if measured.any() else 0.0
+        )
     else:
         sigma_angle = float(angle_noise_deg)
     raw0 = _strong(_to_raw(init))
@@ -1371,12 +1323,15 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
     # torques fitted to rounding: noise-free data, for which the likelihood degenerates (sigma_M -> 0)
     exact = math.sqrt(2.0 * f_ls / float(data.n_valid)) < _EXACT_RMS
     eiv = sigma_angle > _NOISE_FREE_DEG and bool(measured.any()) and not exact
-    log_sM = log_rho = None
+    log_sM = None
     if eiv:
         sigma_v = _velocity_sd(data, measured, sigma_angle, experiment.T_sp_s)
+        angle = np.asarray(data.angle_deg)
+        v_all = np.concatenate([np.zeros_like(angle[:, :1]), np.diff(angle, axis=1)], axis=1) / experiment.T_sp_s
+        prior = velocity_prior(v_all, np.asarray(sigma_v), np.asarray(data.mask))
         sM0 = math.sqrt(max(2.0 * f_ls / float(data.n_valid), 1e-16)) * float(data.torque_scale_Nm)
-        xf0 = jnp.concatenate([x, jnp.asarray([thr, math.log(sM0), 0.0, 0.0])])
-        r = _eiv_fit(xf0, template, fixed, data, sigma_v, _POLISH_ITERS)
+        xf0 = jnp.concatenate([x, jnp.asarray([thr, math.log(sM0), _LOG_RHO_PRIOR[0], 0.0])])
+        r = _eiv_fit(xf0, template, fixed, data, prior, _POLISH_ITERS)
         iters += int(r.n_iter)
         progress("errors in variables", iters, float(r.f), float(r.gnorm))
         x, thr_j, log_sM, log_rho, logit_q = _eiv_split(r.x)
@@ -1396,8 +1351,9 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
     if eiv:
         layout = _natural_layout(params, free_set)
         labels = _labels(layout) + ["thr_deg_per_s"]
-        theta = jnp.concatenate([_natural_vector(params, layout), jnp.asarray([thr, float(log_sM), float(log_rho), float(logit_q)])])
-        H = np.asarray(_eiv_hessian(theta, params, tuple(layout), data, sigma_v))
+        nuisance = [thr, float(log_sM), float(log_rho), float(logit_q)]
+        theta = jnp.concatenate([_natural_vector(params, layout), jnp.asarray(nuisance)])
+        H = np.asarray(_eiv_hessian(theta, params, tuple(layout), data, prior))
         cov_full = _inverse_curvature(H)
         cov = cov_full[:-_N_NUISANCE, :-_N_NUISANCE]
         sd = np.sqrt(np.clip(np.diag(cov), 0, None))
@@ -1411,7 +1367,7 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
         se = _se_dict(layout, sd[:-1])
         se["thr_deg_per_s"] = float(sd[-1])
         thr_interval = _thr_profile_interval(
-            np.asarray(theta), H, len(labels) - 1, float(sd[-1]), velocity_gap(v_rec, thr), params, tuple(layout), data, sigma_v
+            np.asarray(theta), H, len(labels) - 1, float(sd[-1]), velocity_gap(v_rec, thr), params, tuple(layout), data, prior
         )
         sM2 = (math.exp(float(log_sM)) / float(data.torque_scale_Nm)) ** 2
         covariance = uncertainty.Covariance(tuple(labels), cov, ok, sM2, np.where(measured, sigma_angle, 0.0))

@@ -14,44 +14,63 @@ Markov chain (to 0 with probability ``p_k`` of "above" at sample k, else
 ``c + 1``), and the recorded torque at k is Gaussian around the model's
 torque in state ``c``. The forward recursion of that hidden Markov model
 gives the likelihood in ``O(N^2)`` per trial of N samples, batched over the
-trials, differentiable, and smooth in ``thr`` (through ``p_k``), so thr has
-a gradient and a curvature like every other parameter.
+trials and differentiable (`branch_log_contributions`).
 
-**Probability of the upper branch.** The recorded velocity is
-``v_rec = v + e`` with ``e ~ N(0, sigma_v^2)``. Near ``thr`` the true
-velocities of a load trial are a continuum plus a point mass at exactly
-``thr``: the physical plant slides along ``v = thr`` for whole periods when
-``h2 > 0`` (MODEL.md: the root ``v = thr`` counts as ``v <= thr``). With a
-locally flat continuum of density ``g`` and a point mass ``pi`` at thr,
-``P(above | v_rec) = Phi(z) / (1 + rho*phi(z))``, ``z = (v_rec - thr)/sigma_v``,
-``rho = pi/(g*sigma_v)`` (dimensionless, estimated with the rest: ``rho = 0``
-is the flat prior). Sliding chatters within a period, so a sample of a
-sliding period can also end just above thr: a share ``q`` of the point mass
-(estimated too) is counted above, ``P(above) = (Phi(z) + rho*q*phi(z)) /
-(1 + rho*phi(z))``. Without angle noise (``sigma_v = 0``) the switch is the
-model's own ``v > thr``, and the likelihood is teacher forcing's least squares.
+**Probability of the upper branch** (`VelocityPrior`). The recorded velocity
+is ``v_rec = v + e``, ``e ~ N(0, sigma_v^2)``, so ``p_k = P(v_k > thr |
+v_rec_k)`` needs a prior for the true velocities near thr. A flat prior
+biases thr: the true velocities of a burst thin out as they rise (and pile
+up at 0 below a low thr), so a flat prior sends too many samples above thr,
+and the fit lifts thr to compensate (by about 1 deg/s at an angle sd of
+0.1 deg). The prior here has two parts:
+- a continuum with a local exponential tilt ``g(v) ~ exp(beta*(v - thr))``,
+  ``beta`` the log-density slope of the recorded velocities at thr (a
+  Gaussian kernel estimate, smooth in thr; a tilt survives the convolution
+  with the noise unchanged). Under it the posterior of ``v`` is
+  ``N(v_rec + beta*sigma_v^2, sigma_v^2)``;
+- an atom at exactly ``thr`` (the physical plant slides along ``v = thr``
+  when ``h2 > 0``), of mass ``rho`` relative to the continuum's density
+  times ``sigma_v``, a share ``q`` of it just above thr (sliding chatters
+  within a period); both are estimated with the other parameters.
+With ``z = (v_rec - thr)/sigma_v`` and ``c = exp(beta*sigma_v*z +
+(beta*sigma_v)^2/2)``: ``p_k = (c*Phi(z + beta*sigma_v) + rho*q*phi(z)) /
+(c + rho*phi(z))``. Velocities known exactly (imposed trials, ``sigma_v =
+0``) switch at the model's own ``v > thr``; then the likelihood is teacher
+forcing's least squares.
 
 Approximations, stated: the velocity errors of consecutive samples are
 treated as independent (they share an angle sample, correlation -1/2), and
 the angle noise is not propagated through ``f_angle``, the passive torque and
-``h2*v`` (each well under the torque noise for the paper's sensors; see the
-README's calibration table for what this leaves).
+``h2*v`` (each well under the torque noise for the paper's sensors; the
+README's calibration table shows what this leaves).
 """
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jax.scipy.stats import norm
 
 from ..params import Dynamic, MuscleParams
 from ..simulate import previous_inputs
 
-__all__ = ["activation", "upper_branch_log_probs", "branch_log_contributions", "branch_log_likelihood"]
+__all__ = [
+    "activation",
+    "VelocityPrior",
+    "velocity_prior",
+    "log_density_slope",
+    "upper_branch_probability",
+    "branch_log_contributions",
+    "branch_log_likelihood",
+]
 
 _NEG = -1e30  # log of an impossible state: finite, so no inf - inf in the recursion
-_SIGMA_V_FLOOR = 1e-9  # deg/s: a noise-free velocity still gives a finite z
+_KERNEL_SD = 2.0  # kernel sd of the velocity density, in noise sd
+_MIN_BANDWIDTH = 0.25  # deg/s
+_LOG_TINY = 1e-150  # probabilities are floored here before the log: 1/p^2 of the second derivative stays finite
 
 
 def activation(params: MuscleParams, u: Array) -> Array:
@@ -68,21 +87,77 @@ def activation(params: MuscleParams, u: Array) -> Array:
     return A.T
 
 
-def upper_branch_log_probs(v_rec: Array, thr: Array, sigma_v: Array, log_rho: Array, logit_q: Array = 0.0) -> tuple[Array, Array]:
-    """``(log P(v > thr | v_rec), log P(v <= thr | v_rec))`` elementwise.
+def _safe_log(p: Array) -> Array:
+    """``log(max(p, tiny))`` with finite derivatives of every order (double where:
+    the floored branch never sees a 1/p of 0)."""
+    ok = p > _LOG_TINY
+    return jnp.where(ok, jnp.log(jnp.where(ok, p, 1.0)), jnp.log(_LOG_TINY))
 
-    `v_rec` (deg/s), `sigma_v` (deg/s, 0 for an exact velocity) broadcast
-    together; `log_rho` the log of the point mass at thr relative to the
-    continuum (module docstring; very negative for a flat prior); `logit_q`
-    the logit of the share of that point mass that lies just above thr.
+
+class VelocityPrior(eqx.Module):
+    """What the prior of the true velocities needs from the recordings.
+
+    **Fields:**
+    - `sigma_v_deg_per_s`: `(B, N)`, each recorded velocity's noise sd (0: exact).
+    - `noisy_v_deg_per_s`: `(M,)`, the noisy recorded velocities whose
+      density gives the tilt ``beta`` at thr (masked samples padded with a
+      weight of 0 in `weight`).
+    - `weight`: `(M,)`, 1 or 0.
+    - `bandwidth_deg_per_s`: the kernel's sd.
     """
-    z = (v_rec - thr) / jnp.maximum(sigma_v, _SIGMA_V_FLOOR)
-    point = log_rho + norm.logpdf(z)
-    log_den = jax.nn.softplus(point)  # log(1 + rho*phi(z))
-    log_q, log_1mq = jax.nn.log_sigmoid(logit_q), jax.nn.log_sigmoid(-logit_q)
-    log_up = jnp.logaddexp(norm.logcdf(z), point + log_q) - log_den
-    log_down = jnp.logaddexp(norm.logcdf(-z), point + log_1mq) - log_den
-    return log_up, log_down
+
+    sigma_v_deg_per_s: Array
+    noisy_v_deg_per_s: Array
+    weight: Array
+    bandwidth_deg_per_s: Array
+
+
+def velocity_prior(v_rec: np.ndarray, sigma_v: np.ndarray, mask: np.ndarray) -> VelocityPrior:
+    """The [`VelocityPrior`][] of recorded velocities `v_rec` `(B, N)` (deg/s)
+    with noise sd `sigma_v` `(B, N)` (0 marks an exact velocity); `mask`
+    `(B, N)` selects the samples whose velocity enters the density. The
+    kernel's sd is ``2*sigma_v`` (at least 0.25 deg/s): wide enough that the
+    atom at thr does not tilt it, narrow enough to follow the density."""
+    v_rec, sigma_v, mask = (np.asarray(x, float) for x in (v_rec, sigma_v, mask))
+    noisy = (sigma_v > 0) & (mask > 0)
+    s = float(np.max(sigma_v[noisy])) if noisy.any() else 0.0
+    v = v_rec[noisy] if noisy.any() else np.zeros(1)
+    return VelocityPrior(
+        jnp.asarray(np.maximum(sigma_v, 0.0)),
+        jnp.asarray(v),
+        jnp.asarray(np.ones(v.size) if noisy.any() else np.zeros(1)),
+        jnp.asarray(max(_KERNEL_SD * s, _MIN_BANDWIDTH)),
+    )
+
+
+def log_density_slope(prior: VelocityPrior, thr: Array) -> Array:
+    """``d log g / dv`` at `thr` of the kernel density of the noisy recorded velocities (1/(deg/s))."""
+    b = prior.bandwidth_deg_per_s
+    d = (prior.noisy_v_deg_per_s - thr) / b
+    k = prior.weight * jnp.exp(-0.5 * d * d)
+    total = jnp.sum(k)
+    return jnp.where(total > 1e-100, jnp.sum(k * d) / b / jnp.where(total > 1e-100, total, 1.0), 0.0)
+
+
+def upper_branch_probability(
+    prior: VelocityPrior, v_rec: Array, thr: Array, log_rho: Array = -jnp.inf, logit_q: Array = 0.0
+) -> Array:
+    """``P(v > thr | v_rec)`` for every sample, `(B, N)` (module docstring):
+    the tilted continuum plus the share ``q = sigmoid(logit_q)`` of the atom
+    ``rho = exp(log_rho)`` at thr; the model's own ``v_rec > thr`` where the
+    velocity is exact."""
+    noisy = prior.sigma_v_deg_per_s > 0
+    sd = jnp.where(noisy, prior.sigma_v_deg_per_s, 1.0)
+    bs = log_density_slope(prior, thr) * sd
+    z = (v_rec - thr) / sd
+    # everything relative to the continuum's density at v_rec, in logs: no under- or overflow
+    log_c = bs * z + 0.5 * bs * bs
+    log_atom = log_rho + norm.logpdf(z)
+    log_den = jnp.logaddexp(log_c, log_atom)
+    log_q = jax.nn.log_sigmoid(logit_q)
+    log_num = jnp.logaddexp(log_c + norm.logcdf(z + bs), log_atom + log_q)
+    p_noisy = jnp.clip(jnp.exp(log_num - log_den), 0.0, 1.0)
+    return jnp.where(noisy, p_noisy, (v_rec > thr).astype(v_rec.dtype))
 
 
 def branch_log_likelihood(params: MuscleParams, *args) -> Array:
@@ -96,9 +171,9 @@ def branch_log_contributions(
     torque_Nm: Array,
     u: Array,
     mask: Array,
-    sigma_v_deg_per_s: Array,
+    prior: VelocityPrior,
     sigma_M_Nm: Array,
-    log_rho: Array,
+    log_rho: Array = -jnp.inf,
     logit_q: Array = 0.0,
 ) -> Array:
     """Log-likelihood of the recorded torques, the branch histories summed out,
@@ -108,16 +183,15 @@ def branch_log_contributions(
     - `params`: a `MuscleParams` with a `Dynamic` velocity factor.
     - `angle_deg`, `torque_Nm`, `u`, `mask`: `(B, N)`; `u` the recruitment of
       each sample's stimulation, `mask` 1 where a torque enters.
-    - `sigma_v_deg_per_s`: `(B, N)`, sd of each recorded velocity (0 exact).
+    - `prior`: the [`VelocityPrior`][] of the recorded velocities.
     - `sigma_M_Nm`: torque noise sd (scalar).
-    - `log_rho`, `logit_q`: the point mass at thr and its share just above
-      it (see `upper_branch_log_probs`).
+    - `log_rho`, `logit_q`: the atom at thr (see `upper_branch_probability`).
 
     **Returns:** `c` of shape `(B, N)` (0 at masked samples); its sum is the log-likelihood.
     """
     fvel = params.f_velocity
     if not isinstance(fvel, Dynamic):
-        raise ValueError(f"branch_log_likelihood needs the dynamic velocity factor, not {type(fvel).__name__}")
+        raise ValueError(f"branch_log_contributions needs the dynamic velocity factor, not {type(fvel).__name__}")
     T = params.T_sp_s
     B, N = angle_deg.shape
     zero = jnp.zeros_like(angle_deg[:, :1])
@@ -125,7 +199,8 @@ def branch_log_contributions(
     gain = activation(params, u) * params.f_angle(angle_deg)
     passive = params.passive(angle_deg)
     up = fvel.above(v)
-    log_up, log_down = upper_branch_log_probs(v, fvel.thr_deg_per_s, sigma_v_deg_per_s, log_rho, logit_q)
+    p_up = upper_branch_probability(prior, v, fvel.thr_deg_per_s, log_rho, logit_q)
+    log_up, log_down = _safe_log(p_up), _safe_log(1.0 - p_up)
     # factor of each clock state: 0 = above thr now, c = 1..N-1 samples since, inf (never)
     clock_s = jnp.arange(1, N, dtype=angle_deg.dtype) * T
     below = fvel.recovery(jnp.exp(-clock_s / fvel.tau_s))
@@ -140,7 +215,8 @@ def branch_log_contributions(
         # transition: to clock 0 with P(above), else one sample older; inf stays inf
         pred = jnp.concatenate([lu[:, None], ld[:, None] + la[:, : N - 1], ld[:, None] + la[:, N:]], axis=1)
         joint = pred + log_e
-        c = jax.nn.logsumexp(joint, axis=1)
+        top = jax.lax.stop_gradient(jnp.max(joint, axis=1))
+        c = top + jnp.log(jnp.sum(jnp.exp(joint - top[:, None]), axis=1))
         return joint - c[:, None], c
 
     la0 = jnp.full((B, N + 1), _NEG, angle_deg.dtype).at[:, N].set(0.0)

@@ -1,0 +1,83 @@
+"""Identification on a family of muscles, not on one (issue 11).
+
+The default run fits a few family truths chosen at the awkward corners (h2
+of both signs and 0, thr just above a ramp velocity, thr low) and checks
+(1) noise-free recovery: every parameter within 1 %, h2 within 1e-5 s/deg,
+thr in its true gap; (2) calibration at angle sd 0.02 deg: the truth within
+2 standard errors for at least 85 % of the scalar estimates and thr's
+interval holding the truth in at least 5 of 6 fits, no scalar with a mean z
+beyond +-1. The estimator before the errors-in-variables likelihood put 60 %
+of tau's estimates and 20 % of thr's intervals there on this family.
+The `slow` tests run the issue's full sweeps (`pytest -m slow`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from diffmuscle.bench.calibration import calibration, recovery
+from diffmuscle.identify import fit as F
+from diffmuscle.protocols import identification_experiment
+from diffmuscle.truths import truth_family
+
+SCALARS = ("a", "tau_s", "h1", "h2_s_per_deg", "thr_deg_per_s", "M_p0_Nm", "C_p_deg_per_Nm")
+
+
+def _fit(experiment):
+    return F.fit(experiment, velocity="dynamic", quiet=True)
+
+
+def _check_calibration(table, min_coverage, max_abs_mean_z, min_interval):
+    summary = table.summary()
+    z = np.concatenate([table.z[table.parameter == name] for name in SCALARS])
+    z = z[np.isfinite(z)]
+    coverage = float(np.mean(np.abs(z) <= 2.0))
+    means = {name: summary[name]["mean_z"] for name in SCALARS}
+    thr_hits = table.in_interval[table.parameter == "thr_deg_per_s"]
+    assert z.size == len(SCALARS) * len(thr_hits), "every scalar needs a standard error"
+    assert coverage >= min_coverage, (coverage, means)
+    assert all(abs(m) <= max_abs_mean_z for m in means.values()), means
+    assert np.mean(thr_hits) >= min_interval, thr_hits
+
+
+def test_noise_free_family_corners_are_recovered():
+    corners = truth_family(5, 0, corners=True)
+    truths = [corners[0], corners[2], corners[3]]  # h2 -0.001; h2 +0.003; thr 6.0005 just above the 6 deg/s ramp
+    table = recovery(truths, fit_fn=_fit)
+    assert table.share_recovered == 1.0, table.format()
+
+
+def test_error_bars_calibrated_on_family_truths_at_002_deg():
+    family = truth_family(5, 0)
+    truths = [family[1], family[4]]  # thr 4.3 deg/s (low), and thr 6.3 deg/s with h2 +0.0023 s/deg
+    table = calibration(truths, range(3), noise_angle_deg=0.02, noise_torque_frac=0.01, fit_fn=_fit)
+    _check_calibration(table, min_coverage=0.85, max_abs_mean_z=1.0, min_interval=5 / 6)
+
+
+def test_second_noisy_fit_of_same_shaped_data_compiles_nothing():
+    truth = truth_family(5, 0)[3]
+    _fit(identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=11))
+    traced = []
+    originals = F.teacher_torque, F.branch_log_contributions
+    F.teacher_torque = lambda *a, **k: traced.append("teacher") or originals[0](*a, **k)
+    F.branch_log_contributions = lambda *a, **k: traced.append("likelihood") or originals[1](*a, **k)
+    try:
+        res = _fit(identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=12))
+    finally:
+        F.teacher_torque, F.branch_log_contributions = originals
+    assert traced == []
+    assert res.converged and "thr_deg_per_s" in res.standard_errors
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("noise_angle_deg,min_coverage", [(0.02, 0.90), (0.1, 0.85)])
+def test_calibration_sweep(noise_angle_deg, min_coverage):
+    table = calibration(truth_family(5, 0), range(20), noise_angle_deg=noise_angle_deg, noise_torque_frac=0.01, fit_fn=_fit)
+    _check_calibration(table, min_coverage=min_coverage, max_abs_mean_z=0.5, min_interval=0.9)
+
+
+@pytest.mark.slow
+def test_noise_free_recovery_sweep():
+    table = recovery(truth_family(30, 1), fit_fn=_fit)
+    assert table.share_recovered == 1.0, table.format()
