@@ -1103,6 +1103,7 @@ def _profile_thr(x0s, thrs, template, fixed, data, max_iter: int):
     return jax.vmap(one)(x0s, thrs)
 
 
+_EIV_DECREMENT_TOL = 1e-3  # nats the quadratic model may still promise at convergence: within ~0.05 SE of the maximum
 _N_NUISANCE = 3  # log sigma_M, log rho, logit q after thr in the likelihood's vector
 _LOG_RHO_PRIOR = (0.0, 4.0)  # the atom at thr relative to the continuum: weak, N(0, 4^2) on log rho
 _LOGIT_Q_PRIOR_SD = 2.0
@@ -1133,7 +1134,9 @@ def _eiv_nll(xf, template, fixed, data, prior):
 @eqx.filter_jit
 def _eiv_fit(xf0, template, fixed, data, prior, max_iter: int):
     model = newton.outer_product_model(_eiv_contributions, _eiv_penalty)
-    return newton.damped_newton(model, _eiv_nll, xf0, template, fixed, data, prior, max_iter=max_iter, gtol=1e-9)
+    return newton.damped_newton(
+        model, _eiv_nll, xf0, template, fixed, data, prior, max_iter=max_iter, gtol=1e-9, decrement_tol=_EIV_DECREMENT_TOL
+    )
 
 
 def _eiv_nll_natural(theta, params, layout, data, prior):
@@ -1342,7 +1345,11 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
     if not math.isfinite(f_final):
         raise RuntimeError("the fit diverged (non-finite loss)")
     message = (
-        f"converged: {'errors-in-variables likelihood' if eiv else 'least squares'}, gradient max-norm {gnorm:.2e}"
+        (
+            f"converged: errors-in-variables likelihood (Newton decrement below {_EIV_DECREMENT_TOL:g} nats)"
+            if eiv
+            else f"converged: least squares, gradient max-norm {gnorm:.2e}"
+        )
         if converged
         else f"not converged: gradient max-norm {gnorm:.2e} after {iters} iterations"
     )

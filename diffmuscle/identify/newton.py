@@ -93,6 +93,7 @@ def damped_newton(
     ftol: float = 1e-14,
     lam0: float = 1e-3,
     max_tries: int = 30,
+    decrement_tol: float | None = None,
 ) -> NewtonResult:
     """Minimise `value_fn` from `x0` with damped Newton steps on `model`.
 
@@ -104,6 +105,12 @@ def damped_newton(
     - `gtol`: stop when ``max|g| <= gtol*max(1, |f|)``.
     - `ftol`: stop when a nearly undamped step lowers `f` by less than ``ftol*max(1, |f|)``.
     - `max_tries`: damping increases (x4) per iteration before giving up.
+    - `decrement_tol`: also stop when the Newton decrement ``g^T H^-1 g / 2``
+      (the decrease the quadratic model still promises) is below it. Only for
+      a positive semi-definite `H` (`least_squares_model`,
+      `outer_product_model`). For a negative log-likelihood with the Fisher
+      information as `H` this is scale-free: a decrement ``delta`` puts the
+      estimate within about ``sqrt(2*delta)`` standard errors of the maximum.
 
     **Returns:** a [`NewtonResult`][]. Traceable: jit or vmap it from outside.
     """
@@ -122,6 +129,9 @@ def damped_newton(
         f, g, H = model(x, *args)
         d = jnp.maximum(jnp.diag(H), 1e-12 * jnp.maximum(jnp.max(jnp.diag(H), initial=0.0), 1e-300))
         converged = small_grad(f, g)
+        if decrement_tol is not None:
+            dec = 0.5 * jnp.dot(g, jnp.linalg.solve(H + 1e-12 * jnp.diag(d), g))
+            converged = converged | (jnp.isfinite(dec) & (dec <= decrement_tol))
 
         def try_cond(t):
             lam_t, f_t, _, k = t
