@@ -11,6 +11,17 @@ MemoryError or UnicodeError of the library (RecursionError is a
 RuntimeError) is reported the same way, with its type, and its traceback
 only when the environment sets ``DIFFMUSCLE_DEBUG=1``. Any other exception
 is a bug and keeps its traceback.
+
+**Compilation cache.** JAX's persistent compilation cache is on for every
+command, so that compiled programs are read back from disk from the second
+call on instead of compiled again: in ``DIFFMUSCLE_CACHE_DIR`` if the
+environment sets it, else in the user's cache folder (`default_cache_dir`:
+``$XDG_CACHE_HOME/diffmuscle/jax``, by default ``~/.cache/diffmuscle/jax``,
+on Linux). ``diffmuscle --no-cache COMMAND`` runs without it. A cache folder
+that cannot be created or written is a one-line warning, never an error. The
+cache is switched on here, not on library import, and only before JAX
+compiles anything in the process (a library user's own settings win: see
+`enable_compilation_cache`).
 """
 
 from __future__ import annotations
@@ -21,6 +32,7 @@ import os
 import sys
 import traceback
 import warnings
+from pathlib import Path
 
 # Subcommand modules, in the order `diffmuscle --help` lists them.
 COMMANDS = ["reproduce", "simulate", "synth", "fit", "control", "study", "bench"]
@@ -29,6 +41,12 @@ COMMANDS = ["reproduce", "simulate", "synth", "fit", "control", "study", "bench"
 # module docstring); TypeError, KeyError, AttributeError, ... stay tracebacks.
 CLEAN_ERRORS = (ValueError, RuntimeError, OSError, ArithmeticError, MemoryError, UnicodeError)
 _MAX_MESSAGE = 1000  # characters of an error's one line (XLA messages run to pages)
+
+CACHE_ENV = "DIFFMUSCLE_CACHE_DIR"
+# Compilations of at least this many seconds are written to the cache. JAX's
+# default (1 s) would keep almost nothing: a command compiles dozens of small
+# programs of 10-200 ms each, and together they are its start-up time.
+CACHE_MIN_COMPILE_TIME_S = 0.0
 
 
 def package_version() -> str:
@@ -41,16 +59,85 @@ def package_version() -> str:
         return "unknown (not installed)"
 
 
+def default_cache_dir(environ=None, platform: str | None = None) -> Path:
+    """The compilation cache folder: ``DIFFMUSCLE_CACHE_DIR`` if set (not
+    empty), else the platform's user cache folder + ``diffmuscle/jax``:
+    ``$XDG_CACHE_HOME`` (absolute) or ``~/.cache`` on Linux and other POSIX
+    systems, ``~/Library/Caches`` on macOS, ``%LOCALAPPDATA%`` on Windows."""
+    environ = os.environ if environ is None else environ
+    platform = sys.platform if platform is None else platform
+    own = environ.get(CACHE_ENV, "")
+    if own:
+        return Path(own).expanduser()
+    home = Path(environ.get("HOME") or Path.home())
+    if platform == "win32":
+        base = Path(environ["LOCALAPPDATA"]) if environ.get("LOCALAPPDATA") else home / "AppData" / "Local"
+    elif platform == "darwin":
+        base = home / "Library" / "Caches"
+    else:
+        xdg = environ.get("XDG_CACHE_HOME", "")
+        base = Path(xdg) if xdg and os.path.isabs(xdg) else home / ".cache"  # the XDG spec ignores relative paths
+    return base / "diffmuscle" / "jax"
+
+
+def _usable_cache_dir(environ=None) -> Path | None:
+    """`default_cache_dir`, created if need be; None (and one warning on
+    stderr) if it cannot be created or written."""
+    path = default_cache_dir(environ)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise PermissionError("not writable")
+    except (OSError, ValueError) as e:
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        print(f"diffmuscle: warning: compilation cache off: cannot use {path}: {one_line(reason)}", file=sys.stderr)
+        return None
+    return path
+
+
+def enable_compilation_cache(environ=None) -> Path | None:
+    """Switch on JAX's persistent compilation cache in `default_cache_dir`;
+    returns the folder, or None where it stays off. Imports JAX. A cache
+    folder already configured in JAX (``JAX_COMPILATION_CACHE_DIR``, or a
+    library user's `jax.config`) is kept unless ``DIFFMUSCLE_CACHE_DIR`` is
+    set. In a process that has already compiled, JAX has decided for good and
+    the setting has no effect (tests calling `main` in-process)."""
+    import jax
+
+    environ = os.environ if environ is None else environ
+    current = jax.config.jax_compilation_cache_dir
+    if current and not environ.get(CACHE_ENV):
+        return Path(current)
+    path = _usable_cache_dir(environ)
+    if path is None:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_TIME_S)
+    return path
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="diffmuscle",
         description="Identify and control electrically stimulated muscle (Veltink et al., IEEE TBME 1992).",
     )
     parser.add_argument("--version", action="version", version=f"diffmuscle {package_version()}")
+    parser.add_argument(
+        "--no-cache",
+        action="store_true",
+        help=f"do not use the persistent compilation cache (default: on, in ${CACHE_ENV} or {_shown_default_cache_dir()})",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(f"diffmuscle.commands.{name}").register(sub)
     return parser
+
+
+def _shown_default_cache_dir() -> str:
+    """`default_cache_dir` as --help shows it (the home folder as ~)."""
+    path = str(default_cache_dir({k: v for k, v in os.environ.items() if k != CACHE_ENV}))
+    home = str(Path.home())
+    return "~" + path[len(home) :] if home not in ("", "/") and path.startswith(home + os.sep) else path
 
 
 def one_line(text: str, limit: int = _MAX_MESSAGE) -> str:
@@ -85,6 +172,10 @@ def main(argv: list[str] | None = None) -> int:
 
     import jax
 
+    if args.no_cache:
+        jax.config.update("jax_enable_compilation_cache", False)
+    else:
+        enable_compilation_cache()
     jax.config.update("jax_enable_x64", True)
     from .io import InputError
 
