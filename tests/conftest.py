@@ -1,5 +1,7 @@
 """Test configuration: float64 everywhere and rank promotion as an error, so a
-shape mistake fails loudly instead of broadcasting."""
+shape mistake fails loudly instead of broadcasting. The `diffmuscle` command's
+compilation cache goes to one temporary folder per test session, never the
+user's cache folder (`_session_compilation_cache`)."""
 
 import jax
 
@@ -15,6 +17,18 @@ import pytest  # noqa: E402
 from helpers import make_params  # noqa: E402
 
 from diffmuscle.protocols import identification_experiment  # noqa: E402
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _session_compilation_cache(tmp_path_factory):
+    """``DIFFMUSCLE_CACHE_DIR`` for the whole session: `diffmuscle` processes
+    started by tests (and `main` called in-process) share one temporary cache
+    folder, so they neither write into ``~/.cache`` nor read what a user's
+    earlier runs left there. A test may point it elsewhere (monkeypatch)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DIFFMUSCLE_CACHE_DIR", str(tmp_path_factory.mktemp("jax-compilation-cache")))
+        mp.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+        yield
 
 
 @pytest.fixture(scope="module")
