@@ -56,6 +56,7 @@ def discrete_load_poles(load: DiscreteLoad) -> tuple[Array, Array, Array, Array]
     return p1, p2, m1, m2
 
 
+@eqx.filter_jit  # one compiled program, not some 20 eager ones (CLI start-up: issue 13)
 def pid_zeros(model_params: MuscleParams, model_load: AnyLoad) -> tuple[Array, Array]:
     """The PID's zeros: the two poles of largest modulus among
     ``{a, a, load poles of the discretised load}`` (MODEL.md, "PID").

@@ -6,6 +6,7 @@ is ``jax.vmap(paper_reference)(rest_angles)``. Lengths are static.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
 
@@ -17,6 +18,7 @@ HOLD_START_S = 1.0
 HOLD_TOP_S = 4.0
 
 
+@eqx.filter_jit  # one compiled program, not 7 eager ones (CLI start-up: issue 13)
 def paper_reference(rest_angle_deg, T_sp_s=0.1, N: int = 150) -> Array:
     """MODEL.md's paper-like reference: from rest, hold 1 s, +10 deg/s for
     25 deg, hold 4 s, -10 deg/s back to rest, hold to the end.
