@@ -11,6 +11,7 @@ import dataclasses
 import warnings
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -90,7 +91,7 @@ class Trial:
         """u_k of this trial: the `u` column as given, else R_c(pulse width)."""
         if self.u is not None:
             return jnp.asarray(self.u)
-        return params.recruitment(jnp.asarray(self.pulse_width_us))
+        return _recruit(params.recruitment, jnp.asarray(self.pulse_width_us))
 
     def load_model(self) -> AnyLoad:
         if self.load is None:
@@ -116,6 +117,14 @@ class Experiment:
 
     def by_protocol(self, protocol: str) -> list[Trial]:
         return [t for t in self.trials if t.protocol == protocol]
+
+
+@jax.jit
+def _recruit(recruitment, pulse_width_us):
+    """R_c(pulse width), one compiled program per trial length: called
+    eagerly, its dozen small operations are each compiled (and, from the
+    command line, looked up in the compilation cache) on their own."""
+    return recruitment(pulse_width_us)
 
 
 def simulate_trial(params: MuscleParams, trial: Trial, plant: AbstractPlant | None = None) -> Trial:
