@@ -487,6 +487,12 @@ def _from_raw(r: MuscleParams) -> MuscleParams:
     )
 
 
+# Called outside any trace (a fit's start and end), each is one compiled
+# program instead of some 20 eager operations (CLI start-up: issue 13).
+_to_raw_jit = eqx.filter_jit(_to_raw)
+_from_raw_jit = eqx.filter_jit(_from_raw)
+
+
 _LEAF = {
     "a": lambda p: p.a,
     "tau_s": lambda p: p.f_velocity.tau_s,
@@ -862,7 +868,7 @@ def _fit_one(raw0, spec, data, load_data, *, anneal, thr_free, velocities, opts,
         # moves it: the same filter spec, hence no second compilation.
         spec_exact = spec
         for _ in range(3):
-            params = _from_raw(raw)
+            params = _from_raw_jit(raw)
             thr = float(params.f_velocity.thr_deg_per_s)
             cand = _gap_candidates(velocities, thr)
             losses = np.asarray(_loss_over_thr(_strong(params), data, jnp.asarray(cand, jnp.float64)))
@@ -874,7 +880,7 @@ def _fit_one(raw0, spec, data, load_data, *, anneal, thr_free, velocities, opts,
             new_thr = 0.5 * (lo + hi) if (hi is not None and math.isfinite(lo)) else new_thr
             changed = velocity_gap(velocities, thr) != (lo, hi)
             params = eqx.tree_at(_LEAF["thr_deg_per_s"], params, jnp.asarray(new_thr, jnp.float64))
-            raw = _to_raw(params)
+            raw = _to_raw_jit(params)
             raw, k, f, g, how = _run_phase(raw, spec_exact, data, load_data, 0.0, progress=progress, phase="exact polish", **opts)
             iters += k
             if how == "diverged" or not changed:
@@ -971,7 +977,7 @@ def fit(
     v_rec = recorded_velocities(data, experiment.T_sp_s)
     opts = dict(max_iter=max_iter, gtol=gtol, ftol=ftol, chunk=chunk, memory_size=memory_size)
 
-    raw0 = _to_raw(init)
+    raw0 = _to_raw_jit(init)
     spec = _filter_spec(raw0, free_set)
     rng = np.random.default_rng(seed)
     best = None
@@ -987,7 +993,7 @@ def fit(
             raw_s, spec, data, load_data, anneal=anneal, thr_free=thr_free, velocities=v_rec, opts=opts, progress=progress
         )
         total_iters += iters
-        params = _from_raw(raw)
+        params = _from_raw_jit(raw)
         f_exact = float(_loss_exact(params, data, load_data))
         if not math.isfinite(f_exact):
             how = "diverged"
