@@ -127,24 +127,48 @@ def _recruit(recruitment, pulse_width_us):
     return recruitment(pulse_width_us)
 
 
+# Imposed trials are simulated padded (their last sample repeated) to a
+# multiple of this many samples and cut back: the scan is causal, so the
+# first N samples are the same numbers, and trials of different lengths share
+# one compiled program (the paper's protocol: 7 lengths, 1 program).
+PAD_IMPOSED = 128
+
+
+def _pad_last(x, n: int) -> np.ndarray:
+    x = np.asarray(x)
+    return np.concatenate([x, np.repeat(x[-1:], n - x.shape[0], axis=0)]) if n > x.shape[0] else x
+
+
+def _simulate_imposed_trial(params: MuscleParams, trial: Trial) -> Trial:
+    n = trial.n_samples
+    m = -(-n // PAD_IMPOSED) * PAD_IMPOSED if n else 0
+    padded = trial.replace(
+        t_s=_pad_last(trial.t_s, m),
+        angle_deg=_pad_last(trial.angle_deg, m),
+        torque_Nm=_pad_last(trial.torque_Nm, m),
+        pulse_width_us=None if trial.pulse_width_us is None else _pad_last(trial.pulse_width_us, m),
+        u=None if trial.u is None else _pad_last(trial.u, m),
+    )
+    out = simulate_imposed(params, jnp.asarray(padded.angle_deg), padded.recruitment(params))
+    return trial.replace(torque_Nm=np.asarray(out.torque_Nm, dtype=float)[:n])
+
+
 def simulate_trial(params: MuscleParams, trial: Trial, plant: AbstractPlant | None = None) -> Trial:
     """Simulate a trial with its own inputs; returns it with the simulated
     torque and (load trials) angle. `plant` overrides the trial's own plant.
 
     A warning of the simulation (a `StabilityWarning`) is issued again with
     the trial's name in front, so that a user of many trials knows which."""
+    if trial.protocol != "load":
+        return _simulate_imposed_trial(params, trial)
     u = trial.recruitment(params)
-    if trial.protocol == "load":
-        chosen = plant if plant is not None else plant_from_spec(trial.plant)
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            out = simulate_load(params, trial.load_model(), u, chosen)
-        for w in caught:
-            warnings.warn(f"trial {trial.name!r}: {w.message}", w.category, stacklevel=2)
-        angle = np.asarray(out.angle_deg, dtype=float)
-    else:
-        out = simulate_imposed(params, jnp.asarray(trial.angle_deg), u)
-        angle = trial.angle_deg
+    chosen = plant if plant is not None else plant_from_spec(trial.plant)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = simulate_load(params, trial.load_model(), u, chosen)
+    for w in caught:
+        warnings.warn(f"trial {trial.name!r}: {w.message}", w.category, stacklevel=2)
+    angle = np.asarray(out.angle_deg, dtype=float)
     return trial.replace(angle_deg=angle, torque_Nm=np.asarray(out.torque_Nm, dtype=float))
 
 
