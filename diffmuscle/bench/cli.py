@@ -4,7 +4,8 @@ start-up included), first with an empty compilation cache folder (cold: JAX
 compiles everything and writes the cache) and then again (warm: the compiled
 programs are read back).
 
-Timed, each in a fresh process:
+Timed, each in a fresh process (and, for reading them, ``python -c "import
+jax, equinox"``: the floor under every command that computes):
 - ``--version`` and ``--help`` (no JAX import; goal under 0.3 s);
 - ``control``: a PID on the shipped parameter set and a load (goal 2.5 s warm);
 - ``simulate``: the synthetic identification experiment (34 trials) with
@@ -36,8 +37,11 @@ from pathlib import Path
 
 LOAD = "C=200,zeta=2,f_n=1,phi_nom=95"
 GOALS_S = {"version": 0.3, "help": 0.3, "control": 2.5, "simulate": 2.5, "fit": 3.0}
-NAMES = list(GOALS_S)
-LABELS = {"version": "--version", "help": "--help"}  # how the table names them
+# the floor under every command that computes: an interpreter that imports
+# JAX and equinox and does nothing else (no goal; for reading the others)
+FLOOR = "import"
+NAMES = [*GOALS_S, FLOOR]
+LABELS = {"version": "--version", "help": "--help", FLOOR: "(import jax)"}  # how the table names them
 
 
 def add_arguments(p) -> None:
@@ -51,13 +55,15 @@ def add_arguments(p) -> None:
 
 
 def _timed(argv: list[str], env: dict, cwd: Path) -> float:
-    """Wall seconds of one ``python -m diffmuscle ARGV`` process; a failure raises."""
+    """Wall seconds of one ``python -m diffmuscle ARGV`` process (ARGV None:
+    the import floor); a failure raises."""
+    cmd = [sys.executable, "-c", "import jax, equinox"] if argv is None else [sys.executable, "-m", "diffmuscle", *argv]
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "diffmuscle", *argv], env=env, cwd=cwd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode not in (0, 1):  # fit exits 1 when it did not converge; still a timed fit
         last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-        raise RuntimeError(f"bench cli: `diffmuscle {' '.join(argv)}` exited {proc.returncode}: {last}")
+        raise RuntimeError(f"bench cli: `{' '.join(cmd[1:])}` exited {proc.returncode}: {last}")
     return wall
 
 
@@ -87,7 +93,9 @@ def run(args) -> dict:
                 # without the cache: the cold runs below must find it empty
                 _timed(["--no-cache", "synth", "--truth", str(model), "--out", str(work / name), "--quiet", *extra], env, work)
 
-        def argv(name: str, run_index: int, warm: bool) -> list[str]:
+        def argv(name: str, run_index: int, warm: bool) -> list[str] | None:
+            if name == FLOOR:
+                return None
             if name in LABELS:
                 return [LABELS[name]]
             out = str(work / f"out-{name}-{run_index}")
@@ -112,12 +120,13 @@ def run(args) -> dict:
     commands = {}
     for name in only:
         median = statistics.median(warm[name])
+        goal = GOALS_S.get(name)
         commands[name] = {
-            "goal_s": GOALS_S[name],
+            "goal_s": goal,
             "cold_s": round(cold[name], 3),
             "warm_s": [round(t, 3) for t in warm[name]],
             "warm_median_s": round(median, 3),
-            "met": median <= GOALS_S[name],
+            "met": None if goal is None else median <= goal,
         }
     figures = {
         "python": sys.executable,
@@ -137,8 +146,8 @@ def _print_table(figures: dict, file) -> None:
     print(f"diffmuscle bench cli: whole processes, {figures['cpus']} CPUs; warm = median of {figures['runs']}", file=file)
     print(f"{'command':<10} {'goal (warm)':>12} {'cold':>8} {'warm':>8}  met", file=file)
     for name, c in figures["commands"].items():
-        goal = f"<= {c['goal_s']:g} s"
-        met = "yes" if c["met"] else "NO"
+        goal = "-" if c["goal_s"] is None else f"<= {c['goal_s']:g} s"
+        met = {True: "yes", False: "NO", None: "-"}[c["met"]]
         print(f"{LABELS.get(name, name):<10} {goal:>12} {c['cold_s']:>7.2f}s {c['warm_median_s']:>7.2f}s  {met}", file=file)
     print(
         f"cache: {figures['cache_entries_after_cold']} entries after the cold runs, "
