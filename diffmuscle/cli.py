@@ -17,7 +17,8 @@ command, so that compiled programs are read back from disk from the second
 call on instead of compiled again: in ``DIFFMUSCLE_CACHE_DIR`` if the
 environment sets it, else in the user's cache folder (`default_cache_dir`:
 ``$XDG_CACHE_HOME/diffmuscle/jax``, by default ``~/.cache/diffmuscle/jax``,
-on Linux). ``diffmuscle --no-cache COMMAND`` runs without it. A cache folder
+on Linux), in a subfolder per kind of CPU (`host_tag`). ``diffmuscle
+--no-cache COMMAND`` (or ``DIFFMUSCLE_NO_CACHE=1``) runs without it. A cache folder
 that cannot be created or written is a one-line warning, never an error. The
 cache is switched on here, not on library import, and only before JAX
 compiles anything in the process (a library user's own settings win: see
@@ -43,6 +44,7 @@ CLEAN_ERRORS = (ValueError, RuntimeError, OSError, ArithmeticError, MemoryError,
 _MAX_MESSAGE = 1000  # characters of an error's one line (XLA messages run to pages)
 
 CACHE_ENV = "DIFFMUSCLE_CACHE_DIR"
+NO_CACHE_ENV = "DIFFMUSCLE_NO_CACHE"  # set (not 0): as --no-cache, for good
 # Compilations of at least this many seconds are written to the cache. JAX's
 # default (1 s) would keep almost nothing: a command compiles dozens of small
 # programs of 10-200 ms each, and together they are its start-up time.
@@ -80,10 +82,30 @@ def default_cache_dir(environ=None, platform: str | None = None) -> Path:
     return base / "diffmuscle" / "jax"
 
 
+def host_tag() -> str:
+    """A name for this kind of CPU: the machine type and a hash of the CPU's
+    model and feature flags (``/proc/cpuinfo`` on Linux). XLA compiles for
+    the host's instruction set and JAX's cache key does not say which, so a
+    cache folder shared by different machines (a cluster's home folder) keeps
+    one subfolder per kind: each reads only what was compiled for it."""
+    import hashlib
+    import platform
+
+    text = f"{platform.machine()} {platform.processor()}"
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            first = f.read(1 << 16).split("\n\n", 1)[0]  # the first processor's block
+        keep = ("vendor_id", "model name", "cpu family", "model\t", "flags", "Features", "CPU implementer", "CPU part")
+        text += "\n" + "\n".join(line for line in first.splitlines() if line.startswith(keep))
+    except OSError:
+        pass
+    return f"{platform.machine() or 'cpu'}-{hashlib.sha256(text.encode()).hexdigest()[:12]}"
+
+
 def _usable_cache_dir(environ=None) -> Path | None:
-    """`default_cache_dir`, created if need be; None (and one warning on
-    stderr) if it cannot be created or written."""
-    path = default_cache_dir(environ)
+    """`default_cache_dir` / `host_tag`, created if need be; None (and one
+    warning on stderr) if it cannot be created or written."""
+    path = default_cache_dir(environ) / host_tag()
     try:
         path.mkdir(parents=True, exist_ok=True)
         if not os.access(path, os.W_OK | os.X_OK):
@@ -93,6 +115,25 @@ def _usable_cache_dir(environ=None) -> Path | None:
         print(f"diffmuscle: warning: compilation cache off: cannot use {path}: {one_line(reason)}", file=sys.stderr)
         return None
     return path
+
+
+def _no_cache_env(environ=None) -> bool:
+    return (os.environ if environ is None else environ).get(NO_CACHE_ENV, "") not in ("", "0")
+
+
+def _cache_safe() -> bool:
+    """False where the default cache is known to crash: macOS with jaxlib
+    before 0.10 (reading a large cached CPU program back overflowed a stack
+    in LLVM's object linking)."""
+    if sys.platform != "darwin":
+        return True
+    import jaxlib
+
+    try:
+        version = tuple(int(x) for x in jaxlib.__version__.split(".")[:2])
+    except ValueError:
+        return True
+    return version >= (0, 10)
 
 
 def enable_compilation_cache(environ=None) -> Path | None:
@@ -105,6 +146,8 @@ def enable_compilation_cache(environ=None) -> Path | None:
     import jax
 
     environ = os.environ if environ is None else environ
+    if _no_cache_env(environ) or not _cache_safe():
+        return None
     current = jax.config.jax_compilation_cache_dir
     if current and not environ.get(CACHE_ENV):
         return Path(current)
@@ -172,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import jax
 
-    if args.no_cache:
+    if args.no_cache or _no_cache_env():
         jax.config.update("jax_enable_compilation_cache", False)
     else:
         enable_compilation_cache()

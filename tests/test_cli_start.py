@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from diffmuscle.cli import COMMANDS, _usable_cache_dir, default_cache_dir
+from diffmuscle.cli import COMMANDS, _usable_cache_dir, default_cache_dir, host_tag
 
 REPO = Path(__file__).resolve().parents[1]
 HEAVY = ("jax", "jaxlib", "numpy", "equinox", "scipy", "matplotlib")
@@ -111,7 +111,12 @@ def test_an_unusable_cache_folder_is_a_warning(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "warning: compilation cache off" in err and str(blocker / "cache") in err
     made = tmp_path / "new" / "cache"
-    assert _usable_cache_dir({"DIFFMUSCLE_CACHE_DIR": str(made)}) == made and made.is_dir()
+    assert _usable_cache_dir({"DIFFMUSCLE_CACHE_DIR": str(made)}) == made / host_tag() and (made / host_tag()).is_dir()
+
+
+def test_host_tag_is_stable_and_a_plain_name():
+    tag = host_tag()
+    assert tag == host_tag() and "/" not in tag and "-" in tag and len(tag.rsplit("-", 1)[1]) == 12
 
 
 def test_the_command_runs_without_a_usable_cache_folder(tmp_path):
@@ -155,7 +160,7 @@ def test_a_second_control_reads_the_cache(model_json, tmp_path):
             DIFFMUSCLE_CACHE_DIR=str(cache), JAX_LOGGING_LEVEL="DEBUG",
         )  # fmt: skip
         assert proc.returncode == 0, proc.stderr[-2000:]
-        runs.append((json.loads(proc.stdout), _cache_log(proc.stderr), sorted(p.name for p in cache.iterdir())))
+        runs.append((json.loads(proc.stdout), _cache_log(proc.stderr), sorted(p.name for p in cache.rglob("*-cache"))))
     (first, log1, files1), (second, log2, files2) = runs
     assert log1["miss"] > 0 and files1, "the first run wrote no cache entry"
     assert log2["miss"] == 0 and log2["hit"] >= log1["miss"], f"the second run compiled again: {log1} then {log2}"
@@ -163,11 +168,13 @@ def test_a_second_control_reads_the_cache(model_json, tmp_path):
     assert second == first
 
 
-def test_no_cache_writes_nothing(model_json, tmp_path):
+@pytest.mark.parametrize("how", ["--no-cache", "DIFFMUSCLE_NO_CACHE=1"])
+def test_no_cache_writes_nothing(model_json, tmp_path, how):
     cache = tmp_path / "cache"
+    flag, env = ([how], {}) if how.startswith("--") else ([], dict([how.split("=")]))
     proc = _diffmuscle(
-        "--no-cache", "control", "--model", str(model_json), *CONTROL, "--out", str(tmp_path / "out"), cwd=tmp_path,
-        DIFFMUSCLE_CACHE_DIR=str(cache), JAX_LOGGING_LEVEL="DEBUG",
+        *flag, "control", "--model", str(model_json), *CONTROL, "--out", str(tmp_path / "out"), cwd=tmp_path,
+        DIFFMUSCLE_CACHE_DIR=str(cache), JAX_LOGGING_LEVEL="DEBUG", **env,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert not cache.exists()

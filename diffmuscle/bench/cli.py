@@ -68,7 +68,7 @@ def _timed(argv: list[str], env: dict, cwd: Path) -> float:
 
 
 def _count_entries(folder: Path) -> int:
-    return sum(1 for f in folder.iterdir() if f.name.endswith("-cache")) if folder.is_dir() else 0
+    return sum(1 for f in folder.rglob("*-cache") if f.is_file())
 
 
 def run(args) -> dict:
@@ -113,7 +113,7 @@ def run(args) -> dict:
             for name in only:
                 warm[name].append(_timed(argv(name, i + 1, True), env, work))
         entries_after_warm = _count_entries(cache)
-        cache_mb = sum(f.stat().st_size for f in cache.iterdir()) / 2**20 if cache.is_dir() else 0.0
+        cache_mb = sum(f.stat().st_size for f in cache.rglob("*") if f.is_file()) / 2**20
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
