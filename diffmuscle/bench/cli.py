@@ -86,6 +86,10 @@ def run(args) -> dict:
         cache = work / "cache"
         env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
         env["DIFFMUSCLE_CACHE_DIR"] = str(cache)
+        # the timed processes run this very package, not another installed copy
+        here = str(Path(__file__).resolve().parents[2])
+        env["PYTHONPATH"] = os.pathsep.join([here, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        env.pop("DIFFMUSCLE_NO_CACHE", None)
         model = work / "model.json"
         write_params(model, shipped_params())
         if {"simulate", "fit"} & set(only):
