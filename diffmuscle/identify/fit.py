@@ -492,6 +492,12 @@ def _from_raw(r: MuscleParams) -> MuscleParams:
     )
 
 
+# Called outside any trace (a fit's start and end), each is one compiled
+# program instead of some 20 eager operations (CLI start-up: issue 13).
+_to_raw_jit = eqx.filter_jit(_to_raw)
+_from_raw_jit = eqx.filter_jit(_from_raw)
+
+
 _LEAF = {
     "a": lambda p: p.a,
     "tau_s": lambda p: p.f_velocity.tau_s,
@@ -928,7 +934,7 @@ def fit(
 
     if thr_free and velocity == "dynamic":
         return _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_deg, progress, n_starts, seed)
-    raw0 = _to_raw(init)
+    raw0 = _to_raw_jit(init)
     spec = _filter_spec(raw0, free_set)
     rng = np.random.default_rng(seed)
     best = None
@@ -942,7 +948,7 @@ def fit(
             raw_s = eqx.combine(free_part, fixed_part)
         raw, iters, f, g, how = _fit_one(raw_s, spec, data, load_data, anneal=anneal, opts=opts, progress=progress)
         total_iters += iters
-        params = _from_raw(raw)
+        params = _from_raw_jit(raw)
         f_exact = float(_loss_exact(params, data, load_data))
         if not math.isfinite(f_exact):
             how = "diverged"
@@ -1294,7 +1300,7 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
         )
     else:
         sigma_angle = float(angle_noise_deg)
-    raw0 = _strong(_to_raw(init))
+    raw0 = _strong(_to_raw_jit(init))
     spec = _filter_spec(raw0, free_set - {"thr_deg_per_s"})
     template, fixed = eqx.partition(raw0, spec)
     rng = np.random.default_rng(seed)
