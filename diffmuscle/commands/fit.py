@@ -182,7 +182,10 @@ def run(args) -> int:
     print(_table(result.params, result.standard_errors))
     if result.thr_interval_deg_per_s is not None:
         lo, hi = result.thr_interval_deg_per_s
-        print(f"thr_deg_per_s lies in the gap between recorded velocities [{_fmt(lo)}, {_fmt(hi)}] deg/s")
+        if "thr_deg_per_s" in result.standard_errors:
+            print(f"thr_deg_per_s 95 % interval (likelihood ratio, errors in variables): [{_fmt(lo)}, {_fmt(hi)}] deg/s")
+        else:
+            print(f"thr_deg_per_s lies in the gap between recorded velocities [{_fmt(lo)}, {_fmt(hi)}] deg/s")
     print(f"loss {result.loss:.6g}, {result.iterations} iterations, {result.message}")
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
