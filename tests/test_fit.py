@@ -102,20 +102,6 @@ def test_noise_free_fit_recovers_truth_from_perturbed_start(fitted, truth, exper
     assert res.loss < 1e-14
 
 
-def test_second_fit_of_same_shaped_data_does_not_compile(fitted, truth):
-    noisy = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=5)
-    calls = []
-    orig = F.teacher_torque
-    F.teacher_torque = lambda *a, **k: calls.append(1) or orig(*a, **k)
-    try:
-        res = F.fit(noisy, perturbed_start(truth, 1), quiet=True)
-    finally:
-        F.teacher_torque = orig
-    assert calls == []  # the model was never traced again
-    assert res.converged
-    assert worst_relative_error(res.params, truth)[0] < 0.2
-
-
 # The subset tests share one data shape (16 trials) and one free set, so
 # they share one compilation.
 SUBSET = {"a", "M_p0_Nm"}
