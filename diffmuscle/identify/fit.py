@@ -28,11 +28,12 @@ recruitment knots as ``u = [0, cumsum(softmax(z))]`` (monotone from 0 to 1);
 **The threshold (dynamic factor, teacher forcing).** The switch at ``thr``
 makes the exact least-squares loss piecewise constant in ``thr``: it changes
 only when ``thr`` crosses a recorded velocity. The fit searches it
-globally: every gap between distinct recorded velocities is a candidate; a
+globally: every gap between distinct recorded velocities is a candidate. A
 coarse pass fits the other parameters by Levenberg-Marquardt at 32
-candidates spread over the recorded range, a fine pass at every gap around
-the two best, all candidates of a pass as one vmapped program
-(`newton.damped_newton`), then the best gap is polished.
+candidates spread geometrically over the recorded velocities (twice, the
+second from the best point of the first), a fine pass at every gap around
+the two best, and the four best gaps are polished to convergence; every
+pass is one vmapped program (`newton.damped_newton`).
 
 **Angle noise: errors in variables.** Recorded angles are measurements:
 their noise makes the velocities (4) noisy, and near ``thr`` a sample takes
@@ -1057,9 +1058,11 @@ def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_
 # gives the standard errors of every parameter, thr included.
 
 _PROFILE_COARSE = 32  # candidate gaps in the coarse pass (at quantiles of the recorded velocities)
-_PROFILE_FINE = 16  # gaps either side of each of the best coarse candidates
+_PROFILE_FINE_MAX = 96  # gaps in the fine pass, around the two best coarse candidates
+_THR_MIN_DEG_PER_S = 0.5  # lowest coarse candidate (a lower gap is still reachable in the fine pass)
 _PROFILE_ITERS = 8  # Levenberg-Marquardt steps per candidate
 _POLISH_ITERS = 200
+_POLISH_LANES = 4  # best gaps polished to convergence: neighbouring gaps can tie to a few digits
 _RHO_PRIOR_SD = 4.0  # weak N(0, 4^2) prior on log rho: identifiable when no sample lies near thr
 _NOISE_FREE_DEG = 1e-6  # angle noise below this: the velocities are exact (teacher least squares)
 _EXACT_RMS = 1e-7  # normalised rms torque residual below this: noise-free data
@@ -1239,47 +1242,85 @@ def _thr_candidates(velocities: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.5 * v[0]], mids, [v[-1] + max(1.0, 0.05 * v[-1])]])
 
 
-def _global_thr(x0, template, fixed, data, velocities, progress):
-    """The best gap for thr: a coarse profile at quantiles of the candidate
-    gaps, then every gap around the best coarse ones, each with the other
-    parameters re-fitted. **Returns:** ``(thr, x, profile)`` with `profile`
-    the candidates and their converged loss, for the multimodality check."""
-    cand = _thr_candidates(velocities)
-    if cand.size > _PROFILE_COARSE:
-        idx = np.unique(np.round(np.linspace(0, cand.size - 1, _PROFILE_COARSE)).astype(int))
-    else:
-        idx = np.arange(cand.size)
-    idx = np.pad(idx, (0, _PROFILE_COARSE - idx.size), mode="edge")
-    x0s = jnp.broadcast_to(x0, (idx.size, x0.size))
-    res = _profile_thr(x0s, jnp.asarray(cand[idx]), template, fixed, data, _PROFILE_ITERS)
-    f = np.asarray(res.f)
-    f = np.where(np.isfinite(f), f, np.inf)
-    progress("thr profile (coarse)", int(np.max(np.asarray(res.n_iter))), float(f.min()), float("nan"))
-    order = np.argsort(f)
-    seen = {int(i) for i in idx}
-    fine, starts = [], []
-    for j in order[:2]:
-        c = int(idx[j])
-        lo, hi = max(0, c - _PROFILE_FINE // 2), min(cand.size, c + _PROFILE_FINE // 2 + 1)
-        for i in range(lo, hi):
-            if i not in seen:
-                seen.add(i)
-                fine.append(i)
-                starts.append(np.asarray(res.x[j]))
-    all_idx, all_f, all_x = list(idx), list(f), [np.asarray(x) for x in res.x]
-    for k in range(0, len(fine), _PROFILE_COARSE):
-        part, xs = fine[k : k + _PROFILE_COARSE], starts[k : k + _PROFILE_COARSE]
+def _profile_lanes(idx, starts, cand, template, fixed, data, max_iter):
+    """`_profile_thr` over candidate indices `idx` from `starts` (one row
+    each), in batches of `_PROFILE_COARSE` lanes (the last padded), so every
+    pass reuses one compiled program. **Returns:** ``(f, x)`` per candidate."""
+    f_out, x_out = [], []
+    for k in range(0, len(idx), _PROFILE_COARSE):
+        part, xs = list(idx[k : k + _PROFILE_COARSE]), list(starts[k : k + _PROFILE_COARSE])
         n = len(part)
-        part = part + [part[-1]] * (_PROFILE_COARSE - n)
-        xs = xs + [xs[-1]] * (_PROFILE_COARSE - n)
-        r2 = _profile_thr(jnp.asarray(np.stack(xs)), jnp.asarray(cand[part]), template, fixed, data, _PROFILE_ITERS)
-        f2 = np.asarray(r2.f)
-        all_idx += part[:n]
-        all_f += list(np.where(np.isfinite(f2[:n]), f2[:n], np.inf))
-        all_x += [np.asarray(x) for x in r2.x[:n]]
-    best = int(np.argmin(all_f))
-    progress("thr profile (fine)", len(all_idx), float(all_f[best]), float("nan"))
-    return float(cand[all_idx[best]]), jnp.asarray(all_x[best]), (cand[np.asarray(all_idx)], np.asarray(all_f))
+        part += [part[-1]] * (_PROFILE_COARSE - n)
+        xs += [xs[-1]] * (_PROFILE_COARSE - n)
+        r = _profile_thr(jnp.asarray(np.stack(xs)), jnp.asarray(cand[part]), template, fixed, data, max_iter)
+        f = np.asarray(r.f)[:n]
+        f_out += list(np.where(np.isfinite(f), f, np.inf))
+        x_out += [np.asarray(x) for x in r.x[:n]]
+    return f_out, x_out
+
+
+def _global_thr(x0, template, fixed, data, velocities, progress):
+    """The best gap for thr, each candidate with the other parameters re-fitted.
+
+    1. Coarse: `_PROFILE_COARSE` candidates spread geometrically over the
+       recorded velocities, from `x0`.
+    2. Coarse again, warm: every candidate from the best point of pass 1, so
+       the profile compares thresholds, not how far each start had to go.
+    3. Fine: every gap between the coarse neighbours of the two best coarse
+       candidates (at most `_PROFILE_FINE_MAX`, the nearest first).
+    4. Polish: the `_POLISH_LANES` best gaps to convergence; the lowest wins
+       (near-ties between neighbouring gaps are decided only there).
+
+    **Returns:** ``(thr, x, f, converged, gnorm, n_iter, profile)``, `profile`
+    the candidates and their losses (for the multimodality check).
+    """
+    cand = _thr_candidates(velocities)
+    idx = np.arange(cand.size)
+    if cand.size > _PROFILE_COARSE:
+        # spread in velocity (geometrically), not in gap index: most gaps lie among the
+        # near-zero velocities of rests, where no muscle puts its threshold
+        lo = max(_THR_MIN_DEG_PER_S, float(cand[0]))
+        targets = np.geomspace(lo, max(float(cand[-1]), 2.0 * lo), _PROFILE_COARSE)
+        idx = np.unique(np.clip(np.searchsorted(cand, targets), 0, cand.size - 1))
+    x0 = np.asarray(x0)
+    f1, x1 = _profile_lanes(idx, [x0] * idx.size, cand, template, fixed, data, _PROFILE_ITERS)
+    warm = x1[int(np.argmin(f1))]
+    f2, x2 = _profile_lanes(idx, [warm] * idx.size, cand, template, fixed, data, _PROFILE_ITERS)
+    progress("thr profile (coarse)", 2 * _PROFILE_ITERS, float(min(f2)), float("nan"))
+    # fine: every gap between the coarse neighbours of the two best coarse candidates
+    seen, fine = {int(i) for i in idx}, []
+    for j in np.argsort(f2)[:2]:
+        lo_i = int(idx[j - 1]) if j > 0 else 0
+        hi_i = int(idx[j + 1]) if j + 1 < idx.size else cand.size - 1
+        window = [i for i in range(lo_i, hi_i + 1) if i not in seen]
+        window.sort(key=lambda i: abs(i - int(idx[j])))
+        for i in window[: _PROFILE_FINE_MAX // 2]:
+            seen.add(i)
+            fine.append(i)
+    best_x = x2[int(np.argmin(f2))]
+    f3, x3 = _profile_lanes(fine, [best_x] * len(fine), cand, template, fixed, data, _PROFILE_ITERS) if fine else ([], [])
+    all_idx, all_f, all_x = list(idx) + fine, f2 + f3, x2 + x3
+    progress("thr profile (fine)", len(all_idx), float(min(all_f)), float("nan"))
+    top = np.argsort(all_f)[:_POLISH_LANES]
+    lanes = [all_idx[j] for j in top]
+    starts = [all_x[j] for j in top]
+    n = len(lanes)
+    lanes += [lanes[-1]] * (_POLISH_LANES - n)
+    starts += [starts[-1]] * (_POLISH_LANES - n)
+    mids = np.array([_gap_midpoint(velocities, float(cand[i])) for i in lanes])
+    r = _profile_thr(jnp.asarray(np.stack(starts)), jnp.asarray(mids), template, fixed, data, _POLISH_ITERS)
+    f = np.where(np.isfinite(np.asarray(r.f)), np.asarray(r.f), np.inf)[:n]
+    b = int(np.argmin(f))
+    for j, i in enumerate(lanes[:n]):
+        all_f[all_idx.index(i)] = f[j]
+    n_iter = 2 * _PROFILE_ITERS + (_PROFILE_ITERS if fine else 0) + int(np.max(np.asarray(r.n_iter)))
+    profile = (cand[np.asarray(all_idx)], np.asarray(all_f))
+    return float(mids[b]), r.x[b], float(f[b]), bool(r.converged[b]), float(r.gnorm[b]), n_iter, profile
+
+
+def _gap_midpoint(velocities: np.ndarray, thr: float) -> float:
+    lo, hi = velocity_gap(velocities, thr)
+    return 0.5 * (lo + hi) if (hi is not None and math.isfinite(lo)) else thr
 
 
 def _measured_trials(experiment: Experiment, data: FitData) -> np.ndarray:
@@ -1310,14 +1351,10 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
         x0 = _flatten(template)
         if start:
             x0 = x0 + 0.3 * jnp.asarray(rng.standard_normal(x0.shape))
-        thr, x, profile = _global_thr(x0, template, fixed, data, v_rec, progress)
-        lo, hi = velocity_gap(v_rec, thr)
-        thr = 0.5 * (lo + hi) if (hi is not None and math.isfinite(lo)) else thr
-        res = _profile_thr(x[None], jnp.asarray([thr], jnp.float64), template, fixed, data, _POLISH_ITERS)
-        iters += int(res.n_iter[0]) + _PROFILE_ITERS * profile[0].size
-        f = float(res.f[0])
+        thr, x, f, conv, gnorm_s, n_it, profile = _global_thr(x0, template, fixed, data, v_rec, progress)
+        iters += n_it
         if best is None or f < best[1]:
-            best = (res.x[0], f, thr, bool(res.converged[0]), float(res.gnorm[0]), profile)
+            best = (x, f, thr, conv, gnorm_s, profile)
     x, f_ls, thr, converged, gnorm, (cand, prof) = best
     progress("least squares", iters, 2 * f_ls / float(data.n_valid), gnorm)
     # a second gap within a hair of the best: the data cannot tell them apart
