@@ -8,6 +8,8 @@ import warnings
 
 from ..outputs import add_force
 
+MAX_STARTS = 1000  # --starts
+
 
 def register(sub) -> None:
     p = sub.add_parser("fit", help="fit the model's parameters to an experiment folder (gradient or classical)")
@@ -45,9 +47,9 @@ def register(sub) -> None:
         help="teacher forcing on the recorded angles (default) or free simulation of load trials",
     )
     p.add_argument("--angle-noise-deg", type=float, help="angle noise sd for the error bars, deg > 0 (default: estimated)")
-    p.add_argument("--starts", type=int, default=1, help="number of starts (multi-start; default 1)")
+    p.add_argument("--starts", type=int, default=1, help=f"number of starts, 1 to {MAX_STARTS} (multi-start; default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the extra starts' perturbations")
-    p.add_argument("--max-iter", type=int, default=3000, help="L-BFGS steps per phase (default 3000)")
+    p.add_argument("--max-iter", type=int, default=3000, help="L-BFGS steps per phase, >= 1 (default 3000)")
     p.add_argument("--drop-nan", action="store_true", help="mask NaN or missing samples instead of failing")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_force(p)
@@ -127,8 +129,10 @@ def run(args) -> int:
         unknown = sorted(set(free) - set(gradient.FREE_NAMES))
         if unknown:
             raise InputError(f"--free: unknown parameter(s) {', '.join(unknown)}; choose from {', '.join(gradient.FREE_NAMES)}")
-    if args.starts < 1:
-        raise InputError(f"--starts must be >= 1, got {args.starts}")
+    if not 1 <= args.starts <= MAX_STARTS:  # each start is a whole fit: 1e20 of them never end
+        raise InputError(f"--starts must be from 1 to {MAX_STARTS}, got {args.starts}")
+    if args.max_iter < 1:  # 0 or less would take no step and report "not converged"
+        raise InputError(f"--max-iter must be >= 1, got {args.max_iter}")
     if args.angle_noise_deg is not None and not (math.isfinite(args.angle_noise_deg) and args.angle_noise_deg > 0):
         raise InputError(f"--angle-noise-deg must be a finite number > 0, got {args.angle_noise_deg}")
 
