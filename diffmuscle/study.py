@@ -105,7 +105,10 @@ from typing import Any
 import numpy as np
 
 from .io import (
+    MAX_ABS_ANGLE_DEG,
+    MAX_N_SUB,
     InputError,
+    _short,
     atomic_dir,
     atomic_file,
     dumps_json,
@@ -166,6 +169,14 @@ ERROR_KEYS: dict[str, tuple[str, str]] = {
     "load_f_n_hz": ("both", "Hz"),
     "load_phi_nom_deg": ("absolute", "deg"),
 }
+# Bounds of a config's sizes, checked by `parse_config` before anything is
+# allocated (a study of 1e30 draws or seeds of 400 digits must be refused,
+# naming the key, not fail in NumPy with an OverflowError).
+MAX_SEED = 2**32 - 1  # a row's noise key takes its seed as a uint32
+MAX_DRAWS = 10**6
+MAX_GRID_VALUES = 10**5  # values of one factor's grid (a list, linspace or logspace)
+MAX_REFERENCE_SAMPLES = 10**6  # N of a paper or step reference (a day at T_sp = 0.1 s)
+MAX_TRIALS = 10**7  # rows of the factor table
 _TOP_KEYS = {"model", "float32", "seeds", "draws", "loads", "errors", "noise_deg", "structure", "controllers", "references"}
 _STRUCT_KEYS = {"model_velocity", "model_transform", "plant", "n_sub"}
 
@@ -270,7 +281,17 @@ def _err(source: str, key: str, msg: str) -> InputError:
 
 
 def _is_num(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(float(x))
+    """A finite JSON number (an integer beyond the float range is not one)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
+def _is_int_in(x, lo: int, hi: int) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and lo <= x <= hi
 
 
 def _check_keys(source: str, where: str, d: Any, allowed: set[str]) -> dict:
@@ -298,21 +319,27 @@ def _parse_factor(source: str, key: str, spec: Any, allow_absolute: bool = False
         spec = {"values": spec}
     forms = ("values", "linspace", "logspace", "uniform", "log_uniform", "normal")
     if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in forms:
-        raise _err(source, key, f"must be a number, a list, or an object with one of {', '.join(forms)}; got {spec!r}")
+        raise _err(
+            source, key, f"must be a finite number, a list, or an object with one of {', '.join(forms)}; got {_short(spec)}"
+        )
     form, args = next(iter(spec.items()))
     name = f"{key}.{form}"
     if not isinstance(args, list) or not all(_is_num(x) for x in args):
-        raise _err(source, name, f"must be a list of finite numbers, got {args!r}")
+        raise _err(source, name, f"must be a list of finite numbers, got {_short(args)}")
     if form == "values":
         if not args:
             raise _err(source, name, "empty list: a factor needs at least one value")
+        if len(args) > MAX_GRID_VALUES:
+            raise _err(source, name, f"{len(args)} values, more than the {MAX_GRID_VALUES} allowed")
         return Factor(key, grid=tuple(float(x) for x in args), absolute=absolute)
     if form in ("linspace", "logspace"):
         if len(args) != 3 or int(args[2]) != args[2]:
-            raise _err(source, name, f"must be [lo, hi, n] with an integer n, got {args}")
+            raise _err(source, name, f"must be [lo, hi, n] with an integer n, got {_short(args)}")
         lo, hi, n = float(args[0]), float(args[1]), int(args[2])
         if n < 1:
             raise _err(source, name, f"empty range: n = {n}")
+        if n > MAX_GRID_VALUES:
+            raise _err(source, name, f"n = {_short(n)} values, more than the {MAX_GRID_VALUES} allowed")
         if lo > hi:
             raise _err(source, name, f"empty range: lo = {lo} > hi = {hi}")
         if form == "logspace":
@@ -365,7 +392,7 @@ def _parse_controllers(source: str, spec: Any) -> tuple[ControllerSpec, ...]:
             raise _err(source, f"{key}.model_velocity", f"must be one of {', '.join(VELOCITY_KINDS)}, got {mv!r}")
         for k in ("K", "overshoot"):
             if c.get(k) is not None and not (_is_num(c[k]) and c[k] > 0):
-                raise _err(source, f"{key}.{k}", f"must be a positive number, got {c[k]!r}")
+                raise _err(source, f"{key}.{k}", f"must be a finite positive number, got {_short(c[k])}")
         if c["kind"] == "compensator" and (c.get("K") is not None or c.get("overshoot") is not None):
             raise _err(source, key, "a compensator takes no K or overshoot")
         name = c.get("name", c["kind"] if mv is None else f"{c['kind']}_{mv}")
@@ -402,18 +429,18 @@ def _parse_references(source: str, spec: Any, base: Path, T_sp: float) -> tuple[
         if kind == "paper":
             _check_keys(source, key, r, {"kind", "name", "N"})
             N = r.get("N", 150)
-            if not isinstance(N, int) or isinstance(N, bool) or N < 3:
-                raise _err(source, f"{key}.N", f"must be an integer >= 3, got {N!r}")
+            if not _is_int_in(N, 3, MAX_REFERENCE_SAMPLES):
+                raise _err(source, f"{key}.N", f"must be an integer from 3 to {MAX_REFERENCE_SAMPLES}, got {_short(N)}")
             out.append(ReferenceSpec(r.get("name", "paper"), "paper", N))
         elif kind == "step":
             _check_keys(source, key, r, {"kind", "name", "N", "step_deg", "k0"})
             N, k0, step = r.get("N", 100), r.get("k0", 10), r.get("step_deg", 5.0)
-            if not isinstance(N, int) or isinstance(N, bool) or N < 3:
-                raise _err(source, f"{key}.N", f"must be an integer >= 3, got {N!r}")
-            if not isinstance(k0, int) or isinstance(k0, bool) or not 0 <= k0 < N:
-                raise _err(source, f"{key}.k0", f"must be an integer in [0, N), got {k0!r}")
-            if not _is_num(step):
-                raise _err(source, f"{key}.step_deg", f"must be a number, got {step!r}")
+            if not _is_int_in(N, 3, MAX_REFERENCE_SAMPLES):
+                raise _err(source, f"{key}.N", f"must be an integer from 3 to {MAX_REFERENCE_SAMPLES}, got {_short(N)}")
+            if not _is_int_in(k0, 0, N - 1):
+                raise _err(source, f"{key}.k0", f"must be an integer in [0, N), got {_short(k0)}")
+            if not (_is_num(step) and abs(step) <= MAX_ABS_ANGLE_DEG):
+                raise _err(source, f"{key}.step_deg", f"must be a number within +-{MAX_ABS_ANGLE_DEG:g} deg, got {_short(step)}")
             out.append(ReferenceSpec(r.get("name", f"step{step:g}"), "step", N, float(step), k0))
         else:
             _check_keys(source, key, r, {"kind", "name", "file"})
@@ -545,17 +572,15 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
     seeds = d.get("seeds", [0])
     if isinstance(seeds, int) and not isinstance(seeds, bool):
         seeds = [seeds]
-    if (
-        not isinstance(seeds, list)
-        or not seeds
-        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
-    ):
-        raise _err(source, "seeds", f"must be a non-empty list of integers >= 0, got {seeds!r}")
+    if not isinstance(seeds, list) or not seeds or not all(_is_int_in(s, 0, MAX_SEED) for s in seeds):
+        raise _err(source, "seeds", f"must be a non-empty list of integers from 0 to {MAX_SEED}, got {_short(seeds)}")
+    if len(seeds) > MAX_GRID_VALUES:
+        raise _err(source, "seeds", f"{len(seeds)} seeds, more than the {MAX_GRID_VALUES} allowed")
     if len(set(seeds)) != len(seeds):
-        raise _err(source, "seeds", f"duplicate seeds in {seeds}")
+        raise _err(source, "seeds", f"duplicate seeds in {_short(seeds)}")
     draws = d.get("draws", 1)
-    if not isinstance(draws, int) or isinstance(draws, bool) or draws < 1:
-        raise _err(source, "draws", f"must be an integer >= 1, got {draws!r}")
+    if not _is_int_in(draws, 1, MAX_DRAWS):
+        raise _err(source, "draws", f"must be an integer from 1 to {MAX_DRAWS}, got {_short(draws)}")
 
     loads_d = _check_keys(source, "loads", d.get("loads", {}), set(LOAD_KEYS))
     loads = {
@@ -585,17 +610,14 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
     plants = _str_list(source, "structure.plant", st.get("plant", ["continuous"]), PLANT_KINDS)
     n_sub = st.get("n_sub", [10])
     n_sub = [n_sub] if isinstance(n_sub, int) and not isinstance(n_sub, bool) else n_sub
-    if (
-        not isinstance(n_sub, list)
-        or not n_sub
-        or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in n_sub)
-    ):
-        raise _err(source, "structure.n_sub", f"must be a non-empty list of integers >= 1, got {n_sub!r}")
+    if not isinstance(n_sub, list) or not n_sub or not all(_is_int_in(n, 1, MAX_N_SUB) for n in n_sub):
+        raise _err(source, "structure.n_sub", f"must be a non-empty list of integers from 1 to {MAX_N_SUB}, got {_short(n_sub)}")
     controllers = _parse_controllers(source, d.get("controllers"))
     for c in controllers:
         for v in (c.model_velocity,) if c.model_velocity else mv:
             _check_model_velocity(source, v, model_dict)
     references = _parse_references(source, d.get("references"), base, T_sp)
+    _check_size(source, seeds, draws, loads, errors, noise, mv, mt, plants, sorted(set(n_sub)), controllers, references)
 
     canonical = {
         "format": FORMAT_VERSION,
@@ -622,6 +644,23 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
         references,
         digest,
     )
+
+
+def _check_size(source, seeds, draws, loads, errors, noise, mv, mt, plants, n_sub, controllers, references) -> None:
+    """Refuse a study of more than `MAX_TRIALS` rows (what `build_table`
+    would make), naming the sizes, before anything is allocated."""
+    grid = math.prod(len(f.grid) for f in [*loads.values(), *errors.values(), noise] if not f.is_random)
+    per_cell = len(mt) * grid * len(seeds) * draws * len(references)
+    structures = sum(len(n_sub) if p == "continuous" else 1 for p in plants)
+    n = sum(1 if c.model_velocity else len(mv) for c in controllers) * per_cell * structures
+    if n > MAX_TRIALS:
+        raise _err(
+            source,
+            "config",
+            f"{n} trials, more than the {MAX_TRIALS} allowed ({len(seeds)} seeds x {draws} draws x {grid} grid values x "
+            f"{len(controllers)} controllers x {len(references)} references x {structures} plant structures x "
+            f"{len(mv)} model velocities x {len(mt)} transforms); make the study smaller or split it",
+        )
 
 
 def _check_model_velocity(source: str, mv: str, model: dict) -> None:
