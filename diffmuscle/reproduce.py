@@ -688,7 +688,8 @@ class ReproduceResult:
         return m["D"] < min(m["B"], m["C"]) and max(m["B"], m["C"]) < m["A"]
 
     def to_json(self) -> dict:
-        """`results.json`'s content (see the command)."""
+        """`results.json`'s content (see the command); a NaN or infinite
+        number (the mean of no finite trial, say) is null."""
         ctrl = {}
         for name in CONTROLLERS:
             t = self.table[name]
@@ -706,7 +707,7 @@ class ReproduceResult:
         def fit_info(res):
             return {"params": params_to_dict(res.params), "loss": res.loss, "converged": res.converged, "message": res.message}
 
-        return {
+        out = {
             "controllers": ctrl,
             "paper": {k: dict(v) for k, v in PAPER_TABLE_II.items()},
             "sign_tests": [t.as_dict() for t in self.sign_tests],
@@ -736,6 +737,18 @@ class ReproduceResult:
             "config": self.config.as_dict(),
             "timings_s": dict(self.timings_s),
         }
+        return _finite_or_none(out)
+
+
+def _finite_or_none(x):
+    """`x` (decoded JSON) with every NaN or infinite float replaced by None."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_or_none(v) for v in x]
+    return x
 
 
 def _nearest_load(grid: TrialGrid, target: tuple, perturbation: int = 0) -> int:

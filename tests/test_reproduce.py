@@ -241,3 +241,39 @@ def test_needs_x64():
             run_reproduce(ReproduceConfig.quick_config())
     finally:
         jax.config.update("jax_enable_x64", True)
+
+
+def test_non_finite_results_are_empty_cells_and_null():
+    """Issue 12: results.csv wrote ``nan``/``inf`` for a diverged trial; it
+    now has a ``status`` of ``diverged`` and an empty rms cell, and
+    results.json writes null for every NaN or infinite number."""
+    from types import SimpleNamespace
+
+    from diffmuscle.reproduce import _finite_or_none
+
+    n = 2
+    grid = SimpleNamespace(
+        n_trials=n,
+        perturbation=np.array([0, 1]),
+        C_deg_per_Nm=np.array([100.0, 200.0]),
+        zeta=np.ones(n),
+        f_n_hz=np.ones(n),
+        phi_nom_deg=np.full(n, 85.0),
+        rest_angle_deg=np.array([84.0, np.nan]),
+    )
+    trials = {k: SimpleNamespace(n_saturated_low=np.zeros(n, int), n_saturated_high=np.zeros(n, int)) for k in CONTROLLERS}
+    rms = {k: np.array([1.5, np.inf if k == "A" else np.nan]) for k in CONTROLLERS}
+    result = SimpleNamespace(grid=grid, trials=trials, rms_deg=rms, excursion_deg=np.array([25.0, -np.inf]))
+    rows = list(csv.DictReader(cmd.results_csv(result).splitlines()))
+    assert [r["status"] for r in rows] == ["ok", "diverged"] * len(CONTROLLERS)
+    assert {r["rms_deg"] for r in rows[1::2]} == {""} and {r["rest_angle_deg"] for r in rows[1::2]} == {""}
+    assert float(rows[0]["rms_deg"]) == 1.5
+    for r in rows:
+        for cell in r.values():
+            try:
+                assert math.isfinite(float(cell)), cell
+            except ValueError:
+                pass  # text or empty
+    doc = _finite_or_none({"mean_deg": math.nan, "xs": [1.0, math.inf, (2.0, -math.inf)], "n": 3, "ok": True})
+    assert doc == {"mean_deg": None, "xs": [1.0, None, [2.0, None]], "n": 3, "ok": True}
+    json.dumps(doc, allow_nan=False)

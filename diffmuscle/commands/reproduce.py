@@ -4,7 +4,9 @@ Writes, atomically, into the output folder (default ``runs/reproduce-<timestamp>
 - ``results.json``: ``{"controllers": {"A": {"rms_deg": [...], "mean_deg", "sd_deg", ...}, ...},
   "paper": {...Table II...}, "sign_tests": [...], "identified": {...}, "config": {...}, ...}``;
 - ``results.csv``: one row per (controller, trial): the load, the
-  perturbation index, the plant's rest angle, the excursion, the rms error;
+  perturbation index, the plant's rest angle, the excursion, a status
+  (``ok``, or ``diverged`` where the closed loop ran away), the rms error;
+  a cell is empty where its value is NaN or infinite (JSON: null);
 - ``table.txt``: the printed Table II and sign tests;
 - ``truth.json``, ``fit_dynamic.json``, ``fit_two_line.json``: parameter files;
 - figures as PNG: ``fig07_burst_responses.png``, ``fig10_velocity_torque.png``,
@@ -32,6 +34,7 @@ CSV_COLUMNS = (
     "phi_nom_deg",
     "rest_angle_deg",
     "excursion_deg",
+    "status",
     "rms_deg",
     "n_saturated_low",
     "n_saturated_high",
@@ -68,8 +71,9 @@ def register(sub) -> None:
 
 
 def _num(x) -> str:
+    """A CSV cell: the number, or empty where it is NaN or infinite."""
     x = float(x)
-    return repr(x) if math.isfinite(x) else str(x)
+    return repr(x) if math.isfinite(x) else ""
 
 
 def results_csv(result) -> str:
@@ -94,6 +98,7 @@ def results_csv(result) -> str:
                     _num(g.phi_nom_deg[i]),
                     _num(g.rest_angle_deg[i]),
                     _num(result.excursion_deg[i]),
+                    "ok" if math.isfinite(float(result.rms_deg[name][i])) else "diverged",
                     _num(result.rms_deg[name][i]),
                     int(tr.n_saturated_low[i]),
                     int(tr.n_saturated_high[i]),
