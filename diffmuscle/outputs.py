@@ -14,7 +14,9 @@
 
 Never, even with `force`: the current folder or a folder that contains it
 (replacing it is impossible: EBUSY), a path that is or contains one of
-the command's inputs, or a folder where one file is to be written. The nearest existing folder on the path must be a
+the command's inputs, an existing path inside an input folder (a trial file
+of the experiment read, say) that is not the command's own output, or a
+folder where one file is to be written. The nearest existing folder on the path must be a
 writable folder.
 
 **Writes** are atomic: `atomic_file` writes a temporary file in the same
@@ -261,8 +263,8 @@ def claim_output(
     **Arguments:**
     - `command`: the subcommand's name, as its manifest records it.
     - `force`: replace whatever is at `path` (``--force``), except the
-      current folder or a folder containing it, the inputs, and a folder
-      where `kind` is ``"file"``.
+      current folder or a folder containing it, the inputs, what exists
+      inside an input folder, and a folder where `kind` is ``"file"``.
     - `kind`: ``"folder"`` or ``"file"`` (only ``fit`` writes a file).
     - `inputs`: the paths the command reads (None entries are skipped);
       `path` may be neither one of them nor a folder holding one.
@@ -280,6 +282,7 @@ def claim_output(
     real = out.resolve()
     if _is_cwd_or_above(out):
         raise InputError(f"{label}: is the current folder or contains it, which cannot be replaced; choose a new folder")
+    in_input_folder = None  # an input folder that `path` lies in (its files may be inputs too)
     for inp in inputs:
         if inp is None or not os.path.lexists(inp):
             continue
@@ -287,6 +290,8 @@ def claim_output(
         if ri == real or real in ri.parents:
             what = "is" if ri == real else "contains"
             raise InputError(f"{label}: {what} the input {inp}; choose another output path")
+        if ri in real.parents and ri.is_dir():
+            in_input_folder = inp
     _writable_folder(out, label)
 
     if not os.path.lexists(out):
@@ -315,6 +320,12 @@ def claim_output(
     if not force:
         raise InputError(
             f"{label}: exists and is {what}; refusing to overwrite it. Choose a new path, or add --force to overwrite it"
+        )
+    if in_input_folder is not None:
+        # a trial CSV of the experiment being read, say: --force never replaces an input
+        raise InputError(
+            f"{label}: exists inside the input folder {in_input_folder}, whose files the command reads; "
+            "--force does not replace them; choose another output path"
         )
     return Output(out, command, kind, what)
 

@@ -270,6 +270,7 @@ class StudyConfig:
     controllers: tuple[ControllerSpec, ...]
     references: tuple[ReferenceSpec, ...]
     hash: str
+    input_files: tuple[str, ...] = ()  # the files the config names (model, reference CSVs): no output may replace them
 
     @property
     def velocity_kind(self) -> str:
@@ -626,6 +627,7 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
         "references": [dataclasses.asdict(r) for r in references],
     }
     digest = hashlib.sha256(json.dumps(canonical, sort_keys=True).encode()).hexdigest()[:16]
+    csv_refs = [r["file"] for r in d.get("references") or [] if isinstance(r, dict) and r.get("kind") == "csv"]
     return StudyConfig(
         source,
         model_name,
@@ -643,6 +645,7 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
         controllers,
         references,
         digest,
+        (str(model_path), *(str(base / f) for f in csv_refs)),
     )
 
 

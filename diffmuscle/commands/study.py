@@ -80,7 +80,7 @@ def run(args) -> int:
     # the CLI turns x64 on; a float32 study switches it off before any array is built
     jax.config.update("jax_enable_x64", not config.float32)
     out = Path(args.out) if args.out else Path("runs") / f"study-{Path(args.config).stem}"
-    target = claim_output(out, "study", args.force, inputs=[args.config])
+    target = claim_output(out, "study", args.force, inputs=[args.config, *config.input_files])
     table = build_table(config)
     writer = jax.process_index() == 0
     if writer:
