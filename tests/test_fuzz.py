@@ -3,7 +3,9 @@
 Hypothesis strategies start from small valid inputs, mutate them, run a real
 command on them and check, for every case:
 
-1. the exit status is 0 or 2 (argparse's usage errors are 2 too);
+1. the exit status is 0 or 2 (argparse's usage errors are 2 too; 1 is
+   allowed for a fit that did not converge); a warning is one line,
+   ``diffmuscle CMD: warning: ...``;
 2. no traceback (in the subprocess's stderr, or an exception escaping
    `diffmuscle.cli.main` in the worker), and no text of a file outside the
    sandbox's inputs (a secret line) in stdout or stderr;
@@ -56,7 +58,8 @@ about ten times more cases per second), and some as real subprocesses
 
 The default run (about a minute on a 2-core machine) uses small,
 derandomised example counts, so CI is deterministic; ``python -m pytest
-tests/test_fuzz.py -m slow`` runs many more (`SLOW_EXAMPLES`).
+tests/test_fuzz.py -m slow`` runs many more (`SLOW_EXAMPLES`), new ones
+each time (a failure prints the ``@reproduce_failure`` blob).
 ``DIFFMUSCLE_FUZZ_EXAMPLES=N`` overrides the slow tests' count.
 """
 
@@ -795,6 +798,10 @@ def check_case(case: dict, root: Path, work: Path, before: dict, region: str | N
     assert SECRET not in stdout and SECRET not in stderr, f"{shown}\na message quotes a file's text"
     if rc == 2:
         assert "error" in stderr, f"{shown}\nexit 2 without an error message"
+    prefix = f"diffmuscle {command_of(case)}: warning: "
+    for line in stderr.splitlines():  # one line each, with the command's prefix (no Python source echo)
+        if "warning" in line.lower():
+            assert line.startswith(prefix), f"{shown}\na warning without the prefix {prefix!r}: {line!r}"
     out = out_path(case)
     kind = case["out"]
     if out is not None and region is None:
@@ -990,15 +997,16 @@ def test_fuzz_subprocess(base, c):
     run_case(base, c, run_subprocess)
 
 
+# The long runs draw new cases each time (a failure prints the blob that reproduces it).
 @pytest.mark.slow
-@settings(FAST, max_examples=SLOW_EXAMPLES)
+@settings(FAST, max_examples=SLOW_EXAMPLES, derandomize=False)
 @given(c=cases())
 def test_fuzz_in_process_long(base, worker, c):
     run_case(base, c, worker.run)
 
 
 @pytest.mark.slow
-@settings(FAST, max_examples=max(10, SLOW_EXAMPLES // 10))
+@settings(FAST, max_examples=max(10, SLOW_EXAMPLES // 10), derandomize=False)
 @given(c=cases())
 def test_fuzz_subprocess_long(base, c):
     run_case(base, c, run_subprocess)
@@ -1088,3 +1096,10 @@ def test_study_huge_draws_through_the_command(base, worker):
     mutation = [{"op": "raw", "sel": 3, "text": "1" * 40}]  # node 3 is "draws"
     result = run_case(base, case("study", "study", mutation), worker.run)
     assert result["rc"] == 2 and "draws: must be an integer from 1 to" in result["stderr"], result
+
+
+def test_fit_warnings_carry_the_command_prefix(base, worker):
+    """The fit's own warnings printed ``warning: ...`` without ``diffmuscle
+    fit:`` (issue 12's leftover); `check_case` now checks every warning line."""
+    result = run_case(base, case("fit_gradient", flags=[("--free", ["h2_s_per_deg"])]), worker.run)
+    assert "diffmuscle fit: warning: parameter h2_s_per_deg is not identifiable" in result["stderr"], result

@@ -189,6 +189,6 @@ def run(args) -> int:
         print(f"thr_deg_per_s lies in the gap between recorded velocities [{_fmt(lo)}, {_fmt(hi)}] deg/s")
     print(f"loss {result.loss:.6g}, {result.iterations} iterations, {result.message}")
     for w in result.warnings:
-        print(f"warning: {w}", file=sys.stderr)
+        print(f"diffmuscle fit: warning: {w}", file=sys.stderr)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0 if result.converged else 1
