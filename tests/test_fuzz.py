@@ -205,8 +205,12 @@ COMMANDS = tuple(INPUTS)
 
 NUMS = ["0", "-1", "1", "2", "3", "nan", "inf", "-inf", "1e308", "1e-320", "x", "", "1001", "99999999999999999999", "0.5"]
 INTS = ["0", "-1", "1", "2", "1000", "1001", "nan", "x", "", "99999999999999999999"]
+# input paths a flag may name instead (a later flag wins): missing, a folder, a device, a file of the user's
+PATHS = [["missing.json"], ["tiny"], ["/dev/zero"], ["/dev/null"], ["../outside/secret.txt"], [""], ["notes.txt"]]
 FLAGS: dict[str, dict[str, list[list[str]]]] = {
     "simulate": {
+        "--params": PATHS,
+        "--experiment": [["../outside"], ["../outside/dir"], ["missing"], ["p.json"], ["/dev/null"], [""]],
         "--plant": [["discrete"], ["continuous"], ["bogus"]],
         "--n-sub": [[v] for v in INTS],
     },
@@ -216,11 +220,12 @@ FLAGS: dict[str, dict[str, list[list[str]]]] = {
         "--seed": [[v] for v in INTS],
         "--n-sub": [["0"], ["1"], ["2"], ["1001"], ["nan"]],
         "--torque-source": [["plant"], ["bogus"]],
+        "--truth": [*PATHS, ["cat_soleus_default"], ["paper_experiment_IV"], ["no_such_set"], ["../fits/x"]],
     },
     "fit_classical": {
         "--velocity": [["two_line"], ["bogus"]],
         "--drop-nan": [[]],
-        "--init": [["p.json"], ["missing.json"], ["tiny"]],
+        "--init": [["p.json"], *PATHS],
     },
     "fit_gradient": {
         "--free": [["a"], ["tau_s"], ["bogus"], [""], ["a,a"], [","], ["recruitment"], ["f_angle"], ["a,bogus"]],
@@ -231,6 +236,7 @@ FLAGS: dict[str, dict[str, list[list[str]]]] = {
         "--drop-nan": [[]],
         "--objective": [["output_error"], ["bogus"]],
         "--seed": [["-1"], ["99999999999999999999"]],
+        "--init": PATHS,
     },
     "control": {
         "--controller": [["compensator"], ["combined"], ["bogus"]],
@@ -247,13 +253,18 @@ FLAGS: dict[str, dict[str, list[list[str]]]] = {
             [""],
             ["C=200,zeta=-1,f_n=1,phi_nom=85"],
             ["C=200,zeta=1,f_n=1,phi_nom=85,extra=1"],
+            ["C=1e-3,zeta=1e3,f_n=1e3,phi_nom=1e4"],  # at the limits of reading
+            ["C=1e6,zeta=0.01,f_n=0.01,phi_nom=-1e4"],
+            ["C=400,zeta=2,f_n=4,phi_nom=85,transform=impulse"],
         ],
         "--K": [[v] for v in NUMS],
         "--overshoot": [[v] for v in ("0", "-1", "nan", "0.1", "1e308", "x")],
         "--n-sub": [[v] for v in INTS],
         "--plant-kind": [["discrete"], ["bogus"]],
         "--velocity": [["two_line"], ["dynamic"]],
-        "--reference": [["missing.csv"], ["p.json"], ["tiny"]],
+        "--reference": [["missing.csv"], ["p.json"], *PATHS],
+        "--model": PATHS,
+        "--plant": PATHS,
     },
     "study": {
         "--max-memory-mb": [[v] for v in NUMS],
