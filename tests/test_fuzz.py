@@ -912,7 +912,7 @@ def worker():
 
 def run_case(base: Base, case: dict, runner) -> dict:
     """Build the sandbox, run the case, check it; returns the result."""
-    root = Path(tempfile.mkdtemp(prefix="fuzz-case-"))
+    root = Path(tempfile.mkdtemp(prefix="fuzz-case-", dir=base.folder.parent))  # in pytest's tmp tree
     try:
         work = make_sandbox(base, case, root)
         before = snapshot(root)
