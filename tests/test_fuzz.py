@@ -207,6 +207,7 @@ NUMS = ["0", "-1", "1", "2", "3", "nan", "inf", "-inf", "1e308", "1e-320", "x", 
 INTS = ["0", "-1", "1", "2", "1000", "1001", "nan", "x", "", "99999999999999999999"]
 # input paths a flag may name instead (a later flag wins): missing, a folder, a device, a file of the user's
 PATHS = [["missing.json"], ["tiny"], ["/dev/zero"], ["/dev/null"], ["../outside/secret.txt"], [""], ["notes.txt"]]
+INPUT_FLAGS = {"--truth", "--params", "--experiment", "--init", "--model", "--plant", "--reference"}
 FLAGS: dict[str, dict[str, list[list[str]]]] = {
     "simulate": {
         "--params": PATHS,
@@ -922,6 +923,9 @@ def run_case(base: Base, case: dict, runner) -> dict:
         result = runner(argv_of(case), work)
         if currently_in_test_context():  # a @given test: count the exits (--hypothesis-show-statistics)
             event(f"{case['cmd']}: exit {result['rc']}")
+            if re.search(r"error: \w+(Error|Exception): ", result["stderr"]):
+                # allowed (one line, exit 2), but a library error that names no file, field or option
+                event(f"{case['cmd']}: a library error reached the command line")
         check_case(case, root, work, before, region, result)
         if case.get("twice") and result["rc"] == 0 and out is not None:
             # the same command again: its output is now its own earlier output, which it may replace
@@ -965,6 +969,8 @@ def cases(draw, commands=COMMANDS):
     flags = [(name, draw(st.sampled_from(FLAGS[cmd][name]))) for name in names]
     outs = OUT_KINDS + (("none",) if cmd == "control" else ())
     out = draw(st.one_of(st.just("new"), st.sampled_from(outs)))
+    if out in ("input", "input2"):  # a flag naming another input would make the path a mere user's file
+        flags = [f for f in flags if f[0] not in INPUT_FLAGS]
     force = draw(st.booleans())
     c = {"cmd": cmd, "target": target, "mutation": mutation, "flags": flags, "out": out, "force": force}
     if draw(st.integers(0, 3)) == 0:  # run it again on its own output (a study resumes it)
@@ -1114,3 +1120,11 @@ def test_fit_warnings_carry_the_command_prefix(base, worker):
     fit:`` (issue 12's leftover); `check_case` now checks every warning line."""
     result = run_case(base, case("fit_gradient", flags=[("--free", ["h2_s_per_deg"])]), worker.run)
     assert "diffmuscle fit: warning: parameter h2_s_per_deg is not identifiable" in result["stderr"], result
+
+
+@pytest.mark.parametrize("cmd", ["synth", "fit_gradient"])
+def test_negative_seed_names_the_option(base, worker, cmd):
+    """``--seed -1`` ended in numpy's "ValueError: expected non-negative
+    integer" (synth: blamed on the truth file); now the option is named."""
+    result = run_case(base, case(cmd, flags=[("--seed", ["-1"])]), worker.run)
+    assert result["rc"] == 2 and "--seed must be an integer >= 0" in result["stderr"], result

@@ -131,6 +131,8 @@ def run(args) -> int:
             raise InputError(f"--free: unknown parameter(s) {', '.join(unknown)}; choose from {', '.join(gradient.FREE_NAMES)}")
     if not 1 <= args.starts <= MAX_STARTS:  # each start is a whole fit: 1e20 of them never end
         raise InputError(f"--starts must be from 1 to {MAX_STARTS}, got {args.starts}")
+    if args.seed < 0:  # numpy's own message named no option
+        raise InputError(f"--seed must be an integer >= 0, got {args.seed}")
     if args.max_iter < 1:  # 0 or less would take no step and report "not converged"
         raise InputError(f"--max-iter must be >= 1, got {args.max_iter}")
     if args.angle_noise_deg is not None and not (math.isfinite(args.angle_noise_deg) and args.angle_noise_deg > 0):

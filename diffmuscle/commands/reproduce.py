@@ -169,9 +169,11 @@ def write_outputs(result, out: str | Path, figures: bool = True, progress=None) 
 
 
 def run(args) -> int:
-    from ..outputs import claim_output
+    from ..outputs import InputError, claim_output
     from ..reproduce import ReproduceConfig, format_table, run_reproduce
 
+    if args.seed < 0:  # numpy's own message named no option
+        raise InputError(f"--seed must be an integer >= 0, got {args.seed}")
     t0 = time.perf_counter()
 
     def say(msg: str) -> None:

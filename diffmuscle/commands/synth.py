@@ -67,6 +67,8 @@ def run(args) -> int:
         raise InputError(f"--noise-torque-frac must be a finite number >= 0, got {args.noise_torque_frac}")
     if not 1 <= args.n_sub <= MAX_N_SUB:
         raise InputError(f"--n-sub must be from 1 to {MAX_N_SUB}, got {args.n_sub}")
+    if args.seed < 0:  # numpy's own message named no option
+        raise InputError(f"--seed must be an integer >= 0, got {args.seed}")
 
     target = claim_output(args.out, "synth", args.force, inputs=[args.truth])
     truth = _read_truth(args.truth)
