@@ -882,7 +882,8 @@ def chunk_rows_for_memory(N: int, n_sub: int, max_memory_mb: float, itemsize: in
     in the carry).
     """
     per_trial = 2 * (16 * N + 64) * itemsize
-    return max(1, int(max_memory_mb * 2**20 // per_trial))
+    # no chunk needs more rows than a table has (and --max-memory-mb 1e308 overflows to inf)
+    return max(1, int(min(max_memory_mb * 2**20 / per_trial, MAX_TRIALS)))
 
 
 def plan_chunks(pending: np.ndarray, chunk_rows: int) -> list[np.ndarray]:

@@ -519,7 +519,10 @@ def mutate_json(text: str, ops: list[dict]) -> bytes:
         if kind == "set":
             parent[key] = copy.deepcopy(op["value"])
         elif kind == "scale":
-            parent[key] = parent[key] * op["factor"]
+            try:
+                parent[key] = parent[key] * op["factor"]
+            except OverflowError:  # an integer of 400 digits times a float
+                parent[key] = math.inf
         elif kind == "edge":
             parent[key] = op["value"]
         elif kind == "delete":
@@ -797,6 +800,15 @@ def check_finite_file(path: Path) -> None:
                 assert math.isfinite(x), f"{path}: line {i + 1}: non-finite cell {cell!r}"
 
 
+def _fit_block(path: Path) -> dict:
+    """The ``fit`` block of a parameter file that fit wrote ({} if none)."""
+    try:
+        block = json.loads(path.read_text()).get("fit")
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return block if isinstance(block, dict) else {}
+
+
 def check_case(case: dict, root: Path, work: Path, before: dict, region: str | None, result: dict) -> None:
     """The module docstring's checks; `region` is `written_region` before
     the run (None: the command may change nothing)."""
@@ -804,8 +816,9 @@ def check_case(case: dict, root: Path, work: Path, before: dict, region: str | N
     shown = f"case {case}\nargv {argv_of(case)}\nrc {rc}\nstdout {stdout[-2000:]}\nstderr {stderr[-4000:]}"
     assert result.get("traceback") is None, f"{shown}\nexception escaped main:\n{result['traceback']}"
     assert "Traceback" not in stderr, shown
-    # fit exits 1 when the gradient fit did not converge; its result is written (README, "The command line")
-    unconverged = rc == 1 and command_of(case) == "fit" and "not converged" in stdout
+    # fit exits 1 when the gradient fit did not converge (or diverged: the start is returned); its
+    # result is written, with converged false (README, "The command line")
+    unconverged = rc == 1 and command_of(case) == "fit" and _fit_block(work / out_path(case)).get("converged") is False
     assert rc in (0, 2) or unconverged, shown
     assert SECRET not in stdout and SECRET not in stderr, f"{shown}\na message quotes a file's text"
     if rc == 2:
@@ -923,9 +936,9 @@ def run_case(base: Base, case: dict, runner) -> dict:
         result = runner(argv_of(case), work)
         if currently_in_test_context():  # a @given test: count the exits (--hypothesis-show-statistics)
             event(f"{case['cmd']}: exit {result['rc']}")
-            if re.search(r"error: \w+(Error|Exception): ", result["stderr"]):
-                # allowed (one line, exit 2), but a library error that names no file, field or option
-                event(f"{case['cmd']}: a library error reached the command line")
+            generic = re.search(r"error: (\w+(Error|Exception)): ", result["stderr"])
+            if generic:  # allowed (one line, exit 2), but a library error that names no file, field or option
+                event(f"{case['cmd']}: a library {generic.group(1)} reached the command line")
         check_case(case, root, work, before, region, result)
         if case.get("twice") and result["rc"] == 0 and out is not None:
             # the same command again: its output is now its own earlier output, which it may replace
@@ -1003,6 +1016,7 @@ FAST = settings(
 @example(c=case("simulate", out="user_dir"))
 @example(c=case("control", out="user_file", force=True))
 @example(c=case("study", flags=[("--max-memory-mb", ["nan"])]))
+@example(c=case("fit_gradient", "params", [{"op": "set", "sel": 1, "value": 1e-310}]))  # a = 1e-310: diverges, exit 1
 def test_fuzz_in_process(base, worker, c):
     run_case(base, c, worker.run)
 
@@ -1128,3 +1142,11 @@ def test_negative_seed_names_the_option(base, worker, cmd):
     integer" (synth: blamed on the truth file); now the option is named."""
     result = run_case(base, case(cmd, flags=[("--seed", ["-1"])]), worker.run)
     assert result["rc"] == 2 and "--seed must be an integer >= 0" in result["stderr"], result
+
+
+def test_study_huge_memory_bound_runs(base, worker):
+    """``study --max-memory-mb 1e308`` (finite, > 0, so allowed) overflowed
+    to inf in `chunk_rows_for_memory` and ended in "ValueError: cannot
+    convert float NaN to integer"; a chunk is now at most `MAX_TRIALS` rows."""
+    result = run_case(base, case("study", flags=[("--max-memory-mb", ["1e308"])]), worker.run)
+    assert result["rc"] == 0, result
