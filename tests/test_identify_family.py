@@ -81,3 +81,12 @@ def test_calibration_sweep(noise_angle_deg, min_coverage):
 def test_noise_free_recovery_sweep():
     table = recovery(truth_family(30, 1), fit_fn=_fit)
     assert table.share_recovered == 1.0, table.format()
+
+
+def test_data_without_a_positive_velocity_warn_that_thr_is_not_identified():
+    truth = truth_family(5, 0)[3]  # h2 > 0: no negative-damping warning while synthesising
+    exp = identification_experiment(truth, noise_torque_frac=0.01, seed=1)
+    iso = type(exp)(exp.T_sp_s, tuple(t for t in exp.trials if t.protocol == "isometric")[:3])
+    res = F.fit(iso, truth, velocity="dynamic", free={"a", "thr_deg_per_s"}, quiet=True)
+    assert any("do not identify thr" in w for w in res.warnings), res.warnings
+    assert res.thr_interval_deg_per_s[1] is None

@@ -1357,6 +1357,15 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
             best = (x, f, thr, conv, gnorm_s, profile)
     x, f_ls, thr, converged, gnorm, (cand, prof) = best
     progress("least squares", iters, 2 * f_ls / float(data.n_valid), gnorm)
+    positive = v_rec[v_rec > 0]
+    if positive.size == 0:
+        warnings_out.append(
+            "no recorded velocity is above 0 deg/s: these data do not identify thr (left at the profile's default)"
+        )
+    elif thr > float(positive.max()):
+        warnings_out.append(
+            f"thr lies above every recorded velocity ({float(positive.max()):.4g} deg/s): the data give it only a lower bound"
+        )
     # a second gap within a hair of the best: the data cannot tell them apart
     near = cand[(prof <= f_ls * (1 + 1e-3) + 1e-12) & (np.abs(cand - thr) > 1e-9)]
     far = [c for c in near if velocity_gap(v_rec, float(c)) != velocity_gap(v_rec, thr)]
