@@ -997,7 +997,7 @@ def case(cmd, target="none", mutation=None, flags=(), out="new", force=False) ->
 
 
 FAST = settings(
-    max_examples=24,
+    max_examples=16,  # the default run stays near half a minute; -m slow runs hundreds
     deadline=None,
     derandomize=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.function_scoped_fixture],
