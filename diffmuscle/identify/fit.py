@@ -1034,17 +1034,7 @@ def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_
     corr = uncertainty.correlation(cov.cov)
     warnings_out.extend(uncertainty.correlation_warnings(corr, labels))
 
-    se, i = {}, 0
-    for name, n in layout:
-        seg = sd[i : i + n]
-        i += n
-        if name == "f_angle":
-            se["f_angle.torque_Nm"] = [float(x) for x in seg]
-        elif name == "recruitment":
-            se["recruitment.u"] = [0.0] + [float(x) for x in seg] + [0.0]
-        else:
-            se[name] = float(seg[0])
-    return se, corr, labels, cov
+    return _se_dict(layout, sd), corr, labels, cov
 
 
 # --------------------------------------------------------------------------- global thr, second-order fits, errors in variables
@@ -1475,6 +1465,7 @@ def _inverse_curvature(H: np.ndarray) -> np.ndarray:
 
 
 def _se_dict(layout, sd) -> dict:
+    """Standard errors `sd` (natural units, in `layout` order) keyed by MODEL.md field names."""
     se, i = {}, 0
     for name, n in layout:
         seg = sd[i : i + n]
