@@ -1053,7 +1053,6 @@ _THR_MIN_DEG_PER_S = 0.5  # lowest coarse candidate (a lower gap is still reacha
 _PROFILE_ITERS = 8  # Levenberg-Marquardt steps per candidate
 _POLISH_ITERS = 200
 _POLISH_LANES = 4  # best gaps polished to convergence: neighbouring gaps can tie to a few digits
-_RHO_PRIOR_SD = 4.0  # weak N(0, 4^2) prior on log rho: identifiable when no sample lies near thr
 _NOISE_FREE_DEG = 1e-6  # angle noise below this: the velocities are exact (teacher least squares)
 _EXACT_RMS = 1e-7  # normalised rms torque residual below this: noise-free data
 
