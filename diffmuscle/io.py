@@ -44,8 +44,9 @@ from typing import Any
 
 import numpy as np
 
+from .errors import InputError
 from .experiment import PROTOCOLS, Experiment, Trial
-from .outputs import InputError, TrialFiles, atomic_dir, atomic_file, check_inside, check_trial_files
+from .outputs import TrialFiles, atomic_dir, atomic_file, check_inside, check_trial_files
 from .params import Dynamic, FAngle, MuscleParams, Passive, PiecewiseVelocity, Recruitment, TwoLine
 
 __all__ = [

@@ -43,6 +43,8 @@ import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from .errors import InputError
+
 __all__ = [
     "InputError",
     "MANIFEST_NAME",
@@ -67,14 +69,6 @@ RESERVED_NAMES = ("experiment.json", MANIFEST_NAME)
 _MAX_NAME_BYTES = 255  # the usual file-name limit (ext4, APFS, NTFS)
 _MAX_MARK_BYTES = 1 << 24  # a mark (manifest or fit file) larger than 16 MiB is not one of ours
 _FIT_METHODS = ("gradient", "classical")
-
-
-class InputError(ValueError):
-    """Bad input: the message names the file, trial, field or row.
-
-    Defined here, not in `diffmuscle.io`, so that the output rule needs no
-    JAX; `diffmuscle.io.InputError` is this class.
-    """
 
 
 # --------------------------------------------------------------------------- the manifest

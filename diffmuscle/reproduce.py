@@ -75,12 +75,14 @@ from .control import batch_closed_loop, build_controller, compensate, tune
 from .control.closed_loop import ClosedLoopTrial
 from .control.pid import pid_zeros
 from .control.reference import HOLD_START_S, HOLD_TOP_S, RAMP_DEG, RAMP_DEG_PER_S
+from .errors import InputError
 from .experiment import Experiment
-from .io import InputError, params_to_dict, shipped_params
+from .io import params_to_dict, shipped_params
 from .load import DiscreteLoad, SecondOrderLoad, discretise
 from .params import MuscleParams
 from .plant import ContinuousPlant
 from .stats import ALPHA, SignTest, pairwise_sign_tests
+from .variants import parameter_value, perturb_plant, plant_problems
 
 __all__ = [
     "CONTROLLERS",
@@ -370,47 +372,22 @@ def perturb_truth(
     perturb_truth(truth, {"C_p_deg_per_Nm": 1.0}, TABLE_I_B_SPREADS)   # C_p + 800
     ```
     """
-    T = float(truth.T_sp_s)
-    d = {k: float(spreads.get(k, 0.0)) * float(z.get(k, 0.0)) for k in TABLE_I_B_SPREADS}
-    f_an = float(truth.f_an_hz) + d["f_an_hz"]
-    a = math.exp(-2.0 * math.pi * f_an * T)
-    fv = truth.f_velocity
-    C_p0 = float(truth.passive.C_p_deg_per_Nm)
-    C_p = C_p0 + d["C_p_deg_per_Nm"]
-    M_p0 = float(truth.passive.M_p0_Nm) + d["M_p0_Nm"]
-    if passive_pivot_deg is not None and C_p > 0:
-        M_p0 += float(passive_pivot_deg) * (1.0 / C_p - 1.0 / C_p0)
-    changes = {"a": a, "passive.M_p0_Nm": M_p0, "passive.C_p_deg_per_Nm": C_p}
-    for name in ("h1", "h2_s_per_deg", "h3_s_per_deg", "tau_s"):
-        if getattr(fv, name, None) is not None:
-            changes[f"f_velocity.{name}"] = float(getattr(fv, name)) + d[name]
-    if "f_velocity.h2_s_per_deg" in changes:
-        # A muscle's force does not rise with shortening velocity; h2 < 0 adds
-        # negative damping and runs a light load away (MODEL.md, "Stability").
-        changes["f_velocity.h2_s_per_deg"] = max(changes["f_velocity.h2_s_per_deg"], 0.0)
-    bad = []
-    if not 0.0 < a < 1.0:
-        bad.append(f"a = {a:.4g}")
-    if changes["passive.C_p_deg_per_Nm"] <= 0:
-        bad.append(f"C_p = {changes['passive.C_p_deg_per_Nm']:.4g}")
-    if "f_velocity.h1" in changes and not 0.0 < changes["f_velocity.h1"] < 1.0:
-        bad.append(f"h1 = {changes['f_velocity.h1']:.4g}")
-    if "f_velocity.tau_s" in changes and changes["f_velocity.tau_s"] <= 0:
-        bad.append(f"tau = {changes['f_velocity.tau_s']:.4g}")
+    errors = {
+        k: float(spreads.get(k, 0.0)) * float(z.get(k, 0.0)) for k in TABLE_I_B_SPREADS if parameter_value(truth, k) is not None
+    }
+    # A muscle's force does not rise with shortening velocity; h2 < 0 adds
+    # negative damping and runs a light load away (MODEL.md, "Stability").
+    plant = perturb_plant(
+        truth,
+        errors,
+        dict.fromkeys(errors, True),
+        bounds={"h2_s_per_deg": (0.0, math.inf)},
+        passive_pivot_deg=passive_pivot_deg,
+    )
+    bad = plant_problems(plant)
     if bad:
         raise InputError(f"reproduce: the perturbation makes the plant invalid ({', '.join(bad)}); lower spread_scale or clip_sd")
-
-    def get(p, path):
-        for part in path.split("."):
-            p = getattr(p, part)
-        return p
-
-    paths = list(changes)
-    return eqx.tree_at(
-        lambda p: [get(p, path) for path in paths],
-        truth,
-        [jnp.asarray(changes[path], jnp.result_type(float)) for path in paths],
-    )
+    return plant
 
 
 @dataclasses.dataclass(frozen=True)

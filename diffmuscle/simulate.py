@@ -16,16 +16,13 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import model
+from .errors import StabilityWarning
 from .load import AnyLoad, DiscreteLoad
 from .model import Sample
 from .params import MuscleParams
 from .plant import AbstractPlant, ContinuousPlant, DiscretePlant
 
 __all__ = ["simulate_imposed", "simulate_load", "load_trial_loss", "previous_inputs", "discrete_loop_gain", "StabilityWarning"]
-
-
-class StabilityWarning(UserWarning):
-    """The simulated system is likely to run away or go into a limit cycle."""
 
 
 def previous_inputs(u: Array) -> Array:

@@ -9,8 +9,6 @@ import sys
 from ..outputs import add_force
 
 _LOAD_KEYS = {"C": "C_deg_per_Nm", "zeta": "zeta", "f_n": "f_n_hz", "phi_nom": "phi_nom_deg"}
-# two_line -> dynamic: the defaults for what the two-line factor does not have
-TWO_LINE_TO_DYNAMIC_TAU_S = 1.0  # Table I: tau 0.9-1.1 s
 
 
 def register(sub) -> None:
@@ -34,8 +32,8 @@ def register(sub) -> None:
         "--velocity",
         choices=["two_line", "dynamic"],
         help="convert the model's velocity factor: dynamic -> two_line keeps h1, h2, h3 (h3 required); "
-        f"two_line -> dynamic keeps h1, h2, h3 and sets tau_s = {TWO_LINE_TO_DYNAMIC_TAU_S} s and "
-        "thr_deg_per_s = (1-h1)/(h3-h2), where the two lines meet",
+        "two_line -> dynamic keeps h1, h2, h3 and sets tau_s to diffmuscle.variants.TWO_LINE_TO_DYNAMIC_TAU_S "
+        "(a typical Table I tau) and thr_deg_per_s = (1-h1)/(h3-h2), where the two lines meet",
     )
     p.add_argument(
         "--reference", help="reference CSV with columns t_s, angle_deg (default: the paper-like reference from the plant's rest)"
@@ -88,27 +86,15 @@ def parse_load(text: str):
 
 
 def convert_velocity(params, kind: str | None, source: str):
-    """The model with its velocity factor converted to `kind` (see --velocity)."""
-    import equinox as eqx
+    """The model with its velocity factor converted to `kind` (see --velocity
+    and `diffmuscle.variants.convert_velocity`); errors name `source`."""
+    from ..errors import InputError
+    from ..variants import convert_velocity as convert
 
-    from ..io import InputError
-    from ..params import Dynamic, TwoLine
-
-    fvel = params.f_velocity
-    if kind is None or fvel.kind == kind:
-        return params
-    if fvel.kind == "dynamic" and kind == "two_line":
-        if fvel.h3_s_per_deg is None:
-            raise InputError(f"{source}: f_velocity: dynamic -> two_line needs h3_s_per_deg, which this file does not give")
-        if float(fvel.h3_s_per_deg) <= float(fvel.h2_s_per_deg):
-            raise InputError(f"{source}: f_velocity: two_line needs h3_s_per_deg > h2_s_per_deg")
-        new = TwoLine(fvel.h1, fvel.h2_s_per_deg, fvel.h3_s_per_deg)
-    elif fvel.kind == "two_line" and kind == "dynamic":
-        thr = (1.0 - fvel.h1) / (fvel.h3_s_per_deg - fvel.h2_s_per_deg)
-        new = Dynamic(fvel.h1, fvel.h2_s_per_deg, TWO_LINE_TO_DYNAMIC_TAU_S, thr, fvel.h3_s_per_deg)
-    else:
-        raise InputError(f"{source}: f_velocity: cannot convert a {fvel.kind} factor to {kind}")
-    return eqx.tree_at(lambda p: p.f_velocity, params, new)
+    try:
+        return convert(params, kind)
+    except InputError as e:
+        raise InputError(f"{source}: {e}") from None
 
 
 def read_reference(path: str, T_sp: float):

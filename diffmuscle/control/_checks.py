@@ -6,24 +6,16 @@ from __future__ import annotations
 
 import warnings
 
-import jax
 import numpy as np
 
-from ..io import InputError
+from .._concrete import is_concrete
+from ..errors import InputError, ReferenceRangeWarning
 from ..load import AnyLoad, DiscreteLoad, SecondOrderLoad
 from ..params import MuscleParams
 
 __all__ = ["ReferenceRangeWarning", "is_concrete", "check_load", "check_reference"]
 
 MIN_SAMPLES = 3  # the controllers' delay is two samples; the score needs k >= 2
-
-
-class ReferenceRangeWarning(UserWarning):
-    """The reference leaves the angle range where f_angle has knots."""
-
-
-def is_concrete(*xs) -> bool:
-    return not any(isinstance(leaf, jax.core.Tracer) for x in xs for leaf in jax.tree_util.tree_leaves(x))
 
 
 def check_load(load: AnyLoad, what: str = "load") -> None:

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..io import InputError
+from ..errors import InputError
 from ..load import AnyLoad
 from ..params import MuscleParams
 from ..plant import AbstractPlant, ContinuousPlant

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from ..io import InputError
+from ..errors import InputError
 from ..load import AnyLoad, DiscreteLoad, discretise
 from ..params import MuscleParams
 from ._checks import check_load, check_reference, is_concrete

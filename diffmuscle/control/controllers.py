@@ -25,7 +25,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
 
-from ..io import InputError
+from ..errors import InputError
 from ..load import AnyLoad
 from ..params import MuscleParams, Recruitment
 from .compensator import compensate

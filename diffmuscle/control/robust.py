@@ -22,10 +22,11 @@ import jax.numpy as jnp
 import optax
 from jax import Array
 
-from ..io import InputError
+from ..errors import InputError
 from ..load import SecondOrderLoad
 from ..params import MuscleParams
 from ..plant import AbstractPlant, ContinuousPlant
+from ..variants import lognormal_errors, perturb_plant
 from .closed_loop import _scan
 from .controllers import Combined, build_controller
 from .reference import paper_reference
@@ -65,23 +66,9 @@ class RobustResult(NamedTuple):
     loss_history: Array  # mean rms (deg) before each step, (steps,)
 
 
-def _perturb(params: MuscleParams, key, rel_error) -> MuscleParams:
-    """Multiplicative log-normal errors on a, f_angle, h1 (kept < 1), M_p0, C_p."""
-    k = jax.random.split(key, 5)
-    e = lambda i: jnp.exp(rel_error * jax.random.normal(k[i]))  # noqa: E731
-    fvel = params.f_velocity
-    h1 = jnp.clip(fvel.h1 * e(2), 0.05, 0.95)
-    return eqx.tree_at(
-        lambda p: (p.a, p.f_angle.torque_Nm, p.f_velocity.h1, p.passive.M_p0_Nm, p.passive.C_p_deg_per_Nm),
-        params,
-        (
-            jnp.clip(params.a * e(0), 0.01, 0.9),
-            params.f_angle.torque_Nm * e(1),
-            h1,
-            params.passive.M_p0_Nm * e(3),
-            params.passive.C_p_deg_per_Nm * e(4),
-        ),
-    )
+# the parameters the robust tuning's plants get wrong, and the bounds that keep them valid
+PLANT_ERRORS = ("a", "f_angle_scale", "h1", "M_p0_Nm", "C_p_deg_per_Nm")
+PLANT_BOUNDS = {"a": (0.01, 0.9), "h1": (0.05, 0.95)}
 
 
 def sample_problems(
@@ -97,7 +84,8 @@ def sample_problems(
 ) -> Problems:
     """Draw `n` problems: Table I-A-like loads (C log-uniform in `C_range`,
     zeta 1 or 2, f_n log-uniform in `f_n_range`, phi_nom uniform), known to the
-    model; plants = the model with `rel_error` log-normal parameter errors;
+    model; plants = the model with `rel_error` log-normal errors on
+    ``PLANT_ERRORS`` (a and h1 clipped to ``PLANT_BOUNDS``);
     the paper-like reference from each plant's rest angle (continuous plant's)."""
     kC, kz, kf, kp, ke = jax.random.split(key, 5)
     logu = lambda k, lo, hi: jnp.exp(jax.random.uniform(k, (n,), minval=jnp.log(lo), maxval=jnp.log(hi)))  # noqa: E731
@@ -106,7 +94,9 @@ def sample_problems(
     f_n = logu(kf, *f_n_range)
     phi_nom = jax.random.uniform(kp, (n,), minval=phi_nom_range[0], maxval=phi_nom_range[1])
     loads = jax.vmap(SecondOrderLoad.from_natural)(C, zeta, f_n, phi_nom)
-    plants = jax.vmap(lambda k: _perturb(model_params, k, rel_error))(jax.random.split(ke, n))
+    plants = jax.vmap(lambda k: perturb_plant(model_params, lognormal_errors(k, rel_error, PLANT_ERRORS), bounds=PLANT_BOUNDS))(
+        jax.random.split(ke, n)
+    )
     rest = jax.vmap(lambda p, ld: ld.rest_angle_deg(p.passive.M_p0_Nm, p.passive.C_p_deg_per_Nm))(plants, loads)
     refs = jax.vmap(lambda r: paper_reference(r, model_params.T_sp_s, N))(rest)
     return Problems(loads, plants, loads, refs)

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from ..errors import TuningWarning
 from ..load import AnyLoad, discretise
 from ..params import MuscleParams
 from ..plant import DiscretePlant
@@ -31,10 +32,6 @@ __all__ = ["TuneResult", "step_overshoot", "step_response", "tune", "tune_K", "T
 STEP_DEG = 5.0
 STEP_K0 = 10
 STEP_N = 100
-
-
-class TuningWarning(UserWarning):
-    """The target overshoot was not reached within the gain range."""
 
 
 class TuneResult(NamedTuple):
