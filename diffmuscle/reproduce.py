@@ -69,12 +69,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import Array
 
-from .control import batch_closed_loop, build_controller, compensate, tune
+from .control import batch_closed_loop, build_controller, compensate, paper_reference, tune
 from .control.closed_loop import ClosedLoopTrial
 from .control.pid import pid_zeros
-from .control.reference import HOLD_START_S, HOLD_TOP_S, RAMP_DEG, RAMP_DEG_PER_S
 from .errors import InputError
 from .experiment import Experiment
 from .io import params_to_dict, shipped_params
@@ -96,7 +94,6 @@ __all__ = [
     "perturb_truth",
     "trial_grid",
     "model_loads",
-    "ramp_reference",
     "choose_excursions",
     "build_controllers",
     "run_closed_loops",
@@ -479,28 +476,12 @@ def model_loads(C, zeta, f_n, phi_nom, transform: str, T_sp_s: float) -> Discret
     )
 
 
-def ramp_reference(rest_angle_deg, excursion_deg=RAMP_DEG, T_sp_s=0.1, N: int = 150) -> Array:
-    """The paper-like ramp-hold-ramp reference with a chosen excursion: from
-    rest, hold 1 s, +10 deg/s for `excursion_deg`, hold 4 s, -10 deg/s back,
-    hold to the end. ``ramp_reference(rest, 25)`` is `control.paper_reference(rest)`.
-
-    **Arguments:** `rest_angle_deg`, `excursion_deg` (deg, scalars, may be
-    traced), `T_sp_s`, `N` (static). **Returns:** shape `(N,)`, deg.
-    """
-    t = jnp.arange(N) * jnp.asarray(T_sp_s)
-    E = jnp.asarray(excursion_deg)
-    up = jnp.clip(RAMP_DEG_PER_S * (t - HOLD_START_S), 0.0, E)
-    t_down = HOLD_START_S + E / RAMP_DEG_PER_S + HOLD_TOP_S
-    down = jnp.clip(RAMP_DEG_PER_S * (t - t_down), 0.0, E)
-    return jnp.asarray(rest_angle_deg) + up - down
-
-
 @eqx.filter_jit
 def _max_feedforward(model: MuscleParams, loads: DiscreteLoad, rest_deg, candidates, T_sp_s, N: int):
     """Largest compensator u (preview 0) on the model, shape `(L, E)`."""
 
     def one(load, rest, E):
-        r = ramp_reference(rest, E, T_sp_s, N)
+        r = paper_reference(rest, T_sp_s, N, E)
         return jnp.max(compensate(model, load, r, 0, check=False).u_raw)
 
     per_load = jax.vmap(lambda ld, r0: jax.vmap(lambda E: one(ld, r0, E))(candidates))
@@ -777,7 +758,7 @@ def run_reproduce(config: ReproduceConfig | None = None, progress: Progress | No
         T,
     )
     exc_t = excursion[grid.load_index]
-    refs = jax.vmap(lambda r, e: ramp_reference(r, e, T, config.N))(jnp.asarray(grid.rest_angle_deg), jnp.asarray(exc_t))
+    refs = jax.vmap(lambda r, e: paper_reference(r, T, config.N, e))(jnp.asarray(grid.rest_angle_deg), jnp.asarray(exc_t))
     ctrls, tuning = st.run("build controllers (compensators, PID tuning)", build_controllers, models, grid, refs, config, T)
     trials = st.run(
         f"closed loops ({grid.n_trials} trials x {len(ctrls)} controllers, continuous plant n_sub {config.n_sub})",

@@ -23,7 +23,6 @@ from diffmuscle.reproduce import (
     TABLE_I_B_SPREADS,
     ReproduceConfig,
     perturb_truth,
-    ramp_reference,
     run_reproduce,
 )
 
@@ -109,13 +108,14 @@ def test_perturb_truth_closed_form():
         perturb_truth(truth, {"C_p_deg_per_Nm": -3.0}, s)
 
 
-def test_ramp_reference_is_the_paper_reference_at_25_deg():
-    r = ramp_reference(91.5, 25.0, 0.1, 150)
-    np.testing.assert_array_equal(np.asarray(r), np.asarray(paper_reference(91.5, 0.1, 150)))
-    r10 = np.asarray(ramp_reference(90.0, 10.0, 0.1, 150))
-    assert r10.max() == pytest.approx(100.0) and r10[0] == 90.0 and r10[-1] == pytest.approx(90.0)
-    v = np.diff(r10) / 0.1
-    assert np.all((np.abs(v) < 1e-9) | (np.abs(np.abs(v) - 10.0) < 1e-9))  # isokinetic 10 deg/s ramps only
+def test_paper_reference_with_a_chosen_excursion():
+    r10 = np.asarray(paper_reference(90.0, 0.1, 150, jnp.asarray(10.0)))
+    t = np.arange(150) * 0.1
+    # hold 1 s, up 10 deg/s for 1 s, hold 4 s, down 10 deg/s, hold
+    closed = 90.0 + np.clip(10.0 * (t - 1.0), 0, 10) - np.clip(10.0 * (t - 6.0), 0, 10)
+    np.testing.assert_allclose(r10, closed, rtol=0, atol=1e-12)
+    r25 = np.asarray(paper_reference(91.5, 0.1, 150))
+    assert r25.max() == pytest.approx(116.5) and r25[0] == 91.5 and r25[-1] == pytest.approx(91.5)
 
 
 def test_excursions_keep_the_feedforward_below_its_limit(quick):
@@ -126,10 +126,10 @@ def test_excursions_keep_the_feedforward_below_its_limit(quick):
     for i in (int(np.argmin(quick.excursion_deg)), int(np.argmax(quick.excursion_deg))):
         load = SecondOrderLoad.from_natural(g.C_deg_per_Nm[i], g.zeta[i], g.f_n_hz[i], g.phi_nom_deg[i], cfg.model_transform)
         E = float(quick.excursion_deg[i])
-        u = compensate(model, load, ramp_reference(cfg.rest_angle_deg, E), 0).u_raw
+        u = compensate(model, load, paper_reference(cfg.rest_angle_deg, 0.1, 150, E), 0).u_raw
         assert float(jnp.max(u)) <= cfg.max_u_feedforward
         if E < cfg.excursion_deg:
-            u_next = compensate(model, load, ramp_reference(cfg.rest_angle_deg, E + cfg.excursion_step_deg), 0).u_raw
+            u_next = compensate(model, load, paper_reference(cfg.rest_angle_deg, 0.1, 150, E + cfg.excursion_step_deg), 0).u_raw
             assert float(jnp.max(u_next)) > cfg.max_u_feedforward
     assert np.min(quick.excursion_deg) < cfg.excursion_deg  # C = 100 cannot follow 25 deg with this truth
 

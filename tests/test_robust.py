@@ -53,3 +53,25 @@ def test_adam_lowers_the_loss(setup):
     final = float(mean_rms(res.correction, ctrls, train, PLANT))
     assert final < float(res.loss_history[0])
     assert bool(jnp.all(jnp.isfinite(res.loss_history)))
+
+
+def test_a_second_call_with_new_values_does_not_recompile(setup):
+    """One compiled optimiser step for every step of every call: a new
+    learning rate, start and training set are values, not a new program."""
+    from diffmuscle import DiscretePlant
+    from diffmuscle.control import robust
+
+    model, train, _ = setup
+    plant = DiscretePlant()
+    first, _ = robust_tune("pid", model, train, plant=plant, steps=1, learning_rate=0.05)
+    compiled = robust._step._cached._cache_size()
+    # Adam's first step moves every leaf by the learning rate (m/sqrt(v) = sign(grad))
+    for name in ("log_K_scale", "dz1", "dz2"):
+        assert abs(float(getattr(first.correction, name))) == pytest.approx(0.05, rel=1e-5)
+    other = sample_problems(jax.random.key(7), model, 3, N=40)
+    start = GainCorrection(0.1, 0.0, -0.1)
+    second, _ = robust_tune("pid", model, other, plant=plant, steps=2, learning_rate=0.02, init=start)
+    assert robust._step._cached._cache_size() == compiled == 1
+    for name in ("log_K_scale", "dz1", "dz2"):
+        moved = abs(float(getattr(second.correction, name)) - float(getattr(start, name)))
+        assert 0.0 < moved <= 2 * 0.02 * (1 + 1e-5)

@@ -3,6 +3,7 @@ the nonlinear compensator, the PID, their combination, the closed loop, the
 paper's tuning rule and robust tuning through the differentiable closed loop."""
 
 from ._checks import ReferenceRangeWarning as ReferenceRangeWarning
+from .build import build_controller as build_controller
 from .closed_loop import ClosedLoopScore as ClosedLoopScore
 from .closed_loop import ClosedLoopTrial as ClosedLoopTrial
 from .closed_loop import batch_closed_loop as batch_closed_loop
@@ -13,9 +14,9 @@ from .compensator import CompensatorOutput as CompensatorOutput
 from .compensator import compensate as compensate
 from .controllers import PID as PID
 from .controllers import AbstractController as AbstractController
+from .controllers import AbstractFeedback as AbstractFeedback
 from .controllers import Combined as Combined
 from .controllers import Compensator as Compensator
-from .controllers import build_controller as build_controller
 from .pid import PIDGains as PIDGains
 from .pid import pid_zeros as pid_zeros
 from .reference import paper_reference as paper_reference

@@ -1,18 +1,7 @@
-"""The closed loop: controller and plant in one `lax.scan` (MODEL.md, "Conventions").
-
-Within sample k the plant first produces ``phi_k`` from its inputs up to
-k-1, then the controller computes ``u_k`` from ``phi_k + noise_k``. The
-controller outputs ``pw_k = R_model^{-1}(u_k)``; the plant receives
-``u_plant_k = R_plant(pw_k)``. The plant starts at its own rest state.
-
-Everything that does not depend on the plant (the feedforward, the error
-reference, the delayed reference for the score) is computed before the scan;
-the carry is the plant's state, the controller's three numbers and u_plant.
-"""
+"""The closed loop's public entry points: one trial, its score, a batch;
+checked arguments, one jitted scan ([`scan_closed_loop`][])."""
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -24,99 +13,13 @@ from ..load import AnyLoad
 from ..params import MuscleParams
 from ..plant import AbstractPlant, ContinuousPlant
 from ._checks import check_load, check_reference
-from .compensator import SATURATION_TOL
 from .controllers import AbstractController
-from .score import delayed, safe_sqrt
+from .loop import ClosedLoopScore, ClosedLoopTrial, scan_closed_loop
 
 __all__ = ["ClosedLoopTrial", "ClosedLoopScore", "closed_loop", "closed_loop_score", "batch_closed_loop"]
 
 
-class ClosedLoopTrial(NamedTuple):
-    """One closed-loop trial; arrays of shape `(N,)` (batch axes in front under vmap).
-
-    - `angle_deg`, `torque_Nm`: the plant's phi_k and M_k.
-    - `u`: the controller's (clipped) u_k; `pulse_width_us`: ``R_model^{-1}(u_k)``;
-      `u_plant`: ``R_plant(pw_k)``, what the plant's muscle receives.
-    - `reference_deg`: r_k.
-    - `rms_deg`: the paper's score (MODEL.md "Score"), scalar.
-    - `n_saturated_low`, `n_saturated_high`: samples whose unclipped command
-      was below 0 / above 1 (beyond `SATURATION_TOL`), int scalars.
-    """
-
-    angle_deg: Array
-    torque_Nm: Array
-    u: Array
-    pulse_width_us: Array
-    u_plant: Array
-    reference_deg: Array
-    rms_deg: Array
-    n_saturated_low: Array
-    n_saturated_high: Array
-
-
-class ClosedLoopScore(NamedTuple):
-    """The scalars of a [`ClosedLoopTrial`][] only (nothing stacked over time)."""
-
-    rms_deg: Array
-    n_saturated_low: Array
-    n_saturated_high: Array
-
-
-def _scan(
-    controller: AbstractController,
-    plant_params: MuscleParams,
-    plant_load,
-    reference_deg,
-    noise_deg,
-    plant: AbstractPlant,
-    full: bool,
-):
-    plant_params = plant_params.with_hinges()
-    prepared = plant.prepare(plant_params, plant_load)
-    c, r_e = controller.schedule(reference_deg)
-    r_score = delayed(reference_deg, 2)
-    dtype = jnp.result_type(reference_deg, plant_params.a)
-    pstate = plant.init(plant_params, prepared)
-    zero = jnp.zeros((), dtype)
-    rc_model = controller.model_recruitment
-    rc_plant = plant_params.recruitment
-
-    def body(carry, x):
-        pstate, cstate, u_plant_prev, acc = carry
-        c_k, r_e_k, n_k, rs_k, k = x
-        pstate, sample = plant.step(plant_params, prepared, pstate, u_plant_prev)
-        phi = sample.angle_deg
-        cstate, u, raw = controller.step(cstate, c_k, r_e_k, phi + n_k)
-        pw = rc_model.inverse(u)
-        u_plant = rc_plant(pw)
-        if full:
-            out = (phi, sample.torque_Nm, u, pw, u_plant, raw)
-        else:
-            err = jnp.where(k >= 2, rs_k - phi, 0.0)
-            sq, lo, hi = acc
-            acc = (sq + err * err, lo + (raw < -SATURATION_TOL), hi + (raw > 1.0 + SATURATION_TOL))
-            out = None
-        return (pstate, cstate, u_plant, acc), out
-
-    if plant.checkpoint_steps:  # reverse mode recomputes a sample rather than storing its substeps
-        body = jax.checkpoint(body)
-    n = reference_deg.shape[0]
-    izero = jnp.zeros((), jnp.int32)
-    acc0 = (zero, izero, izero)
-    init = (pstate, controller.init(dtype), zero, acc0)
-    xs = (c, r_e, noise_deg, r_score, jnp.arange(n))
-    (_, _, _, acc), out = jax.lax.scan(body, init, xs)
-    if full:
-        phi, M, u, pw, u_plant, raw = out
-        rms = safe_sqrt(jnp.mean((r_score[2:] - phi[2:]) ** 2))
-        n_low = jnp.sum(raw < -SATURATION_TOL)
-        n_high = jnp.sum(raw > 1.0 + SATURATION_TOL)
-        return ClosedLoopTrial(phi, M, u, pw, u_plant, reference_deg, rms, n_low, n_high)
-    sq, lo, hi = acc
-    return ClosedLoopScore(safe_sqrt(sq / (n - 2)), lo, hi)
-
-
-_scan_jit = eqx.filter_jit(_scan)
+_scan_jit = eqx.filter_jit(scan_closed_loop)
 
 
 def _prepare_args(controller, plant_params, plant_load, reference_deg, noise_deg):
@@ -141,7 +44,8 @@ def closed_loop(
     *,
     plant: AbstractPlant = ContinuousPlant(10),
     noise_deg: Array | None = None,
-) -> ClosedLoopTrial:
+    score_only: bool = False,
+) -> ClosedLoopTrial | ClosedLoopScore:
     """Run one closed-loop trial.
 
     **Arguments:**
@@ -154,6 +58,9 @@ def closed_loop(
     - `plant`: `ContinuousPlant(n_sub)` (default, the physical plant) or
       `DiscretePlant()` (the paper's model).
     - `noise_deg`: shape `(N,)`, added to the angle the controller sees.
+    - `score_only`: return only the score and saturation counts, a
+      [`ClosedLoopScore`][], accumulated in the scan's carry (nothing
+      stacked over time).
 
     **Returns:** a [`ClosedLoopTrial`][]. One `lax.scan` under
     `eqx.filter_jit`; vmap over controllers, plants, loads, references and
@@ -166,28 +73,18 @@ def closed_loop(
     ```
     """
     r, noise = _prepare_args(controller, plant_params, plant_load, reference_deg, noise_deg)
-    return _scan_jit(controller, plant_params, plant_load, r, noise, plant, True)
+    return _scan_jit(controller, plant_params, plant_load, r, noise, plant, not score_only)
 
 
-def closed_loop_score(
-    controller: AbstractController,
-    plant_params: MuscleParams,
-    plant_load: AnyLoad,
-    reference_deg: Array,
-    *,
-    plant: AbstractPlant = ContinuousPlant(10),
-    noise_deg: Array | None = None,
-) -> ClosedLoopScore:
-    """As [`closed_loop`][] but returns only the score and saturation counts,
-    accumulated in the scan's carry (no per-sample outputs): for large batches."""
-    r, noise = _prepare_args(controller, plant_params, plant_load, reference_deg, noise_deg)
-    return _scan_jit(controller, plant_params, plant_load, r, noise, plant, False)
+def closed_loop_score(controller, plant_params, plant_load, reference_deg, **kwargs) -> ClosedLoopScore:
+    """[`closed_loop`][] with ``score_only=True``: for large batches."""
+    return closed_loop(controller, plant_params, plant_load, reference_deg, score_only=True, **kwargs)
 
 
 @eqx.filter_jit
 def _batch(controllers, plant_params, plant_loads, references, noise, plant, full):
     def one(c, p, ld, r, n):
-        return _scan(c, p, ld, r, n, plant, full)
+        return scan_closed_loop(c, p, ld, r, n, plant, full)
 
     return jax.vmap(one)(controllers, plant_params, plant_loads, references, noise)
 

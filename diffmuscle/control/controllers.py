@@ -1,6 +1,6 @@
 """The three controllers as eqx Modules (MODEL.md, "Conventions").
 
-A controller is built ONCE per model (see [`build_controller`][]) and holds
+A controller is built ONCE per model (see `control.build_controller`) and holds
 only arrays, so a batch of controllers is a pytree with a batch axis that
 `eqx.filter_vmap` maps over. Each has
 
@@ -19,23 +19,17 @@ the compensator alone has no feedback.
 from __future__ import annotations
 
 import abc
-from typing import Literal
 
 import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
 
 from ..errors import InputError
-from ..load import AnyLoad
-from ..params import MuscleParams, Recruitment
-from .compensator import compensate
-from .pid import PIDGains, pid_zeros
+from ..params import Recruitment
+from .pid import PIDGains
 from .score import delayed
 
-__all__ = ["AbstractController", "Compensator", "PID", "Combined", "build_controller", "ControllerKind"]
-
-ControllerKind = Literal["compensator", "pid", "combined"]
-KINDS = ("compensator", "pid", "combined")
+__all__ = ["AbstractController", "AbstractFeedback", "Compensator", "PID", "Combined"]
 
 
 class AbstractController(eqx.Module):
@@ -85,15 +79,27 @@ class Compensator(AbstractController):
         return carry, jnp.clip(c_k, 0.0, 1.0), c_k
 
 
-def _feedback(gains: PIDGains, c_k, carry, r_e_k, phi_k):
-    w1, e1, e2 = carry
-    e = r_e_k - phi_k
-    raw = c_k + w1 + gains.K * (e - gains.c1 * e1 + gains.c2 * e2)
-    u = jnp.clip(raw, 0.0, 1.0)
-    return (u - c_k, e, e1), u, raw
+class AbstractFeedback(AbstractController):
+    """The feedback law both PID controllers share (module docstring):
+    carry ``(w_{k-1}, e_{k-1}, e_{k-2})``, zero at the start. Concrete
+    subclasses have a field `gains` ([`PIDGains`][]) and their `schedule`
+    (the field is not declared here: a field of the base would come first
+    in the subclasses' constructors)."""
+
+    def init(self, dtype):
+        z = jnp.zeros((), dtype)
+        return (z, z, z)
+
+    def step(self, carry, c_k, r_e_k, phi_k):
+        w1, e1, e2 = carry
+        g = self.gains
+        e = r_e_k - phi_k
+        raw = c_k + w1 + g.K * (e - g.c1 * e1 + g.c2 * e2)
+        u = jnp.clip(raw, 0.0, 1.0)
+        return (u - c_k, e, e1), u, raw
 
 
-class PID(AbstractController):
+class PID(AbstractFeedback):
     """The PID (14) alone: ``e_k = r_k - phi_k``, ``u_{-1} = e_{-1} = e_{-2} = 0``.
 
     **Fields:** `gains` ([`PIDGains`][]), `model_recruitment`.
@@ -105,15 +111,8 @@ class PID(AbstractController):
     def schedule(self, reference_deg):
         return jnp.zeros_like(reference_deg), reference_deg
 
-    def init(self, dtype):
-        z = jnp.zeros((), dtype)
-        return (z, z, z)
 
-    def step(self, carry, c_k, r_e_k, phi_k):
-        return _feedback(self.gains, c_k, carry, r_e_k, phi_k)
-
-
-class Combined(AbstractController):
+class Combined(AbstractFeedback):
     """Compensator (preview 0) plus PID on the delayed reference (Fig. 5):
     ``u_k = clip(c_k + w_{k-1} + K*(...), 0, 1)``, ``w_k = u_k - c_k``,
     ``e_k = r_{k-2} - phi_k``.
@@ -129,62 +128,3 @@ class Combined(AbstractController):
     def schedule(self, reference_deg):
         _check_length(self.u_ff, reference_deg)
         return jnp.clip(self.u_ff, 0.0, 1.0), delayed(reference_deg, 2)
-
-    def init(self, dtype):
-        z = jnp.zeros((), dtype)
-        return (z, z, z)
-
-    def step(self, carry, c_k, r_e_k, phi_k):
-        return _feedback(self.gains, c_k, carry, r_e_k, phi_k)
-
-
-def build_controller(
-    kind: ControllerKind,
-    model_params: MuscleParams,
-    model_load: AnyLoad,
-    reference_deg: Array,
-    *,
-    K=None,
-    overshoot=None,
-    preview: int = 0,
-    zeros=None,
-) -> AbstractController:
-    """Build a controller from a model (the paper's design rules).
-
-    **Arguments:**
-    - `kind`: ``"compensator"``, ``"pid"`` or ``"combined"``.
-    - `model_params`, `model_load`: the model the controller is designed on
-      (the load as a `SecondOrderLoad` or `DiscreteLoad`).
-    - `reference_deg`: shape `(N,)`; the compensator inverts the model along it.
-    - `K`: the PID gain (u per deg); None: [`tune_K`][] on the model's 5 deg
-      step test, for `overshoot` (default 0.20 for `pid`; `combined` uses the
-      PID-alone gain for 0.10, MODEL.md "Conventions").
-    - `preview`: the compensator's preview (0, the paper's; or 2), `compensator` only.
-    - `zeros`: ``(z1, z2)`` to use instead of [`pid_zeros`][].
-
-    **Returns:** a [`Compensator`][], [`PID`][] or [`Combined`][].
-
-    ```python
-    ctrl = build_controller("combined", model, load, paper_reference(rest))
-    out = closed_loop(ctrl, plant_params, load, paper_reference(rest))
-    ```
-    """
-    from .tuning import tune_K
-
-    if kind not in KINDS:
-        raise InputError(f"controller kind must be one of {', '.join(KINDS)}, got {kind!r}")
-    rc = model_params.recruitment
-    if kind == "compensator":
-        if K is not None:
-            raise InputError("K applies to the pid and combined controllers, not the compensator")
-        return Compensator(compensate(model_params, model_load, reference_deg, preview).u_raw, rc)
-    if preview != 0:
-        raise InputError(f"the {kind} controller uses the compensator with preview 0 (MODEL.md); got preview={preview}")
-    z1, z2 = pid_zeros(model_params, model_load) if zeros is None else zeros
-    if K is None:
-        target = overshoot if overshoot is not None else (0.20 if kind == "pid" else 0.10)
-        K = tune_K(model_params, model_load, target, zeros=(z1, z2))
-    gains = PIDGains(K, z1, z2)
-    if kind == "pid":
-        return PID(gains, rc)
-    return Combined(compensate(model_params, model_load, reference_deg, 0).u_raw, gains, rc)

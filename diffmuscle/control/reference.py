@@ -19,14 +19,16 @@ HOLD_TOP_S = 4.0
 
 
 @eqx.filter_jit  # one compiled program, not 7 eager ones (CLI start-up: issue 13)
-def paper_reference(rest_angle_deg, T_sp_s=0.1, N: int = 150) -> Array:
+def paper_reference(rest_angle_deg, T_sp_s=0.1, N: int = 150, ramp_deg=RAMP_DEG) -> Array:
     """MODEL.md's paper-like reference: from rest, hold 1 s, +10 deg/s for
-    25 deg, hold 4 s, -10 deg/s back to rest, hold to the end.
+    `ramp_deg` (25 deg), hold 4 s, -10 deg/s back to rest, hold to the end.
 
     **Arguments:**
     - `rest_angle_deg`: the plant's rest angle (deg), a scalar (may be traced).
     - `T_sp_s`: sample period (s).
     - `N`: number of samples (static).
+    - `ramp_deg`: the ramps' excursion (deg), a scalar (may be traced; pass
+      an array so that new values do not recompile).
 
     **Returns:** `r_k` at ``t_k = k*T_sp``, shape `(N,)`, in deg.
 
@@ -35,9 +37,10 @@ def paper_reference(rest_angle_deg, T_sp_s=0.1, N: int = 150) -> Array:
     ```
     """
     t = jnp.arange(N) * jnp.asarray(T_sp_s)
-    up = jnp.clip(RAMP_DEG_PER_S * (t - HOLD_START_S), 0.0, RAMP_DEG)
-    t_down = HOLD_START_S + RAMP_DEG / RAMP_DEG_PER_S + HOLD_TOP_S
-    down = jnp.clip(RAMP_DEG_PER_S * (t - t_down), 0.0, RAMP_DEG)
+    E = jnp.asarray(ramp_deg)
+    up = jnp.clip(RAMP_DEG_PER_S * (t - HOLD_START_S), 0.0, E)
+    t_down = HOLD_START_S + E / RAMP_DEG_PER_S + HOLD_TOP_S
+    down = jnp.clip(RAMP_DEG_PER_S * (t - t_down), 0.0, E)
     return jnp.asarray(rest_angle_deg) + up - down
 
 

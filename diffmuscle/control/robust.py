@@ -22,13 +22,14 @@ import jax.numpy as jnp
 import optax
 from jax import Array
 
+from .._dtypes import strong
 from ..errors import InputError
 from ..load import SecondOrderLoad
 from ..params import MuscleParams
 from ..plant import AbstractPlant, ContinuousPlant
 from ..variants import lognormal_errors, perturb_plant
-from .closed_loop import _scan
-from .controllers import Combined, build_controller
+from .build import build_controller
+from .loop import scan_closed_loop
 from .reference import paper_reference
 
 __all__ = [
@@ -131,7 +132,7 @@ def _mean_rms(correction, controllers, problems: Problems, plant):
     ctrls = apply_correction(correction, controllers)
 
     def one(c, p, ld, r):
-        return _scan(c, p, ld, r, jnp.zeros_like(r), plant, False).rms_deg
+        return scan_closed_loop(c, p, ld, r, jnp.zeros_like(r), plant, False).rms_deg
 
     return jnp.mean(jax.vmap(one)(ctrls, problems.plant_params, problems.plant_loads, problems.references_deg))
 
@@ -142,10 +143,15 @@ def mean_rms(correction: GainCorrection, controllers, problems: Problems, plant:
     return _mean_rms(correction, controllers, problems, plant)
 
 
+# One optimiser for every call: its learning rate is a hyperparameter in the
+# optimiser's state (an array), so a new rate does not recompile `_step`.
+_OPTIM = optax.inject_hyperparams(optax.adam)(learning_rate=0.05)
+
+
 @eqx.filter_jit
-def _step(correction, opt_state, controllers, problems, plant, optim):
+def _step(correction, opt_state, controllers, problems, plant):
     loss, grad = eqx.filter_value_and_grad(_mean_rms)(correction, controllers, problems, plant)
-    updates, opt_state = optim.update(grad, opt_state, correction)
+    updates, opt_state = _OPTIM.update(grad, opt_state, correction)
     return eqx.apply_updates(correction, updates), opt_state, loss
 
 
@@ -178,16 +184,15 @@ def robust_tune(
     ```
     """
     controllers = paper_controllers(kind, model_params, problems.model_loads, problems.references_deg)
-    correction = GainCorrection() if init is None else init
-    optim = optax.adam(learning_rate)
-    opt_state = optim.init(eqx.filter(correction, eqx.is_inexact_array))
+    dtype = jnp.result_type(problems.references_deg)
+    correction = jax.tree.map(lambda x: jnp.asarray(x, dtype), GainCorrection() if init is None else init)
+    opt_state = _OPTIM.init(eqx.filter(correction, eqx.is_inexact_array))
+    opt_state.hyperparams["learning_rate"] = jnp.asarray(learning_rate, dtype)
+    opt_state = strong(opt_state)
     history = []
     for i in range(steps):
-        correction, opt_state, loss = _step(correction, opt_state, controllers, problems, plant, optim)
+        correction, opt_state, loss = _step(correction, opt_state, controllers, problems, plant)
         history.append(loss)
         if progress and (i % 10 == 0 or i == steps - 1):
             print(f"robust {kind}: step {i}: mean rms {float(loss):.4f} deg", file=sys.stderr)
     return RobustResult(correction, jnp.stack(history)), controllers
-
-
-_ = Combined  # the corrected controllers keep their class (PID or Combined)

@@ -22,8 +22,8 @@ from ..load import AnyLoad, discretise
 from ..params import MuscleParams
 from ..plant import DiscretePlant
 from ._checks import check_load, is_concrete
-from .closed_loop import _scan
 from .controllers import PID
+from .loop import scan_closed_loop
 from .pid import PIDGains, pid_zeros
 from .reference import step_reference
 
@@ -56,7 +56,7 @@ def step_response(
     rest = dl.rest_angle_deg(model_params.passive.M_p0_Nm, model_params.passive.C_p_deg_per_Nm)
     r = step_reference(rest, step_deg, k0, N)
     ctrl = PID(PIDGains(K, z1, z2), model_params.recruitment)
-    out = _scan(ctrl, model_params, dl, r, jnp.zeros_like(r), DiscretePlant(), True)
+    out = scan_closed_loop(ctrl, model_params, dl, r, jnp.zeros_like(r), DiscretePlant(), True)
     return out.angle_deg, rest
 
 

@@ -1,0 +1,71 @@
+"""Building a controller from a model by the paper's design rules
+(compensator inversion, PID zeros at the slowest poles, K by the step test)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from jax import Array
+
+from ..errors import InputError
+from ..load import AnyLoad
+from ..params import MuscleParams
+from .compensator import compensate
+from .controllers import PID, AbstractController, Combined, Compensator
+from .pid import PIDGains, pid_zeros
+from .tuning import tune_K
+
+__all__ = ["build_controller", "ControllerKind", "KINDS"]
+
+ControllerKind = Literal["compensator", "pid", "combined"]
+KINDS = ("compensator", "pid", "combined")
+
+
+def build_controller(
+    kind: ControllerKind,
+    model_params: MuscleParams,
+    model_load: AnyLoad,
+    reference_deg: Array,
+    *,
+    K=None,
+    overshoot=None,
+    preview: int = 0,
+    zeros=None,
+) -> AbstractController:
+    """Build a controller from a model (the paper's design rules).
+
+    **Arguments:**
+    - `kind`: ``"compensator"``, ``"pid"`` or ``"combined"``.
+    - `model_params`, `model_load`: the model the controller is designed on
+      (the load as a `SecondOrderLoad` or `DiscreteLoad`).
+    - `reference_deg`: shape `(N,)`; the compensator inverts the model along it.
+    - `K`: the PID gain (u per deg); None: [`tune_K`][] on the model's 5 deg
+      step test, for `overshoot` (default 0.20 for `pid`; `combined` uses the
+      PID-alone gain for 0.10, MODEL.md "Conventions").
+    - `preview`: the compensator's preview (0, the paper's; or 2), `compensator` only.
+    - `zeros`: ``(z1, z2)`` to use instead of [`pid_zeros`][].
+
+    **Returns:** a [`Compensator`][], [`PID`][] or [`Combined`][].
+
+    ```python
+    ctrl = build_controller("combined", model, load, paper_reference(rest))
+    out = closed_loop(ctrl, plant_params, load, paper_reference(rest))
+    ```
+    """
+    if kind not in KINDS:
+        raise InputError(f"controller kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    rc = model_params.recruitment
+    if kind == "compensator":
+        if K is not None:
+            raise InputError("K applies to the pid and combined controllers, not the compensator")
+        return Compensator(compensate(model_params, model_load, reference_deg, preview).u_raw, rc)
+    if preview != 0:
+        raise InputError(f"the {kind} controller uses the compensator with preview 0 (MODEL.md); got preview={preview}")
+    z1, z2 = pid_zeros(model_params, model_load) if zeros is None else zeros
+    if K is None:
+        target = overshoot if overshoot is not None else (0.20 if kind == "pid" else 0.10)
+        K = tune_K(model_params, model_load, target, zeros=(z1, z2))
+    gains = PIDGains(K, z1, z2)
+    if kind == "pid":
+        return PID(gains, rc)
+    return Combined(compensate(model_params, model_load, reference_deg, 0).u_raw, gains, rc)
