@@ -11,8 +11,8 @@ In the load protocol, ``phi_k = l1*phi_{k-1} + l2*phi_{k-2} + l3*M_{k-1} +
 (1-l1-l2)*phi_nom`` depends on sample k-1 only, so it is computed at the end
 of sample k-1 and carried ([`LoadState`][]): the same numbers, bit for bit,
 as computing it at the start of sample k, with one fewer carried value (no
-``M_{k-1}``, no ``phi_{k-2}``). Measured on CPU: the forward pass about 15 %
-and its gradient about 8 % cheaper.
+``M_{k-1}``, no ``phi_{k-2}``), which makes the forward pass and its
+gradient cheaper (README, "Measured performance").
 """
 
 from __future__ import annotations

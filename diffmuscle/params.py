@@ -107,7 +107,8 @@ class AbstractVelocityFactor(eqx.Module):
       in its interval and is the active one (it equals ``__call__``).
     - `fallback_velocity`: the velocity used when no piece holds a root
       (the jump of `dynamic` at its threshold).
-    - optionally `solve_implicit`, a closed form of `solve_by_pieces`.
+    - `solve_implicit`: the continuous plant's substep solve, a closed form
+      of `solve_by_pieces` or that method itself.
     """
 
     kind: ClassVar[str]
@@ -155,10 +156,12 @@ class AbstractVelocityFactor(eqx.Module):
         fv, s = self(v, s_n, h)
         return v, fv, s
 
+    @abc.abstractmethod
     def solve_implicit(self, alpha, inv_alpha, beta, K, s_n, h):
-        """The same solve as [`solve_by_pieces`][]; factors override it with a
-        closed form that does less work per substep. `inv_alpha` is ``1/alpha``."""
-        return self.solve_by_pieces(alpha, beta, K, s_n, h)
+        """The same solve as [`solve_by_pieces`][]: a closed form that does
+        less work per substep, or `solve_by_pieces` itself. `inv_alpha` is
+        ``1/alpha``."""
+        raise NotImplementedError
 
     @property
     @abc.abstractmethod
@@ -325,6 +328,9 @@ class PiecewiseVelocity(AbstractVelocityFactor):
     def fallback_velocity(self):
         return jnp.zeros((), self.velocity_deg_per_s.dtype)
 
+    def solve_implicit(self, alpha, inv_alpha, beta, K, s_n, h):
+        return self.solve_by_pieces(alpha, beta, K, s_n, h)
+
     @property
     def damping_slope_s_per_deg(self):
         slopes = jnp.diff(self.factor) / jnp.diff(self.velocity_deg_per_s)
@@ -375,8 +381,8 @@ class MuscleParams(eqx.Module):
         """The same parameters with `f_angle` as a precomputed `HingeCurve`
         (the same function of the angle). Simulators call this once before
         their scan so the loop does no knot arithmetic: in reverse mode that
-        arithmetic would otherwise be transposed at every sample (measured:
-        the gradient of a discrete trial loss about 20 % cheaper)."""
+        arithmetic would otherwise be transposed at every sample (README,
+        "Measured performance")."""
         if isinstance(self.f_angle, HingeCurve):
             return self
         return eqx.tree_at(lambda p: p.f_angle, self, self.f_angle.hinges())

@@ -36,10 +36,10 @@ class AbstractPlant(eqx.Module):
 
     `checkpoint_steps`: whether a scan over samples should rematerialise
     each step entirely in reverse mode (`jax.checkpoint`) instead of storing
-    its intermediates. Measured on CPU: it halves the gradient's cost for
-    the continuous plant, whose substeps would all be stored, and doubles
-    it for the discrete model, which instead keeps the carry and the values
-    named in `model.SAVED_IN_REVERSE` per sample.
+    its intermediates. True for the continuous plant, whose substeps would
+    all be stored; False for the discrete model, which instead keeps the
+    carry and the values named in `model.SAVED_IN_REVERSE` per sample
+    (README, "Measured performance", has the measurements).
     """
 
     kind: ClassVar[str]
