@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from diffmuscle import cli
-from diffmuscle.commands import reproduce as cmd
 from diffmuscle.control import compensate, paper_reference
 from diffmuscle.io import InputError, shipped_params
 from diffmuscle.load import SecondOrderLoad
@@ -22,6 +21,7 @@ from diffmuscle.reproduce import (
     PAPER_TABLE_II,
     TABLE_I_B_SPREADS,
     ReproduceConfig,
+    output,
     perturb_truth,
     run_reproduce,
 )
@@ -35,7 +35,7 @@ def quick():
 @pytest.fixture(scope="module")
 def out_dir(quick, tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce") / "run"
-    cmd.write_outputs(quick, out, figures=True)
+    output.write_outputs(quick, out, figures=True)
     return out
 
 
@@ -183,7 +183,7 @@ def test_identification_is_close_to_the_truth(quick):
 def test_files_and_figures_written(out_dir):
     names = {p.name for p in out_dir.iterdir()}
     figs = {"fig07_burst_responses.png", "fig10_velocity_torque.png"} | {
-        f"fig{n}_controller_{k}.png" for k, n in cmd.FIGURE_NUMBERS.items()
+        f"fig{n}_controller_{k}.png" for k, n in output.FIGURE_NUMBERS.items()
     }
     assert figs <= names
     assert {"results.json", "results.csv", "table.txt", "truth.json", "fit_dynamic.json", "fit_two_line.json"} <= names
@@ -196,17 +196,17 @@ def test_failure_leaves_no_folder(quick, tmp_path, monkeypatch):
     def broken(result):
         raise RuntimeError("figure failed")
 
-    monkeypatch.setattr(cmd, "make_figures", broken)
+    monkeypatch.setattr(output, "make_figures", broken)
     out = tmp_path / "run"
     with pytest.raises(RuntimeError, match="figure failed"):
-        cmd.write_outputs(quick, out, figures=True)
+        output.write_outputs(quick, out, figures=True)
     assert not out.exists()
     assert list(tmp_path.iterdir()) == []  # nor a temporary one
     # an existing folder survives a failed rewrite untouched
     out.mkdir()
     (out / "keep.txt").write_text("old")
     with pytest.raises(RuntimeError):
-        cmd.write_outputs(quick, out, figures=True)
+        output.write_outputs(quick, out, figures=True)
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
 
 
@@ -249,8 +249,6 @@ def test_non_finite_results_are_empty_cells_and_null():
     results.json writes null for every NaN or infinite number."""
     from types import SimpleNamespace
 
-    from diffmuscle.reproduce import _finite_or_none
-
     n = 2
     grid = SimpleNamespace(
         n_trials=n,
@@ -264,7 +262,7 @@ def test_non_finite_results_are_empty_cells_and_null():
     trials = {k: SimpleNamespace(n_saturated_low=np.zeros(n, int), n_saturated_high=np.zeros(n, int)) for k in CONTROLLERS}
     rms = {k: np.array([1.5, np.inf if k == "A" else np.nan]) for k in CONTROLLERS}
     result = SimpleNamespace(grid=grid, trials=trials, rms_deg=rms, excursion_deg=np.array([25.0, -np.inf]))
-    rows = list(csv.DictReader(cmd.results_csv(result).splitlines()))
+    rows = list(csv.DictReader(output.results_csv(result).splitlines()))
     assert [r["status"] for r in rows] == ["ok", "diverged"] * len(CONTROLLERS)
     assert {r["rms_deg"] for r in rows[1::2]} == {""} and {r["rest_angle_deg"] for r in rows[1::2]} == {""}
     assert float(rows[0]["rms_deg"]) == 1.5
@@ -274,6 +272,6 @@ def test_non_finite_results_are_empty_cells_and_null():
                 assert math.isfinite(float(cell)), cell
             except ValueError:
                 pass  # text or empty
-    doc = _finite_or_none({"mean_deg": math.nan, "xs": [1.0, math.inf, (2.0, -math.inf)], "n": 3, "ok": True})
+    doc = output._finite_or_none({"mean_deg": math.nan, "xs": [1.0, math.inf, (2.0, -math.inf)], "n": 3, "ok": True})
     assert doc == {"mean_deg": None, "xs": [1.0, None, [2.0, None]], "n": 3, "ok": True}
     json.dumps(doc, allow_nan=False)

@@ -1,8 +1,5 @@
-"""The paper re-run in silico (`diffmuscle reproduce`): identification,
-the four controllers of Table II and their closed-loop trials.
-
-Pipeline, as pure functions returning data (files and figures are the
-command's, `diffmuscle/commands/reproduce.py`):
+"""The pipeline of `diffmuscle reproduce`, as functions returning data (files
+and figures: `reproduce.output`).
 
 1. the truth: `io.shipped_params(config.truth)` (cat_soleus_default: the
    paper's experiment III means, dynamic velocity factor);
@@ -24,42 +21,13 @@ command's, `diffmuscle/commands/reproduce.py`):
 6. every controller's trials in ONE vmapped closed-loop batch
    (`control.batch_closed_loop`), the rms error of each trial, Table II's
    mean and s.d. and the paper's pairwise sign tests (`stats`).
-
-Choices made here (the paper does not give them):
-- Perturbation: each Table I-B parameter of the plant is ``truth + sd*z``
-  with ``z ~ N(0, 1)`` clipped to ``[-clip_sd, clip_sd]`` (default 2), the
-  activation pole through ``f_an``; ``spread_scale`` multiplies every sd.
-  f_angle, the recruitment curve and thr have no spread in Table I-B and
-  are not perturbed (the identification error still changes them in the
-  models).
-- The loads' nominal angles put the *truth's* rest angle at
-  `rest_angle_deg` (90 deg: the ramp to 115 deg stays inside f_angle's
-  knots); a perturbed plant rests a few degrees away, and the reference
-  starts from its own rest angle, measured before the trial as in the paper.
-- The passive line turns about `passive_pivot_deg` (100 deg) when C_p is
-  perturbed (see [`perturb_truth`][]): Table I-B's C_p spread (40 % in
-  experiment III) applied independently of M_p0 changes the passive torque
-  at the working angles by up to 0.04 N*m (16 % of the maximal active
-  torque), which alone gives the open-loop compensators 3-5 deg rms;
-  ``passive_pivot_deg=None`` restores independent errors.
-- Excursion: the truth's maximal torque (0.25 N*m, times h1 = 0.6 while
-  shortening) cannot hold 25 deg against the stiffest loads (C = 100 needs
-  0.26 N*m at the top): per load the excursion is reduced in 2.5 deg steps
-  until the compensator's input on the dynamic model stays <= 0.9 (10 deg
-  for C = 100, 25 deg elsewhere), so saturation does not mask the controllers.
-- The controllers know the load exactly (C, zeta, f_n, phi_nom). Their model
-  discretises it gain-matched by default (`model_transform`): the paper's
-  impulse-invariant transform has a static gain of only 0.6-0.83 C at
-  3-4 Hz, an error that then dominates both compensators (A and B tie at
-  about 1.6 deg rms). ``model_transform="impulse"`` runs the paper's.
-- Noise on the measured angle is drawn once per trial and shared by the
-  four controllers, so the sign test compares them on the same trials.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -70,28 +38,31 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .control import batch_closed_loop, build_controller, compensate, paper_reference, tune
-from .control.closed_loop import ClosedLoopTrial
-from .control.pid import pid_zeros
-from .errors import InputError
-from .experiment import Experiment
-from .io import params_to_dict, shipped_params
-from .load import DiscreteLoad, SecondOrderLoad, discretise
-from .params import MuscleParams
-from .plant import ContinuousPlant
-from .stats import ALPHA, SignTest, pairwise_sign_tests
-from .variants import parameter_value, perturb_plant, plant_problems
+from ..control import batch_closed_loop, build_controller, compensate, paper_reference, tune
+from ..control.closed_loop import ClosedLoopTrial
+from ..control.pid import pid_zeros
+from ..errors import InputError
+from ..experiment import Experiment
+from ..identify.classical import classical_fit
+from ..identify.fit import fit
+from ..io import shipped_params
+from ..load import DiscreteLoad, SecondOrderLoad, discretise
+from ..params import MuscleParams
+from ..plant import ContinuousPlant
+from ..protocols import identification_experiment
+from ..stats import ALPHA, SignTest, pairwise_sign_tests
+from ..variants import parameter_value, perturb_plant, plant_problems
+from .config import TABLE_I_B_SPREADS, ReproduceConfig
 
 __all__ = [
-    "CONTROLLERS",
-    "PAPER_TABLE_II",
-    "TABLE_I_B_SPREADS",
-    "ReproduceConfig",
     "Identification",
     "TrialGrid",
     "ReproduceResult",
+    "Progress",
+    "Stages",
     "identify",
     "perturb_truth",
+    "phi_nom_for_rest",
     "trial_grid",
     "model_loads",
     "choose_excursions",
@@ -99,170 +70,7 @@ __all__ = [
     "run_closed_loops",
     "summarise",
     "run_reproduce",
-    "format_table",
 ]
-
-# Table II of the paper: rms error (deg), mean and s.d. over the cat experiments.
-PAPER_TABLE_II: dict[str, dict[str, Any]] = {
-    "A": {"label": "original compensator", "mean_deg": 2.7, "sd_deg": 1.0},
-    "B": {"label": "modified compensator", "mean_deg": 1.6, "sd_deg": 0.8},
-    "C": {"label": "PID", "mean_deg": 1.5, "sd_deg": 0.4},
-    "D": {"label": "modified compensator + PID", "mean_deg": 1.0, "sd_deg": 0.3},
-}
-CONTROLLERS = ("A", "B", "C", "D")
-
-# Table I-B, experiment III (the truth cat_soleus_default is its means): s.d.
-# of each parameter over that experiment's identifications.
-TABLE_I_B_SPREADS: dict[str, float] = {
-    "M_p0_Nm": 0.006,
-    "C_p_deg_per_Nm": 800.0,
-    "h1": 0.01,
-    "h2_s_per_deg": 0.002,
-    "h3_s_per_deg": 0.01,
-    "f_an_hz": 0.2,
-    "tau_s": 0.05,
-}
-
-
-def _tuple(x) -> tuple:
-    return tuple(float(v) for v in x)
-
-
-@dataclasses.dataclass(frozen=True)
-class ReproduceConfig:
-    """Everything `run_reproduce` needs; `ReproduceConfig.full()` (the default
-    of the command) and `ReproduceConfig.quick()` (the test suite's) fix the sizes.
-
-    **Fields:**
-    - `seed`: seeds the identification noise, the perturbations and the
-      closed-loop noise (independent streams).
-    - `truth`: name of a shipped parameter set (`io.shipped_params`).
-    - `noise_angle_deg`, `noise_torque_frac`: identification noise (deg; fraction
-      of the maximal isometric torque).
-    - `ident_loads`, `ident_ramp_velocities_deg_per_s`, `ident_u_levels`: the
-      identification protocol's loads (experiment.json load dicts), ramp
-      velocities and loaded-train levels (None: the protocol's defaults).
-    - `fit_max_iter`: L-BFGS steps per phase of the gradient fits.
-    - `C_deg_per_Nm`, `zeta`, `f_n_hz`: the grid of Table I-A loads (crossed).
-    - `rest_angle_deg`: the truth's rest angle on every load (sets phi_nom).
-    - `n_perturbations`: perturbed plants per load (the same plants on every load).
-    - `spreads`: parameter -> s.d. (Table I-B units), `spread_scale`, `clip_sd`.
-    - `control_noise_deg`: sd of the noise on the angle the controllers see.
-    - `n_sub`: continuous-plant substeps per stimulus period.
-    - `N`: samples of the paper-like reference (150: 15 s).
-    - `figure_load`: the load (C, zeta, f_n) whose trial (unperturbed plant 0)
-      Figs. 11-14 show; the nearest of the grid is used.
-    - `burst_loads`: loads of the Fig. 7 burst responses.
-    - `model_transform`: how the controllers' model discretises the load:
-      ``"gain_matched"`` (default; see the module docstring) or ``"impulse"``
-      (the paper's impulse-invariant transform, static gain 0.6-0.97 C).
-    - `excursion_deg`, `excursion_step_deg`, `max_u_feedforward`: the ramp's
-      excursion, reduced in steps per load until the compensator's input on
-      the model stays <= `max_u_feedforward` (see [`choose_excursions`][]).
-    - `perturbation_draw`: ``"uniform"`` (z uniform in [-1, 1]: within the
-      spreads) or ``"normal"`` (clipped at `clip_sd`).
-    - `passive_pivot_deg`: see [`perturb_truth`][].
-    - `quick`: a label only (recorded in results.json).
-    - `threads`: run the two fits, and the four closed-loop batches, in two threads.
-    """
-
-    seed: int = 0
-    truth: str = "cat_soleus_default"
-    noise_angle_deg: float = 0.02
-    noise_torque_frac: float = 0.01
-    ident_loads: tuple | None = None
-    ident_ramp_velocities_deg_per_s: tuple | None = None
-    ident_u_levels: tuple | None = None
-    fit_max_iter: int = 3000
-    C_deg_per_Nm: tuple = (100.0, 200.0, 300.0, 400.0)
-    zeta: tuple = (1.0, 2.0)
-    f_n_hz: tuple = (1.0, 2.0, 3.0, 4.0)
-    rest_angle_deg: float = 90.0
-    n_perturbations: int = 8
-    spreads: tuple = tuple(TABLE_I_B_SPREADS.items())
-    spread_scale: float = 1.0
-    perturbation_draw: str = "uniform"
-    passive_pivot_deg: float | None = 100.0
-    clip_sd: float = 2.0
-    control_noise_deg: float = 0.02
-    n_sub: int = 10
-    N: int = 150
-    model_transform: str = "gain_matched"
-    excursion_deg: float = 25.0
-    excursion_step_deg: float = 2.5
-    max_u_feedforward: float = 0.9
-    figure_load: tuple = (200.0, 1.0, 2.0)
-    burst_loads: tuple = ((100.0, 1.0, 1.0), (200.0, 2.0, 2.0), (400.0, 1.0, 4.0))
-    quick: bool = False
-    threads: bool = True
-
-    def __post_init__(self):
-        def bad(field, msg):
-            raise InputError(f"reproduce config: {field}: {msg}")
-
-        if self.n_perturbations < 1:
-            bad("n_perturbations", f"must be >= 1, got {self.n_perturbations}")
-        for name in ("C_deg_per_Nm", "zeta", "f_n_hz"):
-            vals = getattr(self, name)
-            if len(vals) < 1 or any(not (math.isfinite(v) and v > 0) for v in vals):
-                bad(name, f"needs at least one value, all finite and > 0; got {list(vals)}")
-        for name in ("noise_angle_deg", "noise_torque_frac", "control_noise_deg", "spread_scale", "clip_sd"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                bad(name, f"must be finite and >= 0, got {v}")
-        unknown = sorted(set(dict(self.spreads)) - set(TABLE_I_B_SPREADS))
-        if unknown:
-            bad("spreads", f"unknown parameter(s) {', '.join(unknown)}; choose from {', '.join(TABLE_I_B_SPREADS)}")
-        if self.n_sub < 1:
-            bad("n_sub", f"must be >= 1, got {self.n_sub}")
-        if self.N < 60:
-            bad("N", f"the paper-like reference needs at least 60 samples (two ramps and holds), got {self.N}")
-        if self.perturbation_draw not in ("uniform", "normal"):
-            bad("perturbation_draw", f"must be uniform or normal, got {self.perturbation_draw!r}")
-        if self.model_transform not in ("impulse", "gain_matched"):
-            bad("model_transform", f"must be impulse or gain_matched, got {self.model_transform!r}")
-        if not (0 < self.excursion_step_deg <= self.excursion_deg):
-            bad("excursion_step_deg", f"must lie in (0, excursion_deg], got {self.excursion_step_deg}")
-        if not (0 < self.max_u_feedforward <= 1):
-            bad("max_u_feedforward", f"must lie in (0, 1], got {self.max_u_feedforward}")
-        if self.fit_max_iter < 1:
-            bad("fit_max_iter", f"must be >= 1, got {self.fit_max_iter}")
-
-    @classmethod
-    def full(cls, seed: int = 0, **changes) -> ReproduceConfig:
-        """The default run: 32 loads (C 100-400, zeta 1 and 2, f_n 1-4 Hz) x 8
-        perturbed plants = 256 trials per controller; the full identification set."""
-        return cls(seed=seed, quick=False, **changes)
-
-    @classmethod
-    def quick_config(cls, seed: int = 0, **changes) -> ReproduceConfig:
-        """A smaller run (`--quick`, the test suite's): 8 loads (C 100 and
-        400, zeta 1 and 2, f_n 1 and 4 Hz) x 3 plants = 24 trials per
-        controller; a reduced identification set (3 loads, 6 ramps, 3 trains)."""
-        from .protocols import PAPER_LOADS
-
-        base = dict(
-            seed=seed,
-            quick=True,
-            ident_loads=tuple(PAPER_LOADS[:3]),
-            ident_ramp_velocities_deg_per_s=(-10.0, 3.0, 6.0, 12.0, 20.0, 40.0),
-            ident_u_levels=(0.3, 0.5, 0.7),
-            fit_max_iter=400,
-            C_deg_per_Nm=(100.0, 400.0),
-            zeta=(1.0, 2.0),
-            f_n_hz=(1.0, 4.0),
-            n_perturbations=3,
-            burst_loads=((100.0, 1.0, 1.0), (400.0, 1.0, 4.0)),
-        )
-        base.update(changes)
-        return cls(**base)
-
-    def as_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["spreads"] = dict(self.spreads)
-        for k in ("ident_loads",):
-            d[k] = None if d[k] is None else [dict(x) for x in d[k]]
-        return d
 
 
 # --------------------------------------------------------------------------- identification
@@ -288,33 +96,46 @@ class Identification:
 Progress = Callable[[str], None]
 
 
-class _Stages:
-    """Stage timings, reported through `progress` (start and end of each)."""
+class Stages:
+    """Runs the stages of a reproduce run and reports them through `progress`:
+    a line at the start and end of each (stage name, seconds), and while a
+    stage runs, one every `heartbeat_s` seconds (a compilation or a fit
+    gives no other sign of life)."""
 
-    def __init__(self, progress: Progress | None):
+    def __init__(self, progress: Progress | None, heartbeat_s: float = 2.0):
         self.say = progress or (lambda msg: None)
+        self.heartbeat_s = heartbeat_s
         self.timings: dict[str, float] = {}
         self.t0 = time.perf_counter()
 
     def run(self, name: str, fn, *args, **kwargs):
+        """``fn(*args, **kwargs)``, its arrays ready, timed as stage `name`."""
         self.say(f"{name} ...")
         t = time.perf_counter()
-        out = fn(*args, **kwargs)
-        jax.block_until_ready(jax.tree.leaves(eqx.filter(out, eqx.is_array)))
+        done = threading.Event()
+
+        def beat():
+            while not done.wait(self.heartbeat_s):
+                self.say(f"{name}: {time.perf_counter() - t:.0f} s so far")
+
+        beater = threading.Thread(target=beat, daemon=True)
+        beater.start()
+        try:
+            out = fn(*args, **kwargs)
+            jax.block_until_ready(jax.tree.leaves(eqx.filter(out, eqx.is_array)))
+        finally:
+            done.set()
+            beater.join()
         dt = time.perf_counter() - t
         self.timings[name] = dt
         self.say(f"{name}: {dt:.1f} s (total {time.perf_counter() - self.t0:.1f} s)")
         return out
 
 
-def identify(truth: MuscleParams, config: ReproduceConfig, stages: _Stages | None = None) -> Identification:
+def identify(truth: MuscleParams, config: ReproduceConfig, stages: Stages | None = None) -> Identification:
     """Synthesise the identification experiment from `truth` and identify a
     dynamic and a two_line model (classical procedure, then gradient fit)."""
-    from .identify.classical import classical_fit
-    from .identify.fit import fit
-    from .protocols import identification_experiment
-
-    st = stages or _Stages(None)
+    st = stages or Stages(None)
     kw = {}
     if config.ident_loads is not None:
         kw["loads"] = [dict(x) for x in config.ident_loads]
@@ -425,7 +246,7 @@ class TrialGrid:
         return np.array([np.nonzero(self.load_index == i)[0][0] for i in range(self.n_loads)])
 
 
-def _phi_nom_for_rest(truth: MuscleParams, C, rest_deg):
+def phi_nom_for_rest(truth: MuscleParams, C, rest_deg):
     """phi_nom that puts the truth at rest at `rest_deg` on a load of compliance C:
     rest = (phi_nom + C*M_p0)/(1 + C/C_p) solved for phi_nom."""
     M_p0, C_p = float(truth.passive.M_p0_Nm), float(truth.passive.C_p_deg_per_Nm)
@@ -448,7 +269,7 @@ def trial_grid(truth: MuscleParams, config: ReproduceConfig) -> TrialGrid:
     C = np.array([loads[i][0] for i in li])
     zeta = np.array([loads[i][1] for i in li])
     f_n = np.array([loads[i][2] for i in li])
-    phi_nom = np.array([_phi_nom_for_rest(truth, c, config.rest_angle_deg) for c in C])
+    phi_nom = np.array([phi_nom_for_rest(truth, c, config.rest_angle_deg) for c in C])
     rest = np.empty(C.size)
     for t in range(C.size):
         p = plants[pert[t]]
@@ -645,69 +466,6 @@ class ReproduceResult:
         m = {k: v["mean_deg"] for k, v in self.table.items()}
         return m["D"] < min(m["B"], m["C"]) and max(m["B"], m["C"]) < m["A"]
 
-    def to_json(self) -> dict:
-        """`results.json`'s content (see the command); a NaN or infinite
-        number (the mean of no finite trial, say) is null."""
-        ctrl = {}
-        for name in CONTROLLERS:
-            t = self.table[name]
-            ctrl[name] = {
-                "label": PAPER_TABLE_II[name]["label"],
-                "rms_deg": [float(x) if math.isfinite(x) else None for x in self.rms_deg[name]],
-                "n": t["n"],
-                "n_nonfinite": t["n_nonfinite"],
-                "mean_deg": t["mean_deg"],
-                "sd_deg": t["sd_deg"],
-            }
-        g = self.grid
-        ident = self.identification
-
-        def fit_info(res):
-            return {"params": params_to_dict(res.params), "loss": res.loss, "converged": res.converged, "message": res.message}
-
-        out = {
-            "controllers": ctrl,
-            "paper": {k: dict(v) for k, v in PAPER_TABLE_II.items()},
-            "sign_tests": [t.as_dict() for t in self.sign_tests],
-            "ordering_as_paper": self.ordering_holds(),
-            "trials": {
-                "C_deg_per_Nm": g.C_deg_per_Nm.tolist(),
-                "zeta": g.zeta.tolist(),
-                "f_n_hz": g.f_n_hz.tolist(),
-                "phi_nom_deg": g.phi_nom_deg.tolist(),
-                "perturbation": g.perturbation.tolist(),
-                "rest_angle_deg": g.rest_angle_deg.tolist(),
-                "excursion_deg": self.excursion_deg.tolist(),
-            },
-            "perturbations": {
-                "z": {k: v.tolist() for k, v in g.z.items()},
-                "plants": [params_to_dict(p) for p in g.plants],
-            },
-            "tuning": {k: v.tolist() for k, v in self.tuning.items()},
-            "truth": params_to_dict(self.truth),
-            "identified": {
-                "classical_dynamic": params_to_dict(ident.classical_dynamic.params),
-                "classical_two_line": params_to_dict(ident.classical_two_line.params),
-                "gradient_dynamic": fit_info(ident.dynamic),
-                "gradient_two_line": fit_info(ident.two_line),
-            },
-            "figure_trial": self.figure_trial,
-            "config": self.config.as_dict(),
-            "timings_s": dict(self.timings_s),
-        }
-        return _finite_or_none(out)
-
-
-def _finite_or_none(x):
-    """`x` (decoded JSON) with every NaN or infinite float replaced by None."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite_or_none(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite_or_none(v) for v in x]
-    return x
-
 
 def _nearest_load(grid: TrialGrid, target: tuple, perturbation: int = 0) -> int:
     C, z, f = target
@@ -738,7 +496,7 @@ def run_reproduce(config: ReproduceConfig | None = None, progress: Progress | No
     if not jax.config.jax_enable_x64:
         raise InputError("reproduce needs float64: call jax.config.update('jax_enable_x64', True) first")
     config = ReproduceConfig.full() if config is None else config
-    st = _Stages(progress)
+    st = Stages(progress)
     truth = shipped_params(config.truth)
     ident = identify(truth, config, st)
     models = {"dynamic": ident.dynamic.params, "two_line": ident.two_line.params}
@@ -787,23 +545,3 @@ def run_reproduce(config: ReproduceConfig | None = None, progress: Progress | No
         figure_trial=_nearest_load(grid, config.figure_load),
         timings_s=dict(st.timings),
     )
-
-
-def format_table(result: ReproduceResult) -> str:
-    """Table II beside the paper's values, and the sign tests, as text."""
-    lines = [
-        "Table II (in silico)                    n    rms mean  s.d. (deg)   paper mean  s.d. (deg)",
-    ]
-    for name in CONTROLLERS:
-        t, p = result.table[name], PAPER_TABLE_II[name]
-        label = f"{name} {p['label']}"
-        extra = f"  ({t['n_nonfinite']} non-finite left out)" if t["n_nonfinite"] else ""
-        ours = f"{t['n']:4d}    {t['mean_deg']:6.2f}  {t['sd_deg']:5.2f}"
-        lines.append(f"{label:<36s} {ours}        {p['mean_deg']:6.1f}  {p['sd_deg']:5.1f}{extra}")
-    lines.append(f"ordering as in the paper (D lowest, A highest): {'yes' if result.ordering_holds() else 'no'}")
-    lines.append(f"pairwise sign tests (two-sided exact binomial, alpha {ALPHA:g}); n+ = trials where the first is worse:")
-    for t in result.sign_tests:
-        verdict = "significant" if t.significant else "not significant"
-        ties = f", {t.n_ties} ties" if t.n_ties else ""
-        lines.append(f"  {t.a} vs {t.b}: n+ {t.n_plus:4d}, n- {t.n_minus:4d}{ties}, p = {t.p_value:.3g}  {verdict}")
-    return "\n".join(lines)
