@@ -111,3 +111,29 @@ def test_bad_input(batch):
         closed_loop(c, p, ld, r, plant=PLANT, noise_deg=n[:-1])
     with pytest.raises(ValueError, match="continuous plant needs"):
         closed_loop(c, p, discretise(ld, 0.1), r, plant=PLANT)
+
+
+def test_scheduled_gives_each_controllers_own_numbers(batch):
+    """A mixed batch of the three kinds as `Scheduled` controllers, in one
+    compiled loop, equals each controller's own closed loop (a saturating
+    compensator included: its u is clip(c), raw c, whatever the feedback state)."""
+    from diffmuscle.control import Compensator, scheduled
+
+    ctrl, plant, load, r, noise = batch[1]
+    comp = Compensator(ctrl.u_ff * 3.0, ctrl.model_recruitment)  # saturates high and low
+    pid = PID(ctrl.gains, ctrl.model_recruitment)
+    kinds = [comp, pid, ctrl]
+    own = [closed_loop(c, plant, load, r, plant=PLANT, noise_deg=noise) for c in kinds]
+    assert int(own[0].n_saturated_high) > 0
+    mixed = _stack(*[scheduled(c, r) for c in kinds])
+    out = batch_closed_loop(
+        mixed,
+        _stack(plant, plant, plant),
+        _stack(load, load, load),
+        _stack(r, r, r),
+        plant=PLANT,
+        noise_deg=_stack(noise, noise, noise),
+    )
+    for i, o in enumerate(own):
+        for name in ("angle_deg", "u", "u_plant", "rms_deg", "n_saturated_low", "n_saturated_high"):
+            np.testing.assert_allclose(getattr(out, name)[i], getattr(o, name), rtol=1e-13, atol=1e-13, err_msg=f"{i} {name}")

@@ -17,6 +17,8 @@ from .controllers import AbstractController as AbstractController
 from .controllers import AbstractFeedback as AbstractFeedback
 from .controllers import Combined as Combined
 from .controllers import Compensator as Compensator
+from .controllers import Scheduled as Scheduled
+from .controllers import scheduled as scheduled
 from .pid import PIDGains as PIDGains
 from .pid import pid_zeros as pid_zeros
 from .reference import paper_reference as paper_reference

@@ -29,7 +29,7 @@ from ..params import Recruitment
 from .pid import PIDGains
 from .score import delayed
 
-__all__ = ["AbstractController", "AbstractFeedback", "Compensator", "PID", "Combined"]
+__all__ = ["AbstractController", "AbstractFeedback", "Compensator", "PID", "Combined", "Scheduled", "scheduled"]
 
 
 class AbstractController(eqx.Module):
@@ -79,6 +79,15 @@ class Compensator(AbstractController):
         return carry, jnp.clip(c_k, 0.0, 1.0), c_k
 
 
+def _feedback_step(gains: PIDGains, carry, c_k, r_e_k, phi_k):
+    """The feedback law's sample: ``(carry, u_k, raw_k)`` (module docstring)."""
+    w1, e1, e2 = carry
+    e = r_e_k - phi_k
+    raw = c_k + w1 + gains.K * (e - gains.c1 * e1 + gains.c2 * e2)
+    u = jnp.clip(raw, 0.0, 1.0)
+    return (u - c_k, e, e1), u, raw
+
+
 class AbstractFeedback(AbstractController):
     """The feedback law both PID controllers share (module docstring):
     carry ``(w_{k-1}, e_{k-1}, e_{k-2})``, zero at the start. Concrete
@@ -91,12 +100,7 @@ class AbstractFeedback(AbstractController):
         return (z, z, z)
 
     def step(self, carry, c_k, r_e_k, phi_k):
-        w1, e1, e2 = carry
-        g = self.gains
-        e = r_e_k - phi_k
-        raw = c_k + w1 + g.K * (e - g.c1 * e1 + g.c2 * e2)
-        u = jnp.clip(raw, 0.0, 1.0)
-        return (u - c_k, e, e1), u, raw
+        return _feedback_step(self.gains, carry, c_k, r_e_k, phi_k)
 
 
 class PID(AbstractFeedback):
@@ -128,3 +132,50 @@ class Combined(AbstractFeedback):
     def schedule(self, reference_deg):
         _check_length(self.u_ff, reference_deg)
         return jnp.clip(self.u_ff, 0.0, 1.0), delayed(reference_deg, 2)
+
+
+class Scheduled(AbstractController):
+    """Any of the three controllers in one common form, so that a batch may
+    mix them in one compiled closed loop: the sequences of its `schedule`
+    stored, and the feedback law switched by a flag (off: the compensator's
+    ``u_k = clip(c_k, 0, 1)``). It gives the same numbers as the controller
+    it was made from ([`scheduled`][]).
+
+    **Fields:** `c` (feedforward, `(N,)`), `r_e` (error reference, `(N,)`),
+    `gains` ([`PIDGains`][]), `feedback` (bool scalar), `model_recruitment`.
+    """
+
+    c: Array = eqx.field(converter=jnp.asarray)
+    r_e: Array = eqx.field(converter=jnp.asarray)
+    gains: PIDGains
+    feedback: Array = eqx.field(converter=jnp.asarray)
+    model_recruitment: Recruitment
+
+    def schedule(self, reference_deg):
+        _check_length(self.c, reference_deg)
+        return self.c, self.r_e
+
+    def init(self, dtype):
+        z = jnp.zeros((), dtype)
+        return (z, z, z)
+
+    def step(self, carry, c_k, r_e_k, phi_k):
+        carry, u, raw = _feedback_step(self.gains, carry, c_k, r_e_k, phi_k)
+        # a selection, not a product with the flag: a diverged angle (NaN) leaves the compensator's u alone
+        return carry, jnp.where(self.feedback, u, jnp.clip(c_k, 0.0, 1.0)), jnp.where(self.feedback, raw, c_k)
+
+
+def scheduled(controller: AbstractController, reference_deg: Array) -> Scheduled:
+    """`controller` (a [`Compensator`][], [`PID`][] or [`Combined`][]) for the
+    reference `reference_deg` (`(N,)`) as a [`Scheduled`][] controller.
+
+    ```python
+    mixed = jax.tree.map(lambda *x: jnp.stack(x), scheduled(comp, r), scheduled(pid, r))
+    batch_closed_loop(mixed, plants, loads, jnp.stack([r, r]))
+    ```
+    """
+    c, r_e = controller.schedule(reference_deg)
+    if isinstance(controller, AbstractFeedback):
+        return Scheduled(c, r_e, controller.gains, jnp.asarray(True), controller.model_recruitment)
+    zero = jnp.zeros((), c.dtype)
+    return Scheduled(c, r_e, PIDGains(zero, zero, zero), jnp.asarray(False), controller.model_recruitment)

@@ -100,7 +100,7 @@ class ReproduceConfig:
       spreads) or ``"normal"`` (clipped at `clip_sd`).
     - `passive_pivot_deg`: see `reproduce.perturb_truth`.
     - `quick`: a label only (recorded in results.json).
-    - `threads`: run the two fits, and the four closed-loop batches, in two threads.
+    - `threads`: run the two gradient fits, and the controller builds, in two threads.
     """
 
     seed: int = 0

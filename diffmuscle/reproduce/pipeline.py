@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..control import batch_closed_loop, build_controller, compensate, paper_reference, tune
+from ..control import batch_closed_loop, build_controller, compensate, paper_reference, scheduled, tune
 from ..control.closed_loop import ClosedLoopTrial
 from ..control.pid import pid_zeros
 from ..errors import InputError
@@ -190,22 +190,43 @@ def perturb_truth(
     perturb_truth(truth, {"C_p_deg_per_Nm": 1.0}, TABLE_I_B_SPREADS)   # C_p + 800
     ```
     """
-    errors = {
-        k: float(spreads.get(k, 0.0)) * float(z.get(k, 0.0)) for k in TABLE_I_B_SPREADS if parameter_value(truth, k) is not None
+    plant = _perturbed(truth, _errors(truth, z, spreads), passive_pivot_deg)
+    _check_plant(plant)
+    return plant
+
+
+def _errors(truth: MuscleParams, z: dict, spreads: dict) -> dict:
+    """``spreads[name]*z[name]`` for each Table I-B parameter the truth has
+    (`z` values scalars, or arrays of one per plant)."""
+    return {
+        k: float(spreads.get(k, 0.0)) * np.asarray(z.get(k, 0.0))
+        for k in TABLE_I_B_SPREADS
+        if parameter_value(truth, k) is not None
     }
+
+
+def _perturbed(truth: MuscleParams, errors: dict, passive_pivot_deg):
     # A muscle's force does not rise with shortening velocity; h2 < 0 adds
     # negative damping and runs a light load away (MODEL.md, "Stability").
-    plant = perturb_plant(
+    return perturb_plant(
         truth,
         errors,
         dict.fromkeys(errors, True),
         bounds={"h2_s_per_deg": (0.0, math.inf)},
         passive_pivot_deg=passive_pivot_deg,
     )
+
+
+@eqx.filter_jit
+def _perturbed_batch(truth: MuscleParams, errors: dict, passive_pivot_deg):
+    """[`perturb_truth`][]'s plants for error arrays of shape `(P,)`, batched."""
+    return jax.vmap(lambda e: _perturbed(truth, e, passive_pivot_deg))(errors)
+
+
+def _check_plant(plant: MuscleParams) -> None:
     bad = plant_problems(plant)
     if bad:
         raise InputError(f"reproduce: the perturbation makes the plant invalid ({', '.join(bad)}); lower spread_scale or clip_sd")
-    return plant
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,7 +284,11 @@ def trial_grid(truth: MuscleParams, config: ReproduceConfig) -> TrialGrid:
         z = {k: rng.uniform(-1.0, 1.0, P) for k in TABLE_I_B_SPREADS}
     else:
         z = {k: np.clip(rng.standard_normal(P), -config.clip_sd, config.clip_sd) for k in TABLE_I_B_SPREADS}
-    plants = [perturb_truth(truth, {k: float(v[p]) for k, v in z.items()}, spreads, config.passive_pivot_deg) for p in range(P)]
+    # one compiled program for all P plants; NumPy leaves, so that taking them apart runs no JAX
+    batch = jax.tree.map(np.asarray, _perturbed_batch(truth, _errors(truth, z, spreads), config.passive_pivot_deg))
+    plants = [jax.tree.map(lambda x, p=p: x[p], batch) for p in range(P)]
+    for plant in plants:
+        _check_plant(plant)
     pert = np.repeat(np.arange(P), len(loads))
     li = np.tile(np.arange(len(loads)), P)
     C = np.array([loads[i][0] for i in li])
@@ -280,13 +305,16 @@ def trial_grid(truth: MuscleParams, config: ReproduceConfig) -> TrialGrid:
 
 
 def _stack(items):
-    return jax.tree.map(lambda *x: jnp.stack(x), *items)
+    """Stack NumPy-leaved pytrees (no JAX programs)."""
+    return jax.tree.map(lambda *x: np.stack(x), *items)
 
 
+@eqx.filter_jit
 def _loads(C, zeta, f_n, phi_nom) -> SecondOrderLoad:
     return jax.vmap(SecondOrderLoad.from_natural)(jnp.asarray(C), jnp.asarray(zeta), jnp.asarray(f_n), jnp.asarray(phi_nom))
 
 
+@eqx.filter_jit
 def model_loads(C, zeta, f_n, phi_nom, transform: str, T_sp_s: float) -> DiscreteLoad:
     """The loads as the controllers' model knows them: (C, zeta, f_n, phi_nom)
     discretised by `transform` (``"impulse"``, the paper's, or
@@ -347,8 +375,11 @@ def _build(kind: str, model: MuscleParams, loads: DiscreteLoad, refs, K, z1, z2)
     return jax.vmap(lambda ld, r, k, a, b: build_controller(kind, model, ld, r, K=k, zeros=(a, b)))(loads, refs, K, z1, z2)
 
 
-def build_controllers(models: dict[str, MuscleParams], grid: TrialGrid, refs, config: ReproduceConfig, T_sp_s: float):
-    """The four controllers for every trial, each kind one vmapped build.
+def build_controllers(
+    models: dict[str, MuscleParams], grid: TrialGrid, refs, config: ReproduceConfig, T_sp_s: float, threads: bool = True
+):
+    """The four controllers for every trial, each kind one vmapped build (the
+    compensators and the PID tuning in two threads when `threads`).
 
     **Arguments:** `models`: ``{"two_line": .., "dynamic": ..}`` (the fits);
     `grid`; `refs`: the references, shape `(T, N)`; the config (the model's
@@ -363,48 +394,67 @@ def build_controllers(models: dict[str, MuscleParams], grid: TrialGrid, refs, co
     uloads = model_loads(
         grid.C_deg_per_Nm[first], grid.zeta[first], grid.f_n_hz[first], grid.phi_nom_deg[first], config.model_transform, T_sp_s
     )
-    (z1, z2), t20, t10 = _tune_per_load(models["dynamic"], uloads)
     li = jnp.asarray(grid.load_index)
     tloads = jax.tree.map(lambda x: x[li], uloads)
-    z1t, z2t = z1[li], z2[li]
     dummy = jnp.zeros(grid.n_trials)
-    ctrls = {
-        "A": _build("compensator", models["two_line"], tloads, refs, dummy, dummy, dummy),
-        "B": _build("compensator", models["dynamic"], tloads, refs, dummy, dummy, dummy),
-        "C": _build("pid", models["dynamic"], tloads, refs, t20.K[li], z1t, z2t),
-        "D": _build("combined", models["dynamic"], tloads, refs, t10.K[li], z1t, z2t),
-    }
-    tuning = {
-        "z1": z1,
-        "z2": z2,
-        "K_pid": t20.K,
-        "overshoot_pid": t20.overshoot,
-        "reached_pid": t20.reached,
-        "K_combined": t10.K,
-        "overshoot_combined": t10.overshoot,
-        "reached_combined": t10.reached,
-    }
+
+    def compensators():
+        return {
+            name: _build("compensator", models[m], tloads, refs, dummy, dummy, dummy)
+            for name, m in (("A", "two_line"), ("B", "dynamic"))
+        }
+
+    def feedback():
+        (z1, z2), t20, t10 = _tune_per_load(models["dynamic"], uloads)
+        z1t, z2t = z1[li], z2[li]
+        ctrls = {
+            "C": _build("pid", models["dynamic"], tloads, refs, t20.K[li], z1t, z2t),
+            "D": _build("combined", models["dynamic"], tloads, refs, t10.K[li], z1t, z2t),
+        }
+        tuning = {
+            "z1": z1,
+            "z2": z2,
+            "K_pid": t20.K,
+            "overshoot_pid": t20.overshoot,
+            "reached_pid": t20.reached,
+            "K_combined": t10.K,
+            "overshoot_combined": t10.overshoot,
+            "reached_combined": t10.reached,
+        }
+        return ctrls, tuning
+
+    # compilation releases the GIL: the compensators compile on one core while the tuning compiles on the other
+    with ThreadPoolExecutor(max_workers=2 if threads else 1) as ex:
+        comp, fb = ex.submit(compensators), ex.submit(feedback)
+        ctrls_fb, tuning = fb.result()
+        ctrls = {**comp.result(), **ctrls_fb}
+    ctrls = {k: ctrls[k] for k in ("A", "B", "C", "D")}
     return ctrls, {k: np.asarray(v) for k, v in tuning.items()}
 
 
-def run_closed_loops(controllers: dict, grid: TrialGrid, refs, n_sub: int, threads: bool = True) -> dict[str, ClosedLoopTrial]:
-    """Every controller's trials, one vmapped batch per controller, on the
-    continuous plant (the batches in two threads: each compiles its own scan).
+@eqx.filter_jit
+def _closed_loops(controllers: tuple, plants, loads, refs, noise, n_sub: int):
+    """The trials of every controller in one scan: each controller batch as
+    `Scheduled` (one structure for all three kinds), concatenated, against
+    the trials' plants, loads, references and noise repeated per controller."""
+    n, T = len(controllers), refs.shape[0]
+    mixed = jax.tree.map(lambda *x: jnp.concatenate(x), *[jax.vmap(scheduled)(c, refs) for c in controllers])
+    rep = lambda tree: jax.tree.map(lambda x: jnp.concatenate([x] * n), tree)  # noqa: E731
+    out = batch_closed_loop(mixed, rep(plants), rep(loads), rep(refs), plant=ContinuousPlant(n_sub), noise_deg=rep(noise))
+    return [jax.tree.map(lambda x, i=i: x[i * T : (i + 1) * T], out) for i in range(n)]
+
+
+def run_closed_loops(controllers: dict, grid: TrialGrid, refs, n_sub: int) -> dict[str, ClosedLoopTrial]:
+    """Every controller's trials in one compiled, vmapped closed loop on the
+    continuous plant (the controllers as `control.Scheduled`, which gives
+    each kind's own numbers).
 
     **Returns:** name -> batched `ClosedLoopTrial` (leading axis T)."""
     plants = _stack([grid.plants[p] for p in grid.perturbation])
     loads = _loads(grid.C_deg_per_Nm, grid.zeta, grid.f_n_hz, grid.phi_nom_deg)
-    noise = jnp.asarray(grid.noise_deg)
-
-    def one(name):
-        out = batch_closed_loop(controllers[name], plants, loads, refs, plant=ContinuousPlant(n_sub), noise_deg=noise)
-        return jax.block_until_ready(out)
-
-    # A and B share one compiled scan (same controller structure): B goes last.
-    order = sorted(controllers, key=lambda k: k == "B")
-    with ThreadPoolExecutor(max_workers=2 if threads else 1) as ex:
-        futures = {name: ex.submit(one, name) for name in order}
-        return {name: futures[name].result() for name in controllers}
+    names = list(controllers)
+    out = _closed_loops(tuple(controllers[k] for k in names), plants, loads, refs, jnp.asarray(grid.noise_deg), n_sub)
+    return dict(zip(names, out, strict=True))
 
 
 def summarise(rms: dict[str, np.ndarray], alpha: float = ALPHA) -> tuple[dict, list[SignTest]]:
@@ -517,7 +567,9 @@ def run_reproduce(config: ReproduceConfig | None = None, progress: Progress | No
     )
     exc_t = excursion[grid.load_index]
     refs = jax.vmap(lambda r, e: paper_reference(r, T, config.N, e))(jnp.asarray(grid.rest_angle_deg), jnp.asarray(exc_t))
-    ctrls, tuning = st.run("build controllers (compensators, PID tuning)", build_controllers, models, grid, refs, config, T)
+    ctrls, tuning = st.run(
+        "build controllers (compensators, PID tuning)", build_controllers, models, grid, refs, config, T, config.threads
+    )
     trials = st.run(
         f"closed loops ({grid.n_trials} trials x {len(ctrls)} controllers, continuous plant n_sub {config.n_sub})",
         run_closed_loops,
@@ -525,7 +577,6 @@ def run_reproduce(config: ReproduceConfig | None = None, progress: Progress | No
         grid,
         refs,
         config.n_sub,
-        config.threads,
     )
     trials = {k: jax.tree.map(np.asarray, v) for k, v in trials.items()}
     rms = {k: np.asarray(v.rms_deg, dtype=float) for k, v in trials.items()}
