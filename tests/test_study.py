@@ -17,6 +17,7 @@ from diffmuscle import study
 from diffmuscle.bench.study import built_controller_arrays, numpy_closed_loop, numpy_inputs
 from diffmuscle.io import InputError
 from diffmuscle.plant import ContinuousPlant
+from diffmuscle.study import batch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -209,14 +210,14 @@ def test_resume_after_interrupt_loses_nothing(small, tmp_path):
 def test_no_retrace_across_chunks(small, monkeypatch):
     config, table, _ = small
     traces = []
-    impl = study._run_chunk_impl
+    impl = batch._run_chunk_impl
 
     def counting(*a):
         traces.append(1)  # runs only while tracing
         return impl(*a)
 
-    monkeypatch.setattr(study, "_run_chunk_impl", counting)
-    monkeypatch.setattr(study, "_RUN_CHUNK", None)
+    monkeypatch.setattr(batch, "_run_chunk_impl", counting)
+    monkeypatch.setattr(batch, "_RUN_CHUNK", None)
     one = dict(SMALL, controllers=[{"name": "comp", "kind": "compensator"}])
     c1 = study.parse_config(one, "<t>")
     study.run_study(c1, study.build_table(c1), None, chunk_rows=8, progress=False)  # 24 rows: 3 chunks

@@ -24,6 +24,7 @@ import pytest
 from diffmuscle import study
 from diffmuscle.cli import main
 from diffmuscle.io import InputError
+from diffmuscle.study import batch, checkpoint, lock
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -171,7 +172,7 @@ def test_bad_chunk_is_named_and_run_again(full, tmp_path, capsys, damage, why):
     assert "Traceback" not in err
     assert (res.n_run, res.n_resumed) == (3, table.n_rows - 3)
     np.testing.assert_array_equal(res.columns["rms_deg"], rms)
-    assert isinstance(study._read_chunk(bad, config.hash, table.n_rows), tuple)  # replaced by a good one
+    assert isinstance(checkpoint.read_chunk(bad, config.hash, table.n_rows), tuple)  # replaced by a good one
 
 
 def test_old_serial_chunk_is_ignored_with_a_warning(full, tmp_path, capsys):
@@ -211,7 +212,7 @@ def test_many_bad_chunks_are_counted_not_listed(tmp_path, capsys):
     capsys.readouterr()
     res = run(config, out, chunk_rows=2)
     lines = capsys.readouterr().err.splitlines()
-    assert len(lines) == study._MAX_NAMED + 1 and f"and {24 - study._MAX_NAMED} more unusable chunks" in lines[-1]
+    assert len(lines) == checkpoint._MAX_NAMED + 1 and f"and {24 - checkpoint._MAX_NAMED} more unusable chunks" in lines[-1]
     assert res.n_run == 48
 
 
@@ -232,7 +233,7 @@ def test_second_run_on_a_locked_folder_exits_2_and_touches_nothing(full, tmp_pat
     out = tmp_path / "d"
     assert _cli(tmp_path, TINY, out) == 0  # X's chunks and results
     before = snapshot(out)
-    held = study._acquire(out)  # X running: its lock, held by another open file
+    held = lock._acquire(out)  # X running: its lock, held by another open file
     try:
         y = dict(TINY, draws=5)
         assert _cli(tmp_path, y, out, "--restart") == 2
@@ -399,15 +400,15 @@ def test_diverged_rows_have_a_status_and_empty_cells(full, tmp_path, monkeypatch
     the larger load diverge here (inf for the compensator, nan for the PID),
     by a wrapper around the compiled closed loop."""
     config, table, rms = full
-    real = study._get_run_chunk()
+    real = batch._get_run_chunk()
 
     def diverging(ctrl_all, refs_all, truth, idx, X, *rest):
         r, lo, hi = real(ctrl_all, refs_all, truth, idx, X, *rest)
         big = np.asarray(X)[:, 0] == 300.0  # X's first column is C_deg_per_Nm
-        bad = np.inf if study._controller_gain(ctrl_all) is None else np.nan
+        bad = np.inf if study.controller_gain(ctrl_all) is None else np.nan
         return np.where(big, bad, np.asarray(r)), lo, hi
 
-    monkeypatch.setattr(study, "_RUN_CHUNK", diverging)
+    monkeypatch.setattr(batch, "_RUN_CHUNK", diverging)
     out = tmp_path / "d"
     res = run(config, out, write=True, plots=True)
     c = res.columns
@@ -436,6 +437,6 @@ def test_diverged_rows_have_a_status_and_empty_cells(full, tmp_path, monkeypatch
     assert "nan" not in text and "inf" not in text
     # a resume reads the diverged rows back from their chunks: the same files
     first = (out / "results.csv").read_bytes()
-    monkeypatch.setattr(study, "_RUN_CHUNK", None)
+    monkeypatch.setattr(batch, "_RUN_CHUNK", None)
     res2 = run(config, out, write=True, plots=False)
     assert res2.n_run == 0 and (out / "results.csv").read_bytes() == first

@@ -246,9 +246,9 @@ def built_controller_arrays(config, table, plant_obj, dtype) -> dict:
     """The study's built controllers as NumPy arrays, one row per table row:
     ``reference`` and ``u_ff`` (n, N) (u_ff 0 for PID), ``K, z1, z2`` (n,)
     (0 for the compensator)."""
-    from ..study import _get_truth, build_controllers
+    from ..study import build_controllers, truth_params
 
-    truth = _get_truth(config, dtype)
+    truth = truth_params(config, dtype)
     n = table.n_rows
     N = max(g.reference.N for g in table.groups)
     out = {"reference": np.zeros((n, N)), "u_ff": np.zeros((n, N)), "K": np.zeros(n), "z1": np.zeros(n), "z2": np.zeros(n)}

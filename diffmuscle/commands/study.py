@@ -26,7 +26,7 @@ from ..outputs import add_force
 def register(sub) -> None:
     p = sub.add_parser("study", help="a robustness study: batched closed-loop trials over loads, model errors and controllers")
     p.add_argument(
-        "config", help="study config JSON (schema: diffmuscle.study module docstring; example: examples/study_small.json)"
+        "config", help="study config JSON (schema: the diffmuscle.study.config docstring; example: examples/study_small.json)"
     )
     p.add_argument(
         "--out",
@@ -40,9 +40,13 @@ def register(sub) -> None:
     p.add_argument(
         "--distributed",
         action="store_true",
-        help="multi-host: call jax.distributed.initialize() first (its "
-        "coordinator, process count and id from the environment, as jax documents)",
+        help="several processes (hosts) on JAX's multi-controller runtime: the coordinator, process count and id "
+        "from the three flags below, else from the environment or the cluster (SLURM, ...), as jax documents; "
+        "start the same command in every process; process 0 writes the results",
     )
+    p.add_argument("--coordinator", metavar="HOST:PORT", help="with --distributed: the address of process 0")
+    p.add_argument("--num-processes", type=int, metavar="N", help="with --distributed: how many processes")
+    p.add_argument("--process-id", type=int, metavar="I", help="with --distributed: this process's id, 0 .. N-1")
     p.add_argument(
         "--cpu-devices",
         type=int,
@@ -62,14 +66,15 @@ def run(args) -> int:
 
     from ..io import InputError
     from ..outputs import claim_output
-    from ..study import build_table, format_summary, read_config, run_study
+    from ..study import build_table, format_summary, initialize_distributed, read_config, run_study, use_cpu_devices
 
+    explicit = [args.coordinator, args.num_processes, args.process_id]
+    if any(x is not None for x in explicit) and not args.distributed:
+        raise InputError("--coordinator, --num-processes and --process-id need --distributed")
     if args.cpu_devices:
-        from ..study import use_cpu_devices
-
         use_cpu_devices(args.cpu_devices)
     if args.distributed:
-        jax.distributed.initialize()
+        initialize_distributed(*explicit)
     if args.chunk_size is not None and args.chunk_size < 1:
         raise InputError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     if not (math.isfinite(args.max_memory_mb) and args.max_memory_mb > 0):  # NaN fails every comparison

@@ -1,0 +1,315 @@
+"""Running a study: the table's rows in chunks of a memory-bounded size, each
+chunk one jitted, vmapped closed loop sharded over every JAX device, its
+results written to the checkpoint folder as soon as it is done; a rerun
+resumes from the finished chunks.
+
+Memory is flat in the number of trials: a chunk's factor columns are
+generated from the config when it runs, and its results go to its chunk
+file (or, without a checkpoint folder, to a small array per chunk).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import math
+import os
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from ..plant import ContinuousPlant, DiscretePlant
+from .batch import _get_run_chunk, build_controllers, controller_gain, truth_params
+from .checkpoint import (
+    RESULT_KEYS,
+    STATE_FILE,
+    Segment,
+    chunk_dir,
+    chunk_path,
+    discard_study_files,
+    load_checkpoint,
+    remove_stale_temps,
+    write_chunk,
+    write_state,
+)
+from .config import ERROR_KEYS, LOAD_KEYS, MAX_TRIALS, StudyConfig, error_column
+from .devices import batch_mesh, gather, put_global
+from .lock import study_lock
+from .table import Table
+
+
+class _Progress:
+    """Progress on stderr, at most one line per `every_s` seconds (and the last)."""
+
+    def __init__(self, total: int, done: int, quiet: bool = False, every_s: float = 1.0):
+        self.total, self.done, self.quiet, self.every_s = total, done, quiet, every_s
+        self.t0 = time.perf_counter()
+        self.last = -math.inf
+        self.ran = 0
+
+    def update(self, n: int, label: str) -> None:
+        self.done += n
+        self.ran += n
+        now = time.perf_counter()
+        if self.quiet or (now - self.last < self.every_s and self.done < self.total):
+            return
+        self.last = now
+        dt = now - self.t0
+        rate = self.ran / dt if dt > 0 else float("nan")
+        eta = (self.total - self.done) / rate if rate > 0 else float("nan")
+        pct = 100.0 * self.done / max(self.total, 1)
+        print(
+            f"study: {self.done}/{self.total} trials ({pct:5.1f} %), {rate:,.0f} trials/s, eta {eta:,.0f} s  [{label}]",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+def chunk_rows_for_memory(N: int, n_sub: int, max_memory_mb: float, itemsize: int) -> int:
+    """How many trials fit in `max_memory_mb` of working memory.
+
+    The study runs the score-only closed loop (nothing stacked over time),
+    so per trial it holds the scanned inputs of shape `(N,)` (feedforward,
+    error reference, score reference, noise, gathered reference, sample
+    index) and a few dozen carry scalars; we count 16 arrays of N and a
+    factor 2 for XLA's temporaries. n_sub adds no memory (the substeps live
+    in the carry).
+    """
+    per_trial = 2 * (16 * N + 64) * itemsize
+    # no chunk needs more rows than a table has (and --max-memory-mb 1e308 overflows to inf)
+    return max(1, int(min(max_memory_mb * 2**20 / per_trial, MAX_TRIALS)))
+
+
+def plan_chunks(pending: np.ndarray, chunk_rows: int) -> list[np.ndarray]:
+    """Split the pending row indices of one group (sorted, shape ``(n,)``)
+    into chunks of at most `chunk_rows` consecutive rows: a run of pending
+    rows is cut where a finished row interrupts it, so every chunk is one
+    row range and its file name (`chunk_name`) says exactly which rows it
+    holds."""
+    pending = np.asarray(pending)
+    if pending.size == 0:
+        return []
+    cuts = np.nonzero(np.diff(pending) != 1)[0] + 1
+    runs = [(int(r[0]), int(r[-1]) + 1) for r in np.split(pending, cuts)]
+    return [np.arange(a, b) for a, b in _split(runs, chunk_rows)]
+
+
+def _pending_ranges(start: int, stop: int, done: list[Segment]) -> list[tuple[int, int]]:
+    """The row ranges of ``start:stop`` that no segment of `done` (sorted, disjoint) holds."""
+    out, row = [], start
+    for s in done:
+        if s.stop <= row or s.start >= stop:
+            continue
+        if s.start > row:
+            out.append((row, s.start))
+        row = max(row, s.stop)
+    if row < stop:
+        out.append((row, stop))
+    return out
+
+
+def _split(ranges: list[tuple[int, int]], chunk_rows: int) -> list[tuple[int, int]]:
+    return [(i, min(i + chunk_rows, b)) for a, b in ranges for i in range(a, b, chunk_rows)]
+
+
+@dataclasses.dataclass
+class StudyResult:
+    """What `run_study` returns: where the results are (`segments`, sorted
+    row ranges, in chunk files or in memory), the `table`, and the run's
+    counts and timing (s). `summary` is `write_results`'s summary when
+    `run_study` wrote the results (``write=True``), else None.
+
+    `columns` (read on demand; memory proportional to the number of
+    trials) is the table's columns plus ``status`` (``ok``, or ``diverged``
+    where the closed loop gave a non-finite rms), ``rms_deg`` (deg; NaN
+    where diverged), ``n_saturated_low``, ``n_saturated_high`` and ``K``
+    (the controller gain; NaN where it does not apply: a compensator)."""
+
+    table: Table
+    segments: list[Segment]
+    n_run: int
+    n_resumed: int
+    seconds: float
+    summary: dict | None = None
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The result columns, in order."""
+        return (*self.table.names, "status", *RESULT_KEYS)
+
+    def blocks(self, names: tuple[str, ...] | None = None) -> Iterator[tuple[int, int, dict[str, np.ndarray]]]:
+        """``(start, stop, columns)`` of each finished segment in row order:
+        the result columns `names` (default all) of rows ``start:stop``."""
+        names = self.names if names is None else names
+        tnames = tuple(k for k in names if k in self.table.names)
+        for seg in self.segments:
+            cols = self.table.rows(seg.start, seg.stop, tnames) if tnames else {}
+            if any(k not in tnames for k in names):
+                cols.update(result_columns(seg.read()))
+            yield seg.start, seg.stop, {k: cols[k] for k in names}
+
+    @functools.cached_property
+    def columns(self) -> dict[str, np.ndarray]:
+        parts = [c for _, _, c in self.blocks()]
+        return {k: np.concatenate([p[k] for p in parts]) for k in self.names}
+
+
+def result_columns(values: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A chunk's result columns from its raw values: ``status`` and ``rms_deg``
+    (NaN where the closed loop diverged) and the other `RESULT_KEYS`."""
+    finite = np.isfinite(values["rms_deg"])
+    out = {"status": np.where(finite, "ok", "diverged")}
+    # a diverged trial's rms is missing, not a number: NaN here, an empty cell in the CSV
+    out["rms_deg"] = np.where(finite, values["rms_deg"], np.nan).astype(np.float64)
+    out["n_saturated_low"] = np.asarray(values["n_saturated_low"], np.int64)
+    out["n_saturated_high"] = np.asarray(values["n_saturated_high"], np.int64)
+    out["K"] = np.asarray(values["K"], np.float64)
+    return out
+
+
+def run_study(
+    config: StudyConfig,
+    table: Table,
+    out_dir: str | os.PathLike | None = None,
+    *,
+    chunk_rows: int | None = None,
+    max_memory_mb: float = 1024.0,
+    restart: bool = False,
+    progress: bool = True,
+    stop_after_chunks: int | None = None,
+    write: bool = False,
+    plots: bool = True,
+) -> StudyResult:
+    """Run every row of `table`.
+
+    **Arguments:**
+    - `config`, `table`: from `parse_config` / `build_table`.
+    - `out_dir`: checkpoint folder (``chunks/``, ``study_state.json``; see
+      `diffmuscle.study.checkpoint`); None runs without checkpoints, keeping
+      each chunk's results in memory. The folder is locked (`study_lock`)
+      for the whole run; in a multi-process run only process 0 writes.
+    - `chunk_rows`: trials per chunk; default from `max_memory_mb` (MiB).
+      Rounded up to a multiple of the device count.
+    - `restart`: discard a checkpoint (of this or another config): delete
+      the chunks and results a study wrote there, nothing else.
+    - `stop_after_chunks`: stop after this many chunks (tests of resume).
+    - `write`, `plots`: also `write_results` to `out_dir` (with figures if
+      `plots`) before the folder's lock is released; the summary is then in
+      ``result.summary``.
+
+    **Returns:** a [`StudyResult`][].
+
+    x64 must already be set as wanted (``config.float32`` means off).
+    """
+    from .output import write_results
+
+    if out_dir is None:
+        return _run_study(config, table, None, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks)
+    out = Path(out_dir)
+    writer = jax.process_index() == 0
+    with study_lock(out) if writer else contextlib.nullcontext():
+        result = _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks)
+        if write and writer:
+            result.summary = write_results(out, config, result, plots=plots)
+    return result
+
+
+def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks) -> StudyResult:
+    """`run_study`'s work, with `out` (a Path or None) already locked."""
+    t0 = time.perf_counter()
+    dtype = jnp.float32 if config.float32 else jnp.float64
+    if not config.float32 and not jax.config.jax_enable_x64:
+        raise RuntimeError("run_study: float64 study needs jax_enable_x64 (or set float32 in the config)")
+    truth = truth_params(config, dtype)
+    n_rows = table.n_rows
+    writer = jax.process_index() == 0
+    done: list[Segment] = []
+    if out is not None:
+        done = load_checkpoint(out, config, n_rows, restart, writer)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            # every process must read the same finished rows (they run the same
+            # chunks, collectively) before process 0 writes anything new
+            multihost_utils.sync_global_devices("diffmuscle study: checkpoint read")
+        if writer:
+            remove_stale_temps(out)
+            if restart and (out / STATE_FILE).exists():
+                discard_study_files(out)
+            chunk_dir(out).mkdir(parents=True, exist_ok=True)
+            write_state(out, config, n_rows)
+    n_resumed = sum(s.stop - s.start for s in done)
+    mesh = batch_mesh()
+    n_dev = mesh.devices.size
+    row_sh = NamedSharding(mesh, PartitionSpec("batch"))
+    rep_sh = NamedSharding(mesh, PartitionSpec())
+    mat_sh = NamedSharding(mesh, PartitionSpec("batch", None))
+    absolute = {k: (f.absolute or ERROR_KEYS[k][0] == "absolute") for k, f in config.errors.items()}
+    err_names = list(config.errors)
+    names = tuple(LOAD_KEYS) + tuple(err_names) + ("noise_deg",)
+    x_cols = tuple(LOAD_KEYS) + tuple(error_column(k) for k in err_names) + ("noise_deg",)
+    model_cols = ("model_velocity", "model_transform", *LOAD_KEYS)
+    has_noise = config.noise.bounds()[1] > 0
+    per_chunk_models = any(config.loads[k].is_random for k in LOAD_KEYS)
+    prog = _Progress(n_rows, n_resumed, quiet=not progress)
+    run_chunk = _get_run_chunk()
+    new: list[Segment] = []
+    itemsize = 4 if config.float32 else 8
+    for g in table.groups:
+        pending = _pending_ranges(g.start, g.stop, done)
+        if not pending:
+            continue
+        plant = ContinuousPlant(g.n_sub) if g.plant == "continuous" else DiscretePlant()
+        if not per_chunk_models:
+            # grid loads: the group's models are its grid of model factors, built once
+            mcols, model_of = table.models(g)
+            built = _device_controllers(truth, g, mcols, plant, dtype, rep_sh)
+        rows_per_chunk = chunk_rows or chunk_rows_for_memory(g.reference.N, g.n_sub, max_memory_mb, itemsize)
+        size = min(rows_per_chunk, sum(b - a for a, b in pending))
+        size = -(-size // n_dev) * n_dev
+        for a, b in _split(pending, size):
+            n = b - a
+            cols = table.rows(a, b, (*x_cols, "seed", "draw", *model_cols))
+            if per_chunk_models:
+                ctrl_all, refs_all, Kvals, of_row = _device_controllers(truth, g, cols, plant, dtype, rep_sh)
+            else:
+                ctrl_all, refs_all, Kvals, of_model = built
+                of_row = of_model[model_of(a, b)]
+            pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])  # one shape per group: no retrace
+            X = np.stack([cols[k][pad] for k in x_cols], axis=1)
+            X = put_global(np.asarray(X, dtype), mat_sh)
+            sd = np.stack([cols["seed"][pad], cols["draw"][pad]], axis=1).astype(np.uint32)
+            sd = put_global(sd, mat_sh)
+            idx = put_global(of_row[pad].astype(np.int32), row_sh)
+            rms, lo, hi = run_chunk(ctrl_all, refs_all, truth, idx, X, names, sd, plant, absolute, has_noise)
+            rms, lo, hi = gather(rms)[:n], gather(lo)[:n], gather(hi)[:n]
+            K = Kvals[of_row] if Kvals is not None else np.full(n, np.nan)
+            values = {"rms_deg": rms, "n_saturated_low": lo, "n_saturated_high": hi, "K": K}
+            if out is not None:
+                # (another process's segment names the file process 0 writes)
+                path = write_chunk(out, config, n_rows, np.arange(a, b), values) if writer else chunk_path(out, a, b)
+                new.append(Segment(a, b, path, a))
+            else:
+                new.append(Segment(a, b, values=values, first=a))
+            prog.update(n, f"{g.controller.name}/{g.reference.name}/{g.plant}{g.n_sub or ''}")
+            if stop_after_chunks is not None and len(new) >= stop_after_chunks:
+                raise KeyboardInterrupt(f"stopped after {len(new)} chunks")
+    segments = sorted(done + new, key=lambda s: s.start)
+    return StudyResult(table, segments, n_rows - n_resumed, n_resumed, time.perf_counter() - t0)
+
+
+def _device_controllers(truth, g, cols, plant, dtype, sharding):
+    """`build_controllers` for the rows of `cols`, the controllers and
+    references replicated on every device, and their gains K on the host
+    (None for a compensator)."""
+    ctrl_all, refs_all, of_row = build_controllers(truth, g, cols, plant, dtype)
+    K = controller_gain(ctrl_all)
+    K = None if K is None else np.asarray(K)
+    return jax.device_put(ctrl_all, sharding), jax.device_put(refs_all, sharding), K, of_row
