@@ -1,7 +1,9 @@
 """`diffmuscle bench study`: a million closed-loop trials of 150 steps (the
 paper's four controllers A-D x 250,000 plant/load draws) through the study
-machinery, beside a vectorised NumPy closed loop on a subsample, run in the
-same process.
+machinery, beside a vectorised NumPy closed loop on a subsample, both run
+in one fresh child process, whose peak RSS (``ru_maxrss``) is the study's
+own: its chunks are streamed to a temporary folder and summarised from
+there, as `diffmuscle study` does.
 
 A: compensator from a two_line model (built from the truth's h1, h2, h3),
 B: compensator from the dynamic model, C: PID, D: B + PID; each built ONCE
@@ -12,20 +14,28 @@ float32 by default (the study's fast path; ``--float64`` to compare).
 
 Figures (``--json``): trials, seconds (steady state, compiled), trials/s,
 ns per trial-step, the warm-up (compile + one chunk per controller), the
-NumPy baseline's trials/s on its subsample and the speed-up, and the
-largest |rms difference| between the two on the shared subsample.
+NumPy baseline's trials/s on its subsample and the speed-up, the largest
+|rms difference| between the two on the shared subsample, and the peak RSS
+(MB) after the warm-up and at the end of the study (before the baseline).
 """
 
 from __future__ import annotations
 
+import json
+import resource
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
 NOMINAL_LOAD = {"C_deg_per_Nm": 200.0, "zeta": 1.0, "f_n_hz": 2.0, "phi_nom_deg": 85.0}
 CPU_CHUNK_PER_DEVICE = 4096
 GOALS_S = {"discrete": 2.5, "continuous": 15.0}
+DRAWS_PER_SEED = 250_000
+RSS_GOAL_MB = 1536.0  # 1e7 trials under 1.5 GB
 
 
 def add_arguments(p) -> None:
@@ -47,12 +57,15 @@ def add_arguments(p) -> None:
 
 
 def bench_config_dict(plant: str, n_sub: int, draws: int, float32: bool) -> dict:
-    """The benchmark as a study config (see `diffmuscle.study`)."""
+    """The benchmark as a study config (see `diffmuscle.study`): `draws`
+    plant/load draws per controller, over as many seeds of at most
+    `DRAWS_PER_SEED` draws as that takes (a 1e7-trial study)."""
+    n_seeds = -(-draws // DRAWS_PER_SEED)
     return {
         "model": "cat_soleus_default",
         "float32": float32,
-        "seeds": [0],
-        "draws": draws,
+        "seeds": list(range(n_seeds)),
+        "draws": -(-draws // n_seeds),
         "loads": dict(NOMINAL_LOAD),
         "errors": {
             "a": {"uniform": [-0.2, 0.2]},
@@ -191,9 +204,9 @@ def numpy_closed_loop(
 def numpy_inputs(config, table, rows: np.ndarray, ctrl_rows: dict) -> tuple[dict, dict, dict, np.ndarray]:
     """The NumPy baseline's inputs for table `rows`: plant and load errors
     applied in NumPy from the config, and the controllers from `ctrl_rows`
-    (per table row, from `built_controller_arrays`)."""
+    (one row per row of `rows`, from `built_controller_arrays`)."""
     m = config.model_dict
-    cols = {k: v[rows] for k, v in table.columns.items()}
+    cols = table.take(rows)
     n = rows.size
 
     def err(key):
@@ -225,16 +238,16 @@ def numpy_inputs(config, table, rows: np.ndarray, ctrl_rows: dict) -> tuple[dict
     w = 2 * np.pi * fn
     load = {"I": 1 / (C * w * w), "Bd": 2 * zeta / (C * w), "C": C, "phi_nom": cols["phi_nom_deg"] + err("load_phi_nom_deg")}
     kind = cols["controller_kind"]
-    ref = ctrl_rows["reference"][rows]
-    u_ff = ctrl_rows["u_ff"][rows]
+    ref = ctrl_rows["reference"]
+    u_ff = ctrl_rows["u_ff"]
     delayed = np.concatenate([ref[:, :1], ref[:, :1], ref[:, :-2]], axis=1)
     comb = (kind == "combined")[:, None]
     c = {
         "c": np.where((kind == "compensator")[:, None], u_ff, np.where(comb, np.clip(u_ff, 0, 1), 0.0)),
         "r_e": np.where(comb, delayed, ref),
-        "K": ctrl_rows["K"][rows],
-        "z1": ctrl_rows["z1"][rows],
-        "z2": ctrl_rows["z2"][rows],
+        "K": ctrl_rows["K"],
+        "z1": ctrl_rows["z1"],
+        "z2": ctrl_rows["z2"],
         "feedback": kind != "compensator",
         "rc_pw": plant["rc_pw"],
         "rc_u": plant["rc_u"],
@@ -242,26 +255,29 @@ def numpy_inputs(config, table, rows: np.ndarray, ctrl_rows: dict) -> tuple[dict
     return plant, load, c, ref
 
 
-def built_controller_arrays(config, table, plant_obj, dtype) -> dict:
-    """The study's built controllers as NumPy arrays, one row per table row:
-    ``reference`` and ``u_ff`` (n, N) (u_ff 0 for PID), ``K, z1, z2`` (n,)
-    (0 for the compensator)."""
+def built_controller_arrays(config, table, plant_obj, dtype, rows: np.ndarray | None = None) -> dict:
+    """The study's built controllers as NumPy arrays, one row per table row
+    of `rows` (default all): ``reference`` and ``u_ff`` (n, N) (u_ff 0 for
+    PID), ``K, z1, z2`` (n,) (0 for the compensator)."""
     from ..study import build_controllers, truth_params
 
     truth = truth_params(config, dtype)
-    n = table.n_rows
+    rows = np.arange(table.n_rows) if rows is None else np.asarray(rows)
+    n = rows.size
     N = max(g.reference.N for g in table.groups)
     out = {"reference": np.zeros((n, N)), "u_ff": np.zeros((n, N)), "K": np.zeros(n), "z1": np.zeros(n), "z2": np.zeros(n)}
     for g in table.groups:
-        gcols = {k: v[g.start : g.stop] for k, v in table.columns.items()}
+        sel = np.nonzero((rows >= g.start) & (rows < g.stop))[0]
+        if sel.size == 0:
+            continue
+        gcols = table.take(rows[sel])
         ctrl, refs, of_row = build_controllers(truth, g, gcols, plant_obj, dtype)
-        sl = slice(g.start, g.stop)
-        out["reference"][sl] = np.asarray(refs, float)[of_row]
+        out["reference"][sel] = np.asarray(refs, float)[of_row]
         if hasattr(ctrl, "u_ff"):
-            out["u_ff"][sl] = np.asarray(ctrl.u_ff, float)[of_row]
+            out["u_ff"][sel] = np.asarray(ctrl.u_ff, float)[of_row]
         if hasattr(ctrl, "gains"):
             for k in ("K", "z1", "z2"):
-                out[k][sl] = np.broadcast_to(np.asarray(getattr(ctrl.gains, k), float), (of_row.max() + 1,))[of_row]
+                out[k][sel] = np.broadcast_to(np.asarray(getattr(ctrl.gains, k), float), (of_row.max() + 1,))[of_row]
     return out
 
 
@@ -269,62 +285,101 @@ def built_controller_arrays(config, table, plant_obj, dtype) -> dict:
 
 
 def run(args) -> dict:
+    """The benchmark in a fresh Python process (`_bench`), so that the peak
+    RSS it reports is the study's own; returns its figures."""
+    spec = {k: getattr(args, k) for k in ("plant", "n_sub", "n_trials", "numpy_trials", "max_memory_mb", "chunk_size")}
+    spec.update(float32=not args.float64, cpu_devices=args.cpu_devices)
+    with tempfile.TemporaryDirectory(prefix="diffmuscle-bench-study-") as tmp:
+        (Path(tmp) / "spec.json").write_text(json.dumps(spec))
+        subprocess.run([sys.executable, "-m", "diffmuscle.bench.study", tmp], check=True)
+        figures = json.loads((Path(tmp) / "figures.json").read_text())
+    print(
+        f"bench study: {figures['trials']} trials in {figures['seconds']:.2f} s ({figures['trials_per_s']:,.0f} trials/s, "
+        f"{figures['ns_per_trial_step']:.1f} ns per trial-step; warm-up {figures['warmup_seconds']:.1f} s); peak RSS "
+        f"{figures['peak_rss_mb']:.0f} MB ({figures['rss_after_warmup_mb']:.0f} MB after the warm-up); numpy "
+        f"{figures['numpy_trials_per_s']:,.0f} trials/s ({figures['numpy_ns_per_trial_step']:.0f} ns per trial-step): "
+        f"x{figures['speedup_vs_numpy']:.1f}; goal {figures['goal_seconds_per_million']} s per million: "
+        f"{'met' if figures['goal_met'] else 'NOT met'} ({figures['seconds_per_million']:.2f} s); "
+        f"max |rms jax - numpy| {figures['max_abs_rms_diff_deg']}",
+        file=sys.stderr,
+    )
+    return figures
+
+
+def _bench(folder: str) -> None:
+    """The benchmark proper, in the child process of `run`: reads
+    ``folder/spec.json``, streams the study's chunks to ``folder/out``,
+    writes ``folder/figures.json``."""
     import jax
 
     from ..plant import ContinuousPlant, DiscretePlant
-    from ..study import build_table, chunk_rows_for_memory, parse_config, run_study, use_cpu_devices
+    from ..study import build_table, chunk_rows_for_memory, parse_config, run_study, summarise_blocks, use_cpu_devices
 
-    use_cpu_devices(args.cpu_devices)
-    float32 = not args.float64
+    folder = Path(folder)
+    spec = json.loads((folder / "spec.json").read_text())
+    use_cpu_devices(spec["cpu_devices"])
+    float32 = spec["float32"]
     jax.config.update("jax_enable_x64", not float32)
     import jax.numpy as jnp
 
     dtype = jnp.float32 if float32 else jnp.float64
-    draws = max(1, args.n_trials // 4)
-    cfg_d = bench_config_dict(args.plant, args.n_sub, draws, float32)
+    plant_kind, n_sub = spec["plant"], spec["n_sub"]
+    cfg_d = bench_config_dict(plant_kind, n_sub, max(1, spec["n_trials"] // 4), float32)
     config = parse_config(cfg_d, "<bench study>")
     table = build_table(config)
     n = table.n_rows
     N = config.references[0].N
     # small chunks stay in cache (measured fastest on CPU, see the report); the memory bound caps them
-    chunk = args.chunk_size or min(
-        CPU_CHUNK_PER_DEVICE * jax.device_count(), chunk_rows_for_memory(N, args.n_sub, args.max_memory_mb, 4 if float32 else 8)
+    chunk = spec["chunk_size"] or min(
+        CPU_CHUNK_PER_DEVICE * jax.device_count(),
+        chunk_rows_for_memory(N, n_sub, spec["max_memory_mb"], 4 if float32 else 8),
     )
-    chunk = min(chunk, draws)
+    chunk = min(chunk, cfg_d["draws"])
     print(
-        f"bench study: {n} trials x {N} steps, {args.plant} plant, {'float32' if float32 else 'float64'}, "
+        f"bench study: {n} trials x {N} steps, {plant_kind} plant, {'float32' if float32 else 'float64'}, "
         f"chunks of {chunk}, {jax.device_count()} device(s)",
         file=sys.stderr,
     )
 
     # warm-up: one chunk per controller compiles every closed loop with the main run's shapes
-    warm_cfg = parse_config(dict(cfg_d, draws=chunk), "<bench warm-up>")
+    warm_cfg = parse_config(dict(cfg_d, seeds=[0], draws=chunk), "<bench warm-up>")
     t0 = time.perf_counter()
     run_study(warm_cfg, build_table(warm_cfg), None, chunk_rows=chunk, progress=False)
     warm_s = time.perf_counter() - t0
+    rss_warm = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
     t0 = time.perf_counter()
-    res = run_study(config, table, None, chunk_rows=chunk, progress=True)
+    res = run_study(config, table, folder / "out", chunk_rows=chunk, progress=True)
     run_s = time.perf_counter() - t0
-    rms = res.columns["rms_deg"]
+
+    def blocks():
+        for _, _, cols in res.blocks(("controller", "rms_deg")):
+            yield (str(cols["controller"][0]),), cols["rms_deg"]
+
+    t0 = time.perf_counter()
+    summary = summarise_blocks(blocks)
+    summary_s = time.perf_counter() - t0
+    peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the study's peak, before the baseline
 
     # the NumPy baseline on a subsample of the same rows
-    n_np = args.numpy_trials or (20_000 if args.plant == "discrete" else 2_000)
-    n_np = min(n_np, n)
-    rng = np.random.default_rng(1)
-    rows = np.sort(rng.choice(n, n_np, replace=False))
-    plant_obj = ContinuousPlant(args.n_sub) if args.plant == "continuous" else DiscretePlant()
-    ctrl_rows = built_controller_arrays(config, table, plant_obj, dtype)
+    n_np = min(spec["numpy_trials"] or (20_000 if plant_kind == "discrete" else 2_000), n)
+    rows = np.sort(np.random.default_rng(1).choice(n, n_np, replace=False))
+    rms = np.empty(n_np)
+    for a, b, cols in res.blocks(("rms_deg",)):
+        m = (rows >= a) & (rows < b)
+        rms[m] = cols["rms_deg"][rows[m] - a]
+    plant_obj = ContinuousPlant(n_sub) if plant_kind == "continuous" else DiscretePlant()
+    ctrl_rows = built_controller_arrays(config, table, plant_obj, dtype, rows)
     plant, load, ctrl, ref = numpy_inputs(config, table, rows, ctrl_rows)
     t0 = time.perf_counter()
-    rms_np = numpy_closed_loop(plant, load, ctrl, ref, np.zeros_like(ref), kind=args.plant, n_sub=args.n_sub)
+    rms_np = numpy_closed_loop(plant, load, ctrl, ref, np.zeros_like(ref), kind=plant_kind, n_sub=n_sub)
     np_s = time.perf_counter() - t0
 
     steps = n * N
-    both = np.isfinite(rms[rows]) & np.isfinite(rms_np)
+    both = np.isfinite(rms) & np.isfinite(rms_np)
     figures = {
-        "plant": args.plant,
-        "n_sub": args.n_sub if args.plant == "continuous" else None,
+        "plant": plant_kind,
+        "n_sub": n_sub if plant_kind == "continuous" else None,
         "dtype": "float32" if float32 else "float64",
         "devices": jax.device_count(),
         "trials": n,
@@ -334,26 +389,26 @@ def run(args) -> dict:
         "trials_per_s": n / run_s,
         "ns_per_trial_step": 1e9 * run_s / steps,
         "warmup_seconds": warm_s,
+        "summary_seconds": summary_s,
+        "peak_rss_mb": peak_rss,
+        "rss_after_warmup_mb": rss_warm,
+        "chunk_files_mb": sum(f.stat().st_size for f in (folder / "out" / "chunks").iterdir()) / 2**20,
         "numpy_trials": n_np,
         "numpy_seconds": np_s,
         "numpy_trials_per_s": n_np / np_s,
         "numpy_ns_per_trial_step": 1e9 * np_s / (n_np * N),
         "speedup_vs_numpy": (n / run_s) / (n_np / np_s),
         "numpy_seconds_for_all_trials": np_s * n / n_np,
-        "max_abs_rms_diff_deg": float(np.max(np.abs(rms[rows][both] - rms_np[both]))) if both.any() else None,
-        "non_finite_trials": int(np.sum(~np.isfinite(rms))),
-        "goal_seconds_per_million": GOALS_S[args.plant],
+        "max_abs_rms_diff_deg": float(np.max(np.abs(rms[both] - rms_np[both]))) if both.any() else None,
+        "non_finite_trials": int(sum(e["n_diverged"] for e in summary)),
+        "goal_seconds_per_million": GOALS_S[plant_kind],
         "seconds_per_million": run_s * 1e6 / n,
-        "goal_met": bool(run_s * 1e6 / n < GOALS_S[args.plant]),
-        "mean_rms_deg": {c: float(np.nanmean(rms[res.columns["controller"] == c])) for c in ("A", "B", "C", "D")},
+        "goal_met": bool(run_s * 1e6 / n < GOALS_S[plant_kind]),
+        "rss_goal_mb": RSS_GOAL_MB,
+        "mean_rms_deg": {e["controller"]: e["mean_deg"] for e in summary},
     }
-    print(
-        f"bench study: {n} trials in {run_s:.2f} s ({figures['trials_per_s']:,.0f} trials/s, "
-        f"{figures['ns_per_trial_step']:.1f} ns per trial-step; warm-up {warm_s:.1f} s); numpy "
-        f"{figures['numpy_trials_per_s']:,.0f} trials/s ({figures['numpy_ns_per_trial_step']:.0f} ns per trial-step): "
-        f"x{figures['speedup_vs_numpy']:.1f}; goal {GOALS_S[args.plant]} s per million: "
-        f"{'met' if figures['goal_met'] else 'NOT met'} ({figures['seconds_per_million']:.2f} s); "
-        f"max |rms jax - numpy| {figures['max_abs_rms_diff_deg']}",
-        file=sys.stderr,
-    )
-    return figures
+    (folder / "figures.json").write_text(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    _bench(sys.argv[1])

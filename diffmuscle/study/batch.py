@@ -102,9 +102,12 @@ def _get_build():
     return _BUILD
 
 
-def build_controllers(truth, group: Group, cols: dict[str, np.ndarray], plant, dtype):
+def build_controllers(truth, group: Group, cols: dict[str, np.ndarray], plant, dtype, pad_to: int | None = None):
     """Build the group's controllers once per distinct model (model velocity
-    kind, model transform, load) and map each row to its controller.
+    kind, model transform, load) of the rows of `cols` and map each row to
+    its controller. `pad_to`: build batches of this many models (the last
+    repeated), so that chunks of one group, whatever their count of
+    distinct models, compile one build.
 
     **Returns:** ``(controllers, references (n_models, N), index (rows,))``.
     """
@@ -131,10 +134,13 @@ def build_controllers(truth, group: Group, cols: dict[str, np.ndarray], plant, d
                 continue
             models, first_in_sel = np.unique(inverse[sel], return_index=True)
             first = sel[first_in_sel]
+            m = first.size
+            if pad_to is not None and m < pad_to:
+                first = np.concatenate([first, np.full(pad_to - m, first[-1])])
             args = [jnp.asarray(cols[k][first], dtype) for k in LOAD_KEYS]
             c, r = build(truth, *args, group.controller.kind, str(mv), str(mt), group.reference, plant, K, overshoot)
-            ctrls.append(c)
-            refs.append(r)
+            ctrls.append(jax.tree.map(lambda x, m=m: x[:m], c) if first.size > m else c)
+            refs.append(r[:m])
             order.append(models)
     order = np.concatenate(order)
     ctrl_all = jax.tree.map(lambda *xs: jnp.concatenate(xs), *ctrls) if len(ctrls) > 1 else ctrls[0]

@@ -32,7 +32,6 @@ from .checkpoint import (
     STATE_FILE,
     Segment,
     chunk_dir,
-    chunk_path,
     discard_study_files,
     load_checkpoint,
     remove_stale_temps,
@@ -232,13 +231,11 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
     writer = jax.process_index() == 0
     done: list[Segment] = []
     if out is not None:
-        done = load_checkpoint(out, config, n_rows, restart, writer)
+        # process 0 reads (and cleans) the checkpoint; the others take its finished rows
+        # (they run the same chunks, collectively, whether or not they see its folder)
+        done = load_checkpoint(out, config, n_rows, restart, writer) if writer else []
         if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
-
-            # every process must read the same finished rows (they run the same
-            # chunks, collectively) before process 0 writes anything new
-            multihost_utils.sync_global_devices("diffmuscle study: checkpoint read")
+            done = _share_segments(done)
         if writer:
             remove_stale_temps(out)
             if restart and (out / STATE_FILE).exists():
@@ -278,7 +275,7 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
             n = b - a
             cols = table.rows(a, b, (*x_cols, "seed", "draw", *model_cols))
             if per_chunk_models:
-                ctrl_all, refs_all, Kvals, of_row = _device_controllers(truth, g, cols, plant, dtype, rep_sh)
+                ctrl_all, refs_all, Kvals, of_row = _device_controllers(truth, g, cols, plant, dtype, rep_sh, size)
             else:
                 ctrl_all, refs_all, Kvals, of_model = built
                 of_row = of_model[model_of(a, b)]
@@ -293,9 +290,9 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
             K = Kvals[of_row] if Kvals is not None else np.full(n, np.nan)
             values = {"rms_deg": rms, "n_saturated_low": lo, "n_saturated_high": hi, "K": K}
             if out is not None:
-                # (another process's segment names the file process 0 writes)
-                path = write_chunk(out, config, n_rows, np.arange(a, b), values) if writer else chunk_path(out, a, b)
-                new.append(Segment(a, b, path, a))
+                new.append(
+                    Segment(a, b, write_chunk(out, config, n_rows, np.arange(a, b), values), a) if writer else Segment(a, b)
+                )
             else:
                 new.append(Segment(a, b, values=values, first=a))
             prog.update(n, f"{g.controller.name}/{g.reference.name}/{g.plant}{g.n_sub or ''}")
@@ -305,11 +302,31 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
     return StudyResult(table, segments, n_rows - n_resumed, n_resumed, time.perf_counter() - t0)
 
 
-def _device_controllers(truth, g, cols, plant, dtype, sharding):
-    """`build_controllers` for the rows of `cols`, the controllers and
+def _share_segments(done: list[Segment]) -> list[Segment]:
+    """Process 0's finished row ranges, in every process (the others' segments
+    name no file: only process 0 reads or writes results)."""
+    from jax.experimental import multihost_utils
+
+    ranges = np.asarray([(s.start, s.stop) for s in done], np.int64).reshape(-1, 2)
+    k = int(multihost_utils.broadcast_one_to_all(np.asarray(ranges.shape[0], np.int64)))
+    if k == 0:
+        return []
+    mine = ranges if jax.process_index() == 0 else np.zeros((k, 2), np.int64)
+    ranges = np.asarray(multihost_utils.broadcast_one_to_all(mine))
+    return done if jax.process_index() == 0 else [Segment(int(a), int(b)) for a, b in ranges]
+
+
+def _device_controllers(truth, g, cols, plant, dtype, sharding, pad_to=None):
+    """`build_controllers` for the rows of `cols` (in batches of `pad_to`
+    models, and as many controllers, if given), the controllers and
     references replicated on every device, and their gains K on the host
     (None for a compensator)."""
-    ctrl_all, refs_all, of_row = build_controllers(truth, g, cols, plant, dtype)
+    ctrl_all, refs_all, of_row = build_controllers(truth, g, cols, plant, dtype, pad_to)
+    n_models = refs_all.shape[0]
+    if pad_to is not None and n_models < pad_to:
+        # a chunk's count of distinct models varies: one shape for the compiled chunk
+        fill = np.concatenate([np.arange(n_models), np.full(pad_to - n_models, n_models - 1)])
+        ctrl_all, refs_all = jax.tree.map(lambda x: x[fill], (ctrl_all, refs_all))
     K = controller_gain(ctrl_all)
     K = None if K is None else np.asarray(K)
     return jax.device_put(ctrl_all, sharding), jax.device_put(refs_all, sharding), K, of_row

@@ -80,12 +80,19 @@ class Table:
         for g in self.groups:
             a, b = max(start, g.start), min(stop, g.stop)
             if a < b:
-                parts.append(self._group_rows(g, a, b, names))
+                parts.append(self._group_rows(g, np.arange(a, b), names))
         if len(parts) == 1:
             return parts[0]
         if not parts:
             return {k: np.empty(0, self.dtype(k)) for k in names}
         return {k: np.concatenate([p[k] for p in parts]) for k in names}
+
+    def take(self, rows: np.ndarray, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Columns `names` (default all) of the given rows (sorted, shape ``(n,)``)."""
+        names = self.names if names is None else names
+        rows = np.asarray(rows, np.int64)
+        parts = [self._group_rows(g, rows[(rows >= g.start) & (rows < g.stop)], names) for g in self.groups]
+        return {k: np.concatenate([p[k] for p in parts]) if parts else np.empty(0, self.dtype(k)) for k in names}
 
     @functools.cached_property
     def columns(self) -> dict[str, np.ndarray]:
@@ -117,13 +124,13 @@ class Table:
         axes += [(f.name, np.array(f.grid)) for f in self._grid if not f.is_random]
         return axes + [("seed", np.array(self.config.seeds)), ("draw", np.arange(self.config.draws))]
 
-    def _group_rows(self, g: Group, a: int, b: int, names) -> dict[str, np.ndarray]:
+    def _group_rows(self, g: Group, rows: np.ndarray, names) -> dict[str, np.ndarray]:
         config = self.config
         _, _, ctrl, kind, ref, plant = _group_strings(config, g)
         axes = self._axes(g)
         shape = tuple(len(v) for _, v in axes)
-        idx = np.unravel_index(np.arange(a - g.start, b - g.start), shape)
-        n = b - a
+        idx = np.unravel_index(rows - g.start, shape)
+        n = rows.size
         cols = {name: vals[i] for (name, vals), i in zip(axes, idx, strict=True)}
         const = {"controller": ctrl[0], "controller_kind": kind[0], "reference": ref[0], "plant": plant[0], "n_sub": g.n_sub}
         out = {}
@@ -133,7 +140,7 @@ class Table:
             elif k in const:
                 v = np.full(n, const[k])
             elif k == "row":
-                v = np.arange(a, b)
+                v = rows
             else:
                 v = _random_column(next(f for f in self._grid if f.name == k), cols["seed"], cols["draw"])
             out[k] = v.astype(self.dtype(k))
