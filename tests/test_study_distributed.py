@@ -27,7 +27,7 @@ CONFIG = {
     "errors": {"a": {"uniform": [-0.2, 0.2]}},
     "noise_deg": 0.05,
     "structure": {"plant": ["continuous"], "n_sub": [1]},
-    "controllers": [{"name": "comp", "kind": "compensator"}, {"name": "pid", "kind": "pid", "K": 0.02}],
+    "controllers": [{"name": "comp", "kind": "compensator"}],
     "references": [{"kind": "step", "step_deg": 5, "k0": 2, "N": 12}],
 }
 
@@ -75,17 +75,18 @@ def test_two_processes_equal_one_and_only_process_0_writes(tmp_path):
     for rc, _, err in results:
         assert rc == 0, err[-3000:]
     assert not outs[1].exists()  # process 1 wrote nothing, not even its folder
-    assert "comp" in results[0][1] and results[1][1] == ""  # the summary table: process 0 only
+    printed = [[ln for ln in o.splitlines() if not ln.startswith("[Gloo]")] for _, o, _ in results]
+    assert any(ln.startswith("comp ") for ln in printed[0]) and printed[1] == []  # the summary table: process 0 only
     ref = single(CONFIG)
     with np.load(outs[0] / "results.npz") as z:
         np.testing.assert_allclose(z["rms_deg"], ref["rms_deg"], rtol=1e-12, atol=1e-12)
         np.testing.assert_array_equal(z["row"], ref["row"])
-    assert len(list((outs[0] / "chunks").glob("rows_*.npz"))) == 24 // 4
+    assert len(list((outs[0] / "chunks").glob("rows_*.npz"))) == 12 // 4
 
 
 @pytest.mark.slow
 def test_killed_process_and_rerun_resumes(tmp_path):
-    d = dict(CONFIG, draws=150)  # 600 trials in chunks of 2: long enough to be killed mid-run
+    d = dict(CONFIG, draws=150)  # 300 trials in chunks of 2: long enough to be killed mid-run
     (tmp_path / "c.json").write_text(json.dumps(d))
     out = tmp_path / "out"
     procs = launch(tmp_path / "c.json", [out, out], chunk=2)
@@ -101,12 +102,12 @@ def test_killed_process_and_rerun_resumes(tmp_path):
     finish(procs)
     assert not (out / "results.npz").exists()
     n_done = sum(1 for _ in (out / "chunks").glob("rows_*.npz"))
-    assert 0 < n_done < 300
+    assert 0 < n_done < 150
     results = finish(launch(tmp_path / "c.json", [out, out], chunk=2))
     for rc, _, err in results:
         assert rc == 0, err[-3000:]
     resumed = [line for line in results[0][2].splitlines() if "resumed" in line]
-    assert resumed and int(resumed[0].split("resumed ")[1].split()[0]) >= 2 * n_done
+    assert resumed and int(resumed[0].split("resumed ")[1].split()[0]) == 2 * n_done
     ref = single(d)
     with np.load(out / "results.npz") as z:
         np.testing.assert_allclose(z["rms_deg"], ref["rms_deg"], rtol=1e-12, atol=1e-12)

@@ -18,6 +18,8 @@ config (a folder two runs wrote into) is never taken for this one.
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import contextlib
 import dataclasses
 import json
@@ -75,6 +77,37 @@ def write_chunk(out: Path, config: StudyConfig, n_rows: int, rows: np.ndarray, v
         },
     )
     return path
+
+
+class ChunkWriter:
+    """Writes chunk files (`write_chunk`) on one background thread, so that
+    a chunk's fsync overlaps the next chunk's closed loop; at most
+    `max_pending` chunks wait (memory stays bounded). As a context manager
+    it waits for every submitted chunk on leaving (an interrupt included),
+    and raises the first write error."""
+
+    def __init__(self, out: Path, config: StudyConfig, n_rows: int, max_pending: int = 2):
+        self.out, self.config, self.n_rows, self.max_pending = out, config, n_rows, max_pending
+        self.pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="diffmuscle-chunks")
+        self.pending: collections.deque[concurrent.futures.Future] = collections.deque()
+
+    def submit(self, start: int, stop: int, values: dict[str, np.ndarray]) -> Path:
+        """Queue the chunk of rows ``start:stop``; returns its path."""
+        while len(self.pending) >= self.max_pending:
+            self.pending.popleft().result()
+        rows = np.arange(start, stop)
+        self.pending.append(self.pool.submit(write_chunk, self.out, self.config, self.n_rows, rows, values))
+        return chunk_path(self.out, start, stop)
+
+    def __enter__(self) -> ChunkWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            while self.pending:
+                self.pending.popleft().result()
+        finally:
+            self.pool.shutdown(wait=True)
 
 
 def read_chunk(path: Path, config_hash: str, n_rows: int) -> tuple[np.ndarray, dict[str, np.ndarray]] | str:

@@ -30,12 +30,12 @@ from .batch import _get_run_chunk, build_controllers, controller_gain, truth_par
 from .checkpoint import (
     RESULT_KEYS,
     STATE_FILE,
+    ChunkWriter,
     Segment,
     chunk_dir,
     discard_study_files,
     load_checkpoint,
     remove_stale_temps,
-    write_chunk,
     write_state,
 )
 from .config import ERROR_KEYS, LOAD_KEYS, MAX_TRIALS, StudyConfig, error_column
@@ -148,10 +148,12 @@ class StudyResult:
         the result columns `names` (default all) of rows ``start:stop``."""
         names = self.names if names is None else names
         tnames = tuple(k for k in names if k in self.table.names)
+        # the raw results the columns need (status: from the rms)
+        raw = tuple(k for k in RESULT_KEYS if k in names or (k == "rms_deg" and "status" in names))
         for seg in self.segments:
             cols = self.table.rows(seg.start, seg.stop, tnames) if tnames else {}
-            if any(k not in tnames for k in names):
-                cols.update(result_columns(seg.read()))
+            if raw:
+                cols.update(result_columns(seg.read(raw)))
             yield seg.start, seg.stop, {k: cols[k] for k in names}
 
     @functools.cached_property
@@ -161,15 +163,20 @@ class StudyResult:
 
 
 def result_columns(values: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """A chunk's result columns from its raw values: ``status`` and ``rms_deg``
-    (NaN where the closed loop diverged) and the other `RESULT_KEYS`."""
-    finite = np.isfinite(values["rms_deg"])
-    out = {"status": np.where(finite, "ok", "diverged")}
-    # a diverged trial's rms is missing, not a number: NaN here, an empty cell in the CSV
-    out["rms_deg"] = np.where(finite, values["rms_deg"], np.nan).astype(np.float64)
-    out["n_saturated_low"] = np.asarray(values["n_saturated_low"], np.int64)
-    out["n_saturated_high"] = np.asarray(values["n_saturated_high"], np.int64)
-    out["K"] = np.asarray(values["K"], np.float64)
+    """A chunk's result columns from its raw values (some of `RESULT_KEYS`):
+    ``status`` and ``rms_deg`` (NaN where the closed loop diverged) from
+    the rms, and the others as int64 / float64."""
+    out = {}
+    if "rms_deg" in values:
+        finite = np.isfinite(values["rms_deg"])
+        out["status"] = np.where(finite, "ok", "diverged")
+        # a diverged trial's rms is missing, not a number: NaN here, an empty cell in the CSV
+        out["rms_deg"] = np.where(finite, values["rms_deg"], np.nan).astype(np.float64)
+    for k in ("n_saturated_low", "n_saturated_high"):
+        if k in values:
+            out[k] = np.asarray(values[k], np.int64)
+    if "K" in values:
+        out["K"] = np.asarray(values["K"], np.float64)
     return out
 
 
@@ -259,45 +266,44 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
     run_chunk = _get_run_chunk()
     new: list[Segment] = []
     itemsize = 4 if config.float32 else 8
-    for g in table.groups:
-        pending = _pending_ranges(g.start, g.stop, done)
-        if not pending:
-            continue
-        plant = ContinuousPlant(g.n_sub) if g.plant == "continuous" else DiscretePlant()
-        if not per_chunk_models:
-            # grid loads: the group's models are its grid of model factors, built once
-            mcols, model_of = table.models(g)
-            built = _device_controllers(truth, g, mcols, plant, dtype, rep_sh)
-        rows_per_chunk = chunk_rows or chunk_rows_for_memory(g.reference.N, g.n_sub, max_memory_mb, itemsize)
-        size = min(rows_per_chunk, sum(b - a for a, b in pending))
-        size = -(-size // n_dev) * n_dev
-        for a, b in _split(pending, size):
-            n = b - a
-            cols = table.rows(a, b, (*x_cols, "seed", "draw", *model_cols))
-            if per_chunk_models:
-                ctrl_all, refs_all, Kvals, of_row = _device_controllers(truth, g, cols, plant, dtype, rep_sh, size)
-            else:
-                ctrl_all, refs_all, Kvals, of_model = built
-                of_row = of_model[model_of(a, b)]
-            pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])  # one shape per group: no retrace
-            X = np.stack([cols[k][pad] for k in x_cols], axis=1)
-            X = put_global(np.asarray(X, dtype), mat_sh)
-            sd = np.stack([cols["seed"][pad], cols["draw"][pad]], axis=1).astype(np.uint32)
-            sd = put_global(sd, mat_sh)
-            idx = put_global(of_row[pad].astype(np.int32), row_sh)
-            rms, lo, hi = run_chunk(ctrl_all, refs_all, truth, idx, X, names, sd, plant, absolute, has_noise)
-            rms, lo, hi = gather(rms)[:n], gather(lo)[:n], gather(hi)[:n]
-            K = Kvals[of_row] if Kvals is not None else np.full(n, np.nan)
-            values = {"rms_deg": rms, "n_saturated_low": lo, "n_saturated_high": hi, "K": K}
-            if out is not None:
-                new.append(
-                    Segment(a, b, write_chunk(out, config, n_rows, np.arange(a, b), values), a) if writer else Segment(a, b)
-                )
-            else:
-                new.append(Segment(a, b, values=values, first=a))
-            prog.update(n, f"{g.controller.name}/{g.reference.name}/{g.plant}{g.n_sub or ''}")
-            if stop_after_chunks is not None and len(new) >= stop_after_chunks:
-                raise KeyboardInterrupt(f"stopped after {len(new)} chunks")
+    with ChunkWriter(out, config, n_rows) if out is not None and writer else contextlib.nullcontext() as chunks:
+        for g in table.groups:
+            pending = _pending_ranges(g.start, g.stop, done)
+            if not pending:
+                continue
+            plant = ContinuousPlant(g.n_sub) if g.plant == "continuous" else DiscretePlant()
+            if not per_chunk_models:
+                # grid loads: the group's models are its grid of model factors, built once
+                mcols, model_of = table.models(g)
+                built = _device_controllers(truth, g, mcols, plant, dtype, rep_sh)
+            rows_per_chunk = chunk_rows or chunk_rows_for_memory(g.reference.N, g.n_sub, max_memory_mb, itemsize)
+            size = min(rows_per_chunk, sum(b - a for a, b in pending))
+            size = -(-size // n_dev) * n_dev
+            for a, b in _split(pending, size):
+                n = b - a
+                cols = table.rows(a, b, (*x_cols, "seed", "draw", *model_cols))
+                if per_chunk_models:
+                    ctrl_all, refs_all, Kvals, of_row = _device_controllers(truth, g, cols, plant, dtype, rep_sh, size)
+                else:
+                    ctrl_all, refs_all, Kvals, of_model = built
+                    of_row = of_model[model_of(a, b)]
+                pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])  # one shape per group: no retrace
+                X = np.stack([cols[k][pad] for k in x_cols], axis=1)
+                X = put_global(np.asarray(X, dtype), mat_sh)
+                sd = np.stack([cols["seed"][pad], cols["draw"][pad]], axis=1).astype(np.uint32)
+                sd = put_global(sd, mat_sh)
+                idx = put_global(of_row[pad].astype(np.int32), row_sh)
+                rms, lo, hi = run_chunk(ctrl_all, refs_all, truth, idx, X, names, sd, plant, absolute, has_noise)
+                rms, lo, hi = gather(rms)[:n], gather(lo)[:n], gather(hi)[:n]
+                K = Kvals[of_row] if Kvals is not None else np.full(n, np.nan)
+                values = {"rms_deg": rms, "n_saturated_low": lo, "n_saturated_high": hi, "K": K}
+                if out is not None:
+                    new.append(Segment(a, b, chunks.submit(a, b, values), a) if writer else Segment(a, b))
+                else:
+                    new.append(Segment(a, b, values=values, first=a))
+                prog.update(n, f"{g.controller.name}/{g.reference.name}/{g.plant}{g.n_sub or ''}")
+                if stop_after_chunks is not None and len(new) >= stop_after_chunks:
+                    raise KeyboardInterrupt(f"stopped after {len(new)} chunks")
     segments = sorted(done + new, key=lambda s: s.start)
     return StudyResult(table, segments, n_rows - n_resumed, n_resumed, time.perf_counter() - t0)
 

@@ -127,13 +127,15 @@ class Table:
     def _group_rows(self, g: Group, rows: np.ndarray, names) -> dict[str, np.ndarray]:
         config = self.config
         _, _, ctrl, kind, ref, plant = _group_strings(config, g)
-        axes = self._axes(g)
-        shape = tuple(len(v) for _, v in axes)
-        idx = np.unravel_index(rows - g.start, shape)
         n = rows.size
-        cols = {name: vals[i] for (name, vals), i in zip(axes, idx, strict=True)}
         const = {"controller": ctrl[0], "controller_kind": kind[0], "reference": ref[0], "plant": plant[0], "n_sub": g.n_sub}
+        cols, idx = {}, ()
+        if any(k not in const and k != "row" for k in names):  # (a group's constants need no grid position)
+            axes = self._axes(g)
+            idx = np.unravel_index(rows - g.start, tuple(len(v) for _, v in axes))
+            cols = {name: vals[i] for (name, vals), i in zip(axes, idx, strict=True)}
         out = {}
+        by_seed = None
         for k in names:
             if k in cols:
                 v = cols[k]
@@ -142,8 +144,10 @@ class Table:
             elif k == "row":
                 v = rows
             else:
-                v = _random_column(next(f for f in self._grid if f.name == k), cols["seed"], cols["draw"])
-            out[k] = v.astype(self.dtype(k))
+                if by_seed is None:
+                    by_seed = _by_seed(idx[-2], cols["draw"], config.seeds)
+                v = _random_column(next(f for f in self._grid if f.name == k), by_seed, n)
+            out[k] = v.astype(self.dtype(k), copy=False)
         return out
 
 
@@ -153,15 +157,25 @@ def _group_strings(config: StudyConfig, g: Group) -> tuple[tuple[str, ...], ...]
     return mvs, config.model_transform, (g.controller.name,), (g.controller.kind,), (g.reference.name,), (g.plant,)
 
 
-def _random_column(f: Factor, seed: np.ndarray, draw: np.ndarray) -> np.ndarray:
-    """A random factor's values at rows of the given (seed, draw): each seed's
-    draws are read as one slice of its stream."""
-    out = np.empty(seed.size)
-    for s in np.unique(seed):
-        m = seed == s
-        d = draw[m]
+def _random_column(f: Factor, by_seed: list[tuple[int, np.ndarray, np.ndarray]], n: int) -> np.ndarray:
+    """A random factor's values at `n` rows given as `by_seed`: ``(seed, rows
+    of that seed, their draws)``; each seed's draws are read as one slice of
+    its stream."""
+    out = np.empty(n)
+    for s, m, d in by_seed:
         lo = int(d.min())
-        out[m] = f.draw(int(s), int(d.max()) - lo + 1, lo)[d - lo]
+        out[m] = f.draw(s, int(d.max()) - lo + 1, lo)[d - lo]
+    return out
+
+
+def _by_seed(seed_idx: np.ndarray, draw: np.ndarray, seeds: tuple[int, ...]) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Rows grouped by seed: ``(seed, row positions, draws)`` per seed present."""
+    if seed_idx.size and seed_idx[0] == seed_idx[-1] and np.all(seed_idx == seed_idx[0]):
+        return [(int(seeds[seed_idx[0]]), slice(None), draw)]
+    out = []
+    for i in np.unique(seed_idx):
+        m = np.nonzero(seed_idx == i)[0]
+        out.append((int(seeds[i]), m, draw[m]))
     return out
 
 
