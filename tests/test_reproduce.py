@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from diffmuscle import cli
-from diffmuscle.commands import reproduce as cmd
 from diffmuscle.control import compensate, paper_reference
 from diffmuscle.io import InputError, shipped_params
 from diffmuscle.load import SecondOrderLoad
@@ -22,8 +21,8 @@ from diffmuscle.reproduce import (
     PAPER_TABLE_II,
     TABLE_I_B_SPREADS,
     ReproduceConfig,
+    output,
     perturb_truth,
-    ramp_reference,
     run_reproduce,
 )
 
@@ -36,7 +35,7 @@ def quick():
 @pytest.fixture(scope="module")
 def out_dir(quick, tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce") / "run"
-    cmd.write_outputs(quick, out, figures=True)
+    output.write_outputs(quick, out, figures=True)
     return out
 
 
@@ -109,13 +108,14 @@ def test_perturb_truth_closed_form():
         perturb_truth(truth, {"C_p_deg_per_Nm": -3.0}, s)
 
 
-def test_ramp_reference_is_the_paper_reference_at_25_deg():
-    r = ramp_reference(91.5, 25.0, 0.1, 150)
-    np.testing.assert_array_equal(np.asarray(r), np.asarray(paper_reference(91.5, 0.1, 150)))
-    r10 = np.asarray(ramp_reference(90.0, 10.0, 0.1, 150))
-    assert r10.max() == pytest.approx(100.0) and r10[0] == 90.0 and r10[-1] == pytest.approx(90.0)
-    v = np.diff(r10) / 0.1
-    assert np.all((np.abs(v) < 1e-9) | (np.abs(np.abs(v) - 10.0) < 1e-9))  # isokinetic 10 deg/s ramps only
+def test_paper_reference_with_a_chosen_excursion():
+    r10 = np.asarray(paper_reference(90.0, 0.1, 150, jnp.asarray(10.0)))
+    t = np.arange(150) * 0.1
+    # hold 1 s, up 10 deg/s for 1 s, hold 4 s, down 10 deg/s, hold
+    closed = 90.0 + np.clip(10.0 * (t - 1.0), 0, 10) - np.clip(10.0 * (t - 6.0), 0, 10)
+    np.testing.assert_allclose(r10, closed, rtol=0, atol=1e-12)
+    r25 = np.asarray(paper_reference(91.5, 0.1, 150))
+    assert r25.max() == pytest.approx(116.5) and r25[0] == 91.5 and r25[-1] == pytest.approx(91.5)
 
 
 def test_excursions_keep_the_feedforward_below_its_limit(quick):
@@ -126,10 +126,10 @@ def test_excursions_keep_the_feedforward_below_its_limit(quick):
     for i in (int(np.argmin(quick.excursion_deg)), int(np.argmax(quick.excursion_deg))):
         load = SecondOrderLoad.from_natural(g.C_deg_per_Nm[i], g.zeta[i], g.f_n_hz[i], g.phi_nom_deg[i], cfg.model_transform)
         E = float(quick.excursion_deg[i])
-        u = compensate(model, load, ramp_reference(cfg.rest_angle_deg, E), 0).u_raw
+        u = compensate(model, load, paper_reference(cfg.rest_angle_deg, 0.1, 150, E), 0).u_raw
         assert float(jnp.max(u)) <= cfg.max_u_feedforward
         if E < cfg.excursion_deg:
-            u_next = compensate(model, load, ramp_reference(cfg.rest_angle_deg, E + cfg.excursion_step_deg), 0).u_raw
+            u_next = compensate(model, load, paper_reference(cfg.rest_angle_deg, 0.1, 150, E + cfg.excursion_step_deg), 0).u_raw
             assert float(jnp.max(u_next)) > cfg.max_u_feedforward
     assert np.min(quick.excursion_deg) < cfg.excursion_deg  # C = 100 cannot follow 25 deg with this truth
 
@@ -183,7 +183,7 @@ def test_identification_is_close_to_the_truth(quick):
 def test_files_and_figures_written(out_dir):
     names = {p.name for p in out_dir.iterdir()}
     figs = {"fig07_burst_responses.png", "fig10_velocity_torque.png"} | {
-        f"fig{n}_controller_{k}.png" for k, n in cmd.FIGURE_NUMBERS.items()
+        f"fig{n}_controller_{k}.png" for k, n in output.FIGURE_NUMBERS.items()
     }
     assert figs <= names
     assert {"results.json", "results.csv", "table.txt", "truth.json", "fit_dynamic.json", "fit_two_line.json"} <= names
@@ -196,17 +196,17 @@ def test_failure_leaves_no_folder(quick, tmp_path, monkeypatch):
     def broken(result):
         raise RuntimeError("figure failed")
 
-    monkeypatch.setattr(cmd, "make_figures", broken)
+    monkeypatch.setattr(output, "make_figures", broken)
     out = tmp_path / "run"
     with pytest.raises(RuntimeError, match="figure failed"):
-        cmd.write_outputs(quick, out, figures=True)
+        output.write_outputs(quick, out, figures=True)
     assert not out.exists()
     assert list(tmp_path.iterdir()) == []  # nor a temporary one
     # an existing folder survives a failed rewrite untouched
     out.mkdir()
     (out / "keep.txt").write_text("old")
     with pytest.raises(RuntimeError):
-        cmd.write_outputs(quick, out, figures=True)
+        output.write_outputs(quick, out, figures=True)
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
 
 
@@ -249,8 +249,6 @@ def test_non_finite_results_are_empty_cells_and_null():
     results.json writes null for every NaN or infinite number."""
     from types import SimpleNamespace
 
-    from diffmuscle.reproduce import _finite_or_none
-
     n = 2
     grid = SimpleNamespace(
         n_trials=n,
@@ -264,7 +262,7 @@ def test_non_finite_results_are_empty_cells_and_null():
     trials = {k: SimpleNamespace(n_saturated_low=np.zeros(n, int), n_saturated_high=np.zeros(n, int)) for k in CONTROLLERS}
     rms = {k: np.array([1.5, np.inf if k == "A" else np.nan]) for k in CONTROLLERS}
     result = SimpleNamespace(grid=grid, trials=trials, rms_deg=rms, excursion_deg=np.array([25.0, -np.inf]))
-    rows = list(csv.DictReader(cmd.results_csv(result).splitlines()))
+    rows = list(csv.DictReader(output.results_csv(result).splitlines()))
     assert [r["status"] for r in rows] == ["ok", "diverged"] * len(CONTROLLERS)
     assert {r["rms_deg"] for r in rows[1::2]} == {""} and {r["rest_angle_deg"] for r in rows[1::2]} == {""}
     assert float(rows[0]["rms_deg"]) == 1.5
@@ -274,6 +272,6 @@ def test_non_finite_results_are_empty_cells_and_null():
                 assert math.isfinite(float(cell)), cell
             except ValueError:
                 pass  # text or empty
-    doc = _finite_or_none({"mean_deg": math.nan, "xs": [1.0, math.inf, (2.0, -math.inf)], "n": 3, "ok": True})
+    doc = output._finite_or_none({"mean_deg": math.nan, "xs": [1.0, math.inf, (2.0, -math.inf)], "n": 3, "ok": True})
     assert doc == {"mean_deg": None, "xs": [1.0, None, [2.0, None]], "n": 3, "ok": True}
     json.dumps(doc, allow_nan=False)

@@ -22,12 +22,14 @@ import jax.numpy as jnp
 import optax
 from jax import Array
 
-from ..io import InputError
+from .._dtypes import strong
+from ..errors import InputError
 from ..load import SecondOrderLoad
 from ..params import MuscleParams
 from ..plant import AbstractPlant, ContinuousPlant
-from .closed_loop import _scan
-from .controllers import Combined, build_controller
+from ..variants import lognormal_errors, perturb_plant
+from .build import build_controller
+from .loop import scan_closed_loop
 from .reference import paper_reference
 
 __all__ = [
@@ -65,23 +67,9 @@ class RobustResult(NamedTuple):
     loss_history: Array  # mean rms (deg) before each step, (steps,)
 
 
-def _perturb(params: MuscleParams, key, rel_error) -> MuscleParams:
-    """Multiplicative log-normal errors on a, f_angle, h1 (kept < 1), M_p0, C_p."""
-    k = jax.random.split(key, 5)
-    e = lambda i: jnp.exp(rel_error * jax.random.normal(k[i]))  # noqa: E731
-    fvel = params.f_velocity
-    h1 = jnp.clip(fvel.h1 * e(2), 0.05, 0.95)
-    return eqx.tree_at(
-        lambda p: (p.a, p.f_angle.torque_Nm, p.f_velocity.h1, p.passive.M_p0_Nm, p.passive.C_p_deg_per_Nm),
-        params,
-        (
-            jnp.clip(params.a * e(0), 0.01, 0.9),
-            params.f_angle.torque_Nm * e(1),
-            h1,
-            params.passive.M_p0_Nm * e(3),
-            params.passive.C_p_deg_per_Nm * e(4),
-        ),
-    )
+# the parameters the robust tuning's plants get wrong, and the bounds that keep them valid
+PLANT_ERRORS = ("a", "f_angle_scale", "h1", "M_p0_Nm", "C_p_deg_per_Nm")
+PLANT_BOUNDS = {"a": (0.01, 0.9), "h1": (0.05, 0.95)}
 
 
 def sample_problems(
@@ -97,7 +85,8 @@ def sample_problems(
 ) -> Problems:
     """Draw `n` problems: Table I-A-like loads (C log-uniform in `C_range`,
     zeta 1 or 2, f_n log-uniform in `f_n_range`, phi_nom uniform), known to the
-    model; plants = the model with `rel_error` log-normal parameter errors;
+    model; plants = the model with `rel_error` log-normal errors on
+    ``PLANT_ERRORS`` (a and h1 clipped to ``PLANT_BOUNDS``);
     the paper-like reference from each plant's rest angle (continuous plant's)."""
     kC, kz, kf, kp, ke = jax.random.split(key, 5)
     logu = lambda k, lo, hi: jnp.exp(jax.random.uniform(k, (n,), minval=jnp.log(lo), maxval=jnp.log(hi)))  # noqa: E731
@@ -106,7 +95,9 @@ def sample_problems(
     f_n = logu(kf, *f_n_range)
     phi_nom = jax.random.uniform(kp, (n,), minval=phi_nom_range[0], maxval=phi_nom_range[1])
     loads = jax.vmap(SecondOrderLoad.from_natural)(C, zeta, f_n, phi_nom)
-    plants = jax.vmap(lambda k: _perturb(model_params, k, rel_error))(jax.random.split(ke, n))
+    plants = jax.vmap(lambda k: perturb_plant(model_params, lognormal_errors(k, rel_error, PLANT_ERRORS), bounds=PLANT_BOUNDS))(
+        jax.random.split(ke, n)
+    )
     rest = jax.vmap(lambda p, ld: ld.rest_angle_deg(p.passive.M_p0_Nm, p.passive.C_p_deg_per_Nm))(plants, loads)
     refs = jax.vmap(lambda r: paper_reference(r, model_params.T_sp_s, N))(rest)
     return Problems(loads, plants, loads, refs)
@@ -141,7 +132,7 @@ def _mean_rms(correction, controllers, problems: Problems, plant):
     ctrls = apply_correction(correction, controllers)
 
     def one(c, p, ld, r):
-        return _scan(c, p, ld, r, jnp.zeros_like(r), plant, False).rms_deg
+        return scan_closed_loop(c, p, ld, r, jnp.zeros_like(r), plant, False).rms_deg
 
     return jnp.mean(jax.vmap(one)(ctrls, problems.plant_params, problems.plant_loads, problems.references_deg))
 
@@ -152,10 +143,15 @@ def mean_rms(correction: GainCorrection, controllers, problems: Problems, plant:
     return _mean_rms(correction, controllers, problems, plant)
 
 
+# One optimiser for every call: its learning rate is a hyperparameter in the
+# optimiser's state (an array), so a new rate does not recompile `_step`.
+_OPTIM = optax.inject_hyperparams(optax.adam)(learning_rate=0.05)
+
+
 @eqx.filter_jit
-def _step(correction, opt_state, controllers, problems, plant, optim):
+def _step(correction, opt_state, controllers, problems, plant):
     loss, grad = eqx.filter_value_and_grad(_mean_rms)(correction, controllers, problems, plant)
-    updates, opt_state = optim.update(grad, opt_state, correction)
+    updates, opt_state = _OPTIM.update(grad, opt_state, correction)
     return eqx.apply_updates(correction, updates), opt_state, loss
 
 
@@ -188,16 +184,15 @@ def robust_tune(
     ```
     """
     controllers = paper_controllers(kind, model_params, problems.model_loads, problems.references_deg)
-    correction = GainCorrection() if init is None else init
-    optim = optax.adam(learning_rate)
-    opt_state = optim.init(eqx.filter(correction, eqx.is_inexact_array))
+    dtype = jnp.result_type(problems.references_deg)
+    correction = jax.tree.map(lambda x: jnp.asarray(x, dtype), GainCorrection() if init is None else init)
+    opt_state = _OPTIM.init(eqx.filter(correction, eqx.is_inexact_array))
+    opt_state.hyperparams["learning_rate"] = jnp.asarray(learning_rate, dtype)
+    opt_state = strong(opt_state)
     history = []
     for i in range(steps):
-        correction, opt_state, loss = _step(correction, opt_state, controllers, problems, plant, optim)
+        correction, opt_state, loss = _step(correction, opt_state, controllers, problems, plant)
         history.append(loss)
         if progress and (i % 10 == 0 or i == steps - 1):
             print(f"robust {kind}: step {i}: mean rms {float(loss):.4f} deg", file=sys.stderr)
     return RobustResult(correction, jnp.stack(history)), controllers
-
-
-_ = Combined  # the corrected controllers keep their class (PID or Combined)
