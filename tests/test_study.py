@@ -18,6 +18,7 @@ from diffmuscle.bench.study import built_controller_arrays, numpy_closed_loop, n
 from diffmuscle.io import InputError
 from diffmuscle.plant import ContinuousPlant
 from diffmuscle.study import batch
+from diffmuscle.variants import perturb_plant
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -125,7 +126,7 @@ def test_perturb_plant_matches_definitions():
     from tests.helpers import make_params
 
     p = make_params()
-    q = study.perturb_plant(
+    q = perturb_plant(
         p,
         {
             "a": jnp.asarray(0.1),

@@ -39,9 +39,6 @@ from .output import CSV_MAX_ROWS as CSV_MAX_ROWS
 from .output import csv_cells as csv_cells
 from .output import varied_columns as varied_columns
 from .output import write_results as write_results
-from .perturb import model_params_for as model_params_for
-from .perturb import perturb_load as perturb_load
-from .perturb import perturb_plant as perturb_plant
 from .run import StudyResult as StudyResult
 from .run import chunk_rows_for_memory as chunk_rows_for_memory
 from .run import plan_chunks as plan_chunks

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_file
+from ..outputs import atomic_file
 
 
 def warn(msg: str) -> None:

@@ -21,8 +21,8 @@ from ..control.closed_loop import closed_loop_score
 from ..control.reference import paper_reference, step_reference
 from ..io import params_from_dict
 from ..load import SecondOrderLoad
+from ..variants import convert_velocity, perturb_load, perturb_plant
 from .config import ERROR_KEYS, LOAD_KEYS, ReferenceSpec, StudyConfig
-from .perturb import model_params_for, perturb_load, perturb_plant
 from .table import Group
 
 
@@ -80,7 +80,7 @@ _RUN_CHUNK = None
 def _build_impl(truth, C, zeta, fn, phi, kind, velocity_kind, transform, ref_spec, plant, K, overshoot):
     """Controllers and references for a batch of model loads (vmapped)."""
 
-    model = model_params_for(truth, velocity_kind)
+    model = convert_velocity(truth, velocity_kind)
 
     def one(C, z, f, p):
         load = SecondOrderLoad.from_natural(C, z, f, p, transform)

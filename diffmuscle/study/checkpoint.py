@@ -29,7 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import InputError, atomic_file, dumps_json
+from ..errors import InputError
+from ..io import dumps_json
+from ..outputs import atomic_file
 from ._files import remove as _remove
 from ._files import warn as _warn
 from ._files import write_npz

@@ -70,10 +70,10 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import InputError
 from ..io import (
     MAX_ABS_ANGLE_DEG,
     MAX_N_SUB,
-    InputError,
     _short,
     params_from_dict,
     read_json,

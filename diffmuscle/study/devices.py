@@ -9,7 +9,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh
 
-from ..io import InputError
+from ..errors import InputError
 
 
 def use_cpu_devices(n: int | None = None) -> int:

@@ -11,7 +11,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from ..io import InputError
+from ..errors import InputError
 from ._files import remove as _remove
 from ._files import warn as _warn
 

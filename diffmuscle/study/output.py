@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_dir, atomic_file, dumps_json
+from ..io import dumps_json
+from ..outputs import atomic_dir, atomic_file
 from .config import ERROR_KEYS, LOAD_KEYS, StudyConfig, error_column
 from .run import StudyResult
 from .summary import summarise_blocks
