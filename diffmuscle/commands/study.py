@@ -60,14 +60,16 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    import dataclasses
-
     import jax
 
-    from ..io import InputError
+    from ..errors import InputError
     from ..outputs import claim_output
     from ..study import build_table, format_summary, initialize_distributed, read_config, run_study, use_cpu_devices
 
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise InputError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    if not (math.isfinite(args.max_memory_mb) and args.max_memory_mb > 0):  # NaN fails every comparison
+        raise InputError(f"--max-memory-mb must be a finite number > 0, got {args.max_memory_mb}")
     explicit = [args.coordinator, args.num_processes, args.process_id]
     if any(x is not None for x in explicit) and not args.distributed:
         raise InputError("--coordinator, --num-processes and --process-id need --distributed")
@@ -75,13 +77,9 @@ def run(args) -> int:
         use_cpu_devices(args.cpu_devices)
     if args.distributed:
         initialize_distributed(*explicit)
-    if args.chunk_size is not None and args.chunk_size < 1:
-        raise InputError(f"--chunk-size must be >= 1, got {args.chunk_size}")
-    if not (math.isfinite(args.max_memory_mb) and args.max_memory_mb > 0):  # NaN fails every comparison
-        raise InputError(f"--max-memory-mb must be a finite number > 0, got {args.max_memory_mb}")
     config = read_config(args.config)
-    if args.float32 and not config.float32:
-        config = dataclasses.replace(config, float32=True, hash=config.hash + "-f32")
+    if args.float32:
+        config = config.as_float32()
     # the CLI turns x64 on; a float32 study switches it off before any array is built
     jax.config.update("jax_enable_x64", not config.float32)
     out = Path(args.out) if args.out else Path("runs") / f"study-{Path(args.config).stem}"

@@ -226,6 +226,13 @@ class StudyConfig:
     def velocity_kind(self) -> str:
         return self.model_dict["f_velocity"]["kind"]
 
+    def as_float32(self) -> StudyConfig:
+        """This config run in float32 (``--float32``): a config of its own
+        hash, so its checkpoint is never mixed with a float64 run's."""
+        if self.float32:
+            return self
+        return dataclasses.replace(self, float32=True, hash=self.hash + "-f32")
+
 
 def _err(source: str, key: str, msg: str) -> InputError:
     return InputError(f"{source}: {key}: {msg}")
@@ -599,11 +606,18 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
     )
 
 
+def group_rows(model_transform, factors, seeds, draws: int) -> int:
+    """Trials of one (controller, model velocity, reference, plant
+    structure): transforms x grid values of the `factors` x seeds x draws."""
+    grid = math.prod(len(f.grid) for f in factors if not f.is_random)
+    return len(model_transform) * grid * len(seeds) * draws
+
+
 def _check_size(source, seeds, draws, loads, errors, noise, mv, mt, plants, n_sub, controllers, references) -> None:
     """Refuse a study of more than `MAX_TRIALS` rows (what `build_table`
     would make), naming the sizes, before anything is allocated."""
     grid = math.prod(len(f.grid) for f in [*loads.values(), *errors.values(), noise] if not f.is_random)
-    per_cell = len(mt) * grid * len(seeds) * draws * len(references)
+    per_cell = group_rows(mt, [*loads.values(), *errors.values(), noise], seeds, draws) * len(references)
     structures = sum(len(n_sub) if p == "continuous" else 1 for p in plants)
     n = sum(1 if c.model_velocity else len(mv) for c in controllers) * per_cell * structures
     if n > MAX_TRIALS:

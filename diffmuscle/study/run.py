@@ -236,19 +236,7 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
     truth = truth_params(config, dtype)
     n_rows = table.n_rows
     writer = jax.process_index() == 0
-    done: list[Segment] = []
-    if out is not None:
-        # process 0 reads (and cleans) the checkpoint; the others take its finished rows
-        # (they run the same chunks, collectively, whether or not they see its folder)
-        done = load_checkpoint(out, config, n_rows, restart, writer) if writer else []
-        if jax.process_count() > 1:
-            done = _share_segments(done)
-        if writer:
-            remove_stale_temps(out)
-            if restart and (out / STATE_FILE).exists():
-                discard_study_files(out)
-            chunk_dir(out).mkdir(parents=True, exist_ok=True)
-            write_state(out, config, n_rows)
+    done = _open_checkpoint(out, config, n_rows, restart) if out is not None else []
     n_resumed = sum(s.stop - s.start for s in done)
     mesh = batch_mesh()
     n_dev = mesh.devices.size
@@ -306,6 +294,23 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
                     raise KeyboardInterrupt(f"stopped after {len(new)} chunks")
     segments = sorted(done + new, key=lambda s: s.start)
     return StudyResult(table, segments, n_rows - n_resumed, n_resumed, time.perf_counter() - t0)
+
+
+def _open_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool) -> list[Segment]:
+    """The finished rows of `out`, in every process, with the folder made
+    ready for new chunks (by process 0, which alone reads and cleans it; the
+    others run the same chunks, collectively, whether or not they see it)."""
+    writer = jax.process_index() == 0
+    done = load_checkpoint(out, config, n_rows, restart, writer) if writer else []
+    if jax.process_count() > 1:
+        done = _share_segments(done)
+    if writer:
+        remove_stale_temps(out)
+        if restart and (out / STATE_FILE).exists():
+            discard_study_files(out)
+        chunk_dir(out).mkdir(parents=True, exist_ok=True)
+        write_state(out, config, n_rows)
+    return done
 
 
 def _share_segments(done: list[Segment]) -> list[Segment]:

@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .config import LOAD_KEYS, ControllerSpec, Factor, ReferenceSpec, StudyConfig, _err, _plant_value_check
+from .config import LOAD_KEYS, ControllerSpec, Factor, ReferenceSpec, StudyConfig, _err, _plant_value_check, group_rows
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,9 +190,8 @@ def build_table(config: StudyConfig) -> Table:
     _check_drawn(config)
     groups = []
     start = 0
-    per_structure = len(config.model_transform) * len(config.seeds) * config.draws
     factors = [*config.loads.values(), *config.errors.values(), config.noise]
-    per_structure *= math.prod(len(f.grid) for f in factors if not f.is_random)
+    per_structure = group_rows(config.model_transform, factors, config.seeds, config.draws)
     for ctrl in config.controllers:
         mvs = (ctrl.model_velocity,) if ctrl.model_velocity else config.model_velocity
         for ref in config.references:
