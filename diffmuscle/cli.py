@@ -36,7 +36,9 @@ import warnings
 from pathlib import Path
 
 # Subcommand modules, in the order `diffmuscle --help` lists them.
-COMMANDS = ["reproduce", "simulate", "synth", "fit", "control", "study", "bench"]
+COMMANDS = ["reproduce", "simulate", "synth", "import", "fit", "control", "study", "bench"]
+# A command whose module is not named after it (`import` is a Python keyword).
+_MODULES = {"import": "import_"}
 
 # Library errors that reach the command line as one line and exit 2 (see the
 # module docstring); TypeError, KeyError, AttributeError, ... stay tracebacks.
@@ -172,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
-        importlib.import_module(f"diffmuscle.commands.{name}").register(sub)
+        importlib.import_module(f"diffmuscle.commands.{_MODULES.get(name, name)}").register(sub)
     return parser
 
 

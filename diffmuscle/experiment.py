@@ -104,10 +104,16 @@ class Trial:
 
 @dataclasses.dataclass(frozen=True)
 class Experiment:
-    """A stimulus period (s) and its trials, in file order."""
+    """A stimulus period (s) and its trials, in file order.
+
+    `angle_noise_deg`: the sd (deg) of the noise of the measured (load-trial)
+    angles where the recording says it (an import from a high-rate rig,
+    `diffmuscle.recording`), else None; the gradient fit's error bars use it.
+    """
 
     T_sp_s: float
     trials: tuple[Trial, ...]
+    angle_noise_deg: float | None = None
 
     def trial(self, name: str) -> Trial:
         for t in self.trials:

@@ -63,6 +63,8 @@ __all__ = [
     "shipped_params",
     "shipped_params_path",
     "read_reference_csv",
+    "read_recording",
+    "RECORDING_JSON",
     "read_json",
     "MAX_JSON_BYTES",
     "MAX_CSV_BYTES",
@@ -591,10 +593,47 @@ def read_reference_csv(path: str | os.PathLike, T_sp_s: float, value_columns: tu
     return np.asarray(values), present[0]
 
 
+def _trial_entry(td: Any, i: int, w: _Where, names: set, files: TrialFiles, optional: frozenset = frozenset()):
+    """Check trial `i` of an experiment.json (or recording.json, whose trials
+    take the fields `optional` too): its name (unique in `names`), protocol,
+    file (a plain name, unique in `files`), load and plant.
+
+    **Returns:** ``(name, field, load, plant)``: `field` names the entry in messages.
+    """
+    name = td.get("name", f"#{i}") if isinstance(td, dict) else f"#{i}"
+    if not isinstance(name, str) or not name.strip() or len(name) > _MAX_NAME or not name.isprintable():
+        # messages name trials by their name: it must print on one line
+        raise w.err(
+            f"trials[{i}].name", f"must be a non-empty string of at most {_MAX_NAME} printable characters, got {_short(name)}"
+        )
+    field = f"trials[{i}] ({name})"
+    w.obj(td, field, {"name", "protocol", "file"}, {"load", "plant"} | set(optional))
+    if not isinstance(td["file"], str):
+        raise w.err(f"{field}.file", f"must be a string (a CSV file name in the folder), got {_short(td['file'])}")
+    if name in names:
+        raise w.err(field, f"duplicate trial name {name!r}")
+    names.add(name)
+    files.add(field, td["file"])  # a plain name inside the folder, not another trial's
+    if td["protocol"] not in PROTOCOLS:
+        raise w.err(f"{field}.protocol", f"must be one of {', '.join(PROTOCOLS)}, got {_short(td['protocol'])}")
+    if td["protocol"] == "load" and "load" not in td:
+        raise w.err(field, "a load trial needs a load")
+    if td["protocol"] != "load" and "load" in td:
+        raise w.err(f"{field}.load", f"only load trials take a load ({td['protocol']} trial)")
+    load = validate_load(td["load"], w, f"{field}.load") if "load" in td else None
+    plant = validate_plant(td["plant"], w, f"{field}.plant") if "plant" in td else None
+    if plant is not None and plant["kind"] == "continuous" and load is not None and "l1" in load:
+        raise w.err(f"{field}.plant", "a direct l1, l2, l3 load cannot drive the continuous plant")
+    return name, field, load, plant
+
+
 def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None, allow_nan: bool = False) -> Experiment:
     """Read an experiment folder (``experiment.json`` and one CSV per trial).
 
     `T_sp_s`, if given (from a parameter file), must agree with the folder's.
+    An optional top-level ``angle_noise_deg`` (>= 0, the sd of the measured
+    load-trial angles, as `diffmuscle import` records it) is kept in
+    `Experiment.angle_noise_deg`.
     `allow_nan`: keep NaN or empty samples (t_s excepted) instead of raising,
     for a fit that masks them (``diffmuscle fit --drop-nan``).
     """
@@ -602,42 +641,22 @@ def read_experiment(folder: str | os.PathLike, T_sp_s: float | None = None, allo
     jpath = folder / "experiment.json"
     d = read_json(jpath, "an experiment.json file")
     w = _Where(str(jpath))
-    w.obj(d, "experiment", {"T_sp_s", "trials"})
+    w.obj(d, "experiment", {"T_sp_s", "trials"}, {"angle_noise_deg"})
     T = w.number(d, "T_sp_s", "", lo=T_SP_RANGE_S[0], hi=T_SP_RANGE_S[1], lo_open=False, hi_open=False)
+    noise = None
+    if "angle_noise_deg" in d:
+        noise = w.number(d, "angle_noise_deg", "", lo=0, hi=MAX_ABS_ANGLE_DEG, lo_open=False)
     if T_sp_s is not None and abs(T - T_sp_s) > 1e-12:
         raise InputError(f"{jpath}: T_sp_s = {T} s disagrees with the parameters' T_sp_s = {T_sp_s} s")
     if not isinstance(d["trials"], list) or not d["trials"]:
         raise w.err("trials", "must be a non-empty list")
     trials, names, files = [], set(), TrialFiles(str(jpath))
     for i, td in enumerate(d["trials"]):
-        name = td.get("name", f"#{i}") if isinstance(td, dict) else f"#{i}"
-        if not isinstance(name, str) or not name.strip() or len(name) > _MAX_NAME or not name.isprintable():
-            # messages name trials by their name: it must print on one line
-            raise w.err(
-                f"trials[{i}].name", f"must be a non-empty string of at most {_MAX_NAME} printable characters, got {_short(name)}"
-            )
-        field = f"trials[{i}] ({name})"
-        w.obj(td, field, {"name", "protocol", "file"}, {"load", "plant"})
-        if not isinstance(td["file"], str):
-            raise w.err(f"{field}.file", f"must be a string (a CSV file name in the folder), got {_short(td['file'])}")
-        if name in names:
-            raise w.err(field, f"duplicate trial name {name!r}")
-        names.add(name)
-        files.add(field, td["file"])  # a plain name inside the folder, not another trial's
-        if td["protocol"] not in PROTOCOLS:
-            raise w.err(f"{field}.protocol", f"must be one of {', '.join(PROTOCOLS)}, got {_short(td['protocol'])}")
-        if td["protocol"] == "load" and "load" not in td:
-            raise w.err(field, "a load trial needs a load")
-        if td["protocol"] != "load" and "load" in td:
-            raise w.err(f"{field}.load", f"only load trials take a load ({td['protocol']} trial)")
-        load = validate_load(td["load"], w, f"{field}.load") if "load" in td else None
-        plant = validate_plant(td["plant"], w, f"{field}.plant") if "plant" in td else None
-        if plant is not None and plant["kind"] == "continuous" and load is not None and "l1" in load:
-            raise w.err(f"{field}.plant", "a direct l1, l2, l3 load cannot drive the continuous plant")
+        name, field, load, plant = _trial_entry(td, i, w, names, files)
         path = check_inside(folder, td["file"], f"{jpath}: {field}.file")
         cols = _read_trial_csv(path, T, f"{jpath}: {field}", name, allow_nan)
         trials.append(Trial(name=name, protocol=td["protocol"], file=td["file"], load=load, plant=plant, **cols))
-    return Experiment(T, tuple(trials))
+    return Experiment(T, tuple(trials), angle_noise_deg=noise)
 
 
 def _fmt(x: float) -> str:
@@ -657,6 +676,8 @@ def write_experiment(
     """
     check_trial_files(((f"trial {t.name!r}", t.file) for t in experiment.trials), str(folder))
     meta = {"T_sp_s": float(experiment.T_sp_s), "trials": []}
+    if experiment.angle_noise_deg is not None:
+        meta["angle_noise_deg"] = float(experiment.angle_noise_deg)
     for t in experiment.trials:
         td = {"name": t.name, "protocol": t.protocol, "file": t.file}
         if t.load is not None:
@@ -691,3 +712,118 @@ def shipped_params_path(name: str) -> Path:
 def shipped_params(name: str = "cat_soleus_default") -> MuscleParams:
     """Read a shipped parameter set; see `shipped_params_path`."""
     return read_params(shipped_params_path(name))
+
+
+# --------------------------------------------------------------------------- raw rig recordings
+
+RECORDING_JSON = "recording.json"
+RAW_COLUMNS = ("time_s", "angle_deg", "torque_Nm")
+PULSE_COLUMNS = ("time_s", "pulse_width_us")
+
+
+def _read_raw_csv(path: Path, where: str, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The columns of a raw CSV (any order, all of `columns`, no others) as
+    float arrays; rows are named from 1 after the header. Values are checked
+    against the limits of reading; NaN is left to the caller's checks."""
+    rows = _read_csv_rows(path, "a raw recording CSV file", where)
+    expected = f"expected a header {', '.join(columns)}"
+    if not rows:
+        raise InputError(f"{path}: empty file ({expected})")
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise InputError(f"{path}: missing column(s) {', '.join(missing)} ({expected})")
+    unknown = [str(j + 1) for j, c in enumerate(header) if c not in columns or header.index(c) != j]
+    if unknown:
+        raise InputError(f"{path}: unknown or repeated column(s) at position {', '.join(unknown)} of the header ({expected})")
+    body = rows[1:]
+    if not body:
+        raise InputError(f"{path}: no rows after the header")
+    lengths = np.fromiter(map(len, body), dtype=np.int64, count=len(body))
+    short = np.flatnonzero(lengths != len(header))
+    if short.size:
+        r = int(short[0])
+        raise InputError(f"{path}: row {r + 1}: {lengths[r]} values, header has {len(header)}")
+    try:
+        data = np.array(body, dtype=float)
+    except ValueError:
+        for r, row in enumerate(body):  # only to name the bad cell
+            for j, cell in enumerate(row):
+                try:
+                    float(cell)
+                except ValueError:
+                    raise InputError(f"{path}: row {r + 1}, column {header[j]}: empty or not a number") from None
+        raise
+    out = {c: data[:, header.index(c)] for c in columns}
+    limits = {"angle_deg": MAX_ABS_ANGLE_DEG, "torque_Nm": MAX_ABS_TORQUE_NM, "time_s": 1e9}
+    for c, bound in limits.items():
+        if c in out:
+            far = np.flatnonzero(np.abs(out[c]) > bound)  # NaN compares False: left to the caller
+            if far.size:
+                r = int(far[0])
+                raise InputError(f"{path}: row {r + 1}, column {c}: {out[c][r]:g} is beyond +-{bound:g}")
+    if "pulse_width_us" in out:
+        pw, t = out["pulse_width_us"], out["time_s"]
+        bad = np.flatnonzero(~np.isfinite(pw) | (pw < 0) | (pw > MAX_PULSE_WIDTH_US))
+        if bad.size:
+            r = int(bad[0])
+            raise InputError(
+                f"{path}: row {r + 1} (t = {t[r]:.6g} s), column pulse_width_us: {pw[r]:g} is not a pulse width "
+                f"in [0, {MAX_PULSE_WIDTH_US:g}] us"
+            )
+    return out
+
+
+def read_recording(folder: str | os.PathLike):
+    """Read a raw rig recording folder (layout: `diffmuscle.recording`).
+
+    **Returns:** ``(T_sp_s, raw_trials)``: the stimulus period (s) and a list
+    of [`RawTrial`][diffmuscle.recording.RawTrial]. **Raises:** `InputError`
+    naming the file, trial, field or row.
+    """
+    from .recording import RawTrial
+
+    folder = Path(folder)
+    jpath = folder / RECORDING_JSON
+    d = read_json(jpath, "a recording.json file")
+    w = _Where(str(jpath))
+    w.obj(d, "recording", {"T_sp_s", "trials"})
+    T = w.number(d, "T_sp_s", "", lo=T_SP_RANGE_S[0], hi=T_SP_RANGE_S[1], lo_open=False, hi_open=False)
+    if not isinstance(d["trials"], list) or not d["trials"]:
+        raise w.err("trials", "must be a non-empty list")
+    raws, names, files = [], set(), TrialFiles(str(jpath))
+    for i, td in enumerate(d["trials"]):
+        name, field, load, plant = _trial_entry(td, i, w, names, files, frozenset({"pulses", "t0_s"}))
+        t0 = w.number(td, "t0_s", field, lo=-1e9, hi=1e9) if "t0_s" in td else None
+        path = check_inside(folder, td["file"], f"{jpath}: {field}.file")
+        if "pulses" in td:
+            files.add(f"{field} pulses", td["pulses"])
+            cols = _read_raw_csv(path, f"{jpath}: {field}", RAW_COLUMNS)
+            ppath = check_inside(folder, td["pulses"], f"{jpath}: {field}.pulses")
+            events = _read_raw_csv(ppath, f"{jpath}: {field}.pulses", PULSE_COLUMNS)
+            bad = np.flatnonzero(~np.isfinite(events["time_s"]))
+            if bad.size:
+                raise InputError(f"{ppath}: row {int(bad[0]) + 1}: column time_s is NaN or infinite")
+            source, pulse_t, pulse_w = ppath, events["time_s"], events["pulse_width_us"]
+        else:
+            cols = _read_raw_csv(path, f"{jpath}: {field}", RAW_COLUMNS + ("pulse_width_us",))
+            source, pulse_t, pulse_w = path, cols["time_s"], cols["pulse_width_us"]
+        keep = np.flatnonzero(pulse_w > 0)
+        raws.append(
+            RawTrial(
+                name=name,
+                protocol=td["protocol"],
+                file=str(path),
+                time_s=cols["time_s"],
+                angle_deg=cols["angle_deg"],
+                torque_Nm=cols["torque_Nm"],
+                pulse_time_s=pulse_t[keep],
+                pulse_width_us=pulse_w[keep],
+                pulse_row=keep + 1,
+                pulse_file=str(source),
+                load=load,
+                plant=plant,
+                t0_s=t0,
+            )
+        )
+    return T, raws

@@ -184,23 +184,35 @@ class ContinuousPlant(AbstractPlant):
         v_new, fv, s_new = params.f_velocity.solve_implicit(c.alpha, c.inv_alpha, beta, K, s, c.h)
         return phi + c.h * v_new, v_new, s_new, fv
 
-    def substeps(self, params, load: SecondOrderLoad, A, phi, v, s):
+    def substeps(self, params, load: SecondOrderLoad, A, phi, v, s, trace: bool = False):
         """Integrate one stimulus period at activation A from ``(phi, v, s)``.
 
-        **Returns:** ``(phi, v, s, fv)`` at the period's end.
+        **Returns:** ``(phi, v, s, fv, angles)``: the state and factor at the
+        period's end; with `trace` (static) ``angles`` is the angle (deg)
+        after every substep, shape `(n_sub,)`, else None.
         """
         consts = self.constants(params, load)
 
         def sub(carry, _):
-            return self.substep(params, load, A, *carry[:3], consts), None
+            new = self.substep(params, load, A, *carry[:3], consts)
+            return new, (new[0] if trace else None)
 
         init = (phi, v, s, jnp.ones_like(phi))
-        (phi, v, s, fv), _ = jax.lax.scan(sub, init, None, length=self.n_sub)
-        return phi, v, s, fv
+        (phi, v, s, fv), angles = jax.lax.scan(sub, init, None, length=self.n_sub)
+        return phi, v, s, fv, angles
 
     def step(self, params, prepared: SecondOrderLoad, state: ContinuousState, u_prev):
+        state, sample, _ = self.traced_step(params, prepared, state, u_prev, trace=False)
+        return state, sample
+
+    def traced_step(self, params, prepared: SecondOrderLoad, state: ContinuousState, u_prev, trace: bool = True):
+        """`step`, and with `trace` (static) the angle after every substep of
+        the period that ends at this sample, shape `(n_sub,)` (else None).
+
+        **Returns:** ``(state, Sample, angles)``.
+        """
         # Period k-1 runs at A_{k-1} and ends at t_k with phi_k.
-        phi, v, s, fv = self.substeps(params, prepared, state.A1, state.phi_deg, state.v_deg_per_s, state.fv_state)
+        phi, v, s, fv, angles = self.substeps(params, prepared, state.A1, state.phi_deg, state.v_deg_per_s, state.fv_state, trace)
         A = params.activation_step(state.A1, state.A2, u_prev)
         M = muscle_torque(params, A, phi, fv)
-        return ContinuousState(A, state.A1, phi, v, s), Sample(phi, M, A, v, fv)
+        return ContinuousState(A, state.A1, phi, v, s), Sample(phi, M, A, v, fv), angles

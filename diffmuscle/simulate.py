@@ -21,7 +21,15 @@ from .model import Sample
 from .params import MuscleParams
 from .plant import AbstractPlant, ContinuousPlant, DiscretePlant
 
-__all__ = ["simulate_imposed", "simulate_load", "load_trial_loss", "previous_inputs", "discrete_loop_gain", "StabilityWarning"]
+__all__ = [
+    "simulate_imposed",
+    "simulate_load",
+    "simulate_load_substeps",
+    "load_trial_loss",
+    "previous_inputs",
+    "discrete_loop_gain",
+    "StabilityWarning",
+]
 
 
 class StabilityWarning(UserWarning):
@@ -113,6 +121,43 @@ def simulate_load(
     if not isinstance(out.angle_deg, jax.core.Tracer):
         _warn_unstable(params, load, plant, out)
     return out
+
+
+@eqx.filter_jit
+def _simulate_load_substeps(params, load, u, plant):
+    params = params.with_hinges()
+    prepared = plant.prepare(params, load)
+
+    def body(state, u_prev):
+        state, sample, angles = plant.traced_step(params, prepared, state, u_prev, trace=True)
+        return state, (sample, angles)
+
+    _, (out, angles) = jax.lax.scan(body, plant.init(params, prepared), previous_inputs(u))
+    return out, angles
+
+
+def simulate_load_substeps(
+    params: MuscleParams, load: AnyLoad, u: Array, plant: ContinuousPlant = ContinuousPlant()
+) -> tuple[Sample, Array]:
+    """`simulate_load` on the continuous plant, with the angle at every substep.
+
+    **Arguments:** as [`simulate_load`][]; `plant` must be a `ContinuousPlant`.
+
+    **Returns:** ``(samples, angles_deg)``: the [`Sample`][] of shape `(N,)`
+    as `simulate_load` gives it, and the angle (deg) after every substep,
+    shape `(N, n_sub)`. Row k covers the period that ends at sample k:
+    ``angles_deg[k, j]`` is the angle at ``t = (k - 1 + (j + 1)/n_sub)*T_sp``,
+    so ``angles_deg[k, -1]`` is sample k's angle (row 0 is the rest before
+    the trial). This is the plant's own high-rate trajectory (a rig's
+    angle sensor, before noise).
+
+    ```python
+    out, dense = simulate_load_substeps(params, load, u, ContinuousPlant(100))  # 1 kHz at T_sp 0.1 s
+    ```
+    """
+    if not isinstance(plant, ContinuousPlant):
+        raise ValueError(f"simulate_load_substeps needs a ContinuousPlant, got {type(plant).__name__}")
+    return _simulate_load_substeps(params, load, jnp.asarray(u), plant)
 
 
 def _warn_unstable(params, load, plant, out):

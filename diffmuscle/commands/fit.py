@@ -46,7 +46,12 @@ def register(sub) -> None:
         default="teacher",
         help="teacher forcing on the recorded angles (default) or free simulation of load trials",
     )
-    p.add_argument("--angle-noise-deg", type=float, help="angle noise sd for the error bars, deg > 0 (default: estimated)")
+    p.add_argument(
+        "--angle-noise-deg",
+        type=float,
+        help="angle noise sd of the load trials for the error bars, deg > 0 (default: the experiment's "
+        "angle_noise_deg, as diffmuscle import records it, else estimated from the angles)",
+    )
     p.add_argument("--starts", type=int, default=1, help=f"number of starts, 1 to {MAX_STARTS} (multi-start; default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the extra starts' perturbations")
     p.add_argument("--max-iter", type=int, default=3000, help="L-BFGS steps per phase, >= 1 (default 3000)")

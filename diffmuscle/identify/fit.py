@@ -882,7 +882,9 @@ def fit(
     - `drop_nan`: mask NaN samples instead of raising `InputError`.
     - `angle_noise_deg`: sd (deg) of the noise of the recorded (load-trial)
       angles, used by the errors-in-variables likelihood and the error bars;
-      None estimates it from the angles (`uncertainty.estimate_angle_noise_deg`);
+      None takes the experiment's own `angle_noise_deg` (recorded by an
+      import from a rig, `diffmuscle.recording`) or, where it has none,
+      estimates it from the angles (`uncertainty.estimate_angle_noise_deg`);
       0 says they are exact (teacher least squares).
     - `n_starts`: starts; the first is `init`, the others perturb its
       unconstrained values by N(0, 0.3^2) (seeded by `seed`); the lowest loss wins.
@@ -904,6 +906,8 @@ def fit(
         raise InputError(f"velocity must be dynamic or two_line, got {velocity!r}")
     if method not in ("teacher", "output_error"):
         raise InputError(f"method must be teacher or output_error, got {method!r}")
+    if angle_noise_deg is None:
+        angle_noise_deg = experiment.angle_noise_deg
     data = pack_experiment(experiment, drop_nan=drop_nan)
     load_data = None
     if method == "output_error":
