@@ -80,6 +80,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import warnings
 from typing import Any
 
@@ -405,7 +406,7 @@ def import_trial(
       periods, and the pulse period off T_sp (s); default ``T_sp/50``.
 
     **Returns:** ``(trial, report)``: the [`Trial`][] (rows at
-    ``t_s = k*T_sp``, its ``file`` the trial's name + ``.csv``) and a
+    ``t_s = k*T_sp``, its ``file`` the raw CSV's file name) and a
     [`SamplingReport`][]. Warnings are issued (`RecordingWarning`) and kept
     in the report. **Raises:** `InputError` naming the file, row and time.
 
@@ -443,7 +444,7 @@ def import_trial(
     trial = Trial(
         name=raw.name,
         protocol=raw.protocol,
-        file=f"{raw.name}.csv",
+        file=os.path.basename(raw.file),
         t_s=np.arange(n) * T,
         angle_deg=value[0],
         torque_Nm=value[1],

@@ -54,17 +54,18 @@ def _catmull_rom(t_k: np.ndarray, values: np.ndarray, t: np.ndarray) -> np.ndarr
 
 
 def synth_raw(truth, ideal, *, noise_angle_deg=0.0, noise_torque_Nm=0.0, jitter_s=0.0, seed=0) -> RawTrial:
-    """A 1 kHz recording of `ideal` (a load trial simulated on ContinuousPlant(N_SUB)):
-    the plant's angle after every substep, a smooth torque through the ideal
+    """A recording of `ideal` (a load trial simulated on ContinuousPlant(n_sub))
+    at n_sub/T_sp (1 kHz for N_SUB): the plant's angle after every substep, a smooth torque through the ideal
     (teacher-forced) torques, white sensor noise, and the pulses logged with
     uniform jitter of +-`jitter_s`. Two periods of rest are recorded after
     the trial, so that its last sample has a whole window."""
+    n_sub = ideal.plant["n_sub"]  # the rig's rate: n_sub/T_sp
     pw = np.concatenate([ideal.pulse_width_us, np.zeros(2)])
     u = truth.recruitment(jnp.asarray(pw))
-    out, dense = simulate_load_substeps(truth, load_from_spec(ideal.load), u, ContinuousPlant(N_SUB))
+    out, dense = simulate_load_substeps(truth, load_from_spec(ideal.load), u, ContinuousPlant(n_sub))
     torque_k = np.asarray(simulate_imposed(truth, out.angle_deg, u).torque_Nm)
     n = pw.shape[0]
-    t = ((np.arange(n)[:, None] - 1) + (np.arange(N_SUB)[None, :] + 1) / N_SUB).ravel() * T
+    t = ((np.arange(n)[:, None] - 1) + (np.arange(n_sub)[None, :] + 1) / n_sub).ravel() * T
     rng = np.random.default_rng(seed)
     angle = np.asarray(dense).ravel() + noise_angle_deg * rng.standard_normal(t.shape)
     torque = _catmull_rom(np.arange(n) * T, torque_k, t) + noise_torque_Nm * rng.standard_normal(t.shape)
@@ -206,6 +207,28 @@ def test_local_fit_shrinks_the_noise_by_root_n(truth, ideal):
     assert 2.2 < gain_v < 4.0
     err_m = fitted.torque_Nm[:n] - ideal.torque_Nm
     assert rms(err_m) == pytest.approx(sigma_m * np.sqrt(g), rel=0.25)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n_sub", [100, 1000], ids=["1 kHz", "10 kHz"])
+def test_gain_over_seeds(truth, n_sub):
+    """The README's figures: the local fit's gain over the single sample at
+    each pulse, 10 seeds, against the closed form ``sqrt(1/g)``."""
+    ideal = loaded_burst(truth, PAPER_LOADS[0], n_sub=n_sub)
+    n, sigma = ideal.n_samples, 0.05
+    gains, fitted_rms = [], []
+    for seed in range(10):
+        raw = synth_raw(truth, ideal, noise_angle_deg=sigma, noise_torque_Nm=0.0025, jitter_s=5e-5, seed=seed)
+        fitted, report = import_trial(raw, T)
+        single, _ = import_trial(raw, T, half_window_s=0.04 * T / n_sub)
+        err_f = fitted.angle_deg[:n] - ideal.angle_deg
+        err_s = single.angle_deg[:n] - ideal.angle_deg
+        gains.append(np.sqrt(np.mean(err_s**2) / np.mean(err_f**2)))
+        fitted_rms.append(np.sqrt(np.mean(err_f**2)))
+    w = report.samples_per_window
+    g = 3 * (3 * w**2 - 7) / (4 * w * (w**2 - 4))
+    assert np.mean(fitted_rms) == pytest.approx(sigma * np.sqrt(g), rel=0.1)
+    assert np.mean(gains) > (2.5 if n_sub == 100 else 6.0)
 
 
 def _first(experiment: Experiment, n: int) -> Experiment:
