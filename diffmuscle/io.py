@@ -1,4 +1,6 @@
-"""Reading and writing parameter sets and experiment folders (MODEL.md "Files").
+"""Reading and writing parameter sets and experiment folders (MODEL.md "Files"),
+and reading raw rig recordings (`read_recording`; their layout and sampling
+are `diffmuscle.recording`'s).
 
 Every check raises `InputError` naming the file, trial, field or row;
 messages never show a file's text. Every write is atomic

@@ -300,20 +300,20 @@ def test_fit_of_the_imported_folder_recovers_the_truth():
 
 
 @pytest.mark.slow
-def test_fit_of_a_larger_import_recovers_the_truth_with_thr_free():
-    """Five load trials, the dynamic factor with thr and tau free (errors in
-    variables): as above."""
-    truth = make_params("dynamic")
+def test_fit_of_a_larger_import_recovers_the_truth():
+    """Five load trials (three loaded bursts, two trains), six parameters
+    free, the two_line factor's usual annealed fit: as above."""
+    truth = make_params("two_line")
     ideals = [loaded_burst(truth, spec, n_sub=N_SUB) for spec in PAPER_LOADS[:3]]
     ideals += [loaded_train(truth, PAPER_LOADS[0], u, n_sub=N_SUB, rest_after_s=1.5) for u in (0.3, 0.7)]
-    free = ["a", "h1", "h2_s_per_deg", "tau_s", "thr_deg_per_s", "M_p0_Nm", "C_p_deg_per_Nm"]
+    free = ["a", "h1", "h2_s_per_deg", "h3_s_per_deg", "M_p0_Nm", "C_p_deg_per_Nm"]
 
     def get(p):
         fv = p.f_velocity
-        return p.a, fv.h1, fv.h2_s_per_deg, fv.tau_s, fv.thr_deg_per_s, p.passive.M_p0_Nm, p.passive.C_p_deg_per_Nm
+        return p.a, fv.h1, fv.h2_s_per_deg, fv.h3_s_per_deg, p.passive.M_p0_Nm, p.passive.C_p_deg_per_Nm
 
-    start = eqx.tree_at(get, truth, tuple(jnp.asarray(x) for x in (0.25, 0.65, 0.001, 1.1, 7.0, 0.055, 1100.0)))
-    _compare_fits(truth, ideals, free, get, start, 0.05, 0.0025)
+    start = eqx.tree_at(get, truth, tuple(jnp.asarray(x) for x in (0.25, 0.65, 0.001, 0.035, 0.055, 1100.0)))
+    _compare_fits(truth, ideals, free, get, start, 0.05, 0.0025, velocity="two_line")
 
 
 # --------------------------------------------------------------------------- refusals and warnings
@@ -546,6 +546,9 @@ def test_import_command(tmp_path, capsys):
     # bad options exit 2 with one line
     assert main(["import", str(raw_dir), "--out", str(tmp_path / "x"), "--window-ms", "-1"]) == 2
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith("diffmuscle import: error: --window-ms")
+    assert main(["import", str(raw_dir), "--out", str(tmp_path / "x"), "--tolerance-ms", "50"]) == 2
+    assert "--tolerance-ms must be below half the stimulus period (50 ms), got 50" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.filterwarnings("default")  # as on the command line: warnings are printed, not raised

@@ -58,6 +58,9 @@ def run(args) -> int:
     window_s, tolerance_s = _ms(args.window_ms, "--window-ms"), _ms(args.tolerance_ms, "--tolerance-ms")
     target = claim_output(args.out, "import", args.force, inputs=[args.raw])
     T_sp_s, raws = read_recording(args.raw)
+    for value, option in ((window_s, "--window-ms"), (tolerance_s, "--tolerance-ms")):
+        if value is not None and value >= T_sp_s / 2:
+            raise InputError(f"{option} must be below half the stimulus period ({T_sp_s * 500:g} ms), got {value * 1e3:g}")
     try:
         experiment, reports = import_recording(raws, T_sp_s, half_window_s=window_s, tolerance_s=tolerance_s)
     except InputError as e:
