@@ -20,7 +20,7 @@ def register(sub) -> None:
         description="Build a controller from --model and run it against --plant (default: the model itself). "
         "Prints JSON (rms_deg, the PID gains K, z1, z2, saturation counts) on stdout.",
     )
-    p.add_argument("--model", required=True, help="the controller's model: parameter JSON (MODEL.md format)")
+    p.add_argument("--model", required=True, help="the controller's model: parameter JSON (format: docs/model.md), or a fit result")
     p.add_argument("--plant", help="the plant's parameter JSON (default: the model)")
     p.add_argument("--plant-kind", choices=["continuous", "discrete"], default="continuous", help="plant (default continuous)")
     p.add_argument(

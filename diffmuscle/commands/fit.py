@@ -63,7 +63,7 @@ def _fmt(x) -> str:
 
 
 def _table(params, se: dict) -> str:
-    """A table of values and standard errors (MODEL.md field names)."""
+    """A table of values and standard errors (the field names of docs/model.md)."""
     fv = params.f_velocity
     rows = [("a", float(params.a), se.get("a"))]
     for name in ("h1", "h2_s_per_deg", "h3_s_per_deg", "tau_s", "thr_deg_per_s"):

@@ -14,7 +14,7 @@ def register(sub) -> None:
         description="Simulate every trial with its own inputs and write an experiment folder of the same format. "
         "A trial whose simulation diverges (NaN or infinite values) is refused with exit 2 and nothing is written.",
     )
-    p.add_argument("--params", required=True, help="parameter JSON (MODEL.md format)")
+    p.add_argument("--params", required=True, help="parameter JSON (format: docs/model.md, 'A parameter set'), or a fit result")
     p.add_argument("--experiment", required=True, help="experiment folder with experiment.json and trial CSVs")
     p.add_argument(
         "--out",
@@ -77,7 +77,7 @@ def _diverged_message(args, experiment, bad) -> str:
     listed = ", ".join(f"{name!r} ({column}, sample {k})" for name, column, k in bad[:5])
     more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
     if any(on_discrete_plant(trials[name]) for name, _, _ in bad):
-        hint = "The discrete model is often unstable against a load (MODEL.md, 'Stability'): try --plant continuous"
+        hint = "The discrete model is often unstable against a load (docs/model.md, 'Two plants, and why'): try --plant continuous"
     else:
         hint = "Check the parameters (C_p_deg_per_Nm, f_angle, f_velocity)"
     return f"{args.params}: the simulation produced NaN or infinite values in trial(s) {listed}{more}; nothing written. {hint}"
