@@ -62,6 +62,8 @@ __all__ = [
     "dumps_json",
     "shipped_params",
     "shipped_params_path",
+    "shipped_examples",
+    "shipped_example_path",
     "read_reference_csv",
     "read_json",
     "MAX_JSON_BYTES",
@@ -674,18 +676,56 @@ def write_experiment(
             (tmp / t.file).write_text("\n".join(lines) + "\n")
 
 
+def _shipped_folders(source: str) -> tuple[Path, Path]:
+    """Where the repository folder `source` (``fits``, ``examples``) is found:
+    in the installed package as ``diffmuscle/_<source>`` (the wheel's
+    force-include, pyproject.toml), or in a source checkout at the
+    repository's root."""
+    here = Path(__file__).resolve().parent
+    return here / f"_{source}", here.parent / source
+
+
+def _shipped_file(source: str, filename: str, what: str) -> Path:
+    folders = _shipped_folders(source)
+    for folder in folders:
+        p = folder / filename
+        if p.is_file():
+            return p
+    raise InputError(f"no shipped {what} (looked in {folders[0]} and {folders[1]})")
+
+
 def shipped_params_path(name: str) -> Path:
     """Path of a parameter set shipped in `fits/` (e.g. ``"cat_soleus_default"``).
 
     Found in the installed package (``diffmuscle/_fits``) or, in a source
     checkout, in the repository's ``fits/`` folder.
     """
-    here = Path(__file__).resolve().parent
-    for folder in (here / "_fits", here.parent / "fits"):
-        p = folder / f"{name}.json"
-        if p.exists():
-            return p
-    raise InputError(f"no shipped parameter set named {name!r} (looked in {here / '_fits'} and {here.parent / 'fits'})")
+    return _shipped_file("fits", f"{name}.json", f"parameter set named {name!r}")
+
+
+EXAMPLE_PREFIX = "study_"  # examples/study_NAME.json is the study example NAME
+
+
+def shipped_examples() -> list[str]:
+    """Names of the study configs shipped in `examples/` (``study_NAME.json``
+    gives ``NAME``), from the first of `_shipped_folders` that has any."""
+    for folder in _shipped_folders("examples"):
+        names = sorted(p.stem[len(EXAMPLE_PREFIX) :] for p in folder.glob(f"{EXAMPLE_PREFIX}*.json"))
+        if names:
+            return names
+    return []
+
+
+def shipped_example_path(name: str) -> Path:
+    """Path of the shipped study config `name` (``"small"``:
+    ``examples/study_small.json``), installed (``diffmuscle/_examples``) or
+    in a source checkout; an `InputError` listing the names if there is none."""
+    if not name or "/" in name or "\\" in name or name.startswith("."):
+        raise InputError(f"no shipped example named {name!r}; examples: {', '.join(shipped_examples()) or 'none'}")
+    try:
+        return _shipped_file("examples", f"{EXAMPLE_PREFIX}{name}.json", f"example named {name!r}")
+    except InputError as e:
+        raise InputError(f"{e}; examples: {', '.join(shipped_examples()) or 'none'}") from None
 
 
 def shipped_params(name: str = "cat_soleus_default") -> MuscleParams:

@@ -2,7 +2,7 @@
 suite), and are stored as examples should be: nbformat v4, without outputs.
 
 Each notebook is executed by nbclient in a fresh python3 kernel whose working
-directory is notebooks/ (they read ../examples/); any error in any cell fails
+directory is notebooks/ (files they need come from the package, as in an installed copy); any error in any cell fails
 the test. Each notebook is sized to run in about half a minute on a 2-core CPU.
 """
 

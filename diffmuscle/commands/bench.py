@@ -38,10 +38,17 @@ class _LazyBenchParser(argparse.ArgumentParser):
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks (ratios against baselines run in the same process)")
+    p = sub.add_parser(
+        "bench",
+        help="benchmarks (ratios against baselines run in the same process)",
+        description="Time diffmuscle against a baseline run in the same process and print the ratios "
+        "(`diffmuscle bench NAME --help` lists a benchmark's options).",
+    )
     bsub = p.add_subparsers(dest="bench", required=True, metavar="NAME", parser_class=_LazyBenchParser)
     for name, help_text in BENCHES.items():
-        bp = bsub.add_parser(name, help=help_text, bench_module=f"diffmuscle.bench.{name}")
+        bp = bsub.add_parser(
+            name, help=help_text, description=f"Benchmark: {help_text}.", bench_module=f"diffmuscle.bench.{name}"
+        )
         bp.add_argument("--json", action="store_true", help="print the figures as JSON on stdout")
 
 

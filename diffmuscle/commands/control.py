@@ -20,7 +20,9 @@ def register(sub) -> None:
         description="Build a controller from --model and run it against --plant (default: the model itself). "
         "Prints JSON (rms_deg, the PID gains K, z1, z2, saturation counts) on stdout.",
     )
-    p.add_argument("--model", required=True, help="the controller's model: parameter JSON (format: docs/model.md), or a fit result")
+    p.add_argument(
+        "--model", required=True, help="the controller's model: parameter JSON (format: docs/model.md), or a fit result"
+    )
     p.add_argument("--plant", help="the plant's parameter JSON (default: the model)")
     p.add_argument("--plant-kind", choices=["continuous", "discrete"], default="continuous", help="plant (default continuous)")
     p.add_argument(
@@ -29,7 +31,13 @@ def register(sub) -> None:
     p.add_argument(
         "--load", required=True, help="C=..,zeta=..,f_n=..,phi_nom=.. (deg/(N*m), -, Hz, deg) [,transform=impulse|gain_matched]"
     )
-    p.add_argument("--controller", required=True, choices=["compensator", "pid", "combined"])
+    p.add_argument(
+        "--controller",
+        required=True,
+        choices=["compensator", "pid", "combined"],
+        help="compensator: the open-loop inverse of the model, eqs. (9)-(13); pid: the PID of eq. (14), K by the "
+        "paper's 5 deg step rule; combined: both (the paper's Fig. 5)",
+    )
     p.add_argument(
         "--velocity",
         choices=["two_line", "dynamic"],

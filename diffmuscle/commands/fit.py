@@ -12,7 +12,13 @@ MAX_STARTS = 1000  # --starts
 
 
 def register(sub) -> None:
-    p = sub.add_parser("fit", help="fit the model's parameters to an experiment folder (gradient or classical)")
+    p = sub.add_parser(
+        "fit",
+        help="fit the model's parameters to an experiment folder (gradient or classical)",
+        description="Identify the parameters from an experiment folder (format: docs/model.md) and write them with "
+        "a fit block (loss, iterations, standard errors, thr interval). Prints the table of values and standard "
+        "errors on stdout. Exit 1 when the gradient fit stops before it converges (its result is still written).",
+    )
     p.add_argument("experiment", metavar="DIR", help="experiment folder with experiment.json and trial CSVs")
     p.add_argument(
         "--out",
@@ -51,7 +57,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the extra starts' perturbations")
     p.add_argument("--max-iter", type=int, default=3000, help="L-BFGS steps per phase, >= 1 (default 3000)")
     p.add_argument("--drop-nan", action="store_true", help="mask NaN or missing samples instead of failing")
-    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--quiet", action="store_true", help="no notes or progress on stderr (warnings and errors still print)")
     add_force(p)
     p.set_defaults(run=run)
 
@@ -160,9 +166,10 @@ def run(args) -> int:
         _refuse_non_finite(res.params, "classical")
         write_params(target.path, res.params, fit=block)
         print(_table(res.params, {}))
-        for note in res.notes:
-            print(f"note: {note}", file=sys.stderr)
-        print(f"wrote {args.out} (classical, loss {value:.4g})", file=sys.stderr)
+        if not args.quiet:
+            for note in res.notes:
+                print(f"note: {note}", file=sys.stderr)
+            print(f"wrote {args.out} (classical, loss {value:.4g})", file=sys.stderr)
         return 0
 
     if init is not None:
@@ -195,5 +202,6 @@ def run(args) -> int:
     print(f"loss {result.loss:.6g}, {result.iterations} iterations, {result.message}")
     for w in result.warnings:
         print(f"diffmuscle fit: warning: {w}", file=sys.stderr)
-    print(f"wrote {args.out}", file=sys.stderr)
+    if not args.quiet:
+        print(f"wrote {args.out}", file=sys.stderr)
     return 0 if result.converged else 1

@@ -52,7 +52,9 @@ def register(sub) -> None:
         "the Table I-A loads against plants perturbed within Table I-B's spreads (continuous plant, 100 Hz), "
         "print Table II beside the paper's with the pairwise sign tests, and write results and figures.",
     )
-    p.add_argument("--quick", action="store_true", help="a smaller run (8 loads x 3 plants; under 30 s)")
+    p.add_argument(
+        "--quick", action="store_true", help="a smaller run: 8 loads x 3 plants (the README's 'Measured' section gives its time)"
+    )
     p.add_argument(
         "--out",
         help="output folder (default runs/reproduce-<timestamp>/), written atomically: a new path, or this "

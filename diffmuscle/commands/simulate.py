@@ -77,7 +77,9 @@ def _diverged_message(args, experiment, bad) -> str:
     listed = ", ".join(f"{name!r} ({column}, sample {k})" for name, column, k in bad[:5])
     more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
     if any(on_discrete_plant(trials[name]) for name, _, _ in bad):
-        hint = "The discrete model is often unstable against a load (docs/model.md, 'Two plants, and why'): try --plant continuous"
+        hint = (
+            "The discrete model is often unstable against a load (docs/model.md, 'Two plants, and why'): try --plant continuous"
+        )
     else:
         hint = "Check the parameters (C_p_deg_per_Nm, f_angle, f_velocity)"
     return f"{args.params}: the simulation produced NaN or infinite values in trial(s) {listed}{more}; nothing written. {hint}"

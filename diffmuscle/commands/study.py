@@ -24,9 +24,22 @@ from ..outputs import add_force
 
 
 def register(sub) -> None:
-    p = sub.add_parser("study", help="a robustness study: batched closed-loop trials over loads, model errors and controllers")
+    p = sub.add_parser(
+        "study",
+        help="a robustness study: batched closed-loop trials over loads, model errors and controllers",
+        description="Run every combination of a study config's factors as batched closed-loop trials, checkpointed "
+        "after every chunk (a rerun resumes), and write one row of results per trial, a summary and figures. "
+        "Give a config file, or --example NAME for a shipped one.",
+    )
     p.add_argument(
-        "config", help="study config JSON (schema: diffmuscle.study module docstring; example: examples/study_small.json)"
+        "config",
+        nargs="?",
+        help="study config JSON (format: docs/model.md, 'A study config'); or give --example instead",
+    )
+    p.add_argument(
+        "--example",
+        metavar="NAME",
+        help="run the shipped example config NAME instead of a file (e.g. small); 'list' prints the names",
     )
     p.add_argument(
         "--out",
@@ -50,7 +63,7 @@ def register(sub) -> None:
         "(measured about 2x on a 2-core CPU; the device count must be set before JAX starts)",
     )
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
-    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr (warnings and errors still print)")
     add_force(p)
     p.set_defaults(run=run)
 
@@ -60,10 +73,18 @@ def run(args) -> int:
 
     import jax
 
-    from ..io import InputError
+    from ..io import InputError, shipped_example_path, shipped_examples
     from ..outputs import claim_output
     from ..study import build_table, format_summary, read_config, run_study
 
+    if (args.config is None) == (args.example is None):
+        raise InputError("give a study config file or --example NAME (not both)")
+    if args.example == "list":
+        for name in shipped_examples():
+            print(f"{name}\t{shipped_example_path(name)}")
+        return 0
+    if args.example is not None:
+        args.config = str(shipped_example_path(args.example))
     if args.cpu_devices:
         from ..study import use_cpu_devices
 

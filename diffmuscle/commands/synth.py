@@ -23,7 +23,9 @@ def register(sub) -> None:
         ),
     )
     p.add_argument(
-        "--truth", required=True, help="parameter JSON (format: docs/model.md), or the name of a shipped set (e.g. cat_soleus_default)"
+        "--truth",
+        required=True,
+        help="parameter JSON (format: docs/model.md), or the name of a shipped set (e.g. cat_soleus_default)",
     )
     p.add_argument(
         "--out",
