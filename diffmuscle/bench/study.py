@@ -25,7 +25,20 @@ import numpy as np
 
 NOMINAL_LOAD = {"C_deg_per_Nm": 200.0, "zeta": 1.0, "f_n_hz": 2.0, "phi_nom_deg": 85.0}
 CPU_CHUNK_PER_DEVICE = 4096
-GOALS_S = {"discrete": 2.5, "continuous": 15.0}
+GOALS_S = {"discrete": 2.5, "continuous": 15.0}  # seconds for GOAL_TRIALS trials
+GOAL_TRIALS = 1_000_000  # the size the goals are set for: fewer trials leave the fixed costs unamortised
+
+
+def goal_verdict(plant: str, n_trials: int, seconds: float) -> tuple[bool | None, str]:
+    """Whether `n_trials` trials in `seconds` meet the `plant`'s goal, and the
+    words for it. The goal is set for a million trials; at fewer, the time per
+    trial still carries each chunk's fixed cost, so it is not judged (None)."""
+    goal = GOALS_S[plant]
+    if n_trials < GOAL_TRIALS:
+        return None, f"goal ({GOAL_TRIALS:.0e} trials in < {goal} s) not judged at {n_trials} trials"
+    per_million = seconds * 1e6 / n_trials
+    met = per_million < goal
+    return met, f"goal {goal} s per million: {'met' if met else 'NOT met'} ({per_million:.2f} s)"
 
 
 def add_arguments(p) -> None:
@@ -344,15 +357,14 @@ def run(args) -> dict:
         "non_finite_trials": int(np.sum(~np.isfinite(rms))),
         "goal_seconds_per_million": GOALS_S[args.plant],
         "seconds_per_million": run_s * 1e6 / n,
-        "goal_met": bool(run_s * 1e6 / n < GOALS_S[args.plant]),
+        "goal_met": goal_verdict(args.plant, n, run_s)[0],
         "mean_rms_deg": {c: float(np.nanmean(rms[res.columns["controller"] == c])) for c in ("A", "B", "C", "D")},
     }
     print(
         f"bench study: {n} trials in {run_s:.2f} s ({figures['trials_per_s']:,.0f} trials/s, "
         f"{figures['ns_per_trial_step']:.1f} ns per trial-step; warm-up {warm_s:.1f} s); numpy "
         f"{figures['numpy_trials_per_s']:,.0f} trials/s ({figures['numpy_ns_per_trial_step']:.0f} ns per trial-step): "
-        f"x{figures['speedup_vs_numpy']:.1f}; goal {GOALS_S[args.plant]} s per million: "
-        f"{'met' if figures['goal_met'] else 'NOT met'} ({figures['seconds_per_million']:.2f} s); "
+        f"x{figures['speedup_vs_numpy']:.1f}; {goal_verdict(args.plant, n, run_s)[1]}; "
         f"max |rms jax - numpy| {figures['max_abs_rms_diff_deg']}",
         file=sys.stderr,
     )
