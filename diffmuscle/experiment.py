@@ -1,4 +1,4 @@
-"""Experiments and trials as data (MODEL.md, "Files"), and their simulation.
+"""Experiments and trials as data (docs/model.md, "Files"), and their simulation.
 
 A `Trial` holds one recording as NumPy arrays plus its JSON description
 (protocol, load, plant); an `Experiment` is a stimulus period and a list of

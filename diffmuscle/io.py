@@ -1,4 +1,4 @@
-"""Reading and writing parameter sets and experiment folders (MODEL.md "Files").
+"""Reading and writing parameter sets and experiment folders (docs/model.md, "Files").
 
 Every check raises `InputError` naming the file, trial, field or row;
 messages never show a file's text. Every write is atomic
@@ -77,7 +77,7 @@ _T_TOL = 1e-6  # s: how far a row's t_s may sit from k*T_sp (CSV rounding)
 # Limits on reading (module docstring). A parameter file of 2e6 knots took
 # over 10 minutes and 7.5 GB before any check ran: sizes are refused first.
 MAX_JSON_BYTES = 8 * 2**20  # a parameter set of 1000-knot curves is about 60 kB
-MAX_JSON_DEPTH = 32  # MODEL.md's formats nest 3 levels
+MAX_JSON_DEPTH = 32  # docs/model.md's formats nest 3 levels
 MAX_CSV_BYTES = 64 * 2**20  # about 10^6 samples: a day of recording at 10 Hz
 MAX_KNOTS = 1000
 T_SP_RANGE_S = (1e-4, 10.0)
@@ -290,7 +290,7 @@ _VELOCITY_FIELDS = {
 
 
 def params_from_dict(d: Any, source: str = "<parameters>") -> MuscleParams:
-    """Validate a MODEL.md parameter object and build [`MuscleParams`][].
+    """Validate a parameter object (docs/model.md) and build [`MuscleParams`][].
 
     A ``"fit"`` block is allowed and ignored here (see `read_param_file`).
     """
@@ -374,7 +374,7 @@ def _floats(x) -> list[float]:
 
 
 def params_to_dict(params: MuscleParams, fit: dict | None = None) -> dict:
-    """The MODEL.md JSON object of a parameter set (plus a ``fit`` block)."""
+    """The JSON object (docs/model.md) of a parameter set (plus a ``fit`` block)."""
     fvel = params.f_velocity
     if isinstance(fvel, TwoLine):
         fvd = {
@@ -414,7 +414,7 @@ def read_param_file(path: str | os.PathLike) -> tuple[MuscleParams, dict | None]
 
 
 def read_params(path: str | os.PathLike) -> MuscleParams:
-    """Read and validate a MODEL.md parameter JSON file."""
+    """Read and validate a parameter JSON file (docs/model.md)."""
     return read_param_file(path)[0]
 
 
@@ -435,7 +435,7 @@ _LOAD_FORMS = (
 
 
 def validate_load(spec: Any, w: _Where, field: str) -> dict:
-    """Check a load object against the three forms MODEL.md allows."""
+    """Check a load object against the three forms docs/model.md allows."""
     if not isinstance(spec, dict):
         raise w.err(field, "must be a JSON object")
     keys = set(spec)

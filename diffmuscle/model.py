@@ -1,5 +1,5 @@
-"""The paper's explicit discrete model: one step of MODEL.md "One step of the
-simulator", for the imposed (and isometric) protocol and for the load protocol.
+"""The paper's explicit discrete model: one sample of docs/model.md "One sample, and the
+index conventions", for the imposed (and isometric) protocol and for the load protocol.
 
 State before sample k: ``(A_{k-1}, A_{k-2}, phi_{k-1}, s_{k-1})``, with s held
 as the velocity factor's state (``exp(-s/tau)`` for `dynamic`); the step

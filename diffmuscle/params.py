@@ -1,4 +1,4 @@
-"""Parameter Modules of the muscle-skeleton system (MODEL.md, "Parameters").
+"""Parameter Modules of the muscle-skeleton system (docs/model.md, "Parameters").
 
 Every fit-able number is a JAX array leaf (``eqx.field(converter=jnp.asarray)``)
 so that ``jax.grad``, ``jax.vmap`` and ``eqx.filter_jit`` see it as data: a new
@@ -92,7 +92,7 @@ class AbstractVelocityFactor(eqx.Module):
 
     A factor has one state scalar, at rest `rest_state` (0). For `dynamic` it
     is ``E = exp(-s/tau)``, with s the time since the velocity was last above
-    the threshold (MODEL.md's s; s = +inf at rest is E = 0): carrying E
+    the threshold (docs/model.md's s; s = +inf at rest is E = 0): carrying E
     instead of s makes each step a multiplication instead of an exp, and
     keeps gradients finite at rest. The other factors carry it unchanged.
 
@@ -225,7 +225,7 @@ class Dynamic(AbstractVelocityFactor):
 
     If ``v > thr``: ``fv = max(h1 - h2*v, 0)`` and ``s = 0``; otherwise
     ``s = s_prev + dt`` and ``fv = 1 - (1-h1)*exp(-s/tau)``, for every
-    ``v <= thr``, lengthening included (MODEL.md's choice). ``s = +inf``
+    ``v <= thr``, lengthening included (docs/model.md's choice). ``s = +inf``
     (rest) gives fv = 1. The state carried is ``E = exp(-s/tau)``: E = 1
     after a sample above thr, ``E*exp(-dt/tau)`` after one below, 0 at rest.
 

@@ -1,7 +1,7 @@
 """Plants: what produces the angle in a load trial.
 
 - [`DiscretePlant`][]: the paper's explicit model (eq. 8 closed on eq. 1-6).
-  Often unstable against a light load (MODEL.md, "Stability").
+  Often unstable against a light load (docs/model.md, "Two plants, and why").
 - [`ContinuousPlant`][]: the load ODE (7) coupled with the muscle, integrated
   with `n_sub` implicit-Euler substeps per stimulus period, each solved
   exactly on the pieces of the (piecewise-linear) velocity factor.

@@ -19,8 +19,8 @@ as pulse widths (0 us = no stimulation, below any threshold). Protocols:
 from the physical plant (`ContinuousPlant(n_sub)`); the recorded torque is,
 by default (``torque_source="model"``), the model's torque computed from that
 recorded angle exactly as in the imposed protocol (`simulate_imposed`). The
-identification uses teacher forcing (MODEL.md, "Stability, and the physical
-plant"), so with this choice the teacher-forced model class contains the
+identification uses teacher forcing (docs/model.md, "Two plants, and
+why"), so with this choice the teacher-forced model class contains the
 truth and a noise-free fit can recover it exactly. ``torque_source="plant"``
 records the continuous plant's own torque instead (its velocity factor sees
 the last substep's velocity, not the difference quotient (4)): a structural

@@ -79,8 +79,8 @@ def _simulate_load(params, load, u, plant, unroll):
 
 
 def discrete_loop_gain(params: MuscleParams, load: DiscreteLoad, out: Sample) -> Array | None:
-    """``l3*max(A*f_angle)*h3/T_sp`` along a simulated trial (MODEL.md,
-    "Stability"): above 1 the explicit model's velocity damping overshoots
+    """``l3*max(A*f_angle)*h3/T_sp`` along a simulated trial (docs/model.md,
+    "Two plants, and why"): above 1 the explicit model's velocity damping overshoots
     within one sample. None if the velocity factor has no slope h3."""
     slope = params.f_velocity.damping_slope_s_per_deg
     if slope is None:

@@ -3,11 +3,11 @@
 One shipped truth hides what an estimator does on other muscles (issue 11:
 ``cat_soleus_default`` has h2 = 0 and thr on a grid). This module samples
 parameter sets within the spreads of Table I-B of Veltink et al. (1992),
-pooled over the paper's experiments I-IV (MODEL.md, "Parameters"), with the
+pooled over the paper's experiments I-IV (docs/model.md, "Parameters"), with the
 curves the paper gives no numbers for chosen to be plausible (illustrative,
 as in ``fits/``).
 
-Ranges (all continuous, uniform unless said; units as in MODEL.md):
+Ranges (all continuous, uniform unless said; units as in docs/model.md):
 
 - `a`: from f_an 2.2-4.0 Hz, ``a = exp(-2*pi*f_an*T_sp)`` (0.081-0.251 at T_sp 0.1 s).
 - `tau_s`: 0.8-1.2 s. `h1`: 0.58-0.82.
@@ -161,7 +161,7 @@ def _build(v: dict[str, float], T_sp_s: float) -> MuscleParams:
 
 
 def truth_values(truth: MuscleParams) -> dict[str, float]:
-    """The scalar fields of a dynamic truth by MODEL.md name, plus ``f_an_hz``
+    """The scalar fields of a dynamic truth by their names in files (docs/model.md), plus ``f_an_hz``
     (Python floats, natural units)."""
     fv = truth.f_velocity
     return {

@@ -163,3 +163,19 @@ def test_score_is_the_stated_formula():
     # rms = sqrt(mean_{k>=2} (r_{k-2} - phi_k)^2)
     expected = np.sqrt(np.mean([(r[k - 2] - phi[k]) ** 2 for k in range(2, 20)]))
     assert float(rms_deg(r, phi)) == pytest.approx(expected, rel=1e-12)
+
+
+def test_table_I_B_is_what_fits_ships():
+    rows = re.findall(r"^\| (I|II|III|IV) \|(.*)\|$", TEXT, re.M)
+    assert [r[0] for r in rows] == ["I", "II", "III", "IV"]
+    for name, cells in rows:
+        M_p0, C_p, h1, h2, h3, f_an, tau = (float(c) for c in cells.split("|"))
+        p = io.shipped_params(f"paper_experiment_{name}")
+        fv = p.f_velocity
+        got = (p.passive.M_p0_Nm, p.passive.C_p_deg_per_Nm, fv.h1, fv.h2_s_per_deg, fv.h3_s_per_deg, p.f_an_hz, fv.tau_s)
+        # f_an: the files hold a = exp(-2*pi*f_an*T_sp) to 4 digits
+        np.testing.assert_allclose(
+            [float(x) for x in got], [M_p0, C_p, h1, h2, h3, f_an, tau], rtol=2e-3, atol=1e-12, err_msg=name
+        )
+    shipped = io.params_to_dict(io.shipped_params("cat_soleus_default"))
+    assert shipped == io.params_to_dict(io.shipped_params("paper_experiment_III"))

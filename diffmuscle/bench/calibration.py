@@ -9,7 +9,7 @@ estimate with its truth in units of its reported standard error,
 ``z = (estimate - truth)/SE``. A calibrated estimator has mean z near 0, sd
 of z near 1 and the truth within 2 SE in about 95 % of estimates.
 
-Parameters compared (MODEL.md names; ``bench.fit.param_values``): the
+Parameters compared (names in files, docs/model.md; ``bench.fit.param_values``): the
 scalars `a`, `tau_s`, `h1`, `h2_s_per_deg`, `thr_deg_per_s`, `M_p0_Nm`,
 `C_p_deg_per_Nm`, every knot ``f_angle.torque_Nm[i]`` and the interior
 recruitment knots ``recruitment.u[i]``, i = 1 .. n-2 (the end knots are 0
@@ -305,7 +305,7 @@ def calibration(
     - `noise_angle_deg`: sd of the load-trial angle noise (deg).
     - `noise_torque_frac`: torque noise sd as a fraction of max f_angle.
     - `fit_fn`: ``fit_fn(experiment) -> result`` with `params`,
-      `standard_errors` (MODEL.md keys, curves as full lists) and optionally
+      `standard_errors` (keys of docs/model.md, curves as full lists) and optionally
       `thr_interval_deg_per_s` and `converged`; default
       ``identify.fit.fit(experiment, velocity="dynamic", quiet=True)``. If it
       accepts a keyword `truth`, the truth is passed too (for oracles and stubs).

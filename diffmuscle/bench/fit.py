@@ -67,7 +67,7 @@ _NAMES = ("a", "tau_s", "h1", "h2_s_per_deg", "thr_deg_per_s", "M_p0_Nm", "C_p_d
 
 
 def param_values(params) -> dict[str, np.ndarray]:
-    """The dynamic model's fit-able values by MODEL.md name (natural units)."""
+    """The dynamic model's fit-able values by their names in files (docs/model.md) (natural units)."""
     fv = params.f_velocity
     return {
         "a": np.asarray(params.a, float),

@@ -1,4 +1,4 @@
-"""The open-loop nonlinear compensator, eqs. (9)-(13) (MODEL.md, "Compensator").
+"""The open-loop nonlinear compensator, eqs. (9)-(13) (docs/model.md, "The compensator (9)-(13)").
 
 It inverts the discrete model along the reference: the torque the load needs
 to follow r, minus the passive torque, divided by ``f_angle(r)*fv(vr)``, gives

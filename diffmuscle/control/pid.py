@@ -1,4 +1,4 @@
-"""The incremental PID of eqs. (14), (15) (MODEL.md, "PID").
+"""The incremental PID of eqs. (14), (15) (docs/model.md, "The PID (14), (15) and the combined controller").
 
 ``u_k = u_{k-1} + K*(e_k - (z1+z2)*e_{k-1} + z1*z2*e_{k-2})``: a discrete
 PID whose two zeros cancel the two slowest poles of the model (activation
@@ -59,7 +59,7 @@ def discrete_load_poles(load: DiscreteLoad) -> tuple[Array, Array, Array, Array]
 @eqx.filter_jit  # one compiled program, not some 20 eager ones (CLI start-up: issue 13)
 def pid_zeros(model_params: MuscleParams, model_load: AnyLoad) -> tuple[Array, Array]:
     """The PID's zeros: the two poles of largest modulus among
-    ``{a, a, load poles of the discretised load}`` (MODEL.md, "PID").
+    ``{a, a, load poles of the discretised load}`` (docs/model.md, "The PID (14), (15) and the combined controller").
 
     For an underdamped load whose complex pair is the largest, both zeros
     are put at the pair's real part ``l1/2`` (real zeros keep the gains real;

@@ -1,4 +1,4 @@
-"""Reference trajectories for the closed loop (MODEL.md, "Conventions").
+"""Reference trajectories for the closed loop (docs/model.md, "The score and the reference").
 
 Pure functions of the rest angle, so a batch of references (one per plant)
 is ``jax.vmap(paper_reference)(rest_angles)``. Lengths are static.
@@ -20,7 +20,7 @@ HOLD_TOP_S = 4.0
 
 @eqx.filter_jit  # one compiled program, not 7 eager ones (CLI start-up: issue 13)
 def paper_reference(rest_angle_deg, T_sp_s=0.1, N: int = 150) -> Array:
-    """MODEL.md's paper-like reference: from rest, hold 1 s, +10 deg/s for
+    """docs/model.md's paper-like reference: from rest, hold 1 s, +10 deg/s for
     25 deg, hold 4 s, -10 deg/s back to rest, hold to the end.
 
     **Arguments:**
@@ -44,7 +44,7 @@ def paper_reference(rest_angle_deg, T_sp_s=0.1, N: int = 150) -> Array:
 def step_reference(rest_angle_deg, step_deg=5.0, k0: int = 10, N: int = 100) -> Array:
     """A step: ``rest`` for k < k0, ``rest + step_deg`` from k = k0; shape `(N,)`.
 
-    The K-tuning test of MODEL.md uses the defaults (5 deg at k = 10, N = 100).
+    The K-tuning test of docs/model.md uses the defaults (5 deg at k = 10, N = 100).
     """
     k = jnp.arange(N)
     return jnp.asarray(rest_angle_deg) + jnp.where(k >= k0, jnp.asarray(step_deg), 0.0)

@@ -1,4 +1,4 @@
-"""The paper's score (MODEL.md, "Score")."""
+"""The paper's score (docs/model.md, "The score and the reference")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The paper's K-tuning rule (MODEL.md, "Conventions"): the PID's gain is the
+"""The paper's K-tuning rule (docs/model.md, "The PID (14), (15) and the combined controller"): the PID's gain is the
 one for which a 5 deg step, with controller and plant both the discrete
 model and the trial's load, overshoots by a chosen fraction.
 

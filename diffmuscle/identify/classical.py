@@ -79,7 +79,7 @@ PROTOCOL_NAMES = {
     "loaded_bursts": "loaded maximal bursts (load trials at the maximal pulse width; steps 5-7, f_velocity (18) and a)",
 }
 
-# Defaults where a protocol is missing (allow_missing=True): MODEL.md's typical values.
+# Defaults where a protocol is missing (allow_missing=True): Table I's typical values (docs/model.md, "Parameters").
 _DEFAULT_VELOCITY = {"h1": 0.7, "h2_s_per_deg": 0.0, "h3_s_per_deg": 0.03, "tau_s": 1.0, "thr_deg_per_s": 8.0}
 _DEFAULT_C_P = 1000.0
 _DEFAULT_F_ANGLE_NM = 0.2
@@ -978,7 +978,7 @@ def _velocity_steps(P: _Protocols, T: float, rec, fa, passive, a0: float | None,
     have_velocity_data = bool(alld)
     if not have_velocity_data:
         dv = _DEFAULT_VELOCITY
-        notes.append("f_velocity: no ramps and no loaded bursts; MODEL.md's typical values assumed " + str(dv))
+        notes.append("f_velocity: no ramps and no loaded bursts; Table I's typical values assumed " + str(dv))
         pts = VelocityPoints(np.zeros(0), np.zeros(0), np.zeros(0, str), np.zeros(0, str))
         return _Velocity(a, dv["h1"], dv["h2_s_per_deg"], dv["h3_s_per_deg"], dv["tau_s"], dv["thr_deg_per_s"], None, pts, notes)
 
