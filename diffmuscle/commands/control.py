@@ -46,7 +46,9 @@ def register(sub) -> None:
         "thr_deg_per_s = (1-h1)/(h3-h2), where the two lines meet",
     )
     p.add_argument(
-        "--reference", help="reference CSV with columns t_s, angle_deg (default: the paper-like reference from the plant's rest)"
+        "--reference",
+        help="reference CSV with columns t_s, angle_deg (format: docs/model.md, 'A reference'; default: the paper-like "
+        "reference from the plant's rest)",
     )
     p.add_argument("--K", type=float, help="PID gain (u per deg) instead of the paper's tuning rule")
     p.add_argument("--overshoot", type=float, help="tuning target (default 0.20 pid, 0.10 combined)")

@@ -19,7 +19,9 @@ def register(sub) -> None:
         "a fit block (loss, iterations, standard errors, thr interval). Prints the table of values and standard "
         "errors on stdout. Exit 1 when the gradient fit stops before it converges (its result is still written).",
     )
-    p.add_argument("experiment", metavar="DIR", help="experiment folder with experiment.json and trial CSVs")
+    p.add_argument(
+        "experiment", metavar="DIR", help="experiment folder with experiment.json and trial CSVs (format: docs/model.md)"
+    )
     p.add_argument(
         "--out",
         required=True,

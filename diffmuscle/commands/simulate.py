@@ -15,7 +15,9 @@ def register(sub) -> None:
         "A trial whose simulation diverges (NaN or infinite values) is refused with exit 2 and nothing is written.",
     )
     p.add_argument("--params", required=True, help="parameter JSON (format: docs/model.md, 'A parameter set'), or a fit result")
-    p.add_argument("--experiment", required=True, help="experiment folder with experiment.json and trial CSVs")
+    p.add_argument(
+        "--experiment", required=True, help="experiment folder with experiment.json and trial CSVs (format: docs/model.md)"
+    )
     p.add_argument(
         "--out",
         required=True,
