@@ -65,6 +65,8 @@ __all__ = [
     "dumps_json",
     "shipped_params",
     "shipped_params_path",
+    "shipped_examples",
+    "shipped_example_path",
     "read_reference_csv",
     "read_recording",
     "RECORDING_JSON",
@@ -80,7 +82,7 @@ _T_TOL = 1e-6  # s: how far a row's t_s may sit from k*T_sp (CSV rounding)
 # Limits on reading (module docstring). A parameter file of 2e6 knots took
 # over 10 minutes and 7.5 GB before any check ran: sizes are refused first.
 MAX_JSON_BYTES = 8 * 2**20  # a parameter set of 1000-knot curves is about 60 kB
-MAX_JSON_DEPTH = 32  # MODEL.md's formats nest 3 levels
+MAX_JSON_DEPTH = 32  # docs/model.md's formats nest 3 levels
 MAX_CSV_BYTES = 64 * 2**20  # about 10^6 samples: a day of recording at 10 Hz
 MAX_KNOTS = 1000
 T_SP_RANGE_S = (1e-4, 10.0)
@@ -293,7 +295,7 @@ _VELOCITY_FIELDS = {
 
 
 def params_from_dict(d: Any, source: str = "<parameters>") -> MuscleParams:
-    """Validate a MODEL.md parameter object and build [`MuscleParams`][].
+    """Validate a parameter object (docs/model.md) and build [`MuscleParams`][].
 
     A ``"fit"`` block is allowed and ignored here (see `read_param_file`).
     """
@@ -377,7 +379,7 @@ def _floats(x) -> list[float]:
 
 
 def params_to_dict(params: MuscleParams, fit: dict | None = None) -> dict:
-    """The MODEL.md JSON object of a parameter set (plus a ``fit`` block)."""
+    """The JSON object (docs/model.md) of a parameter set (plus a ``fit`` block)."""
     fvel = params.f_velocity
     if isinstance(fvel, TwoLine):
         fvd = {
@@ -417,7 +419,7 @@ def read_param_file(path: str | os.PathLike) -> tuple[MuscleParams, dict | None]
 
 
 def read_params(path: str | os.PathLike) -> MuscleParams:
-    """Read and validate a MODEL.md parameter JSON file."""
+    """Read and validate a parameter JSON file (docs/model.md)."""
     return read_param_file(path)[0]
 
 
@@ -438,7 +440,7 @@ _LOAD_FORMS = (
 
 
 def validate_load(spec: Any, w: _Where, field: str) -> dict:
-    """Check a load object against the three forms MODEL.md allows."""
+    """Check a load object against the three forms docs/model.md allows."""
     if not isinstance(spec, dict):
         raise w.err(field, "must be a JSON object")
     keys = set(spec)
@@ -698,18 +700,56 @@ def write_experiment(
             (tmp / t.file).write_text("\n".join(lines) + "\n")
 
 
+def _shipped_folders(source: str) -> tuple[Path, Path]:
+    """Where the repository folder `source` (``fits``, ``examples``) is found:
+    in the installed package as ``diffmuscle/_<source>`` (the wheel's
+    force-include, pyproject.toml), or in a source checkout at the
+    repository's root."""
+    here = Path(__file__).resolve().parent
+    return here / f"_{source}", here.parent / source
+
+
+def _shipped_file(source: str, filename: str, what: str) -> Path:
+    folders = _shipped_folders(source)
+    for folder in folders:
+        p = folder / filename
+        if p.is_file():
+            return p
+    raise InputError(f"no shipped {what} (looked in {folders[0]} and {folders[1]})")
+
+
 def shipped_params_path(name: str) -> Path:
     """Path of a parameter set shipped in `fits/` (e.g. ``"cat_soleus_default"``).
 
     Found in the installed package (``diffmuscle/_fits``) or, in a source
     checkout, in the repository's ``fits/`` folder.
     """
-    here = Path(__file__).resolve().parent
-    for folder in (here / "_fits", here.parent / "fits"):
-        p = folder / f"{name}.json"
-        if p.exists():
-            return p
-    raise InputError(f"no shipped parameter set named {name!r} (looked in {here / '_fits'} and {here.parent / 'fits'})")
+    return _shipped_file("fits", f"{name}.json", f"parameter set named {name!r}")
+
+
+EXAMPLE_PREFIX = "study_"  # examples/study_NAME.json is the study example NAME
+
+
+def shipped_examples() -> list[str]:
+    """Names of the study configs shipped in `examples/` (``study_NAME.json``
+    gives ``NAME``), from the first of `_shipped_folders` that has any."""
+    for folder in _shipped_folders("examples"):
+        names = sorted(p.stem[len(EXAMPLE_PREFIX) :] for p in folder.glob(f"{EXAMPLE_PREFIX}*.json"))
+        if names:
+            return names
+    return []
+
+
+def shipped_example_path(name: str) -> Path:
+    """Path of the shipped study config `name` (``"small"``:
+    ``examples/study_small.json``), installed (``diffmuscle/_examples``) or
+    in a source checkout; an `InputError` listing the names if there is none."""
+    if not name or "/" in name or "\\" in name or name.startswith("."):
+        raise InputError(f"no shipped example named {name!r}; examples: {', '.join(shipped_examples()) or 'none'}")
+    try:
+        return _shipped_file("examples", f"{EXAMPLE_PREFIX}{name}.json", f"example named {name!r}")
+    except InputError as e:
+        raise InputError(f"{e}; examples: {', '.join(shipped_examples()) or 'none'}") from None
 
 
 def shipped_params(name: str = "cat_soleus_default") -> MuscleParams:

@@ -1,4 +1,4 @@
-"""The three controllers as eqx Modules (MODEL.md, "Conventions").
+"""The three controllers as eqx Modules (docs/model.md, "The PID (14), (15) and the combined controller").
 
 A controller is built ONCE per model (see `control.build_controller`) and holds
 only arrays, so a batch of controllers is a pytree with a batch axis that
