@@ -109,7 +109,6 @@ from .io import (
     MAX_N_SUB,
     InputError,
     _short,
-    atomic_dir,
     atomic_file,
     dumps_json,
     params_from_dict,
@@ -117,6 +116,7 @@ from .io import (
     read_reference_csv,
     shipped_params_path,
 )
+from .plots import FIGURE_FORMATS
 
 __all__ = [
     "StudyConfig",
@@ -1138,7 +1138,8 @@ class StudyResult:
 CHUNK_FORMAT = 2
 STATE_FILE = "study_state.json"
 RESULT_FILES = ("results.npz", "results.csv", "summary.json", "config.json")
-PLOT_FILES = ("rms_vs_errors.png", "rms_loads.png")  # the names `plots.study_figures` can return
+# the files `plots.study_figures` can give, in every format `plots.save_figures` writes
+PLOT_FILES = tuple(f"{name}.{fmt}" for name in ("rms_vs_errors", "rms_loads") for fmt in FIGURE_FORMATS)
 _CHUNK_RE = re.compile(r"rows_(\d{7,})-(\d{7,})\.npz")
 _LEGACY_CHUNK_RE = re.compile(r"chunk_\d{6,}\.npz")  # format 1: a serial number, no config hash
 _RESULT_KEYS = ("rms_deg", "n_saturated_low", "n_saturated_high", "K")
@@ -1542,6 +1543,7 @@ def run_study(
     stop_after_chunks: int | None = None,
     write: bool = False,
     plots: bool = True,
+    formats: tuple[str, ...] = ("png",),
 ) -> StudyResult:
     """Run every row of `table` (see the module docstring).
 
@@ -1555,8 +1557,8 @@ def run_study(
     - `restart`: discard a checkpoint (of this or another config): delete
       the chunks and results a study wrote there, nothing else.
     - `stop_after_chunks`: stop after this many chunks (tests of resume).
-    - `write`, `plots`: also `write_results` to `out_dir` (with figures if
-      `plots`) before the folder's lock is released; the summary is then in
+    - `write`, `plots`, `formats`: also `write_results` to `out_dir` (with
+      figures in `formats` if `plots`) before the folder's lock is released; the summary is then in
       ``result.summary``.
 
     **Returns:** a [`StudyResult`][].
@@ -1572,7 +1574,7 @@ def run_study(
     with study_lock(out) if writer else contextlib.nullcontext():
         result = _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks)
         if write and writer:
-            result.summary = write_results(out, config, result, plots=plots)
+            result.summary = write_results(out, config, result, plots=plots, formats=formats)
     return result
 
 
@@ -1758,13 +1760,16 @@ def varied_columns(config: StudyConfig, columns: dict[str, np.ndarray]) -> list[
     return [k for k in names if np.unique(columns[k]).size > 1]
 
 
-def write_results(out: str | os.PathLike, config: StudyConfig, result: StudyResult, plots: bool = True) -> dict:
+def write_results(
+    out: str | os.PathLike, config: StudyConfig, result: StudyResult, plots: bool = True, formats: tuple[str, ...] = ("png",)
+) -> dict:
     """Write ``results.npz`` (every column; NaN marks a missing float: the
     rms of a diverged trial, K of a compensator), ``results.csv`` (the same,
     one row per trial; an empty cell where the npz has NaN, see `csv_cells`),
     ``summary.json`` (`summarise` per controller, ``n_diverged`` in all),
-    ``config.json`` and, if `plots`, PNG figures to `out` (each file
-    atomically; the npz byte-reproducible). Returns the summary object."""
+    ``config.json`` and, if `plots`, the figures to ``out/plots/`` in
+    `formats` (`plots.FIGURE_FORMATS`; each file atomically, the npz
+    byte-reproducible). Returns the summary object."""
     out = Path(out)
     cols = result.columns
     summary = {
@@ -1801,10 +1806,7 @@ def write_results(out: str | os.PathLike, config: StudyConfig, result: StudyResu
             [error_column(k) for k in config.errors],
             list(LOAD_KEYS),
             units={error_column(k): ERROR_KEYS[k][1] for k in config.errors},
-            absolute={error_column(k): config.errors[k].absolute for k in config.errors},
+            absolute={error_column(k): config.errors[k].absolute or ERROR_KEYS[k][0] == "absolute" for k in config.errors},
         )
-        with atomic_dir(out / "plots") as tmp:
-            for name, fig in figs.items():
-                fig.savefig(tmp / f"{name}.png", dpi=110)
-                plotmod.close(fig)
+        plotmod.save_figures(figs, out / "plots", formats, dpi=110)
     return summary

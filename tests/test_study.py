@@ -234,7 +234,7 @@ def test_plots_have_labelled_axes(small):
         result.columns, ["err_a", "err_f_angle_scale"], list(study.LOAD_KEYS), units={"err_a": "-"}, absolute={}
     )
     ax = figs["rms_vs_errors"].axes[0]
-    assert ax.get_ylabel() == "rms error (deg)" and "relative error in a" in ax.get_xlabel()
+    assert ax.get_ylabel() == "rms error (deg)" and "relative error in $a$" in ax.get_xlabel()
     lines = [ln for ln in ax.get_lines() if ln.get_label() == "comp"]
     cc = result.columns
     m = cc["controller"] == "comp"

@@ -9,8 +9,8 @@ Writes, atomically, into the output folder (default ``runs/reproduce-<timestamp>
   a cell is empty where its value is NaN or infinite (JSON: null);
 - ``table.txt``: the printed Table II and sign tests;
 - ``truth.json``, ``fit_dynamic.json``, ``fit_two_line.json``: parameter files;
-- figures as PNG: ``fig07_burst_responses.png``, ``fig10_velocity_torque.png``,
-  ``fig11_controller_A.png`` .. ``fig14_controller_D.png``.
+- figures as PNG (and PDF/SVG with ``--format``): ``fig07_burst_responses.png``,
+  ``fig10_velocity_torque.png``, ``fig11_controller_A.png`` .. ``fig14_controller_D.png``.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from ..outputs import add_force
+from ..plots import add_format_argument, figure_formats
 
 CSV_COLUMNS = (
     "controller",
@@ -65,7 +66,8 @@ def register(sub) -> None:
         help="how the controllers' model discretises the load (default gain_matched; impulse is the paper's "
         "impulse-invariant transform, whose static gain is 0.6-0.97 C)",
     )
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    add_format_argument(p)
     add_force(p)
     p.set_defaults(run=run)
 
@@ -128,7 +130,8 @@ def make_figures(result) -> dict:
     i = result.figure_trial
     g = result.grid
     where = (
-        f"C={g.C_deg_per_Nm[i]:g} deg/(N*m), zeta={g.zeta[i]:g}, f_n={g.f_n_hz[i]:g} Hz, perturbed plant {int(g.perturbation[i])}"
+        rf"$C$ = {g.C_deg_per_Nm[i]:g} deg/(N·m), $\zeta$ = {g.zeta[i]:g}, $f_n$ = {g.f_n_hz[i]:g} Hz, "
+        f"perturbed plant {int(g.perturbation[i])}"
     )
     T = float(result.truth.T_sp_s)
     for name in CONTROLLERS:
@@ -137,10 +140,10 @@ def make_figures(result) -> dict:
     return figs
 
 
-def write_outputs(result, out: str | Path, figures: bool = True, progress=None) -> Path:
+def write_outputs(result, out: str | Path, figures: bool = True, progress=None, formats: tuple[str, ...] = ("png",)) -> Path:
     """Write everything into the folder `out` atomically, with the manifest
     of ``diffmuscle reproduce`` (a failure leaves no folder, or the previous
-    one untouched). An existing `out` is replaced: check it first with
+    one untouched); the figures in `formats` (`plots.FIGURE_FORMATS`). An existing `out` is replaced: check it first with
     `diffmuscle.outputs.claim_output`. **Returns:** the folder."""
     from .. import plots
     from ..io import atomic_dir, dumps_json, write_params
@@ -161,9 +164,7 @@ def write_outputs(result, out: str | Path, figures: bool = True, progress=None) 
         )
         if figures:
             t = time.perf_counter()
-            for name, fig in make_figures(result).items():
-                fig.savefig(tmp / f"{name}.png", dpi=100)
-                plots.close(fig)
+            plots.save_figures(make_figures(result), tmp, formats, dpi=100)
             say(f"figures: {time.perf_counter() - t:.1f} s")
     return out
 
@@ -188,7 +189,7 @@ def run(args) -> int:
     say(f"{'quick' if args.quick else 'full'} run, seed {args.seed}, output {out}")
     result = run_reproduce(cfg, progress=say)
     print(format_table(result))
-    write_outputs(result, target.path, figures=not args.no_figures, progress=say)
+    write_outputs(result, target.path, figures=not args.no_figures, progress=say, formats=figure_formats(args.formats))
     say(
         f"wrote {out}/ (results.json, results.csv, table.txt, parameter files{', figures' if not args.no_figures else ''}) "
         f"in {time.perf_counter() - t0:.1f} s"

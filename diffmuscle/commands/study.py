@@ -9,7 +9,7 @@ the manifest first, then ``chunks/`` and
 status ``ok``/``diverged``, rms_deg, the saturation counts and K; empty
 cells where a value is missing or does not apply), ``summary.json`` (per
 controller n, n_diverged, mean, sd, median rms), ``config.json`` and
-``plots/*.png``. Rerunning the same command resumes; a changed config is
+``plots/*.png`` (and ``.pdf``/``.svg`` with ``--format``). Rerunning the same command resumes; a changed config is
 refused unless ``--restart``, which deletes only the study's own files. One
 run at a time per folder: ``study.lock`` (a second run exits 2).
 """
@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from ..outputs import add_force
+from ..plots import add_format_argument, figure_formats
 
 
 def register(sub) -> None:
@@ -50,6 +51,7 @@ def register(sub) -> None:
         "(measured about 2x on a 2-core CPU; the device count must be set before JAX starts)",
     )
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    add_format_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_force(p)
     p.set_defaults(run=run)
@@ -101,6 +103,7 @@ def run(args) -> int:
         progress=not args.quiet,
         write=True,  # the results too, while the folder is still locked
         plots=not args.no_plots,
+        formats=figure_formats(args.formats),
     )
     if result.n_resumed and not args.quiet:
         print(f"study: resumed {result.n_resumed} finished trials from {out / 'chunks'}", file=sys.stderr)
