@@ -36,7 +36,7 @@ def quick():
 @pytest.fixture(scope="module")
 def out_dir(quick, tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce") / "run"
-    cmd.write_outputs(quick, out, figures=True)
+    cmd.write_outputs(quick, out, figures=True, formats=("png", "pdf"))
     return out
 
 
@@ -189,6 +189,8 @@ def test_files_and_figures_written(out_dir):
     assert {"results.json", "results.csv", "table.txt", "truth.json", "fit_dynamic.json", "fit_two_line.json"} <= names
     for f in figs:
         assert (out_dir / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert (out_dir / f).with_suffix(".pdf").read_bytes()[:5] == b"%PDF-"  # --format pdf: next to the PNG
+    assert not any(p.suffix == ".svg" for p in out_dir.iterdir())
     assert not [p for p in out_dir.parent.iterdir() if p.name.startswith(".")]  # no temporary folders left
 
 
@@ -277,3 +279,12 @@ def test_non_finite_results_are_empty_cells_and_null():
     doc = _finite_or_none({"mean_deg": math.nan, "xs": [1.0, math.inf, (2.0, -math.inf)], "n": 3, "ok": True})
     assert doc == {"mean_deg": None, "xs": [1.0, None, [2.0, None]], "n": 3, "ok": True}
     json.dumps(doc, allow_nan=False)
+
+
+def test_cli_bad_format_exits_2(tmp_path, capsys):
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit) as e:
+        cli.main(["reproduce", "--quick", "--format", "pdf,jpg", "--out", str(out)])
+    assert e.value.code == 2
+    assert "unknown figure format 'jpg'" in capsys.readouterr().err
+    assert not out.exists()

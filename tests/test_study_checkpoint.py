@@ -318,8 +318,8 @@ def test_lock_removed_on_interrupt_and_on_error(full, tmp_path):
 def test_restart_deletes_only_the_studys_own_files(full, tmp_path):
     config, _, _ = full
     out = tmp_path / "d"
-    run(config, out, write=True, plots=True)
-    assert (out / "plots" / "rms_vs_errors.png").exists()
+    run(config, out, write=True, plots=True, formats=("png", "svg"))
+    assert (out / "plots" / "rms_vs_errors.png").exists() and (out / "plots" / "rms_vs_errors.svg").exists()
     mine = {
         "notes.txt": b"thesis",
         "chunks/keep.npz": b"mine",
@@ -340,6 +340,11 @@ def test_restart_deletes_only_the_studys_own_files(full, tmp_path):
         study.chunk_name(a, b) for a, b in [(0, 3), (4, 7), (8, 9), (10, 13), (14, 17), (18, 19)]
     ]
     assert not (out / "plots" / "rms_vs_errors.png").exists()  # the old figure: ours, gone
+    assert not (out / "plots" / "rms_vs_errors.svg").exists()  # in every format
+    # figures written again beside a user's file in plots/: the file stays
+    run(other, out, write=True, plots=True)
+    assert (out / "plots" / "figure1.png").read_bytes() == mine["plots/figure1.png"]
+    assert (out / "plots" / "rms_vs_errors.png").exists()
     assert json.loads((out / "summary.json").read_text())["config_hash"] == other.hash
     assert res.n_resumed == 0
 
