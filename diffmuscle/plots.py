@@ -312,14 +312,15 @@ def _rms_panels(panels: list[tuple[str, np.ndarray]], rms_deg, controller, max_p
         x = np.asarray(x, float)
         ux = np.unique(x[np.isfinite(x)])
         grouped = _by_value(ux.size, x.size / max(1, len(ctrls)))
-        gap = float(np.min(np.diff(ux))) if ux.size > 1 else 1.0
+        span = float(ux[-1] - ux[0]) if ux.size > 1 else 1.0
+        width = min(0.6 * span / max(ux.size - 1, 1), 0.05 * span)  # of the controllers' group at one value
         for i, c in enumerate(ctrls):
             m = (controller == c) & np.isfinite(rms_deg) & np.isfinite(x)
             xs, ys = x[m], rms_deg[m]
             colour = f"C{i}"
             centre, mean, sd, _ = binned_stats(xs, ys, by_value=grouped)
             # trials sharing one x value: the controllers side by side, not on top of each other
-            shift = 0.45 * gap * ((i + 0.5) / len(ctrls) - 0.5) if grouped else 0.0
+            shift = width * ((i + 0.5) / len(ctrls) - 0.5) if grouped else 0.0
             pick = rng.choice(xs.size, max_points, replace=False) if xs.size > max_points else slice(None)
             ax.plot(xs[pick] + shift, ys[pick], ".", ms=2.0, alpha=0.3, color=colour, rasterized=True, label="_trials")
             if grouped:
@@ -334,10 +335,10 @@ def _rms_panels(panels: list[tuple[str, np.ndarray]], rms_deg, controller, max_p
         if ax.get_subplotspec().is_first_col():
             ax.set_ylabel("rms error (deg)")
         ax.xaxis.set_major_locator(MaxNLocator(nbins=5, steps=[1, 2, 2.5, 5, 10]))
-        ax.set_ylim(bottom=0.0)
     for ax in axes[len(panels) :]:
         ax.set_visible(False)
     if panels:
+        axes[0].set_ylim(bottom=0.0)  # once every panel holds its data: the shared top fits them all
         handles = [Line2D([], [], color=f"C{i}", label=f"controller {_plain(c)}") for i, c in enumerate(ctrls)]
         if binned_any:
             handles.append(Patch(color="0.5", alpha=0.3, label="binned mean ± 1 sd"))
@@ -364,7 +365,8 @@ def rms_against_errors(
     and its spread (± 1 sd) over bins of the error (see `binned_stats`): a
     line with a band for an error drawn per trial; a marker with a bar per
     value for a grid or for a few draws shared by many trials (no line:
-    neighbouring values are different plants, not a trend).
+    neighbouring values are different plants, not a trend; the controllers
+    are then drawn side by side, shifted a little along x).
 
     **Arguments:**
     - `errors`: column name (``err_<key>``) -> error values, each shape `(n,)`.
@@ -671,7 +673,16 @@ def plot_velocity_torque(
             # the recovery from h1 to 1 (s from 0 to inf), half-way between the axis's left end and thr
             va = 0.5 * (float(v[0]) + min(thr, float(v[-1])))
             ax.annotate("", xy=(va, 1.0), xytext=(va, h1), arrowprops={"arrowstyle": "->", "color": "C1", "lw": 0.9})
-            ax.text(va, 0.5 * (1.0 + h1), rf" recovery, $\tau$ = {tau:.3g} s", color="C1", va="center", fontsize=7.5)
+            ax.annotate(
+                rf"recovery, $\tau$ = {tau:.3g} s",
+                xy=(va, 0.5 * (1.0 + h1)),
+                xytext=(4.0, 0.0),
+                textcoords="offset points",
+                color="C1",
+                va="center",
+                fontsize=7.5,
+                bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "none", "alpha": 0.85},  # readable over the points
+            )
     ax.set_xlabel("angular velocity $v$ (deg/s)")
     ax.set_ylabel("velocity factor $f_v$")
     fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=2)
