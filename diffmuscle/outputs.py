@@ -59,6 +59,9 @@ __all__ = [
     "check_inside",
     "add_force",
     "FORCE_HELP",
+    "FIGURE_FORMATS",
+    "figure_formats",
+    "add_format_argument",
 ]
 
 MANIFEST_NAME = ".diffmuscle-output.json"
@@ -339,6 +342,64 @@ FORCE_HELP = (
 def add_force(parser) -> None:
     """Add ``--force`` (see `claim_output`) to an argparse (sub)parser."""
     parser.add_argument("--force", action="store_true", help=FORCE_HELP)
+
+
+# --------------------------------------------------------------------------- figure formats
+
+# The files a figure can be written as (`diffmuscle.plots.save_figure`): PNG and the vector PDF, SVG.
+FIGURE_FORMATS = ("png", "pdf", "svg")
+
+
+def _format_list(text: str) -> tuple[str, ...]:
+    """One ``--format`` value: a format or a comma list (argparse's `type`)."""
+    import argparse
+
+    names = tuple(s.strip().lower() for s in text.split(",") if s.strip())
+    bad = [n for n in names if n not in FIGURE_FORMATS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown figure format {bad[0] if bad else text!r}; expected {', '.join(FIGURE_FORMATS)} or a comma list of them"
+        )
+    return names
+
+
+def figure_formats(requested: Iterable | None = None) -> tuple[str, ...]:
+    """The formats to write: ``"png"`` first, then each of `requested` once.
+
+    `requested`: format names, comma lists or sequences of them (what a
+    repeated ``--format`` collects); None or empty is PNG only.
+    **Raises:** ValueError naming an unknown format.
+    """
+    import argparse
+
+    out = ["png"]
+    stack = [requested] if isinstance(requested, str) else list(requested or ())
+    while stack:
+        item = stack.pop(0)
+        if isinstance(item, str):
+            try:
+                names = _format_list(item)
+            except argparse.ArgumentTypeError as e:
+                raise ValueError(str(e)) from None
+        else:
+            stack[:0] = list(item)
+            continue
+        out += [n for n in names if n not in out]
+    return tuple(out)
+
+
+def add_format_argument(parser) -> None:
+    """Add ``--format`` to an argparse (sub)parser: ``args.formats``, a list
+    of format tuples to give `figure_formats`."""
+    parser.add_argument(
+        "--format",
+        dest="formats",
+        action="append",
+        type=_format_list,
+        metavar="FMT",
+        help="also write the figures as pdf and/or svg (vector), next to the PNG; repeat it or give a comma "
+        "list, e.g. --format pdf,svg (default: PNG only)",
+    )
 
 
 # --------------------------------------------------------------------------- trial file names

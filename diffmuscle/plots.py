@@ -9,8 +9,9 @@ Style: every figure function draws inside ``matplotlib.rc_context(STYLE)``
 writes inside it too; the global rcParams are never changed.
 
 Output: `save_figure` / `save_figures` write a figure in one or more of
-`FIGURE_FORMATS` (PNG, and the vector PDF and SVG), each file atomically;
-`add_format_argument` gives a command its ``--format`` option.
+`diffmuscle.outputs.FIGURE_FORMATS` (PNG, and the vector PDF and SVG), each
+file atomically; `diffmuscle.outputs.add_format_argument` gives a command
+its ``--format`` option (there, so that ``--help`` imports no NumPy).
 
 Study plots (`diffmuscle study`):
 - [`rms_against_errors`][]: rms error against each varied model error, one
@@ -30,9 +31,6 @@ import numpy as np
 
 __all__ = [
     "STYLE",
-    "FIGURE_FORMATS",
-    "figure_formats",
-    "add_format_argument",
     "save_figure",
     "save_figures",
     "rms_against_errors",
@@ -73,7 +71,6 @@ STYLE: dict = {
 }
 _TICKS = {"direction": "out", "length": 3.0, "width": 0.8, "labelsize": STYLE["xtick.labelsize"]}
 
-FIGURE_FORMATS = ("png", "pdf", "svg")
 # no creation date in the vector files, so a rerun writes the same bytes
 _METADATA = {"png": None, "pdf": {"CreationDate": None}, "svg": {"Date": None}}
 
@@ -111,58 +108,12 @@ def close(fig) -> None:
     fig.clear()
 
 
-def _format_list(text: str) -> tuple[str, ...]:
-    """One ``--format`` value: a format or a comma list (argparse's `type`)."""
-    import argparse
-
-    names = tuple(s.strip().lower() for s in text.split(",") if s.strip())
-    bad = [n for n in names if n not in FIGURE_FORMATS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(
-            f"unknown figure format {bad[0] if bad else text!r}; expected {', '.join(FIGURE_FORMATS)} or a comma list of them"
-        )
-    return names
-
-
-def figure_formats(requested: Iterable | None = None) -> tuple[str, ...]:
-    """The formats to write: ``"png"`` first, then each of `requested` once.
-
-    `requested`: format names, comma lists or sequences of them (what a
-    repeated ``--format`` collects); None or empty is PNG only.
-    """
-    out = ["png"]
-    stack = [requested] if isinstance(requested, str) else list(requested or ())
-    while stack:
-        item = stack.pop(0)
-        if isinstance(item, str):
-            names = _format_list(item)
-        else:
-            stack[:0] = list(item)
-            continue
-        out += [n for n in names if n not in out]
-    return tuple(out)
-
-
-def add_format_argument(parser) -> None:
-    """Add ``--format`` to an argparse (sub)parser: ``args.formats``, a list
-    of format tuples to give `figure_formats`."""
-    parser.add_argument(
-        "--format",
-        dest="formats",
-        action="append",
-        type=_format_list,
-        metavar="FMT",
-        help="also write the figures as pdf and/or svg (vector), next to the PNG; repeat it or give a comma "
-        "list, e.g. --format pdf,svg (default: PNG only)",
-    )
-
-
 def save_figure(fig, folder: str | os.PathLike, name: str, formats: Iterable[str] = ("png",), dpi: float = 150) -> list[Path]:
     """Write `fig` as ``folder/name.<format>`` for each of `formats`
-    (`FIGURE_FORMATS`), each file atomically (`diffmuscle.outputs.atomic_file`),
+    (`diffmuscle.outputs.FIGURE_FORMATS`), each file atomically (`atomic_file`),
     in the figures' style. `dpi`: of the PNG and of the rasterised dots in
     the vector files. **Returns:** the paths written."""
-    from .outputs import atomic_file
+    from .outputs import FIGURE_FORMATS, atomic_file
 
     formats = tuple(formats)
     bad = [f for f in formats if f not in FIGURE_FORMATS]

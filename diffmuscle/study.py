@@ -116,7 +116,7 @@ from .io import (
     read_reference_csv,
     shipped_params_path,
 )
-from .plots import FIGURE_FORMATS
+from .outputs import FIGURE_FORMATS
 
 __all__ = [
     "StudyConfig",
@@ -1768,7 +1768,7 @@ def write_results(
     one row per trial; an empty cell where the npz has NaN, see `csv_cells`),
     ``summary.json`` (`summarise` per controller, ``n_diverged`` in all),
     ``config.json`` and, if `plots`, the figures to ``out/plots/`` in
-    `formats` (`plots.FIGURE_FORMATS`; each file atomically, the npz
+    `formats` (`outputs.FIGURE_FORMATS`; each file atomically, the npz
     byte-reproducible). Returns the summary object."""
     out = Path(out)
     cols = result.columns

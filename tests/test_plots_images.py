@@ -29,6 +29,7 @@ from matplotlib.testing.compare import compare_images
 from diffmuscle import plots
 from diffmuscle.control import ClosedLoopTrial
 from diffmuscle.experiment import Experiment, Trial
+from diffmuscle.outputs import add_format_argument, figure_formats
 from diffmuscle.params import Dynamic, FAngle, TwoLine
 
 BASELINE = Path(__file__).parent / "baseline_images" / "test_plots_images"
@@ -273,14 +274,16 @@ def test_save_figure_formats_atomic_and_reproducible(tmp_path):
 
 def test_format_option():
     p = argparse.ArgumentParser()
-    plots.add_format_argument(p)
-    assert plots.figure_formats(p.parse_args([]).formats) == ("png",)
+    add_format_argument(p)
+    assert figure_formats(p.parse_args([]).formats) == ("png",)
     args = p.parse_args(["--format", "pdf,svg", "--format", "PDF", "--format", "png"])
-    assert plots.figure_formats(args.formats) == ("png", "pdf", "svg")
-    assert plots.figure_formats("svg") == ("png", "svg")
+    assert figure_formats(args.formats) == ("png", "pdf", "svg")
+    assert figure_formats("svg") == ("png", "svg")
     with pytest.raises(SystemExit) as e:
         p.parse_args(["--format", "jpg"])
     assert e.value.code == 2
+    with pytest.raises(ValueError, match="unknown figure format 'jpg'"):
+        figure_formats(["pdf", ("svg", "jpg")])
 
 
 if __name__ == "__main__":  # regenerate the baselines

@@ -20,8 +20,7 @@ import math
 import sys
 from pathlib import Path
 
-from ..outputs import add_force
-from ..plots import add_format_argument, figure_formats
+from ..outputs import add_force, add_format_argument, figure_formats
 
 
 def register(sub) -> None:
