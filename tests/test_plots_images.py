@@ -24,6 +24,7 @@ import matplotlib.testing
 import numpy as np
 import pytest
 from helpers import make_params
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.testing.compare import compare_images
 
 from diffmuscle import plots
@@ -229,6 +230,33 @@ def test_text_has_unit_symbols_and_no_literal_subscripts(name):
         for bad in ASCII:
             assert bad not in plain, (name, bad, text)
     fig.canvas.draw()  # every mathtext string parses
+    plots.close(fig)
+
+
+def _overlapping(artists, renderer) -> list[tuple[str, str]]:
+    boxes = [(a.get_text() if hasattr(a, "get_text") else type(a).__name__, a.get_window_extent(renderer)) for a in artists]
+    return [(boxes[i][0], boxes[j][0]) for i in range(len(boxes)) for j in range(i) if boxes[i][1].overlaps(boxes[j][1])]
+
+
+@pytest.mark.parametrize("name", list(FIGURES))
+def test_tick_labels_and_axis_labels_do_not_overlap(name):
+    """Drawn at the size it is saved at: no two tick labels of an axis touch,
+    and no axis label, title or figure legend touches another."""
+    fig = FIGURES[name]()
+    fig.set_dpi(DPI)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    labels = [fig._suptitle] if fig._suptitle is not None else []
+    labels += list(fig.legends)
+    for ax in fig.axes:
+        if not ax.get_visible():
+            continue
+        for axis in (ax.xaxis, ax.yaxis):
+            ticks = [t for t in axis.get_ticklabels() if t.get_visible() and t.get_text()]
+            assert not _overlapping(ticks, renderer), (name, ax.get_xlabel() or ax.get_ylabel())
+        labels += [t for t in (ax.xaxis.label, ax.yaxis.label, ax.title) if t.get_visible() and t.get_text()]
+    assert not _overlapping(labels, renderer), name
     plots.close(fig)
 
 
