@@ -142,7 +142,8 @@ def make_figures(result) -> dict:
 def write_outputs(result, out: str | Path, figures: bool = True, progress=None, formats: tuple[str, ...] = ("png",)) -> Path:
     """Write everything into the folder `out` atomically, with the manifest
     of ``diffmuscle reproduce`` (a failure leaves no folder, or the previous
-    one untouched); the figures in `formats` (`outputs.FIGURE_FORMATS`). An existing `out` is replaced: check it first with
+    one untouched); the figures in `formats` (`outputs.FIGURE_FORMATS`).
+    An existing `out` is replaced: check it first with
     `diffmuscle.outputs.claim_output`. **Returns:** the folder."""
     from .. import plots
     from ..io import atomic_dir, dumps_json, write_params

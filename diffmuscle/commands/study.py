@@ -9,9 +9,10 @@ the manifest first, then ``chunks/`` and
 status ``ok``/``diverged``, rms_deg, the saturation counts and K; empty
 cells where a value is missing or does not apply), ``summary.json`` (per
 controller n, n_diverged, mean, sd, median rms), ``config.json`` and
-``plots/*.png`` (and ``.pdf``/``.svg`` with ``--format``). Rerunning the same command resumes; a changed config is
-refused unless ``--restart``, which deletes only the study's own files. One
-run at a time per folder: ``study.lock`` (a second run exits 2).
+``plots/*.png`` (and ``.pdf``/``.svg`` with ``--format``). Rerunning the
+same command resumes; a changed config is refused unless ``--restart``,
+which deletes only the study's own files. One run at a time per folder:
+``study.lock`` (a second run exits 2).
 """
 
 from __future__ import annotations
