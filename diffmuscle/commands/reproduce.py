@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..outputs import add_force
+from ..outputs import add_force, add_format_argument, figure_formats
 
 
 def register(sub) -> None:
@@ -39,7 +39,8 @@ def register(sub) -> None:
         help="how the controllers' model discretises the load (default gain_matched; impulse is the paper's "
         "impulse-invariant transform, whose static gain is 0.6-0.97 C)",
     )
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    add_format_argument(p)
     add_force(p)
     p.set_defaults(run=run)
 
@@ -65,7 +66,7 @@ def run(args) -> int:
     say(f"{'quick' if args.quick else 'full'} run, seed {args.seed}, output {out}")
     result = run_reproduce(cfg, progress=say)
     print(format_table(result))
-    write_outputs(result, target.path, figures=not args.no_figures, progress=say)
+    write_outputs(result, target.path, figures=not args.no_figures, progress=say, formats=figure_formats(args.formats))
     say(
         f"wrote {out}/ (results.json, results.csv, table.txt, parameter files{', figures' if not args.no_figures else ''}) "
         f"in {time.perf_counter() - t0:.1f} s"

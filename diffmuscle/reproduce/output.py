@@ -10,7 +10,7 @@ Writes, atomically, into the output folder (default ``runs/reproduce-<timestamp>
   a cell is empty where its value is NaN or infinite (JSON: null);
 - ``table.txt``: the printed Table II and sign tests;
 - ``truth.json``, ``fit_dynamic.json``, ``fit_two_line.json``: parameter files;
-- figures as PNG: ``fig07_burst_responses.png``, ``fig10_velocity_torque.png``,
+- figures as PNG (and PDF/SVG with ``--format``): ``fig07_burst_responses.png``, ``fig10_velocity_torque.png``,
   ``fig11_controller_A.png`` .. ``fig14_controller_D.png``.
 """
 
@@ -186,7 +186,8 @@ def make_figures(result) -> dict:
     i = result.figure_trial
     g = result.grid
     where = (
-        f"C={g.C_deg_per_Nm[i]:g} deg/(N*m), zeta={g.zeta[i]:g}, f_n={g.f_n_hz[i]:g} Hz, perturbed plant {int(g.perturbation[i])}"
+        rf"$C$ = {g.C_deg_per_Nm[i]:g} deg/(N·m), $\zeta$ = {g.zeta[i]:g}, $f_n$ = {g.f_n_hz[i]:g} Hz, "
+        f"perturbed plant {int(g.perturbation[i])}"
     )
     T = float(result.truth.T_sp_s)
     for name in CONTROLLERS:
@@ -195,10 +196,11 @@ def make_figures(result) -> dict:
     return figs
 
 
-def write_outputs(result, out: str | Path, figures: bool = True, progress=None) -> Path:
+def write_outputs(result, out: str | Path, figures: bool = True, progress=None, formats: tuple[str, ...] = ("png",)) -> Path:
     """Write everything into the folder `out` atomically, with the manifest
     of ``diffmuscle reproduce`` (a failure leaves no folder, or the previous
-    one untouched). An existing `out` is replaced: check it first with
+    one untouched); the figures in `formats` (`outputs.FIGURE_FORMATS`).
+    An existing `out` is replaced: check it first with
     `diffmuscle.outputs.claim_output`. **Returns:** the folder."""
     from .. import plots  # matplotlib: only when figures are made
 
@@ -217,8 +219,6 @@ def write_outputs(result, out: str | Path, figures: bool = True, progress=None) 
         )
         if figures:
             t = time.perf_counter()
-            for name, fig in make_figures(result).items():
-                fig.savefig(tmp / f"{name}.png", dpi=100)
-                plots.close(fig)
+            plots.save_figures(make_figures(result), tmp, formats, dpi=100)
             say(f"figures: {time.perf_counter() - t:.1f} s")
     return out

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io import dumps_json
-from ..outputs import atomic_file
+from ..outputs import FIGURE_FORMATS, atomic_file
 from ._files import remove as _remove
 from ._files import warn as _warn
 from ._files import write_npz
@@ -40,7 +40,8 @@ from .config import FORMAT_VERSION, StudyConfig
 CHUNK_FORMAT = 2
 STATE_FILE = "study_state.json"
 RESULT_FILES = ("results.npz", "results.csv", "summary.json", "config.json")
-PLOT_FILES = ("rms_vs_errors.png", "rms_loads.png")  # the names `plots.study_figures` can return
+# the files `plots.study_figures` can give, in every format `plots.save_figures` writes
+PLOT_FILES = tuple(f"{name}.{fmt}" for name in ("rms_vs_errors", "rms_loads") for fmt in FIGURE_FORMATS)
 _CHUNK_RE = re.compile(r"rows_(\d{7,})-(\d{7,})\.npz")
 _LEGACY_CHUNK_RE = re.compile(r"chunk_\d{6,}\.npz")  # format 1: a serial number, no config hash
 RESULT_KEYS = ("rms_deg", "n_saturated_low", "n_saturated_high", "K")

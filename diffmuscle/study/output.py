@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import dumps_json
-from ..outputs import atomic_dir, atomic_file
+from ..outputs import atomic_file
 from .config import ERROR_KEYS, LOAD_KEYS, StudyConfig, error_column
 from .run import StudyResult
 from .summary import summarise_blocks
@@ -107,14 +107,16 @@ def plot_sample(result: StudyResult, names: tuple[str, ...]) -> dict[str, np.nda
     return {k: np.concatenate([p[k] for p in parts]) for k in names}
 
 
-def write_results(out: str | os.PathLike, config: StudyConfig, result: StudyResult, plots: bool = True) -> dict:
+def write_results(
+    out: str | os.PathLike, config: StudyConfig, result: StudyResult, plots: bool = True, formats: tuple[str, ...] = ("png",)
+) -> dict:
     """Write ``results.npz`` (every column; NaN marks a missing float: the
     rms of a diverged trial, K of a compensator), ``results.csv`` (the same,
     one row per trial, if at most `CSV_MAX_ROWS`; an empty cell where the
     npz has NaN, see `csv_cells`), ``summary.json`` (`summarise` per
     controller, ``n_diverged`` in all), ``config.json`` and, if `plots`,
-    PNG figures to `out` (each file atomically; the npz
-    byte-reproducible). Streams over the result's blocks: memory does not
+    the figures to ``out/plots/`` in `formats` (`outputs.FIGURE_FORMATS`;
+    each file atomically; the npz byte-reproducible). Streams over the result's blocks: memory does not
     grow with the number of trials. Returns the summary object."""
     out = Path(out)
     n = result.table.n_rows
@@ -157,10 +159,7 @@ def write_results(out: str | os.PathLike, config: StudyConfig, result: StudyResu
             errs,
             list(LOAD_KEYS),
             units={error_column(k): ERROR_KEYS[k][1] for k in config.errors},
-            absolute={error_column(k): config.errors[k].absolute for k in config.errors},
+            absolute={error_column(k): config.errors[k].absolute or ERROR_KEYS[k][0] == "absolute" for k in config.errors},
         )
-        with atomic_dir(out / "plots") as tmp:
-            for name, fig in figs.items():
-                fig.savefig(tmp / f"{name}.png", dpi=110)
-                plotmod.close(fig)
+        plotmod.save_figures(figs, out / "plots", formats, dpi=110)
     return summary

@@ -192,6 +192,7 @@ def run_study(
     stop_after_chunks: int | None = None,
     write: bool = False,
     plots: bool = True,
+    formats: tuple[str, ...] = ("png",),
 ) -> StudyResult:
     """Run every row of `table`.
 
@@ -206,9 +207,9 @@ def run_study(
     - `restart`: discard a checkpoint (of this or another config): delete
       the chunks and results a study wrote there, nothing else.
     - `stop_after_chunks`: stop after this many chunks (tests of resume).
-    - `write`, `plots`: also `write_results` to `out_dir` (with figures if
-      `plots`) before the folder's lock is released; the summary is then in
-      ``result.summary``.
+    - `write`, `plots`, `formats`: also `write_results` to `out_dir` (with
+      figures in `formats` if `plots`) before the folder's lock is released;
+      the summary is then in ``result.summary``.
 
     **Returns:** a [`StudyResult`][].
 
@@ -223,7 +224,7 @@ def run_study(
     with study_lock(out) if writer else contextlib.nullcontext():
         result = _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks)
         if write and writer:
-            result.summary = write_results(out, config, result, plots=plots)
+            result.summary = write_results(out, config, result, plots=plots, formats=formats)
     return result
 
 
