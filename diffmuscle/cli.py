@@ -36,7 +36,7 @@ import warnings
 from pathlib import Path
 
 # Subcommand modules, in the order `diffmuscle --help` lists them.
-COMMANDS = ["reproduce", "simulate", "synth", "fit", "control", "study", "bench"]
+COMMANDS = ["reproduce", "simulate", "synth", "design", "fit", "control", "study", "bench"]
 
 # Library errors that reach the command line as one line and exit 2 (see the
 # module docstring); TypeError, KeyError, AttributeError, ... stay tracebacks.

@@ -72,6 +72,7 @@ __all__ = [
     "candidate_specs",
     "spec_trial",
     "parameter_labels",
+    "parameter_vector",
     "parameter_scales",
     "trial_information",
     "criterion",
@@ -194,10 +195,10 @@ def _phi_nom(reference: MuscleParams, C: float) -> float:
 def candidate_specs(limits: RigLimits, reference: MuscleParams) -> list[TrialSpec]:
     """The candidate library on the grid of `limits`.
 
-    - isometric trains at `n_pulse_widths` pulse widths, at 90 deg (clipped to
+    - isometric trains at `n_pulse_widths` pulse widths (and the reference's knots), at 90 deg (clipped to
       the angle range), for each duration;
     - the passive sinusoid (0.5 Hz, 30 deg or the angle range) for 5 and 10 s;
-    - maximal isometric bursts at `n_angles` angles, for each duration;
+    - maximal isometric bursts at `n_angles` angles (and the reference's knots), for each duration;
     - maximal isokinetic ramps at `n_speeds` geometric speeds, shortening and
       lengthening, over 30 deg (or the angle range) from 10 deg above its low end;
     - maximal loaded bursts on the load grid, for each duration;
@@ -205,8 +206,9 @@ def candidate_specs(limits: RigLimits, reference: MuscleParams) -> list[TrialSpe
       range on the stiffest and the most compliant loads of the grid (zeta 1,
       the lowest f_n), for each duration.
 
-    `reference` sets the loads' phi_nom (rest angle 85 deg) and nothing
-    else: the settings are absolute, the same whatever the guess.
+    `reference` sets the loads' phi_nom (rest angle 85 deg), and its
+    recruitment and f_angle knots (within the ranges) join the pulse-width
+    and angle grids; the settings are absolute, the same whatever the guess.
     """
     pw_lo, pw_hi = limits.pulse_width_us
     ang_lo, ang_hi = limits.angle_deg
@@ -214,8 +216,13 @@ def candidate_specs(limits: RigLimits, reference: MuscleParams) -> list[TrialSpe
     iso_angle = float(np.clip(90.0, ang_lo, ang_hi))
     rest = {"rest_before_s": float(limits.rest_s), "rest_after_s": float(limits.rest_s)}
     ramp_timing = {"rest_s": float(limits.rest_s), "isometric_s": 1.0, "hold_s": 1.5}
+    # the reference's recruitment knots join the grid: a train at a knot informs that knot alone
+    knots = np.asarray(reference.recruitment.pulse_width_us, float)
+    pws = np.unique(
+        np.round(np.concatenate([_lin(pw_lo, pw_hi, limits.n_pulse_widths), knots[(knots >= pw_lo) & (knots <= pw_hi)]]), 6)
+    )
     for d in limits.durations_s:
-        for pw in _lin(pw_lo, pw_hi, limits.n_pulse_widths):
+        for pw in pws:
             settings = {"pulse_width_us": float(pw), "angle_deg": iso_angle, "duration_s": float(d), **rest}
             specs.append(TrialSpec("isometric_train", f"train_{pw:.0f}us_{d:g}s", settings))
     center = 0.5 * (ang_lo + ang_hi)
@@ -223,10 +230,16 @@ def candidate_specs(limits: RigLimits, reference: MuscleParams) -> list[TrialSpe
     if amp > 0:
         for d in (5.0, 10.0):
             specs.append(
-                TrialSpec("passive_sinusoid", f"passive_sine_{d:g}s", {"center_deg": center, "amplitude_deg": amp, "duration_s": d})
+                TrialSpec(
+                    "passive_sinusoid", f"passive_sine_{d:g}s", {"center_deg": center, "amplitude_deg": amp, "duration_s": d}
+                )
             )
+    a_knots = np.asarray(reference.f_angle.angle_deg, float)
+    angles = np.unique(
+        np.round(np.concatenate([_lin(ang_lo, ang_hi, limits.n_angles), a_knots[(a_knots >= ang_lo) & (a_knots <= ang_hi)]]), 6)
+    )
     for d in limits.durations_s:
-        for ang in _lin(ang_lo, ang_hi, limits.n_angles):
+        for ang in angles:
             settings = {"pulse_width_us": float(pw_hi), "angle_deg": float(ang), "duration_s": float(d), **rest}
             specs.append(TrialSpec("isometric_train", f"burst_{ang:.0f}deg_{d:g}s", settings))
     low = min(ang_lo + 10.0, ang_hi)
@@ -237,13 +250,21 @@ def candidate_specs(limits: RigLimits, reference: MuscleParams) -> list[TrialSpe
         for sign in (1.0, -1.0):
             for s in speeds:
                 v = float(sign * s)
-                settings = {"velocity_deg_per_s": v, "low_angle_deg": low, "excursion_deg": excursion, "pulse_width_us": float(pw_hi), **ramp_timing}
+                settings = {
+                    "velocity_deg_per_s": v,
+                    "low_angle_deg": low,
+                    "excursion_deg": excursion,
+                    "pulse_width_us": float(pw_hi),
+                    **ramp_timing,
+                }
                 specs.append(TrialSpec("isokinetic_ramp", f"ramp_{'short' if v > 0 else 'length'}_{abs(v):.3g}dps", settings))
     loads = []
     for C in _lin(*limits.C_deg_per_Nm, limits.n_C):
         for z in _lin(*limits.zeta, limits.n_zeta):
             for f in _lin(*limits.f_n_hz, limits.n_f_n):
-                loads.append({"C_deg_per_Nm": float(C), "zeta": float(z), "f_n_hz": float(f), "phi_nom_deg": _phi_nom(reference, C)})
+                loads.append(
+                    {"C_deg_per_Nm": float(C), "zeta": float(z), "f_n_hz": float(f), "phi_nom_deg": _phi_nom(reference, C)}
+                )
 
     def load_tag(spec):
         return f"C{spec['C_deg_per_Nm']:.0f}_z{spec['zeta']:.3g}_f{spec['f_n_hz']:.3g}"
@@ -254,7 +275,12 @@ def candidate_specs(limits: RigLimits, reference: MuscleParams) -> list[TrialSpe
             specs.append(TrialSpec("loaded_burst", f"load_burst_{load_tag(spec)}_{d:g}s", settings))
     C_lo, C_hi = limits.C_deg_per_Nm
     train_loads = {
-        C: {"C_deg_per_Nm": C, "zeta": float(limits.zeta[0]), "f_n_hz": float(limits.f_n_hz[0]), "phi_nom_deg": _phi_nom(reference, C)}
+        C: {
+            "C_deg_per_Nm": C,
+            "zeta": float(limits.zeta[0]),
+            "f_n_hz": float(limits.f_n_hz[0]),
+            "phi_nom_deg": _phi_nom(reference, C),
+        }
         for C in (float(C_lo), float(C_hi))
     }
     levels = _lin(pw_lo, pw_hi, limits.n_load_levels + 2)[1:-1]
@@ -304,7 +330,10 @@ def _check_free(free: Iterable[str]) -> tuple[str, ...]:
     return tuple(n for n in DESIGN_NAMES if n in chosen)
 
 
-def _vector(params: MuscleParams, free: tuple[str, ...]) -> jax.Array:
+def parameter_vector(params: MuscleParams, free: Sequence[str]) -> jax.Array:
+    """The chosen parameters of `params` as one vector (natural units,
+    `parameter_labels` order; recruitment without its fixed end knots)."""
+    free = _check_free(free)
     parts = []
     for name in free:
         x = jnp.reshape(_LEAF[name](params), (-1,))
@@ -346,7 +375,7 @@ def parameter_scales(guess: MuscleParams, free: Sequence[str]) -> np.ndarray:
 
 @eqx.filter_jit
 def _information(params, data, free, sigma_M_Nm):
-    theta = _vector(params, free)
+    theta = parameter_vector(params, free)
 
     def r_of(th):
         return residuals(_with_vector(params, free, th), data)
@@ -605,6 +634,7 @@ def design_protocol(
     reference: MuscleParams | None = None,
     noise_torque_frac: float = 0.01,
     min_load_trials: int = 2,
+    units: str = "guess",
     steps: int = 1500,
     progress: Callable[[str], None] | None = None,
 ) -> DesignResult:
@@ -622,6 +652,11 @@ def design_protocol(
     - `noise_torque_frac`: torque noise sd as a fraction of each guess's
       ``max(f_angle)`` (the `protocols` convention).
     - `min_load_trials`: load trials the rounded design keeps at least (thr).
+    - `units`: the criterion's parameter units: ``"guess"``
+      (`parameter_scales`) or ``"methods_b"`` (each parameter in units of
+      Methods B's predicted standard error for that guess, so that A is the
+      sum of the squared ratios of the design's standard errors to Methods
+      B's; D does not depend on units).
     - `steps`: Adam steps of the relaxation.
 
     **Returns:** a [`DesignResult`][].
@@ -637,6 +672,8 @@ def design_protocol(
     if not noise_torque_frac > 0:
         raise ValueError(f"noise_torque_frac must be > 0, got {noise_torque_frac}")
     free = _check_free(free)
+    if units not in ("guess", "methods_b"):
+        raise ValueError(f"units must be guess or methods_b, got {units!r}")
     limits = limits or RigLimits()
     reference = reference or guesses[0]
     specs = candidate_specs(limits, reference)
@@ -668,12 +705,18 @@ def design_protocol(
         trials = [t for t, k in zip(trials, keep, strict=True) if k]
         sigma = noise_torque_frac * protocols.max_isometric_torque_Nm(g)
         infos.append(trial_information(g, trials, free, sigma))
-        scales.append(parameter_scales(g, free))
         sig.append(sigma)
         n_samples = np.array([t.n_samples for t in trials])
         mb = protocols.identification_experiment(g)
         mb_infos.append(trial_information(g, mb.trials, free, sigma).sum(axis=0))
         n_b = sum(t.n_samples for t in mb.trials)
+        if units == "guess":
+            scales.append(parameter_scales(g, free))
+        else:
+            se_b = predicted_standard_errors(mb_infos[-1])
+            if not np.all(np.isfinite(se_b)):
+                raise ValueError("Methods B does not identify every chosen parameter of a guess: use units='guess'")
+            scales.append(se_b)
     say("information of every candidate computed")
     infos, scales, mb_infos = np.stack(infos), np.stack(scales), np.stack(mb_infos)
     if budget_samples < int(n_samples.min()):
@@ -682,7 +725,9 @@ def design_protocol(
     w, hist = relaxed_design(infos, scales, n_samples, budget_samples, kind=kind, steps=steps)
     say(f"relaxed criterion {hist[0]:.4g} -> {hist[-1]:.4g} ({kind})")
     is_load = np.array([s.kind == "loaded_burst" for s in specs])
-    reps = round_design(w, infos, scales, n_samples, int(budget_samples), kind=kind, required=is_load, min_required=min_load_trials)
+    reps = round_design(
+        w, infos, scales, n_samples, int(budget_samples), kind=kind, required=is_load, min_required=min_load_trials
+    )
     used = reps > 0
     info_design = np.einsum("c,gcpq->gpq", reps.astype(float), infos)
     labels = parameter_labels(guesses[0], free)

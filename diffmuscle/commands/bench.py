@@ -16,6 +16,7 @@ BENCHES = {
     "sim": "the simulator against a vectorised numpy loop",
     "fit": "the gradient fit against scipy least_squares",
     "study": "a million closed-loop trials against a vectorised numpy closed loop",
+    "design": "a designed identification protocol against Methods B: measured and predicted errors of real fits",
     "cli": "command-line start-up: whole `diffmuscle` processes, cold and warm compilation cache",
 }
 
