@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Callable, Iterable, Sequence
 
 import equinox as eqx
@@ -81,6 +82,7 @@ __all__ = [
     "DesignResult",
     "design_protocol",
     "design_experiment",
+    "specs_from_dict",
     "predicted_standard_errors",
 ]
 
@@ -212,6 +214,7 @@ def candidate_specs(limits: RigLimits, reference: MuscleParams) -> list[TrialSpe
     """
     pw_lo, pw_hi = limits.pulse_width_us
     ang_lo, ang_hi = limits.angle_deg
+    T = float(reference.T_sp_s)
     specs: list[TrialSpec] = []
     iso_angle = float(np.clip(90.0, ang_lo, ang_hi))
     rest = {"rest_before_s": float(limits.rest_s), "rest_after_s": float(limits.rest_s)}
@@ -250,10 +253,14 @@ def candidate_specs(limits: RigLimits, reference: MuscleParams) -> list[TrialSpe
         for sign in (1.0, -1.0):
             for s in speeds:
                 v = float(sign * s)
+                # a whole number of samples that stays inside the range (the protocol rounds it)
+                n_r = math.floor(excursion / (s * T) + 1e-9)
+                if n_r < 1:
+                    continue
                 settings = {
                     "velocity_deg_per_s": v,
                     "low_angle_deg": low,
-                    "excursion_deg": excursion,
+                    "excursion_deg": n_r * s * T,
                     "pulse_width_us": float(pw_hi),
                     **ramp_timing,
                 }
@@ -414,7 +421,7 @@ def _scaled(info: jax.Array, scales: jax.Array) -> jax.Array:
     """Information in relative units (`scales` per parameter), with a tiny ridge."""
     s = info * scales[..., :, None] * scales[..., None, :]
     p = s.shape[-1]
-    return s + _RIDGE * jnp.eye(p, dtype=s.dtype)
+    return s + _RIDGE * jnp.broadcast_to(jnp.eye(p, dtype=s.dtype), s.shape)
 
 
 def criterion(info: jax.Array, scales: jax.Array, kind: str = "D") -> jax.Array:
@@ -758,6 +765,55 @@ def design_protocol(
     )
 
 
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(float(x))
+
+
+_LOAD_KEYS = ("C_deg_per_Nm", "zeta", "f_n_hz", "phi_nom_deg")
+
+
+def specs_from_dict(summary: dict, source: str = "design.json") -> list[tuple[TrialSpec, int]]:
+    """The ``(spec, repetitions)`` pairs of a design summary (`DesignResult.to_dict`,
+    the command's design.json), checked: known kinds, the protocol
+    function's own setting names with finite numbers, loads with positive
+    C, zeta and f_n, whole repetitions >= 0, distinct names.
+
+    **Raises:** `ValueError` naming `source`, the trial and the field.
+    """
+    import inspect
+
+    trials = summary.get("trials") if isinstance(summary, dict) else None
+    if not isinstance(trials, list) or not trials:
+        raise ValueError(f"{source}: trials: expected a non-empty list of designed trials")
+    out, names = [], set()
+    for i, t in enumerate(trials):
+        where = f"{source}: trials[{i}]"
+        if not isinstance(t, dict) or not {"kind", "name", "settings", "repetitions"} <= set(t):
+            raise ValueError(f"{where}: expected an object with kind, name, settings and repetitions")
+        kind, name, settings, reps = t["kind"], t["name"], t["settings"], t["repetitions"]
+        if kind not in _KINDS:
+            raise ValueError(f"{where}.kind: must be one of {', '.join(_KINDS)}, got {str(kind)[:40]!r}")
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]{1,100}", name) or name in names:
+            raise ValueError(f"{where}.name: must be a distinct plain name (letters, digits, _ . -), got {str(name)[:40]!r}")
+        names.add(name)
+        if not (isinstance(reps, int) and not isinstance(reps, bool) and 0 <= reps <= 1000):
+            raise ValueError(f"{where}.repetitions: must be a whole number from 0 to 1000, got {str(reps)[:40]!r}")
+        allowed = set(inspect.signature(getattr(protocols, kind)).parameters) - {"truth", "name", "n_sub", "torque_source"}
+        if not isinstance(settings, dict) or not set(settings) <= allowed:
+            extra = sorted(set(settings) - allowed) if isinstance(settings, dict) else ["(not an object)"]
+            raise ValueError(f"{where}.settings: unknown setting(s) {extra} for {kind}; allowed: {sorted(allowed)}")
+        for key, value in settings.items():
+            if key == "load_spec":
+                if not (isinstance(value, dict) and set(value) == set(_LOAD_KEYS) and all(_finite(value[k]) for k in _LOAD_KEYS)):
+                    raise ValueError(f"{where}.settings.load_spec: expected finite {', '.join(_LOAD_KEYS)}")
+                if min(value["C_deg_per_Nm"], value["zeta"], value["f_n_hz"]) <= 0:
+                    raise ValueError(f"{where}.settings.load_spec: C_deg_per_Nm, zeta and f_n_hz must be > 0")
+            elif not _finite(value):
+                raise ValueError(f"{where}.settings.{key}: must be a finite number, got {str(value)[:40]!r}")
+        out.append((TrialSpec(kind, name, dict(settings)), reps))
+    return out
+
+
 def design_experiment(
     result: DesignResult | dict,
     truth: MuscleParams,
@@ -772,12 +828,14 @@ def design_experiment(
     ``noise_torque_frac*max(f_angle)`` on torques, from
     ``numpy.random.default_rng(seed)``).
 
-    `result` may be a `DesignResult` or its `to_dict()` (a design.json).
+    `result` may be a `DesignResult` or its `to_dict()` (a design.json,
+    checked by `specs_from_dict`). A setting the protocol refuses (a ramp
+    without velocity, a diverging load) raises `ValueError`.
     """
     if isinstance(result, DesignResult):
         pairs = list(zip(result.specs, result.repetitions, strict=True))
     else:
-        pairs = [(TrialSpec(t["kind"], t["name"], t["settings"]), int(t["repetitions"])) for t in result["trials"]]
+        pairs = specs_from_dict(result)
     trials = []
     for spec, reps in pairs:
         for r in range(reps):

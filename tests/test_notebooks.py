@@ -16,7 +16,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = REPO / "notebooks"
-NAMES = ["01_model_tour.ipynb", "02_identify.ipynb", "03_controllers.ipynb", "04_study.ipynb"]
+NAMES = ["01_model_tour.ipynb", "02_identify.ipynb", "03_controllers.ipynb", "04_study.ipynb", "05_design.ipynb"]
 CELL_TIMEOUT_S = 600  # a safety net against a hung kernel, not a performance goal
 
 

@@ -37,6 +37,10 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of numpy.random.default_rng for the noise (default 0)")
     p.add_argument("--n-sub", type=int, default=10, help="continuous-plant substeps per stimulus period (default 10)")
     p.add_argument("--torque-source", choices=["model", "plant"], default="model", help="torque of load trials (default model)")
+    p.add_argument(
+        "--design",
+        help="a folder written by `diffmuscle design`: synthesise its designed protocol instead of Methods B",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_force(p)
     p.set_defaults(run=run)
@@ -55,8 +59,7 @@ def _read_truth(spec: str):
 
 
 def run(args) -> int:
-    from ..experiment import non_finite_samples
-    from ..io import MAX_N_SUB, InputError, write_experiment
+    from ..io import MAX_N_SUB, InputError
     from ..outputs import claim_output
     from ..protocols import identification_experiment
 
@@ -70,7 +73,7 @@ def run(args) -> int:
     if args.seed < 0:  # numpy's own message named no option
         raise InputError(f"--seed must be an integer >= 0, got {args.seed}")
 
-    target = claim_output(args.out, "synth", args.force, inputs=[args.truth])
+    target = claim_output(args.out, "synth", args.force, inputs=[args.truth, args.design])
     truth = _read_truth(args.truth)
     t0 = time.perf_counter()
 
@@ -78,6 +81,8 @@ def run(args) -> int:
         if not args.quiet:
             print(f"synth [{time.perf_counter() - t0:5.1f} s] {msg}", file=sys.stderr, flush=True)
 
+    if args.design is not None:
+        return _run_design(args, target, truth, progress)
     try:
         experiment = identification_experiment(
             truth,
@@ -90,6 +95,14 @@ def run(args) -> int:
         )
     except ValueError as e:
         raise InputError(f"{args.truth}: {e}") from None
+    _write(args, target, experiment)
+    return 0
+
+
+def _write(args, target, experiment) -> None:
+    from ..experiment import non_finite_samples
+    from ..io import InputError, write_experiment
+
     bad = non_finite_samples(experiment)
     if bad:
         listed = ", ".join(f"{name!r} ({column}, sample {k})" for name, column, k in bad[:5])
@@ -98,4 +111,26 @@ def run(args) -> int:
     n = sum(t.n_samples for t in experiment.trials)
     if not args.quiet:
         print(f"wrote {len(experiment.trials)} trials ({n} samples) to {args.out}", file=sys.stderr)
+
+
+def _run_design(args, target, truth, progress) -> int:
+    """Synthesise the protocol of a `diffmuscle design` folder (its design.json)."""
+    from ..design import design_experiment, specs_from_dict
+    from ..io import InputError, read_json
+
+    if args.n_sub != 10 or args.torque_source != "model":
+        raise InputError("--design: the designed trials use n_sub 10 and the model's torque; leave --n-sub and --torque-source")
+    path = Path(args.design) / "design.json"
+    summary = read_json(path, "a design.json file")
+    try:
+        specs_from_dict(summary, str(path))
+        progress(f"designed protocol from {path}")
+        experiment = design_experiment(
+            summary, truth, noise_angle_deg=args.noise_angle_deg, noise_torque_frac=args.noise_torque_frac, seed=args.seed
+        )
+    except ValueError as e:
+        raise InputError(str(e) if str(e).startswith(str(path)) else f"{path}: {e}") from None
+    if not experiment.trials:
+        raise InputError(f"{path}: every designed trial has 0 repetitions; nothing to synthesise")
+    _write(args, target, experiment)
     return 0

@@ -1,0 +1,201 @@
+"""The experiment design: its information against finite differences of an
+independent simulation, the criterion, the budget and bounds, the command."""
+
+from __future__ import annotations
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffmuscle import design, io, protocols
+from diffmuscle.cli import main
+from diffmuscle.simulate import simulate_imposed
+
+# A small rig grid: few candidates, so a design takes seconds.
+SMALL = design.RigLimits(
+    pulse_width_us=(50.0, 200.0),
+    angle_deg=(80.0, 120.0),
+    ramp_speed_deg_per_s=(5.0, 40.0),
+    C_deg_per_Nm=(150.0, 300.0),
+    zeta=(1.0, 1.0),
+    f_n_hz=(2.0, 3.0),
+    n_pulse_widths=4,
+    n_angles=3,
+    n_speeds=2,
+    n_C=2,
+    n_zeta=1,
+    n_f_n=2,
+    n_load_levels=1,
+    durations_s=(2.0,),
+)
+
+
+def _leaf_getters(p):
+    """(getter, index) per designed scalar, in `parameter_labels` order (independent of design.py)."""
+    out = [(lambda q: q.a, None), (lambda q: q.f_velocity.tau_s, None), (lambda q: q.f_velocity.h1, None)]
+    out += [(lambda q: q.f_velocity.h2_s_per_deg, None), (lambda q: q.passive.M_p0_Nm, None)]
+    out += [(lambda q: q.passive.C_p_deg_per_Nm, None)]
+    out += [(lambda q: q.f_angle.torque_Nm, i) for i in range(p.f_angle.torque_Nm.shape[0])]
+    out += [(lambda q: q.recruitment.u, i) for i in range(1, p.recruitment.u.shape[0] - 1)]
+    return out
+
+
+def _bumped(p, getter, i, h):
+    x = getter(p)
+    return eqx.tree_at(getter, p, x + h if i is None else x.at[i].add(h))
+
+
+def test_information_matches_finite_differences(truth):
+    # between them the trials inform every knot: u[1..2] (90 us), u[3..4] (135 us), u[5] (185 us)
+    trials = [
+        protocols.isometric_train(truth, 90.0, 85.0, duration_s=1.0, rest_after_s=0.5),
+        protocols.isometric_train(truth, 135.0, 125.0, duration_s=1.0, rest_after_s=0.5),
+        protocols.isokinetic_ramp(truth, 20.0, isometric_s=1.0, hold_s=1.0),
+        protocols.loaded_burst(truth, protocols.PAPER_LOADS[0], pulse_width_us=185.0, duration_s=1.5),
+    ]
+    sigma = 0.003
+    info = design.trial_information(truth, trials, design.DESIGN_NAMES, sigma)
+    labels = design.parameter_labels(truth, design.DESIGN_NAMES)
+    assert info.shape == (4, len(labels), len(labels))
+    # central differences of the imposed simulator, all bumped parameter sets in one vmap per trial
+    getters = _leaf_getters(truth)
+    steps = [1e-6 * max(abs(float(g(truth) if i is None else g(truth)[i])), 1e-3) for g, i in getters]
+    bumped = [_bumped(truth, g, i, sgn * h) for (g, i), h in zip(getters, steps, strict=True) for sgn in (1.0, -1.0)]
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *bumped)
+    expected = []
+    for trial in trials:
+        angle, pw = jnp.asarray(trial.angle_deg), jnp.asarray(trial.pulse_width_us)
+        torque = np.asarray(jax.vmap(lambda q, a=angle, w=pw: simulate_imposed(q, a, q.recruitment(w)).torque_Nm)(stacked))
+        J = (torque[0::2] - torque[1::2]).T / (2.0 * np.asarray(steps))
+        expected.append(J.T @ J / sigma**2)
+    expected = np.stack(expected)
+    # each parameter in units of its whole information over the trials
+    s = 1.0 / np.sqrt(np.diagonal(expected.sum(axis=0)))
+    assert np.all(np.isfinite(s))
+    np.testing.assert_allclose(info * s[:, None] * s[None, :], expected * s[:, None] * s[None, :], atol=1e-7)
+    # an isometric train at 125 deg says nothing about f_angle at 80 deg nor about tau
+    assert info[1][6, 6] * s[6] ** 2 < 1e-20 and info[1][1, 1] == 0.0
+
+
+def test_criterion_closed_form():
+    d = np.array([4.0, 9.0, 25.0])
+    s = np.array([0.5, 2.0, 1.0])
+    info = jnp.asarray(np.diag(d))[None]
+    D = float(design.criterion(info, jnp.asarray(s)[None], "D"))
+    A = float(design.criterion(info, jnp.asarray(s)[None], "A"))
+    np.testing.assert_allclose(D, np.sum(np.log(d * s**2)), rtol=1e-8)
+    np.testing.assert_allclose(A, -np.sum(1.0 / (d * s**2)), rtol=1e-6)
+    np.testing.assert_allclose(design.predicted_standard_errors(np.diag(d)), 1.0 / np.sqrt(d))
+    m = np.array([[4.0, 1.0], [1.0, 3.0]])
+    np.testing.assert_allclose(design.predicted_standard_errors(m), np.sqrt(np.diag(np.linalg.inv(m))))
+
+
+@pytest.fixture(scope="module")
+def small_design(truth):
+    return design.design_protocol([truth], 600, limits=SMALL, steps=300)
+
+
+def test_design_improves_respects_budget_and_bounds(truth, small_design):
+    r = small_design
+    assert r.criterion["relaxed"] > r.criterion["relaxed_start"] + 1.0
+    assert r.history[-1] >= r.history[0]
+    assert 0 < r.n_samples <= 600
+    exp = design.design_experiment(r, truth)
+    assert (
+        sum(t.n_samples for t in exp.trials)
+        == r.n_samples
+        == sum(
+            rep * spec_n
+            for rep, spec_n in zip(r.repetitions, [design.spec_trial(s, truth).n_samples for s in r.specs], strict=True)
+        )
+    )
+    assert len({t.name for t in exp.trials}) == len(exp.trials)
+    lo_pw, hi_pw = SMALL.pulse_width_us
+    for t in exp.trials:
+        pw = t.pulse_width_us[t.pulse_width_us > 0]
+        assert np.all((pw >= lo_pw - 1e-9) & (pw <= hi_pw + 1e-9)), t.name
+        lo, hi = SMALL.angle_deg if t.protocol != "load" else SMALL.load_angle_deg
+        assert lo - 1e-9 <= t.angle_deg.min() and t.angle_deg.max() <= hi + 1e-9, t.name
+        if t.protocol == "imposed" and np.any(t.pulse_width_us > 0):
+            speed = np.abs(np.diff(t.angle_deg)) / 0.1
+            assert np.all(speed[speed > 1e-9] >= SMALL.ramp_speed_deg_per_s[0] - 1e-9), t.name
+            assert np.all(speed <= SMALL.ramp_speed_deg_per_s[1] + 1e-9), t.name
+    for s in r.specs:
+        if s.kind == "loaded_burst":
+            load = s.settings["load_spec"]
+            assert SMALL.C_deg_per_Nm[0] <= load["C_deg_per_Nm"] <= SMALL.C_deg_per_Nm[1]
+            assert SMALL.f_n_hz[0] <= load["f_n_hz"] <= SMALL.f_n_hz[1]
+    assert sum(rep for s, rep in zip(r.specs, r.repetitions, strict=True) if s.kind == "loaded_burst") >= 2
+    # the predicted SEs are those of the information of the simulated design
+    sigma = 0.01 * protocols.max_isometric_torque_Nm(truth)
+    se = design.predicted_standard_errors(design.trial_information(truth, exp.trials, design.DESIGN_NAMES, sigma).sum(axis=0))
+    np.testing.assert_allclose(se, [r.predicted_se[k] for k in r.labels], rtol=1e-8)
+
+
+def test_rounding_keeps_whole_repetitions_and_fills_the_budget(truth, small_design):
+    rng = np.random.default_rng(0)
+    C, p = 5, 3
+    A = rng.normal(size=(C, 4, p))
+    infos = np.einsum("cnp,cnq->cpq", A, A)[None]
+    n = np.array([30, 50, 70, 40, 60])
+    w = np.array([2.0, 1.0, 0.0, 3.0, 0.0])
+    reps = design.round_design(w, infos, np.ones((1, p)), n, 500)
+    assert np.all(reps >= w) and np.sum(reps * n) <= 500
+    assert 500 - np.sum(reps * n) < n.min()  # nothing more fits
+
+
+def test_design_refuses_bad_input(truth):
+    with pytest.raises(ValueError, match="thr_deg_per_s"):
+        design.design_protocol([truth], 600, free=["thr_deg_per_s"])
+    with pytest.raises(ValueError, match="lo <= hi"):
+        design.RigLimits(angle_deg=(120.0, 80.0))
+    with pytest.raises(ValueError, match="budget"):
+        design.design_protocol([truth], 5, limits=SMALL, steps=10)
+
+
+def _run(argv):
+    return main(["--no-cache", *argv])
+
+
+def test_cli_writes_an_experiment_and_keeps_foreign_paths(tmp_path, capsys):
+    assert _run(["design", "--budget-samples", "0", "--out", str(tmp_path / "a")]) == 2
+    assert _run(["design", "--budget-samples", "500", "--free", "thr_deg_per_s", "--out", str(tmp_path / "a")]) == 2
+    assert _run(["design", "--budget-samples", "500", "--angle-deg", "130,80", "--out", str(tmp_path / "a")]) == 2
+    assert _run(["design", "--budget-samples", "500", "--guess", str(tmp_path / "none.json"), "--out", str(tmp_path / "a")]) == 2
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "keep.txt").write_text("mine")
+    assert _run(["design", "--budget-samples", "500", "--out", str(foreign)]) == 2
+    assert (foreign / "keep.txt").read_text() == "mine" and sorted(p.name for p in foreign.iterdir()) == ["keep.txt"]
+    assert not (tmp_path / "a").exists()
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.count("error:") == 5
+
+    out = tmp_path / "d"
+    args = ["design", "--budget-samples", "600", "--steps", "200", "--quiet", "--out", str(out)]
+    # a narrow rig: few candidates, so the design takes seconds
+    args += ["--angle-deg", "85,115", "--ramp-speed-deg-per-s", "10,10", "--C-deg-per-Nm", "200,200", "--zeta", "1,1"]
+    args += ["--f-n-hz", "2,2"]
+    assert _run(args) == 0
+    summary = json.loads((out / "design.json").read_text())
+    exp = io.read_experiment(out / "experiment")
+    assert sum(t.n_samples for t in exp.trials) == summary["n_samples"] <= 600
+    assert set(summary["predicted_standard_errors"]) == set(summary["methods_b"]["predicted_standard_errors"])
+    assert _run(args) == 0  # its own earlier output may be replaced
+
+    synth = ["synth", "--truth", "cat_soleus_default", "--design", str(out), "--noise-torque-frac", "0.01", "--quiet"]
+    assert _run([*synth, "--out", str(tmp_path / "s")]) == 0
+    noisy = io.read_experiment(tmp_path / "s")
+    assert [t.name for t in noisy.trials] == [t.name for t in exp.trials]
+    assert not np.allclose(noisy.trials[0].torque_Nm, exp.trials[0].torque_Nm)
+    summary["trials"][0]["kind"] = "teleport"
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "design.json").write_text(json.dumps(summary))
+    capsys.readouterr()
+    assert _run(["synth", "--truth", "cat_soleus_default", "--design", str(bad), "--out", str(tmp_path / "s3")]) == 2
+    assert "trials[0].kind" in capsys.readouterr().err and not (tmp_path / "s3").exists()
