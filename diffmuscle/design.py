@@ -555,19 +555,23 @@ def round_design(
     return reps
 
 
-def predicted_standard_errors(info: np.ndarray) -> np.ndarray:
-    """Standard errors (natural units) from an information matrix `(p, p)`
-    (or a stack `(G, p, p)`): ``sqrt(diag(I^-1))``; NaN where I is singular."""
+def predicted_standard_errors(info: np.ndarray, rcond: float = 1e-12) -> np.ndarray:
+    """Standard errors (natural units) from an information matrix `(p, p)` (or
+    a stack `(G, p, p)`): ``sqrt(diag(I^-1))``, computed on the unit-diagonal
+    scaling; NaN for a parameter with a share above 1e-6 in a direction of
+    (relative) eigenvalue below `rcond`, which the information does not fix."""
     info = np.asarray(info, float)
     d = np.sqrt(np.abs(np.diagonal(info, axis1=-2, axis2=-1)))
-    d = np.where(d > 0, d, 1.0)
+    has = d > 0
+    d = np.where(has, d, 1.0)
     s = info / (d[..., :, None] * d[..., None, :])
-    try:
-        cov = np.linalg.inv(s) / (d[..., :, None] * d[..., None, :])
-    except np.linalg.LinAlgError:
-        return np.full(info.shape[:-1], np.nan)
-    var = np.diagonal(cov, axis1=-2, axis2=-1)
-    return np.where(var > 0, np.sqrt(np.abs(var)), np.nan)
+    w, V = np.linalg.eigh(s)
+    keep = w > rcond * np.maximum(np.max(w, axis=-1, keepdims=True), 1e-300)
+    inv_w = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
+    var = np.einsum("...ik,...k,...ik->...i", V, inv_w, V) / d**2
+    null_share = np.einsum("...ik,...k->...i", V**2, (~keep).astype(float))
+    ok = has & (null_share < 1e-6) & (var > 0)
+    return np.where(ok, np.sqrt(np.where(ok, var, 1.0)), np.nan)
 
 
 # --------------------------------------------------------------------------- the design
@@ -607,8 +611,19 @@ class DesignResult:
     sigma_M_Nm: tuple[float, ...]
     history: np.ndarray
 
+    @property
+    def unidentified(self) -> tuple[str, ...]:
+        """The labels whose predicted standard error is not finite: the design
+        (within the rig's limits) carries no information on them."""
+        return tuple(k for k in self.labels if not math.isfinite(self.predicted_se[k]))
+
     def to_dict(self) -> dict:
-        """JSON-ready summary (the `design.json` of the command)."""
+        """JSON-ready summary (the `design.json` of the command); a standard
+        error that is not finite is null."""
+
+        def clean(d: dict) -> dict:
+            return {k: (v if math.isfinite(v) else None) for k, v in d.items()}
+
         return {
             "criterion_kind": self.kind,
             "budget_samples": self.budget_samples,
@@ -616,11 +631,12 @@ class DesignResult:
             "n_trials": int(sum(self.repetitions)),
             "criterion": self.criterion,
             "trials": [dict(s.to_dict(), repetitions=int(r)) for s, r in zip(self.specs, self.repetitions, strict=True)],
-            "predicted_standard_errors": self.predicted_se,
+            "predicted_standard_errors": clean(self.predicted_se),
+            "unidentified": list(self.unidentified),
             "methods_b": {
                 "n_samples": self.methods_b_n_samples,
-                "predicted_standard_errors": self.methods_b_se,
-                "predicted_standard_errors_at_budget": self.methods_b_se_at_budget,
+                "predicted_standard_errors": clean(self.methods_b_se),
+                "predicted_standard_errors_at_budget": clean(self.methods_b_se_at_budget),
             },
             "sigma_M_Nm": list(self.sigma_M_Nm),
             "not_designed_for": ["thr_deg_per_s"],

@@ -4,6 +4,7 @@ independent simulation, the criterion, the budget and bounds, the command."""
 from __future__ import annotations
 
 import json
+import warnings
 
 import equinox as eqx
 import jax
@@ -92,6 +93,10 @@ def test_criterion_closed_form():
     np.testing.assert_allclose(design.predicted_standard_errors(np.diag(d)), 1.0 / np.sqrt(d))
     m = np.array([[4.0, 1.0], [1.0, 3.0]])
     np.testing.assert_allclose(design.predicted_standard_errors(m), np.sqrt(np.diag(np.linalg.inv(m))))
+    # a parameter the information does not fix has no SE; the others keep theirs
+    singular = np.array([[4.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 9.0]])
+    se = design.predicted_standard_errors(singular)
+    assert np.isnan(se[0]) and np.isnan(se[1]) and se[2] == pytest.approx(1.0 / 3.0)
 
 
 @pytest.fixture(scope="module")
@@ -180,12 +185,22 @@ def test_cli_writes_an_experiment_and_keeps_foreign_paths(tmp_path, capsys):
     # a narrow rig: few candidates, so the design takes seconds
     args += ["--angle-deg", "85,115", "--ramp-speed-deg-per-s", "10,10", "--C-deg-per-Nm", "200,200", "--zeta", "1,1"]
     args += ["--f-n-hz", "2,2"]
-    assert _run(args) == 0
+    # 85-115 deg: f_angle's last knot (130 deg) is out of reach, and the design says so
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", UserWarning)  # shown by the command's one-line printer
+        assert _run(args) == 0
+    assert "diffmuscle design: warning: within these rig limits the design carries no information on f_angle.torque_Nm[5]" in (
+        capsys.readouterr().err
+    )
     summary = json.loads((out / "design.json").read_text())
+    assert summary["unidentified"] == ["f_angle.torque_Nm[5]"]
+    assert summary["predicted_standard_errors"]["f_angle.torque_Nm[5]"] is None
     exp = io.read_experiment(out / "experiment")
     assert sum(t.n_samples for t in exp.trials) == summary["n_samples"] <= 600
     assert set(summary["predicted_standard_errors"]) == set(summary["methods_b"]["predicted_standard_errors"])
-    assert _run(args) == 0  # its own earlier output may be replaced
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        assert _run(args) == 0  # its own earlier output may be replaced
 
     synth = ["synth", "--truth", "cat_soleus_default", "--design", str(out), "--noise-torque-frac", "0.01", "--quiet"]
     assert _run([*synth, "--out", str(tmp_path / "s")]) == 0

@@ -140,6 +140,14 @@ def run(args) -> int:
         )
     except ValueError as e:
         raise InputError(f"design: {e}") from None
+    if result.unidentified:
+        import warnings
+
+        warnings.warn(
+            f"within these rig limits the design carries no information on {', '.join(result.unidentified)} "
+            "(their standard errors are null in design.json)",
+            stacklevel=1,
+        )
     experiment = design.design_experiment(result, reference)
     summary = dict(result.to_dict(), guess=guess_name, rig_limits=dataclasses.asdict(limits))
     with target.folder() as tmp:
