@@ -7,7 +7,8 @@ the member perturbed in its unconstrained coordinates, thr at 10.5 deg/s
 default), designed for that guess; with ``--mode family``, one Bayesian
 design averaged over `--draws` other family members (seed `--design-seed`)
 serves every member. For each of `--seeds` noise seeds both protocols are
-synthesised from the member (the same noise model, `protocols.add_noise`)
+synthesised from the member (the same noise model, `protocols.add_noise`,
+noise seeds ``1000*i + 0 .. seeds-1`` for member i)
 and fitted by `identify.fit.fit` from the guess, with the angle noise sd
 given. Printed per parameter: the measured root mean
 square of the error (estimate - truth, pooled over members and seeds) for
@@ -105,6 +106,8 @@ def run(args) -> dict:
             )
         true_vec = np.append(np.asarray(design.parameter_vector(truth, free)), float(truth.f_velocity.thr_deg_per_s))
         for seed in range(args.seeds):
+            # a seed of its own per member: the same seed would draw the same noise for same-shaped trials
+            seed = 1000 * i + seed
             noisy = {
                 "design": design.design_experiment(
                     result, truth, noise_angle_deg=args.noise_angle_deg, noise_torque_frac=args.noise_torque_frac, seed=seed
@@ -120,7 +123,7 @@ def run(args) -> dict:
                 converged[key] += int(r.converged)
                 est = np.append(np.asarray(design.parameter_vector(r.params, free)), float(r.params.f_velocity.thr_deg_per_s))
                 err[key].append(est - true_vec)
-            say(f"member {i + 1}/{len(members)}, seed {seed + 1}/{args.seeds} fitted")
+            say(f"member {i + 1}/{len(members)}, noise seed {seed} fitted")
     n_fits = len(members) * args.seeds
     rows = []
     for j, lab in enumerate(labels):
