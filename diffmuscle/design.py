@@ -53,6 +53,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 
 import equinox as eqx
@@ -65,6 +66,7 @@ from . import protocols
 from .experiment import Experiment, Trial
 from .identify.fit import pack_experiment, residuals
 from .params import Dynamic, MuscleParams
+from .simulate import StabilityWarning
 
 __all__ = [
     "DESIGN_NAMES",
@@ -707,10 +709,14 @@ def design_protocol(
     lo, hi = limits.load_angle_deg
     trials_per_guess = []
     for g in guesses:
+        # setup, once per guess: each candidate is one jitted simulation (the protocols' own)
         trials = []
         for i, s in enumerate(specs):
             try:
-                t = spec_trial(s, g)
+                with warnings.catch_warnings():
+                    # the plant's warning for h2 < 0: the angle range below decides whether the load ran away
+                    warnings.simplefilter("ignore", StabilityWarning)
+                    t = spec_trial(s, g)
             except ValueError:  # the continuous plant diverged
                 keep[i] = False
                 t = None
