@@ -36,7 +36,7 @@ import warnings
 from pathlib import Path
 
 # Subcommand modules, in the order `diffmuscle --help` lists them.
-COMMANDS = ["reproduce", "simulate", "synth", "import", "fit", "control", "study", "bench"]
+COMMANDS = ["reproduce", "simulate", "synth", "design", "import", "fit", "control", "study", "bench"]
 # A command whose module is not named after it (`import` is a Python keyword).
 _MODULES = {"import": "import_"}
 
