@@ -155,14 +155,34 @@ FIGURES = {
 }
 
 
+@pytest.fixture(scope="module")
+def built():
+    """Each figure built once for the module's checks (none of them changes it)."""
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            cache[name] = FIGURES[name]()
+        return cache[name]
+
+    yield get
+    for fig in cache.values():
+        plots.close(fig)
+
+
+def _draw(fig):
+    """Draw `fig` with Agg (every text laid out, every mathtext parsed); **Returns:** the renderer."""
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return canvas.get_renderer()
+
+
 # --------------------------------------------------------------------------- the images
 
 
 @pytest.mark.parametrize("name", list(FIGURES))
-def test_figure_matches_baseline(name, tmp_path):
-    fig = FIGURES[name]()
-    (path,) = plots.save_figure(fig, tmp_path, name, ("png",), dpi=DPI)
-    plots.close(fig)
+def test_figure_matches_baseline(name, built, tmp_path):
+    (path,) = plots.save_figure(built(name), tmp_path, name, ("png",), dpi=DPI)
     expected = BASELINE / f"{name}.png"
     assert expected.is_file(), f"no baseline {expected}; run python tests/test_plots_images.py"
     diff = compare_images(str(expected), str(path), tol=TOL)
@@ -218,8 +238,8 @@ ASCII = ["N*m", "(us)", " us ", "<=", "->", "s -> inf", "zeta", "phi", "f_veloci
 
 
 @pytest.mark.parametrize("name", list(FIGURES))
-def test_text_has_unit_symbols_and_no_literal_subscripts(name):
-    fig = FIGURES[name]()
+def test_text_has_unit_symbols_and_no_literal_subscripts(name, built):
+    fig = built(name)
     texts = _texts(fig)
     joined = "\n".join(texts)
     for want in WANTED[name]:
@@ -229,8 +249,7 @@ def test_text_has_unit_symbols_and_no_literal_subscripts(name):
         assert "_{" not in plain and "^{" not in plain, (name, text)
         for bad in ASCII:
             assert bad not in plain, (name, bad, text)
-    fig.canvas.draw()  # every mathtext string parses
-    plots.close(fig)
+    _draw(fig)  # every mathtext string parses
 
 
 def _overlapping(artists, renderer) -> list[tuple[str, str]]:
@@ -239,14 +258,11 @@ def _overlapping(artists, renderer) -> list[tuple[str, str]]:
 
 
 @pytest.mark.parametrize("name", list(FIGURES))
-def test_tick_labels_and_axis_labels_do_not_overlap(name):
-    """Drawn at the size it is saved at: no two tick labels of an axis touch,
-    and no axis label, title or figure legend touches another."""
-    fig = FIGURES[name]()
-    fig.set_dpi(DPI)
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
-    renderer = canvas.get_renderer()
+def test_tick_labels_and_axis_labels_do_not_overlap(name, built):
+    """No two tick labels of an axis touch, and no axis label, title or
+    figure legend touches another."""
+    fig = built(name)
+    renderer = _draw(fig)
     labels = [fig._suptitle] if fig._suptitle is not None else []
     labels += list(fig.legends)
     for ax in fig.axes:
@@ -257,7 +273,6 @@ def test_tick_labels_and_axis_labels_do_not_overlap(name):
             assert not _overlapping(ticks, renderer), (name, ax.get_xlabel() or ax.get_ylabel())
         labels += [t for t in (ax.xaxis.label, ax.yaxis.label, ax.title) if t.get_visible() and t.get_text()]
     assert not _overlapping(labels, renderer), name
-    plots.close(fig)
 
 
 def test_user_names_are_not_mathtext():
@@ -265,7 +280,7 @@ def test_user_names_are_not_mathtext():
     fig = plots.rms_against_errors({"err_a": c["err_a"]}, c["rms_deg"], np.where(c["controller"] == "A", "$x$", "B"))
     labels = [t.get_text() for t in fig.legends[0].get_texts()]
     assert labels[0] == r"controller \$x\$"  # drawn as the characters $x$
-    fig.canvas.draw()
+    _draw(fig)
     plots.close(fig)
 
 
