@@ -16,6 +16,8 @@ from diffmuscle import cli
 from diffmuscle.bench.fit import _np_start_vector, np_residuals, perturbed_start, worst_relative_error
 from diffmuscle.experiment import Experiment
 from diffmuscle.identify import fit as F
+from diffmuscle.identify import objective as O
+from diffmuscle.identify import parameterisation as P
 from diffmuscle.io import InputError, read_param_file, shipped_params, write_experiment, write_params
 from diffmuscle.protocols import identification_experiment
 from diffmuscle.simulate import simulate_imposed
@@ -23,7 +25,7 @@ from diffmuscle.simulate import simulate_imposed
 
 @pytest.fixture(scope="module")
 def truth():
-    return F._as_float64(shipped_params())
+    return P.as_float64(shipped_params())
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +45,7 @@ def fitted(experiment, truth):
 
 
 def test_teacher_torque_is_the_imposed_model(truth, experiment, data):
-    u = F._stimulus_u(truth, data.stim, data.stim_is_pw)
+    u = O.stimulus_u(truth, data.stim, data.stim_is_pw)
     torque, v = F.teacher_torque(truth, data.angle_deg, u)
     for i in (7, 22):  # an imposed and a load trial (one compile per trial length)
         tr = experiment.trials[i]
@@ -51,7 +53,7 @@ def test_teacher_torque_is_the_imposed_model(truth, experiment, data):
         np.testing.assert_allclose(torque[i, : tr.n_samples], ref.torque_Nm, rtol=0, atol=1e-13)
         np.testing.assert_allclose(v[i, : tr.n_samples], ref.velocity_deg_per_s, rtol=0, atol=1e-11)
     # the noise-free synthetic torque is the teacher-forced model: zero loss at the truth
-    assert float(F._loss_exact(truth, data, None)) < 1e-28
+    assert float(F.loss_exact(truth, data, None)) < 1e-28
 
 
 def test_loss_matches_independent_numpy_residuals(truth, data, experiment):
@@ -73,13 +75,13 @@ def test_loss_matches_independent_numpy_residuals(truth, data, experiment):
 
 
 def test_reparameterisation_roundtrip_and_constraints(truth):
-    back = F._from_raw(F._to_raw(truth))
+    back = P.from_raw(P.to_raw(truth))
     for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(truth), strict=False):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
-    raw = F._to_raw(truth)
+    raw = P.to_raw(truth)
     rng = np.random.default_rng(1)
     wild = jax.tree.map(lambda x: x + 5.0 * jnp.asarray(rng.standard_normal(np.shape(x))), raw)
-    p = F._from_raw(wild)
+    p = P.from_raw(wild)
     u = np.asarray(p.recruitment.u)
     assert u[0] == 0.0 and u[-1] == 1.0 and np.all(np.diff(u) > 0)
     assert 0 < float(p.a) < 1 and 0 < float(p.f_velocity.h1) < 1
@@ -129,13 +131,13 @@ def test_two_line_fit_to_dynamic_truth(experiment, truth):
     assert res.params.f_velocity.kind == "two_line" and res.converged, res.message
     data = F.pack_experiment(experiment)
     # two lines cannot follow the dynamic factor's slow recovery: better, not exact
-    assert res.loss < 0.9 * float(F._loss_exact(start, data, None))
+    assert res.loss < 0.9 * float(F.loss_exact(start, data, None))
     # a stationary point of the exact loss: central differences in the free reals
     for get in (lambda p: p.a, lambda p: p.f_velocity.h1, lambda p: p.f_velocity.h3_s_per_deg):
         x = float(get(res.params))
         h = 1e-6 * max(abs(x), 1e-3)
-        lp = float(F._loss_exact(eqx.tree_at(get, res.params, jnp.asarray(x + h)), data, None))
-        lm = float(F._loss_exact(eqx.tree_at(get, res.params, jnp.asarray(x - h)), data, None))
+        lp = float(F.loss_exact(eqx.tree_at(get, res.params, jnp.asarray(x + h)), data, None))
+        lm = float(F.loss_exact(eqx.tree_at(get, res.params, jnp.asarray(x - h)), data, None))
         assert abs(lp - lm) / (2 * h) * max(abs(x), 1e-3) < 1e-4 * res.loss + 1e-12
     # the two-line lines meet near the dynamic threshold, h1 near the dynamic one
     assert abs(float(res.params.f_velocity.h1) - float(truth.f_velocity.h1)) < 0.05

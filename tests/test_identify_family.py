@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from diffmuscle.bench.calibration import calibration, recovery
+from diffmuscle.identify import eiv, objective
 from diffmuscle.identify import fit as F
 from diffmuscle.protocols import identification_experiment
 from diffmuscle.truths import truth_family
@@ -55,17 +56,15 @@ def test_error_bars_calibrated_on_family_truths_at_002_deg():
     _check_calibration(table, min_coverage=0.85, max_abs_mean_z=1.0, min_interval=4 / 6)
 
 
-def test_second_noisy_fit_of_same_shaped_data_compiles_nothing():
+def test_second_noisy_fit_of_same_shaped_data_compiles_nothing(monkeypatch):
     truth = truth_family(5, 0)[3]
     _fit(identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=11))
     traced = []
-    originals = F.teacher_torque, F.branch_log_contributions
-    F.teacher_torque = lambda *a, **k: traced.append("teacher") or originals[0](*a, **k)
-    F.branch_log_contributions = lambda *a, **k: traced.append("likelihood") or originals[1](*a, **k)
-    try:
-        res = _fit(identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=12))
-    finally:
-        F.teacher_torque, F.branch_log_contributions = originals
+    teacher, likelihood = objective.teacher_torque, eiv.branch_log_contributions
+    # a Python call of either happens only while JAX traces: a compiled program runs neither
+    monkeypatch.setattr(objective, "teacher_torque", lambda *a, **k: traced.append("teacher") or teacher(*a, **k))
+    monkeypatch.setattr(eiv, "branch_log_contributions", lambda *a, **k: traced.append("likelihood") or likelihood(*a, **k))
+    res = _fit(identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=12))
     assert traced == []
     assert res.converged and "thr_deg_per_s" in res.standard_errors
 

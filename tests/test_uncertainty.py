@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffmuscle.identify import fit as F
+from diffmuscle.identify import parameterisation as P
 from diffmuscle.identify import uncertainty as U
 from tests.helpers import make_params
 
@@ -78,7 +79,7 @@ def test_angle_noise_estimate():
 
 
 def test_fit_jacobians_against_finite_differences():
-    params = F._as_float64(make_params("dynamic"))
+    params = P.as_float64(make_params("dynamic"))
     rng = np.random.default_rng(5)
     N = 40
     t = np.arange(N) * 0.1
@@ -89,8 +90,8 @@ def test_fit_jacobians_against_finite_differences():
         jnp.asarray(angle), jnp.asarray(torque), jnp.asarray(pw), jnp.asarray([True, True]), jnp.ones((2, N)), jnp.asarray(0.3)
     )
     free = {"a", "h1", "C_p_deg_per_Nm", "f_angle", "recruitment"}
-    layout = F._natural_layout(params, free)
-    theta = F._natural_vector(params, layout)
+    layout = P.natural_layout(params, free)
+    theta = P.natural_vector(params, layout)
     r, J, d0, d1 = (np.asarray(x) for x in F._jacobians(params, data, None, theta, tuple(layout)))
     residuals = eqx.filter_jit(F.residuals)  # one compilation for all the differences
     th = np.asarray(theta)
@@ -99,8 +100,8 @@ def test_fit_jacobians_against_finite_differences():
         tp, tm = th.copy(), th.copy()
         tp[i] += h
         tm[i] -= h
-        rp = np.asarray(residuals(F._set_natural(params, layout, jnp.asarray(tp)), data))
-        rm = np.asarray(residuals(F._set_natural(params, layout, jnp.asarray(tm)), data))
+        rp = np.asarray(residuals(P.set_natural(params, layout, jnp.asarray(tp)), data))
+        rm = np.asarray(residuals(P.set_natural(params, layout, jnp.asarray(tm)), data))
         np.testing.assert_allclose(J[..., i], (rp - rm) / (2 * h), rtol=1e-5, atol=1e-8)
     # dr/dphi: the two diagonals, by perturbing one angle sample at a time
     for b, k in [(0, 5), (1, 20), (0, 39)]:

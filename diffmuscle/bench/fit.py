@@ -101,14 +101,14 @@ def perturbed_start(truth, seed: int):
     import jax
     import jax.numpy as jnp
 
-    from ..identify import fit as F
+    from ..identify import parameterisation as P
 
-    raw = F._to_raw(F._as_float64(truth))
-    spec = F._filter_spec(raw, frozenset(F._APPLIES["dynamic"]))
+    raw = P.to_raw(P.as_float64(truth))
+    spec = P.filter_spec(raw, frozenset(P.APPLIES["dynamic"]))
     free, fixed = eqx.partition(raw, spec)
     rng = np.random.default_rng(seed)
     free = jax.tree.map(lambda x: x + 0.1 * jnp.asarray(rng.standard_normal(np.shape(x))), free)
-    start = F._from_raw(eqx.combine(free, fixed))
+    start = P.from_raw(eqx.combine(free, fixed))
     return eqx.tree_at(lambda p: p.f_velocity.thr_deg_per_s, start, jnp.asarray(10.5))
 
 
@@ -252,6 +252,7 @@ def run(args) -> dict:
     args.noise_angle_deg = 0.0 if args.noise_angle_deg is None else args.noise_angle_deg[0]
     args.noise_torque_frac = 0.0 if args.noise_torque_frac is None else args.noise_torque_frac
     from ..identify import fit as F
+    from ..identify import parameterisation as P
     from ..io import read_params, shipped_params
     from ..protocols import identification_experiment
 
@@ -310,7 +311,7 @@ def run(args) -> dict:
         t0 = time.perf_counter()
         ls = least_squares(fun, x0, jac="2-point", method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
         t1 = time.perf_counter()
-        p_ls = _np_to_params(ls.x, F._as_float64(start))
+        p_ls = _np_to_params(ls.x, P.as_float64(start))
         figures["scipy_least_squares"] = summarise(p_ls, t1 - t0, int(ls.nfev + ls.njev * x0.size), {"status": int(ls.status)})
     g1, g2 = figures["gradient_first"], figures["gradient_second"]
     figures["goals"] = {

@@ -143,7 +143,7 @@ def run(args) -> int:
 
         res = classical_fit(experiment, velocity=args.velocity, allow_missing=True, drop_nan=args.drop_nan)
         data = gradient.pack_experiment(experiment, drop_nan=args.drop_nan, source=f"{args.experiment}: ")
-        value = float(gradient._loss_exact(gradient._as_float64(res.params), data, None))
+        value = float(gradient.loss_exact(res.params, data))
         block = {
             "method": "classical",
             "loss": value if math.isfinite(value) else None,

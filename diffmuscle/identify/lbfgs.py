@@ -1,0 +1,104 @@
+"""Quasi-Newton fits (optax L-BFGS with a zoom line search) in compiled
+chunks of steps: fits with thr fixed, the two-line factor and output error."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optax
+import optax.tree_utils as otu
+
+from .objective import loss
+from .parameterisation import from_raw, strong_dtypes
+
+_ANNEAL_GTOL = 1e-7
+_ANNEAL_MAX_ITER = 200
+
+
+@functools.lru_cache(maxsize=8)
+def _lbfgs(memory_size: int = 20) -> optax.GradientTransformationExtraArgs:
+    # Cached so the same object (a static argument of the jitted run) is reused: no recompile.
+    return optax.lbfgs(memory_size=memory_size, linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
+
+
+def _value_fn(free, *, fixed, data, temp, load_data):
+    return loss(from_raw(eqx.combine(free, fixed)), data, temp, load_data)
+
+
+@eqx.filter_jit
+def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, ftol, optimizer):
+    """Up to `max_steps` L-BFGS steps in one compiled `while_loop`.
+
+    **Returns:** ``(free, opt_state, steps, loss, grad_norm, stalled,
+    evaluations)``; evaluations counts the value-and-gradient evaluations
+    (one per step plus the line search's trial points).
+    """
+    vag = optax.value_and_grad_from_state(_value_fn)
+    kw = dict(fixed=fixed, data=data, temp=temp, load_data=load_data)
+
+    def step(carry):
+        free, state, k, f, g, stalled, n_eval = carry
+        value, grad = vag(free, state=state, **kw)
+        updates, state = optimizer.update(grad, state, free, value=value, grad=grad, value_fn=_value_fn, **kw)
+        free = optax.apply_updates(free, updates)
+        f_new = otu.tree_get(state, "value")
+        g_new = otu.tree_norm(otu.tree_get(state, "grad"))
+        stalled = jnp.abs(value - f_new) <= ftol * jnp.abs(f_new)
+        n_eval = n_eval + 1 + otu.tree_get(state, "num_linesearch_steps").astype(n_eval.dtype)
+        return free, state, k + 1, f_new, g_new, stalled, n_eval
+
+    def cond(carry):
+        _, _, k, f, g, stalled, _ = carry
+        return (k < max_steps) & (g > gtol) & ~stalled & ~jnp.isnan(f)
+
+    # (inf, inf) only opens the loop; the first step evaluates the loss itself.
+    inf = jnp.asarray(jnp.inf, jnp.float64)
+    zero = jnp.zeros((), max_steps.dtype)
+    init = (free, opt_state, zero, inf, inf, jnp.asarray(False), zero)
+    return jax.lax.while_loop(cond, step, init)
+
+
+def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk, memory_size, progress, phase):
+    free, fixed = eqx.partition(strong_dtypes(raw), spec)
+    opt = _lbfgs(memory_size)
+    state = strong_dtypes(opt.init(free))
+    total, last_good, f, g, stalled = 0, free, math.inf, math.inf, False
+    temp = jnp.asarray(temp, jnp.float64)
+    gtol_a, ftol_a = jnp.asarray(gtol, jnp.float64), jnp.asarray(ftol, jnp.float64)
+    while total < max_iter:
+        steps = min(chunk, max_iter - total)
+        free_new, state, k, f_j, g_j, st_j, n_j = _lbfgs_run(
+            free, state, fixed, data, load_data, temp, jnp.asarray(steps, jnp.int64), gtol_a, ftol_a, opt
+        )
+        free_new, state = strong_dtypes(free_new), strong_dtypes(state)
+        total += int(k)
+        progress.evaluations += int(n_j)
+        f, g, stalled = float(f_j), float(g_j), bool(st_j)
+        finite = math.isfinite(f) and all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(free_new))
+        if not finite:
+            return eqx.combine(last_good, fixed), total, f, g, "diverged"
+        free = last_good = free_new
+        progress(phase, total, f, g)
+        if g <= gtol:
+            return eqx.combine(free, fixed), total, f, g, "gtol"
+        if stalled or int(k) < steps:
+            return eqx.combine(free, fixed), total, f, g, "stalled"
+    return eqx.combine(free, fixed), total, f, g, "max_iter"
+
+
+def fit_start(raw0, spec, data, load_data, *, anneal, opts, progress):
+    """One start: the anneal (two_line's smoothed max), then the exact model."""
+    raw, iters = raw0, 0
+    # the anneal phases only bring the fit near the optimum: a loose tolerance there
+    loose = dict(opts, gtol=max(opts["gtol"], _ANNEAL_GTOL), max_iter=min(opts["max_iter"], _ANNEAL_MAX_ITER))
+    for temp in anneal:
+        raw, k, f, g, how = _run_phase(raw, spec, data, load_data, temp, progress=progress, phase=f"anneal T={temp:.3g}", **loose)
+        iters += k
+        if how == "diverged":
+            return raw, iters, f, g, how
+    raw, k, f, g, how = _run_phase(raw, spec, data, load_data, 0.0, progress=progress, phase="exact", **opts)
+    return raw, iters + k, f, g, how
