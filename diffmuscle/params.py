@@ -13,6 +13,7 @@ import abc
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -32,6 +33,37 @@ __all__ = [
 
 def _array(x) -> Array:
     return jnp.asarray(x)
+
+
+# Fitting coordinates (`unconstrain`/`constrain` of the velocity factors):
+# scales that bring the slopes and the threshold to order one.
+_FIT_SCALE_H_S_PER_DEG = 0.01
+_FIT_SCALE_THR_DEG_PER_S = 10.0
+# The two_line surrogate's smooth-max temperature (factor units) per deg/s of temperature.
+_TWO_LINE_FV_PER_DEG_S = 0.01
+
+
+def _logit(x):
+    return jnp.log(x) - jnp.log1p(-x)
+
+
+def _inv_softplus(x):
+    x = jnp.asarray(x)
+    return jnp.where(x > 30.0, x, jnp.log(jnp.expm1(jnp.maximum(x, 1e-12))))
+
+
+def _smooth_max(x: Array, y: Array, temp: Array) -> Array:
+    """``max(x, y)``, or at ``temp > 0`` the smooth ``max + temp*log1p(exp(-|x-y|/temp))``."""
+    smooth = temp > 0
+    safe = jnp.where(smooth, temp, 1.0)
+    m = jnp.maximum(x, y)
+    return jnp.where(smooth, m + safe * jnp.log1p(jnp.exp(-jnp.abs(x - y) / safe)), m)
+
+
+def _positive_floor(x: Array) -> Array:
+    """Knot values floored at a tiny positive fraction of their largest, so
+    their log (the fitting coordinate of a non-negative curve) is finite."""
+    return jnp.maximum(x, 1e-6 * jnp.maximum(jnp.max(x), 1e-3))
 
 
 class Recruitment(eqx.Module):
@@ -108,9 +140,17 @@ class AbstractVelocityFactor(eqx.Module):
     - `fallback_velocity`: the velocity used when no piece holds a root
       (the jump of `dynamic` at its threshold).
     - optionally `solve_implicit`, a closed form of `solve_by_pieces`.
+
+    For fitting (`diffmuscle.identify`), each factor also says which of its
+    fields a fit may free (`fit_fields`), how they map to unconstrained reals
+    (`unconstrain`, inverted by `constrain`: the constraints live with the
+    factor), and gives `smooth`, a surrogate of itself that is smooth in its
+    parameters at a temperature > 0 and exact at 0.
     """
 
     kind: ClassVar[str]
+    fit_fields: ClassVar[dict[str, str]]
+    """A fit's names for the free-able fields (`identify.FREE_NAMES`) -> field names."""
 
     @abc.abstractmethod
     def __call__(self, v: Array, state_prev: Array, dt: Array) -> tuple[Array, Array]:
@@ -160,6 +200,24 @@ class AbstractVelocityFactor(eqx.Module):
         closed form that does less work per substep. `inv_alpha` is ``1/alpha``."""
         return self.solve_by_pieces(alpha, beta, K, s_n, h)
 
+    @abc.abstractmethod
+    def unconstrain(self) -> AbstractVelocityFactor:
+        """The same factor with its fields as unconstrained reals (the
+        coordinates a fit moves, scaled to order one)."""
+        raise NotImplementedError
+
+    @abc.abstractmethod
+    def constrain(self) -> AbstractVelocityFactor:
+        """Inverse of [`unconstrain`][]: called on the unconstrained form,
+        returns the factor in its natural units, constraints satisfied."""
+        raise NotImplementedError
+
+    @abc.abstractmethod
+    def smooth(self, v: Array, state_prev: Array, dt: Array, temp_deg_per_s: Array) -> tuple[Array, Array]:
+        """``__call__`` at temperature 0; at ``temp_deg_per_s > 0`` a surrogate
+        smooth in the parameters (for annealed fits). Same returns as ``__call__``."""
+        raise NotImplementedError
+
     @property
     @abc.abstractmethod
     def damping_slope_s_per_deg(self) -> Array | None:
@@ -176,6 +234,7 @@ class TwoLine(AbstractVelocityFactor):
     """
 
     kind: ClassVar[str] = "two_line"
+    fit_fields: ClassVar[dict[str, str]] = {"h1": "h1", "h2_s_per_deg": "h2_s_per_deg", "h3_s_per_deg": "h3_s_per_deg"}
     h1: Array = eqx.field(converter=_array)
     h2_s_per_deg: Array = eqx.field(converter=_array)
     h3_s_per_deg: Array = eqx.field(converter=_array)
@@ -183,6 +242,21 @@ class TwoLine(AbstractVelocityFactor):
     def __call__(self, v, s_prev, dt):
         line = relu(jnp.maximum(1.0 - self.h3_s_per_deg * v, self.h1 - self.h2_s_per_deg * v))
         return jnp.where(v <= 0.0, 1.0, line), s_prev
+
+    def smooth(self, v, s_prev, dt, temp_deg_per_s):
+        # the max of the two lines is the only kink in the parameters: smoothed
+        t = jnp.asarray(temp_deg_per_s) * _TWO_LINE_FV_PER_DEG_S
+        line = relu(_smooth_max(1.0 - self.h3_s_per_deg * v, self.h1 - self.h2_s_per_deg * v, t))
+        return jnp.where(v <= 0.0, 1.0, line), s_prev
+
+    def unconstrain(self):
+        # 0 < h1 < 1 (logit); the slopes free reals
+        return TwoLine(_logit(self.h1), self.h2_s_per_deg / _FIT_SCALE_H_S_PER_DEG, self.h3_s_per_deg / _FIT_SCALE_H_S_PER_DEG)
+
+    def constrain(self):
+        return TwoLine(
+            jax.nn.sigmoid(self.h1), self.h2_s_per_deg * _FIT_SCALE_H_S_PER_DEG, self.h3_s_per_deg * _FIT_SCALE_H_S_PER_DEG
+        )
 
     def pieces(self, s_prev, dt):
         inf = jnp.inf
@@ -235,6 +309,12 @@ class Dynamic(AbstractVelocityFactor):
     """
 
     kind: ClassVar[str] = "dynamic"
+    fit_fields: ClassVar[dict[str, str]] = {
+        "h1": "h1",
+        "h2_s_per_deg": "h2_s_per_deg",
+        "tau_s": "tau_s",
+        "thr_deg_per_s": "thr_deg_per_s",
+    }
     h1: Array = eqx.field(converter=_array)
     h2_s_per_deg: Array = eqx.field(converter=_array)
     tau_s: Array = eqx.field(converter=_array)
@@ -255,6 +335,30 @@ class Dynamic(AbstractVelocityFactor):
         E_below = E_prev * jnp.exp(-dt / self.tau_s)
         fv = jnp.where(above, self.above(v), self.recovery(E_below))
         return fv, jnp.where(above, 1.0, E_below)
+
+    def smooth(self, v, E_prev, dt, temp_deg_per_s):
+        # no surrogate: a fit searches thr over the gaps between recorded velocities
+        # (and, with angle noise, through the smooth errors-in-variables likelihood)
+        return self(v, E_prev, dt)
+
+    def unconstrain(self):
+        # 0 < h1 < 1 (logit), tau > 0 (log), thr >= 0 (softplus); h2 a free real; h3 is not fitted
+        return Dynamic(
+            _logit(self.h1),
+            self.h2_s_per_deg / _FIT_SCALE_H_S_PER_DEG,
+            jnp.log(self.tau_s),
+            _inv_softplus(self.thr_deg_per_s / _FIT_SCALE_THR_DEG_PER_S),
+            self.h3_s_per_deg,
+        )
+
+    def constrain(self):
+        return Dynamic(
+            jax.nn.sigmoid(self.h1),
+            self.h2_s_per_deg * _FIT_SCALE_H_S_PER_DEG,
+            jnp.exp(self.tau_s),
+            _FIT_SCALE_THR_DEG_PER_S * jax.nn.softplus(self.thr_deg_per_s),
+            self.h3_s_per_deg,
+        )
 
     def pieces(self, E_prev, dt):
         inf = jnp.inf
@@ -302,12 +406,24 @@ class PiecewiseVelocity(AbstractVelocityFactor):
     """
 
     kind: ClassVar[str] = "piecewise"
+    fit_fields: ClassVar[dict[str, str]] = {"f_velocity": "factor"}
     velocity_deg_per_s: Array = eqx.field(converter=_array)
     factor: Array = eqx.field(converter=_array)
 
     def __call__(self, v, s_prev, dt):
         fv = hinge_interp(v, self.velocity_deg_per_s, self.factor)
         return jnp.where(v <= 0.0, 1.0, fv), s_prev
+
+    def smooth(self, v, s_prev, dt, temp_deg_per_s):
+        # linear in its knot values already: no surrogate needed
+        return self(v, s_prev, dt)
+
+    def unconstrain(self):
+        # knot values >= 0 (log, a zero knot floored to a tiny positive one); the knots stay
+        return PiecewiseVelocity(self.velocity_deg_per_s, jnp.log(_positive_floor(self.factor)))
+
+    def constrain(self):
+        return PiecewiseVelocity(self.velocity_deg_per_s, jnp.exp(self.factor))
 
     def pieces(self, s_prev, dt):
         x, f = self.velocity_deg_per_s, self.factor

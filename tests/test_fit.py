@@ -228,3 +228,39 @@ def test_cli_fit_writes_params_and_table(experiment, truth, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "std. error" in text and "M_p0_Nm" in text
     assert cli.main(["fit", str(folder), "--out", str(out), "--free", "a,nope", "--init", str(init)]) == 2
+
+
+def _piecewise_truth(truth):
+    from diffmuscle.params import PiecewiseVelocity
+
+    fv = PiecewiseVelocity(jnp.asarray([3.0, 8.0, 15.0, 25.0, 40.0]), jnp.asarray([0.93, 0.8, 0.62, 0.45, 0.3]))
+    return eqx.tree_at(lambda p: p.f_velocity, truth, fv)
+
+
+def test_convert_velocity_to_piecewise_is_the_rested_factor(truth):
+    knots = np.array([1.0, 5.0, 12.0, 30.0])
+    p = P.convert_velocity(truth, "piecewise", knots)
+    fv = truth.f_velocity
+    # from rest (s = inf): 1 up to thr, h1 - h2*v (floored at 0) above
+    expected = np.where(knots > float(fv.thr_deg_per_s), np.maximum(float(fv.h1) - float(fv.h2_s_per_deg) * knots, 0.0), 1.0)
+    np.testing.assert_allclose(np.asarray(p.f_velocity.factor), expected, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(p.f_velocity.velocity_deg_per_s), knots)
+    with pytest.raises(ValueError, match="knots"):
+        P.convert_velocity(truth, "piecewise")
+
+
+def test_piecewise_velocity_factor_is_fitted_through_its_own_interface(truth):
+    """A free-form factor goes through the same fit: its knot values recover a
+    noise-free truth from a 15 % perturbed start, with standard errors."""
+    pw_truth = _piecewise_truth(truth)
+    exp = identification_experiment(pw_truth)
+    wrong = pw_truth.f_velocity.factor * jnp.asarray([1.15, 0.87, 1.1, 0.9, 1.12])
+    start = eqx.tree_at(lambda p: (p.f_velocity.factor, p.a), pw_truth, (wrong, pw_truth.a * 1.1))
+    res = F.fit(exp, start, velocity="piecewise", free=["f_velocity", "a", "f_angle"], quiet=True)
+    assert res.converged, res.message
+    np.testing.assert_allclose(np.asarray(res.params.f_velocity.factor), np.asarray(pw_truth.f_velocity.factor), rtol=1e-6)
+    np.testing.assert_allclose(float(res.params.a), float(pw_truth.a), rtol=1e-7)
+    se = res.standard_errors["f_velocity.factor"]
+    assert len(se) == 5 and all(np.isfinite(se))
+    # the knots themselves are not free
+    np.testing.assert_array_equal(np.asarray(res.params.f_velocity.velocity_deg_per_s), [3.0, 8.0, 15.0, 25.0, 40.0])

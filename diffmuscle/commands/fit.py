@@ -24,7 +24,11 @@ def register(sub) -> None:
         "--method", choices=["gradient", "classical"], default="gradient", help="gradient fit (default) or the paper's procedure"
     )
     p.add_argument(
-        "--velocity", choices=["dynamic", "two_line"], default="dynamic", help="velocity factor to fit (default dynamic, eq. 19)"
+        "--velocity",
+        choices=["dynamic", "two_line", "piecewise"],
+        default="dynamic",
+        help="velocity factor to fit (default dynamic, eq. 19; piecewise: a free-form static curve, its knots "
+        "from the recorded velocities; the gradient method only)",
     )
     p.add_argument(
         "--init",

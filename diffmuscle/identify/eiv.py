@@ -16,7 +16,7 @@ from . import newton
 from .data import FitData
 from .likelihood import branch_log_contributions
 from .objective import stimulus_u
-from .parameterisation import LEAF, set_natural
+from .parameterisation import leaf, set_natural
 from .threshold import params_at
 
 DECREMENT_TOL = 1e-3  # nats the quadratic model may still promise at convergence: within ~0.05 SE of the maximum
@@ -58,7 +58,7 @@ def eiv_fit(xf0, template, fixed, data, prior, max_iter: int):
 def _eiv_nll_natural(theta, params, layout, data, prior):
     """The same objective in natural units ``[free parameters, thr, log sigma_M, log rho, logit q]``."""
     p = set_natural(params, layout, theta[:-4])
-    p = eqx.tree_at(LEAF["thr_deg_per_s"], p, theta[-4])
+    p = eqx.tree_at(leaf("thr_deg_per_s"), p, theta[-4])
     u = stimulus_u(p, data.stim, data.stim_is_pw)
     c = branch_log_contributions(p, data.angle_deg, data.torque_Nm, u, data.mask, prior, jnp.exp(theta[-3]), theta[-2], theta[-1])
     return -jnp.sum(c) + _eiv_penalty(theta)

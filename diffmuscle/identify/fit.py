@@ -19,11 +19,14 @@ trials or samples.
 **Parameters and constraints.** Any subset of `FREE_NAMES` is free, the rest
 fixed: a bool filter spec over a pytree of *unconstrained* values,
 ``eqx.partition``/``eqx.combine`` inside the loss. The constraints are
-reparameterisations resolved inside the loss, never clipping: ``a`` and
-``h1`` through a sigmoid (0 < . < 1), ``tau_s`` and ``C_p`` through exp,
-``f_angle`` knots through exp (> 0), ``thr`` through softplus (>= 0), the
-recruitment knots as ``u = [0, cumsum(softmax(z))]`` (monotone from 0 to 1);
-``h2``, ``h3`` and ``M_p0`` are free reals (scaled to order one).
+reparameterisations resolved inside the loss, never clipping
+(`parameterisation`): ``a`` through a sigmoid, ``C_p`` and the ``f_angle``
+knots through exp, the recruitment knots as ``u = [0, cumsum(softmax(z))]``
+(monotone from 0 to 1), ``M_p0`` a free real; the velocity factor's own
+fields through the factor's `unconstrain`/`constrain` (dynamic: h1 by
+sigmoid, tau by exp, thr by softplus; piecewise: knot values by exp). The
+model is the model's own step (`simulate_imposed`), the factor evaluated
+through its `smooth` surrogate at the anneal's temperature.
 
 **The threshold (dynamic factor, teacher forcing).** The switch at ``thr``
 makes the exact least-squares loss piecewise constant in ``thr``: it changes
@@ -115,6 +118,7 @@ from .parameterisation import (
     set_natural,
     strong_dtypes,
     to_raw_jit,
+    velocity_knots_from_data,
 )
 from .threshold import POLISH_ITERS, global_thr, params_at
 
@@ -278,7 +282,7 @@ def fit(
     experiment: Experiment,
     init: MuscleParams | None = None,
     *,
-    velocity: Literal["dynamic", "two_line"] = "dynamic",
+    velocity: Literal["dynamic", "two_line", "piecewise"] = "dynamic",
     free: Iterable[str] | None = None,
     method: Literal["teacher", "output_error"] = "teacher",
     drop_nan: bool = False,
@@ -298,9 +302,12 @@ def fit(
     **Arguments:**
     - `experiment`: an `Experiment` (e.g. `io.read_experiment`).
     - `init`: the start; default the classical procedure's estimate
-      (`identify.classical.classical_fit`). Its velocity factor is converted
-      to `velocity` if it is of the other kind (`convert_velocity`).
-    - `velocity`: ``"dynamic"`` (eq. 19, the default) or ``"two_line"``.
+      (`identify.classical.classical_fit`; its two-line factor for a
+      piecewise fit). Its velocity factor is converted to `velocity` if it is
+      of another kind (`convert_velocity`; a piecewise factor gets the knots
+      of `velocity_knots_from_data`).
+    - `velocity`: ``"dynamic"`` (eq. 19, the default), ``"two_line"`` or
+      ``"piecewise"`` (a free-form static curve, knot values free as ``"f_velocity"``).
     - `free`: names from `FREE_NAMES` (default all that apply to `velocity`:
       h3 is not used by the dynamic factor, tau and thr not by two_line).
     - `method`: ``"teacher"`` (torque from the recorded angles) or
@@ -328,7 +335,7 @@ def fit(
     """
     check_x64()
     if velocity not in APPLIES:
-        raise InputError(f"velocity must be dynamic or two_line, got {velocity!r}")
+        raise InputError(f"velocity must be one of {', '.join(APPLIES)}, got {velocity!r}")
     if method not in ("teacher", "output_error"):
         raise InputError(f"method must be teacher or output_error, got {method!r}")
     data = pack_experiment(experiment, drop_nan=drop_nan)
@@ -346,10 +353,12 @@ def fit(
     if init is None:
         from .classical import classical_fit  # the paper's procedure (issue 3, the other half)
 
-        init = classical_fit(experiment, velocity=velocity, allow_missing=True, drop_nan=drop_nan).params
+        start_kind = "two_line" if velocity == "piecewise" else velocity
+        init = classical_fit(experiment, velocity=start_kind, allow_missing=True, drop_nan=drop_nan).params
     if not np.isclose(float(init.T_sp_s), experiment.T_sp_s, rtol=0, atol=1e-12):
         raise InputError(f"T_sp_s disagrees: start {float(init.T_sp_s)} s, experiment {experiment.T_sp_s} s")
-    init = as_float64(convert_velocity(init, velocity))
+    knots = velocity_knots_from_data(recorded_velocities(data, experiment.T_sp_s)) if velocity == "piecewise" else None
+    init = as_float64(convert_velocity(init, velocity, knots))
     progress = _Progress(quiet)
 
     thr_free = method == "teacher" and "thr_deg_per_s" in free_set

@@ -4,78 +4,52 @@ residuals and their mean square."""
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..params import Dynamic, MuscleParams, TwoLine
+from ..params import AbstractVelocityFactor, MuscleParams
 from ..plant import ContinuousPlant
-from ..simulate import previous_inputs
+from ..simulate import previous_inputs, simulate_imposed
 from .data import FitData, LoadData
 
-# Smooth-max temperature of the two-line factor per deg/s of surrogate temperature.
-_TWO_LINE_FV_PER_DEG_S = 0.01
 
+class _Tempered(eqx.Module):
+    """A velocity factor evaluated through its own surrogate `smooth` at a
+    temperature (deg/s): what the model's step calls as ``f_velocity``."""
 
-def _smax(x: Array, y: Array, temp: Array) -> Array:
-    """``max(x, y)``, or the smooth ``max + temp*log1p(exp(-|x-y|/temp))``."""
-    smooth = temp > 0
-    safe = jnp.where(smooth, temp, 1.0)
-    m = jnp.maximum(x, y)
-    return jnp.where(smooth, m + safe * jnp.log1p(jnp.exp(-jnp.abs(x - y) / safe)), m)
+    factor: AbstractVelocityFactor
+    temp_deg_per_s: Array
+
+    @property
+    def rest_state(self):
+        return self.factor.rest_state
+
+    def __call__(self, v, state_prev, dt):
+        return self.factor.smooth(v, state_prev, dt, self.temp_deg_per_s)
 
 
 def stimulus_u(params: MuscleParams, stim: Array, stim_is_pw: Array) -> Array:
+    """Recruitment u of each trial's stimulation, `(B, N)`: the recruitment
+    curve of pulse widths where `stim_is_pw` `(B,)`, else `stim` itself."""
     return jnp.where(stim_is_pw[:, None], params.recruitment(stim), stim)
 
 
 def teacher_torque(params: MuscleParams, angle_deg: Array, u: Array, temp=0.0) -> tuple[Array, Array]:
-    """Torque (N*m) of the imposed model along recorded angles, batched.
+    """Torque (N*m) of the imposed model along recorded angles, batched over
+    trials: the model's own step (`simulate.simulate_imposed`), with the
+    velocity factor through its surrogate `smooth` at temperature `temp`.
 
     **Arguments:** `angle_deg`, `u` of shape `(B, N)`; `temp` (deg/s) the
-    two_line factor's smoothing temperature (0: the exact model, equal to
-    `simulate_imposed`; the dynamic factor is always exact).
+    surrogate's temperature (0: the exact model; only the two_line factor
+    has a surrogate that differs from it).
 
     **Returns:** ``(torque_Nm, velocity_deg_per_s)``, both `(B, N)`.
     """
-    temp = jnp.asarray(temp)
-    T = params.T_sp_s
-    a = params.a
-    zero = jnp.zeros_like(angle_deg[:, :1])
-    v = jnp.concatenate([zero, jnp.diff(angle_deg, axis=1)], axis=1) / T
-    fvel = params.f_velocity
-    u_prev = previous_inputs(u)
-
-    if isinstance(fvel, Dynamic):
-        # the model's own factor (params.Dynamic), state E = exp(-s/tau); no surrogate:
-        # thr is searched over gaps and, with angle noise, through `likelihood`
-
-        def body(carry, x):
-            A1, A2, E = carry
-            up, vk = x
-            A = params.activation_step(A1, A2, up)
-            fv, E = fvel(vk, E, T)
-            return (A, A1, E), (A, fv)
-
-        zero = jnp.zeros(angle_deg.shape[0], angle_deg.dtype)
-        _, (A, fv) = jax.lax.scan(body, (zero, zero, zero), (u_prev.T, v.T))  # A = 0 and s = +inf (E = 0) at rest
-        A, fv = A.T, fv.T
-    elif isinstance(fvel, TwoLine):
-
-        def body(carry, up):
-            A = 2.0 * a * carry[0] - a * a * carry[1] + (1.0 - a) ** 2 * up
-            return jnp.stack([A, carry[0]]), A
-
-        init = jnp.zeros((2, angle_deg.shape[0]), angle_deg.dtype)
-        _, A = jax.lax.scan(body, init, u_prev.T)
-        A = A.T
-        t_fv = temp * _TWO_LINE_FV_PER_DEG_S
-        line = jnp.maximum(_smax(1.0 - fvel.h3_s_per_deg * v, fvel.h1 - fvel.h2_s_per_deg * v, t_fv), 0.0)
-        fv = jnp.where(v <= 0.0, 1.0, line)
-    else:
-        raise ValueError(f"the gradient fit supports the dynamic and two_line velocity factors, not {type(fvel).__name__}")
-    torque = A * params.f_angle(angle_deg) * fv + params.passive(angle_deg)
-    return torque, v
+    tempered = eqx.tree_at(lambda p: p.f_velocity, params, _Tempered(params.f_velocity, jnp.asarray(temp)))
+    out = jax.vmap(lambda angle, u_trial: simulate_imposed(tempered, angle, u_trial))(angle_deg, u)
+    return out.torque_Nm, out.velocity_deg_per_s
 
 
 def _output_error_residuals(params: MuscleParams, data: LoadData) -> Array:

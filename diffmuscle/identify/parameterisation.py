@@ -8,56 +8,32 @@ from collections.abc import Iterable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
-from ..params import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
+from ..params import Dynamic, FAngle, MuscleParams, Passive, PiecewiseVelocity, Recruitment, TwoLine
 
-FREE_NAMES = (
-    "a",
-    "tau_s",
-    "h1",
-    "h2_s_per_deg",
-    "h3_s_per_deg",
-    "thr_deg_per_s",
-    "M_p0_Nm",
-    "C_p_deg_per_Nm",
-    "f_angle",
-    "recruitment",
-)
-APPLIES = {
-    "dynamic": {"a", "tau_s", "h1", "h2_s_per_deg", "thr_deg_per_s", "M_p0_Nm", "C_p_deg_per_Nm", "f_angle", "recruitment"},
-    "two_line": {"a", "h1", "h2_s_per_deg", "h3_s_per_deg", "M_p0_Nm", "C_p_deg_per_Nm", "f_angle", "recruitment"},
-}
+FACTORS = {cls.kind: cls for cls in (Dynamic, TwoLine, PiecewiseVelocity)}
+"""The velocity factors a fit can fit, by kind."""
+_COMMON = ("a", "M_p0_Nm", "C_p_deg_per_Nm", "f_angle", "recruitment")
+FREE_NAMES = tuple(dict.fromkeys(_COMMON[:1] + tuple(n for cls in FACTORS.values() for n in cls.fit_fields) + _COMMON[1:]))
+"""Every name `fit(free=...)` accepts; ``"f_velocity"`` is the knot values of a piecewise factor."""
+APPLIES = {kind: set(_COMMON) | set(cls.fit_fields) for kind, cls in FACTORS.items()}
+"""The free names that apply to each velocity kind (the fit's default: all of them)."""
 
-
-# Scales that bring the free reals to order one for L-BFGS's first steps.
-_SCALE_H = 0.01  # s/deg
-_SCALE_MP0 = 0.1  # N*m
-_SCALE_THR = 10.0  # deg/s
+_SCALE_MP0 = 0.1  # N*m: brings M_p0 to order one for the optimisers' first steps
+_VECTORS = ("f_angle", "f_velocity")  # free names that stand for a whole knot vector
 
 
 def _logit(x):
     return jnp.log(x) - jnp.log1p(-x)
 
 
-def _inv_softplus(x):
-    x = jnp.asarray(x)
-    return jnp.where(x > 30.0, x, jnp.log(jnp.expm1(jnp.maximum(x, 1e-12))))
-
-
 def to_raw(p: MuscleParams) -> MuscleParams:
-    """The unconstrained pytree of a parameter set (same structure)."""
-    fv = p.f_velocity
-    if isinstance(fv, Dynamic):
-        raw_fv = Dynamic(
-            _logit(fv.h1),
-            fv.h2_s_per_deg / _SCALE_H,
-            jnp.log(fv.tau_s),
-            _inv_softplus(fv.thr_deg_per_s / _SCALE_THR),
-            fv.h3_s_per_deg,
-        )
-    else:
-        raw_fv = TwoLine(_logit(fv.h1), fv.h2_s_per_deg / _SCALE_H, fv.h3_s_per_deg / _SCALE_H)
+    """The unconstrained pytree of a parameter set (same structure): a in
+    (0, 1) by logit, the recruitment knots as log increments (monotone from 0
+    to 1), f_angle > 0 and C_p > 0 by log, M_p0 scaled; the velocity factor
+    by its own `unconstrain`."""
     u = p.recruitment.u
     raw_u = jnp.concatenate([jnp.zeros(1, u.dtype), jnp.log(jnp.diff(u))])
     tq = p.f_angle.torque_Nm
@@ -67,24 +43,13 @@ def to_raw(p: MuscleParams) -> MuscleParams:
         _logit(p.a),
         Recruitment(p.recruitment.pulse_width_us, raw_u),
         FAngle(p.f_angle.angle_deg, jnp.log(jnp.maximum(tq, floor))),
-        raw_fv,
+        p.f_velocity.unconstrain(),
         Passive(p.passive.M_p0_Nm / _SCALE_MP0, jnp.log(p.passive.C_p_deg_per_Nm)),
     )
 
 
 def from_raw(r: MuscleParams) -> MuscleParams:
-    """The constrained parameter set of an unconstrained pytree."""
-    fv = r.f_velocity
-    if isinstance(fv, Dynamic):
-        nat_fv = Dynamic(
-            jax.nn.sigmoid(fv.h1),
-            fv.h2_s_per_deg * _SCALE_H,
-            jnp.exp(fv.tau_s),
-            _SCALE_THR * jax.nn.softplus(fv.thr_deg_per_s),
-            fv.h3_s_per_deg,
-        )
-    else:
-        nat_fv = TwoLine(jax.nn.sigmoid(fv.h1), fv.h2_s_per_deg * _SCALE_H, fv.h3_s_per_deg * _SCALE_H)
+    """The constrained parameter set of an unconstrained pytree (inverse of [`to_raw`][])."""
     z = r.recruitment.u[1:]
     inner = jnp.cumsum(jax.nn.softmax(z))[:-1]
     one = jnp.ones(1, z.dtype)
@@ -94,24 +59,19 @@ def from_raw(r: MuscleParams) -> MuscleParams:
         jax.nn.sigmoid(r.a),
         Recruitment(r.recruitment.pulse_width_us, u),
         FAngle(r.f_angle.angle_deg, jnp.exp(r.f_angle.torque_Nm)),
-        nat_fv,
+        r.f_velocity.constrain(),
         Passive(r.passive.M_p0_Nm * _SCALE_MP0, jnp.exp(r.passive.C_p_deg_per_Nm)),
     )
 
 
 # Called outside any trace (a fit's start and end), each is one compiled
-# program instead of some 20 eager operations (CLI start-up: issue 13).
+# program instead of some 20 eager operations.
 to_raw_jit = eqx.filter_jit(to_raw)
 from_raw_jit = eqx.filter_jit(from_raw)
 
 
-LEAF = {
+_COMMON_LEAF = {
     "a": lambda p: p.a,
-    "tau_s": lambda p: p.f_velocity.tau_s,
-    "h1": lambda p: p.f_velocity.h1,
-    "h2_s_per_deg": lambda p: p.f_velocity.h2_s_per_deg,
-    "h3_s_per_deg": lambda p: p.f_velocity.h3_s_per_deg,
-    "thr_deg_per_s": lambda p: p.f_velocity.thr_deg_per_s,
     "M_p0_Nm": lambda p: p.passive.M_p0_Nm,
     "C_p_deg_per_Nm": lambda p: p.passive.C_p_deg_per_Nm,
     "f_angle": lambda p: p.f_angle.torque_Nm,
@@ -119,22 +79,40 @@ LEAF = {
 }
 
 
+def leaf(name: str):
+    """The accessor ``params -> array`` of a free name (`FREE_NAMES`); a
+    velocity-factor name reads the field its factor maps it to (`fit_fields`)."""
+    if name in _COMMON_LEAF:
+        return _COMMON_LEAF[name]
+    return lambda p: getattr(p.f_velocity, p.f_velocity.fit_fields[name])
+
+
 def filter_spec(params: MuscleParams, free: frozenset) -> MuscleParams:
+    """The bool pytree (equinox filter spec) that marks the `free` leaves."""
     spec = jax.tree.map(lambda _: False, params)
     for name in free:
-        spec = eqx.tree_at(LEAF[name], spec, True)
+        spec = eqx.tree_at(leaf(name), spec, True)
     return spec
 
 
-def convert_velocity(params: MuscleParams, velocity: str) -> MuscleParams:
+def convert_velocity(params: MuscleParams, velocity: str, velocity_knots_deg_per_s=None) -> MuscleParams:
     """A parameter set with its velocity factor turned into `velocity`
-    (``"dynamic"`` or ``"two_line"``), for a start of another kind: a
-    two-line start gives ``thr`` at the lines' meeting point and ``tau = 1 s``;
-    a dynamic start without h3 gives ``h3 = 0.03 s/deg``."""
+    (``"dynamic"``, ``"two_line"`` or ``"piecewise"``), for a start of another
+    kind: a two-line start gives ``thr`` at the lines' meeting point and
+    ``tau = 1 s``; a dynamic start without h3 gives ``h3 = 0.03 s/deg``; a
+    piecewise one takes the factor's values at `velocity_knots_deg_per_s`
+    (deg/s, increasing, > 0) from rest (the dynamic factor's recovered
+    curve: 1 up to thr, ``h1 - h2*v`` above)."""
     fv = params.f_velocity
     if velocity == fv.kind:
         return params
-    if velocity == "two_line" and isinstance(fv, Dynamic):
+    if velocity == "piecewise":
+        if velocity_knots_deg_per_s is None:
+            raise ValueError("a piecewise velocity factor needs its knots (velocity_knots_deg_per_s)")
+        knots = jnp.asarray(velocity_knots_deg_per_s, jnp.result_type(float))
+        values, _ = fv(knots, fv.rest_state, params.T_sp_s)
+        new = PiecewiseVelocity(knots, values)
+    elif velocity == "two_line" and isinstance(fv, Dynamic):
         h3 = fv.h3_s_per_deg if fv.h3_s_per_deg is not None else 0.03
         new = TwoLine(fv.h1, fv.h2_s_per_deg, jnp.maximum(h3, fv.h2_s_per_deg + 1e-3))
     elif velocity == "dynamic" and isinstance(fv, TwoLine):
@@ -143,6 +121,18 @@ def convert_velocity(params: MuscleParams, velocity: str) -> MuscleParams:
     else:
         raise ValueError(f"cannot convert a {fv.kind} velocity factor to {velocity!r}")
     return eqx.tree_at(lambda p: p.f_velocity, params, new)
+
+
+def velocity_knots_from_data(velocities_deg_per_s, n_knots: int = 5) -> np.ndarray:
+    """Knots (deg/s) for a piecewise velocity factor fitted to recorded
+    velocities: `n_knots` evenly spaced up to the 95th percentile of the
+    positive ones (where the data still say something), the first at a
+    `n_knots`-th of it. Shape `(n_knots,)`."""
+    v = np.asarray(velocities_deg_per_s, float)
+    v = v[np.isfinite(v) & (v > 0)]
+    top = float(np.quantile(v, 0.95)) if v.size else 1.0
+    top = top if top > 0 else 1.0
+    return np.linspace(top / n_knots, top, n_knots)
 
 
 def as_float64(params: MuscleParams) -> MuscleParams:
@@ -155,13 +145,20 @@ def strong_dtypes(tree):
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)) if eqx.is_array(x) else x, tree)
 
 
+_FIELD_NAME = {"f_angle": "f_angle.torque_Nm", "f_velocity": "f_velocity.factor"}  # MODEL.md's names of the knot vectors
+
+
 def natural_layout(params: MuscleParams, free: Iterable[str]) -> list[tuple[str, int]]:
+    """``(name, size)`` of each free parameter in natural units, in
+    `FREE_NAMES` order: a knot vector counts all its knots, the recruitment
+    curve its interior ones (its end values are 0 and 1); thr is left out
+    (it is searched, not differentiated, in the least-squares fit)."""
     out = []
     for name in FREE_NAMES:
         if name not in free or name == "thr_deg_per_s":
             continue
-        if name == "f_angle":
-            out.append((name, int(params.f_angle.torque_Nm.shape[0])))
+        if name in _VECTORS:
+            out.append((name, int(leaf(name)(params).shape[0])))
         elif name == "recruitment":
             n = int(params.recruitment.u.shape[0]) - 2
             if n > 0:
@@ -172,14 +169,16 @@ def natural_layout(params: MuscleParams, free: Iterable[str]) -> list[tuple[str,
 
 
 def natural_vector(params, layout):
+    """The free parameters of `layout` as one vector (natural units)."""
     parts = []
     for name, _n in layout:
-        x = LEAF[name](params)
+        x = leaf(name)(params)
         parts.append(x[1:-1] if name == "recruitment" else jnp.reshape(x, (-1,)))
     return jnp.concatenate(parts) if parts else jnp.zeros(0)
 
 
 def set_natural(params, layout, theta):
+    """`params` with the free parameters of `layout` set from the vector `theta`."""
     i = 0
     for name, n in layout:
         seg = theta[i : i + n]
@@ -187,17 +186,18 @@ def set_natural(params, layout, theta):
         if name == "recruitment":
             u = params.recruitment.u
             seg = jnp.concatenate([u[:1], seg, u[-1:]])
-        elif name != "f_angle":
+        elif name not in _VECTORS:
             seg = seg[0]
-        params = eqx.tree_at(LEAF[name], params, seg)
+        params = eqx.tree_at(leaf(name), params, seg)
     return params
 
 
 def natural_labels(layout):
+    """One label per entry of the natural vector, e.g. ``"f_angle.torque_Nm[2]"``."""
     out = []
     for name, n in layout:
-        if name == "f_angle":
-            out += [f"f_angle.torque_Nm[{i}]" for i in range(n)]
+        if name in _VECTORS:
+            out += [f"{_FIELD_NAME[name]}[{i}]" for i in range(n)]
         elif name == "recruitment":
             out += [f"recruitment.u[{i + 1}]" for i in range(n)]
         else:
@@ -206,11 +206,13 @@ def natural_labels(layout):
 
 
 def flatten(tree) -> Array:
+    """Every leaf of `tree` raveled into one vector (inverse: [`unflatten`][])."""
     leaves = jax.tree.leaves(tree)
     return jnp.concatenate([jnp.ravel(x) for x in leaves]) if leaves else jnp.zeros(0)
 
 
 def unflatten(x: Array, template):
+    """The vector `x` as a pytree shaped like `template`."""
     leaves, treedef = jax.tree.flatten(template)
     out, i = [], 0
     for leaf in leaves:
@@ -225,8 +227,8 @@ def se_dict(layout, sd) -> dict:
     for name, n in layout:
         seg = sd[i : i + n]
         i += n
-        if name == "f_angle":
-            se["f_angle.torque_Nm"] = [float(x) for x in seg]
+        if name in _VECTORS:
+            se[_FIELD_NAME[name]] = [float(x) for x in seg]
         elif name == "recruitment":
             se["recruitment.u"] = [0.0] + [float(x) for x in seg] + [0.0]
         else:

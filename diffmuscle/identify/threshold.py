@@ -17,7 +17,7 @@ import numpy as np
 from . import newton
 from .data import velocity_gap
 from .objective import residuals
-from .parameterisation import LEAF, from_raw, unflatten
+from .parameterisation import from_raw, leaf, unflatten
 
 _PROFILE_COARSE = 32  # candidate gaps in the coarse pass (at quantiles of the recorded velocities)
 _PROFILE_FINE_MAX = 96  # gaps in the fine pass, around the two best coarse candidates
@@ -31,7 +31,7 @@ def params_at(x, template, fixed, thr):
     """The parameter set of flat unconstrained values `x` (the free leaves of
     `template`'s structure) with the threshold set to `thr` (deg/s)."""
     p = from_raw(eqx.combine(unflatten(x, template), fixed))
-    return eqx.tree_at(LEAF["thr_deg_per_s"], p, thr)
+    return eqx.tree_at(leaf("thr_deg_per_s"), p, thr)
 
 
 def _ls_residuals(x, template, fixed, data, thr):
