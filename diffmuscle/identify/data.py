@@ -197,12 +197,16 @@ def pack_load_trials(
     )
 
 
-def recorded_velocities(data: FitData, T_sp_s: float) -> np.ndarray:
-    """The velocities (4) ``(phi_k - phi_{k-1})/T_sp`` (deg/s) of every sample
-    in the loss (``v_0 = 0``), flattened: shape `(n_valid,)`."""
+def trial_velocities(data: FitData, T_sp_s: float) -> np.ndarray:
+    """The velocities (4) ``(phi_k - phi_{k-1})/T_sp`` (deg/s) of every
+    sample, ``v_0 = 0`` (MODEL.md's initial state), shape `(B, N)`."""
     angle = np.asarray(data.angle_deg)
-    v = np.concatenate([np.zeros_like(angle[:, :1]), np.diff(angle, axis=1)], axis=1) / float(T_sp_s)
-    return v[np.asarray(data.mask) > 0]
+    return np.concatenate([np.zeros_like(angle[:, :1]), np.diff(angle, axis=1)], axis=1) / float(T_sp_s)
+
+
+def recorded_velocities(data: FitData, T_sp_s: float) -> np.ndarray:
+    """[`trial_velocities`][] of the samples in the loss, flattened: shape `(n_valid,)`."""
+    return trial_velocities(data, T_sp_s)[np.asarray(data.mask) > 0]
 
 
 def velocity_gap(velocities: np.ndarray, thr: float) -> tuple[float, float | None]:

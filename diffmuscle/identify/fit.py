@@ -88,7 +88,16 @@ from ..experiment import Experiment
 from ..io import InputError
 from ..params import MuscleParams
 from . import uncertainty
-from .data import FitData, LoadData, check_x64, pack_experiment, pack_load_trials, recorded_velocities, velocity_gap
+from .data import (
+    FitData,
+    LoadData,
+    check_x64,
+    pack_experiment,
+    pack_load_trials,
+    recorded_velocities,
+    trial_velocities,
+    velocity_gap,
+)
 from .eiv import (
     DECREMENT_TOL,
     LOG_RHO_PRIOR,
@@ -531,9 +540,7 @@ def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_de
     log_sM = None
     if eiv:
         sigma_v = velocity_sd(data, measured, sigma_angle, experiment.T_sp_s)
-        angle = np.asarray(data.angle_deg)
-        v_all = np.concatenate([np.zeros_like(angle[:, :1]), np.diff(angle, axis=1)], axis=1) / experiment.T_sp_s
-        prior = velocity_prior(v_all, np.asarray(sigma_v), np.asarray(data.mask))
+        prior = velocity_prior(trial_velocities(data, experiment.T_sp_s), np.asarray(sigma_v), np.asarray(data.mask))
         sM0 = math.sqrt(max(2.0 * f_ls / float(data.n_valid), 1e-16)) * float(data.torque_scale_Nm)
         xf0 = jnp.concatenate([x, jnp.asarray([thr, math.log(sM0), LOG_RHO_PRIOR[0], 0.0])])
         r = eiv_fit(xf0, template, fixed, data, prior, POLISH_ITERS)

@@ -55,10 +55,9 @@ from jax import Array
 from jax.scipy.stats import norm
 
 from ..params import Dynamic, MuscleParams
-from ..simulate import previous_inputs
+from ..simulate import simulate_imposed
 
 __all__ = [
-    "activation",
     "VelocityPrior",
     "velocity_prior",
     "log_density_slope",
@@ -71,20 +70,6 @@ _NEG = -1e30  # log of an impossible state: finite, so no inf - inf in the recur
 _KERNEL_SD = 2.0  # kernel sd of the velocity density, in noise sd
 _MIN_BANDWIDTH = 0.25  # deg/s
 _LOG_TINY = 1e-150  # probabilities are floored here before the log: 1/p^2 of the second derivative stays finite
-
-
-def activation(params: MuscleParams, u: Array) -> Array:
-    """Activation ``A_k`` (2) of stimulations `u` of shape `(B, N)`, at rest before k = 0."""
-    u_prev = previous_inputs(u)
-
-    def body(carry, up):
-        A1, A2 = carry
-        A = params.activation_step(A1, A2, up)
-        return (A, A1), A
-
-    zero = jnp.zeros(u.shape[0], u.dtype)
-    _, A = jax.lax.scan(body, (zero, zero), u_prev.T)
-    return A.T
 
 
 def _safe_log(p: Array) -> Array:
@@ -194,9 +179,10 @@ def branch_log_contributions(
         raise ValueError(f"branch_log_contributions needs the dynamic velocity factor, not {type(fvel).__name__}")
     T = params.T_sp_s
     B, N = angle_deg.shape
-    zero = jnp.zeros_like(angle_deg[:, :1])
-    v = jnp.concatenate([zero, jnp.diff(angle_deg, axis=1)], axis=1) / T
-    gain = activation(params, u) * params.f_angle(angle_deg)
+    # activation (2) and velocity (4) from the model's own imposed step (its branch is summed out below)
+    out = jax.vmap(lambda angle, u_trial: simulate_imposed(params, angle, u_trial))(angle_deg, u)
+    v = out.velocity_deg_per_s
+    gain = out.activation * params.f_angle(angle_deg)
     passive = params.passive(angle_deg)
     up = fvel.above(v)
     p_up = upper_branch_probability(prior, v, fvel.thr_deg_per_s, log_rho, logit_q)
