@@ -197,6 +197,28 @@ def pack_load_trials(
     )
 
 
+def pad_fit_data(datas: list[FitData]) -> list[FitData]:
+    """The same data, each padded to the longest `N` among them (angle and
+    stimulation repeat their last value, torque and mask 0), so experiments
+    of one layout stack into one batch. Raises `InputError` if their numbers
+    of trials differ."""
+    counts = sorted({d.angle_deg.shape[0] for d in datas})
+    if len(counts) > 1:
+        raise InputError(f"experiments with different numbers of trials ({counts}) cannot be fitted together")
+    n = max(d.angle_deg.shape[1] for d in datas)
+
+    def pad(d: FitData) -> FitData:
+        k = n - d.angle_deg.shape[1]
+        if k == 0:
+            return d
+        width = ((0, 0), (0, k))
+        edge = lambda x: jnp.pad(x, width, mode="edge")  # noqa: E731
+        zero = lambda x: jnp.pad(x, width)  # noqa: E731
+        return FitData(edge(d.angle_deg), zero(d.torque_Nm), edge(d.stim), d.stim_is_pw, zero(d.mask), d.torque_scale_Nm)
+
+    return [pad(d) for d in datas]
+
+
 def trial_velocities(data: FitData, T_sp_s: float) -> np.ndarray:
     """The velocities (4) ``(phi_k - phi_{k-1})/T_sp`` (deg/s) of every
     sample, ``v_0 = 0`` (MODEL.md's initial state), shape `(B, N)`."""

@@ -49,10 +49,18 @@ def _eiv_nll(xf, template, fixed, data, prior):
 
 @eqx.filter_jit
 def eiv_fit(xf0, template, fixed, data, prior, max_iter: int):
+    """Maximum likelihood from ``xf0[e]`` (flat ``[x, thr, log sigma_M, log
+    rho, logit q]``) for every experiment e (the leading axis of every
+    argument), by damped Newton with the outer-product curvature, as one
+    vmapped program. **Returns:** a `newton.NewtonResult` with a leading axis E."""
     model = newton.outer_product_model(_eiv_contributions, _eiv_penalty)
-    return newton.damped_newton(
-        model, _eiv_nll, xf0, template, fixed, data, prior, max_iter=max_iter, gtol=1e-9, decrement_tol=DECREMENT_TOL
-    )
+
+    def one(xf0, template, fixed, data, prior):
+        return newton.damped_newton(
+            model, _eiv_nll, xf0, template, fixed, data, prior, max_iter=max_iter, gtol=1e-9, decrement_tol=DECREMENT_TOL
+        )
+
+    return jax.vmap(one)(xf0, template, fixed, data, prior)
 
 
 def _eiv_nll_natural(theta, params, layout, data, prior):
@@ -66,25 +74,25 @@ def _eiv_nll_natural(theta, params, layout, data, prior):
 
 @eqx.filter_jit
 def _eiv_nll_along(thetas, params, layout, data, prior):
-    """The likelihood at each row of `thetas` (natural units), vmapped."""
+    """The negative log-likelihood at each row of ``thetas[e]`` `(E, K, P)`
+    (natural units) of every experiment e, vmapped: `(E, K)`."""
     layout = list(layout)
-    return jax.vmap(lambda th: _eiv_nll_natural(th, params, layout, data, prior))(thetas)
+
+    def one(thetas, params, data, prior):
+        return jax.vmap(lambda th: _eiv_nll_natural(th, params, layout, data, prior))(thetas)
+
+    return jax.vmap(one)(thetas, params, data, prior)
 
 
 _CHI2_95 = 3.841458820694124  # 95 % quantile of chi-square with one degree of freedom
 _THR_PROFILE_POINTS = 41
 
 
-def thr_profile_interval(theta, H, i_thr, se_thr, gap, params, layout, data, prior) -> tuple[float, float]:
-    """95 % interval for thr from the likelihood ratio along the profile ridge.
-
-    The other parameters follow thr along ``d = -H_oo^{-1} H_o,thr`` (the
-    profile of the local quadratic model), while the likelihood itself is
-    evaluated exactly along that line, so a one-sided wall (an imposed
-    trial's exact velocity) or an asymmetric profile shows in the interval.
-    The interval is ``{thr: 2*(NLL - NLL_min) <= chi2_1(0.95)}`` around the
-    best point, and never narrower than the recorded gap that holds thr.
-    """
+def _profile_line(theta, H, i_thr, se_thr, gap):
+    """Points along the profile ridge of thr: ``theta + delta*d`` with
+    ``d = -H_oo^{-1} H_o,thr`` (the profile of the local quadratic model) and
+    `_THR_PROFILE_POINTS` deltas over +-4 SE (at least twice the gap).
+    **Returns:** ``(deltas, thetas)``."""
     n = theta.size
     others = np.array([j for j in range(n) if j != i_thr])
     direction = np.zeros(n)
@@ -96,10 +104,14 @@ def thr_profile_interval(theta, H, i_thr, se_thr, gap, params, layout, data, pri
     half = 4.0 * se_thr if math.isfinite(se_thr) and se_thr > 0 else 2.0
     half = max(half, 2.0 * width, 0.05)
     deltas = np.linspace(-half, half, _THR_PROFILE_POINTS)
-    thetas = np.asarray(theta)[None, :] + deltas[:, None] * direction[None, :]
-    nll = np.asarray(_eiv_nll_along(jnp.asarray(thetas), params, layout, data, prior))
+    return deltas, np.asarray(theta)[None, :] + deltas[:, None] * direction[None, :]
+
+
+def _interval_from_profile(deltas, nll, thr0, gap) -> tuple[float, float]:
+    """``{thr: 2*(NLL - NLL_min) <= chi2_1(0.95)}`` around the best point of
+    the profile (linear interpolation to the level), never narrower than the
+    recorded gap that holds thr."""
     nll = np.where(np.isfinite(nll), nll, np.inf)
-    thr0 = float(theta[i_thr])
     best = int(np.argmin(nll))
     inside = 2.0 * (nll - nll[best]) <= _CHI2_95
     j_lo = best
@@ -119,15 +131,35 @@ def thr_profile_interval(theta, H, i_thr, se_thr, gap, params, layout, data, pri
     d_lo = crossing(j_lo, j_lo - 1) if j_lo > 0 else deltas[0]
     d_hi = crossing(j_hi, j_hi + 1) if j_hi < deltas.size - 1 else deltas[-1]
     lo, hi = thr0 + d_lo, thr0 + d_hi
+    lo_gap, hi_gap = gap
     if hi_gap is not None and math.isfinite(lo_gap):
         lo, hi = min(lo, lo_gap), max(hi, hi_gap)
     return max(0.0, float(lo)), float(hi)
 
 
+def thr_profile_intervals(theta, H, i_thr, se_thr, gaps, params, layout, data, prior) -> list[tuple[float, float]]:
+    """95 % intervals for thr from the likelihood ratio along the profile
+    ridge, for every experiment e (``theta[e]``, ``H[e]``, ``se_thr[e]``,
+    ``gaps[e]`` and the leading axis of `params`, `data`, `prior`).
+
+    The other parameters follow thr along the local quadratic model's
+    profile, while the likelihood itself is evaluated exactly along that line
+    (all experiments' points in one program), so a one-sided wall (an imposed
+    trial's exact velocity) or an asymmetric profile shows in the interval.
+    """
+    lines = [_profile_line(np.asarray(theta[e]), H[e], i_thr, se_thr[e], gaps[e]) for e in range(len(gaps))]
+    thetas = jnp.asarray(np.stack([t for _, t in lines]))
+    nll = np.asarray(_eiv_nll_along(thetas, params, layout, data, prior))
+    return [_interval_from_profile(lines[e][0], nll[e], float(theta[e][i_thr]), gaps[e]) for e in range(len(gaps))]
+
+
 @eqx.filter_jit
 def eiv_hessian(theta, params, layout, data, prior):
+    """The exact Hessian of the negative log-likelihood in natural units at
+    ``theta[e]`` for every experiment e (leading axes), `(E, P, P)`."""
     layout = list(layout)
-    return jax.hessian(_eiv_nll_natural)(theta, params, layout, data, prior)
+    one = jax.hessian(_eiv_nll_natural)
+    return jax.vmap(lambda th, p, d, pr: one(th, p, layout, d, pr))(theta, params, data, prior)
 
 
 def velocity_sd(data: FitData, measured: np.ndarray, sigma_angle_deg: float, T_sp_s: float) -> Array:

@@ -88,12 +88,14 @@ from ..experiment import Experiment
 from ..io import InputError
 from ..params import MuscleParams
 from . import uncertainty
+from .classical import classical_fit
 from .data import (
     FitData,
     LoadData,
     check_x64,
     pack_experiment,
     pack_load_trials,
+    pad_fit_data,
     recorded_velocities,
     trial_velocities,
     velocity_gap,
@@ -106,11 +108,11 @@ from .eiv import (
     eiv_hessian,
     eiv_split,
     inverse_curvature,
-    thr_profile_interval,
+    thr_profile_intervals,
     velocity_sd,
 )
 from .lbfgs import fit_start
-from .likelihood import velocity_prior
+from .likelihood import pad_priors, velocity_prior
 from .objective import loss, n_valid_residuals, residuals, teacher_torque
 from .parameterisation import (
     APPLIES,
@@ -129,7 +131,7 @@ from .parameterisation import (
     to_raw_jit,
     velocity_knots_from_data,
 )
-from .threshold import POLISH_ITERS, global_thr, params_at
+from .threshold import POLISH_ITERS, ThrSearch, global_thr, params_at
 
 __all__ = [
     "FREE_NAMES",
@@ -287,6 +289,35 @@ def _resolve_free(free, velocity: str, data: FitData) -> frozenset:
     return frozenset(chosen)
 
 
+def _prepare(experiment, init, velocity, free, method, drop_nan):
+    """The packed data, the free set and the float64 start of one experiment
+    (the classical estimate if `init` is None), checked."""
+    check_x64()
+    if velocity not in APPLIES:
+        raise InputError(f"velocity must be one of {', '.join(APPLIES)}, got {velocity!r}")
+    if method not in ("teacher", "output_error"):
+        raise InputError(f"method must be teacher or output_error, got {method!r}")
+    data = pack_experiment(experiment, drop_nan=drop_nan)
+    load_data = None
+    if method == "output_error":
+        load_data = pack_load_trials(experiment, drop_nan=drop_nan, torque_scale_Nm=data.torque_scale_Nm)
+        teacher_trials = [t for t in experiment.trials if t.protocol != "load"]
+        if load_data is not None and teacher_trials:
+            data = pack_experiment(experiment, drop_nan=drop_nan, trials=teacher_trials)
+            data = eqx.tree_at(lambda d: d.torque_scale_Nm, data, load_data.torque_scale_Nm)
+        elif load_data is not None:
+            # only load trials: a zero-mask teacher block keeps one code path
+            data = eqx.tree_at(lambda d: d.mask, pack_experiment(experiment, drop_nan=drop_nan), lambda m: 0.0 * m)
+    free_set = _resolve_free(free, velocity, data)
+    if init is None:
+        start_kind = "two_line" if velocity == "piecewise" else velocity
+        init = classical_fit(experiment, velocity=start_kind, allow_missing=True, drop_nan=drop_nan).params
+    if not np.isclose(float(init.T_sp_s), experiment.T_sp_s, rtol=0, atol=1e-12):
+        raise InputError(f"T_sp_s disagrees: start {float(init.T_sp_s)} s, experiment {experiment.T_sp_s} s")
+    knots = velocity_knots_from_data(recorded_velocities(data, experiment.T_sp_s)) if velocity == "piecewise" else None
+    return data, load_data, free_set, as_float64(convert_velocity(init, velocity, knots))
+
+
 def fit(
     experiment: Experiment,
     init: MuscleParams | None = None,
@@ -342,32 +373,7 @@ def fit(
     io.write_params("fit.json", result.params, fit=result.fit_block())
     ```
     """
-    check_x64()
-    if velocity not in APPLIES:
-        raise InputError(f"velocity must be one of {', '.join(APPLIES)}, got {velocity!r}")
-    if method not in ("teacher", "output_error"):
-        raise InputError(f"method must be teacher or output_error, got {method!r}")
-    data = pack_experiment(experiment, drop_nan=drop_nan)
-    load_data = None
-    if method == "output_error":
-        load_data = pack_load_trials(experiment, drop_nan=drop_nan, torque_scale_Nm=data.torque_scale_Nm)
-        teacher_trials = [t for t in experiment.trials if t.protocol != "load"]
-        if load_data is not None and teacher_trials:
-            data = pack_experiment(experiment, drop_nan=drop_nan, trials=teacher_trials)
-            data = eqx.tree_at(lambda d: d.torque_scale_Nm, data, load_data.torque_scale_Nm)
-        elif load_data is not None:
-            # only load trials: a zero-mask teacher block keeps one code path
-            data = eqx.tree_at(lambda d: d.mask, pack_experiment(experiment, drop_nan=drop_nan), lambda m: 0.0 * m)
-    free_set = _resolve_free(free, velocity, data)
-    if init is None:
-        from .classical import classical_fit  # the paper's procedure (issue 3, the other half)
-
-        start_kind = "two_line" if velocity == "piecewise" else velocity
-        init = classical_fit(experiment, velocity=start_kind, allow_missing=True, drop_nan=drop_nan).params
-    if not np.isclose(float(init.T_sp_s), experiment.T_sp_s, rtol=0, atol=1e-12):
-        raise InputError(f"T_sp_s disagrees: start {float(init.T_sp_s)} s, experiment {experiment.T_sp_s} s")
-    knots = velocity_knots_from_data(recorded_velocities(data, experiment.T_sp_s)) if velocity == "piecewise" else None
-    init = as_float64(convert_velocity(init, velocity, knots))
+    data, load_data, free_set, init = _prepare(experiment, init, velocity, free, method, drop_nan)
     progress = _Progress(quiet)
 
     thr_free = method == "teacher" and "thr_deg_per_s" in free_set
@@ -375,11 +381,10 @@ def fit(
         anneal = (2.0, 0.5, 0.1) if velocity == "two_line" and method == "teacher" else ()
     if method == "output_error":
         anneal = ()
-    v_rec = recorded_velocities(data, experiment.T_sp_s)
     opts = dict(max_iter=max_iter, gtol=gtol, ftol=ftol, chunk=chunk, memory_size=memory_size)
 
     if thr_free and velocity == "dynamic":
-        return _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_deg, progress, n_starts, seed)
+        return _fit_dynamic_teacher([experiment], [init], [data], free_set, angle_noise_deg, progress, n_starts, seed)[0]
     raw0 = to_raw_jit(init)
     spec = filter_spec(raw0, free_set)
     rng = np.random.default_rng(seed)
@@ -487,123 +492,177 @@ def _measured_trials(experiment: Experiment, data: FitData) -> np.ndarray:
     return is_load if is_load.shape[0] == data.angle_deg.shape[0] else np.zeros(data.angle_deg.shape[0], bool)
 
 
-def _fit_dynamic_teacher(experiment, init, data, free_set, v_rec, angle_noise_deg, progress, n_starts, seed) -> FitResult:
-    """The dynamic factor with thr free, by teacher forcing: the global
-    profile over thr, the Levenberg-Marquardt polish, and with angle noise
-    the errors-in-variables maximum likelihood (module comment above)."""
-    warnings_out: list[str] = []
-    measured = _measured_trials(experiment, data)
-    if angle_noise_deg is None:
-        mask = np.asarray(data.mask)
-        sigma_angle = (
-            uncertainty.estimate_angle_noise_deg(np.asarray(data.angle_deg)[measured], mask[measured]) if measured.any() else 0.0
-        )
-    else:
-        sigma_angle = float(angle_noise_deg)
-    raw0 = strong_dtypes(to_raw_jit(init))
-    spec = filter_spec(raw0, free_set - {"thr_deg_per_s"})
-    template, fixed = eqx.partition(raw0, spec)
-    rng = np.random.default_rng(seed)
-    best = None
-    iters = 0
-    for start in range(max(1, int(n_starts))):
-        x0 = flatten(template)
-        if start:
-            x0 = x0 + 0.3 * jnp.asarray(rng.standard_normal(x0.shape))
-        thr, x, f, conv, gnorm_s, n_it, profile = global_thr(x0, template, fixed, data, v_rec, progress)
-        iters += n_it
-        if best is None or f < best[1]:
-            best = (x, f, thr, conv, gnorm_s, profile)
-    x, f_ls, thr, converged, gnorm, (cand, prof) = best
-    progress("least squares", iters, 2 * f_ls / float(data.n_valid), gnorm)
+def _stack(trees):
+    """Pytrees of one structure stacked along a new leading axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _take(tree, sel):
+    """Rows `sel` of every leaf of a stacked pytree."""
+    idx = np.asarray(sel)
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+def _angle_noise(experiment, data, measured, angle_noise_deg) -> float:
+    if angle_noise_deg is not None:
+        return float(angle_noise_deg)
+    if not measured.any():
+        return 0.0
+    return uncertainty.estimate_angle_noise_deg(np.asarray(data.angle_deg)[measured], np.asarray(data.mask)[measured])
+
+
+def _thr_warnings(v_rec, thr, search: ThrSearch, sigma_angle) -> list[str]:
+    out = []
     positive = v_rec[v_rec > 0]
     if positive.size == 0:
-        warnings_out.append(
-            "no recorded velocity is above 0 deg/s: these data do not identify thr (left at the profile's default)"
-        )
+        out.append("no recorded velocity is above 0 deg/s: these data do not identify thr (left at the profile's default)")
     elif thr > float(positive.max()):
-        warnings_out.append(
+        out.append(
             f"thr lies above every recorded velocity ({float(positive.max()):.4g} deg/s): the data give it only a lower bound"
         )
     # a second gap within a hair of the best: the data cannot tell them apart
-    near = cand[(prof <= f_ls * (1 + 1e-3) + 1e-12) & (np.abs(cand - thr) > 1e-9)]
+    cand, prof = search.profile
+    near = cand[(prof <= search.f * (1 + 1e-3) + 1e-12) & (np.abs(cand - thr) > 1e-9)]
     far = [c for c in near if velocity_gap(v_rec, float(c)) != velocity_gap(v_rec, thr)]
     if far and sigma_angle <= _NOISE_FREE_DEG:
-        warnings_out.append(
+        out.append(
             f"the thr profile is flat or multimodal: gaps at {', '.join(f'{c:.3g}' for c in sorted(far)[:5])} deg/s fit "
             f"within 0.1 % of the best ({thr:.4g} deg/s)"
         )
+    return out
 
+
+def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, progress, n_starts, seed) -> list[FitResult]:
+    """The dynamic factor with thr free, by teacher forcing, for experiments
+    of one layout together: the global profile over thr, the
+    Levenberg-Marquardt polish, and with angle noise the errors-in-variables
+    maximum likelihood; every compiled stage runs over all experiments at once."""
+    E = len(experiments)
+    T_sp = experiments[0].T_sp_s
+    datas = pad_fit_data(datas)
+    v_recs = [recorded_velocities(d, T_sp) for d in datas]
+    measured = [_measured_trials(ex, d) for ex, d in zip(experiments, datas, strict=True)]
+    sigma = [_angle_noise(ex, d, m, angle_noise_deg) for ex, d, m in zip(experiments, datas, measured, strict=True)]
+    raws = [strong_dtypes(to_raw_jit(init)) for init in inits]
+    spec = filter_spec(raws[0], free_set - {"thr_deg_per_s"})
+    templates, fixeds = zip(*(eqx.partition(r, spec) for r in raws), strict=True)
+    template, fixed, data = _stack(templates), _stack(fixeds), _stack(datas)
+    x0 = np.stack([np.asarray(flatten(t)) for t in templates])
+    rng = np.random.default_rng(seed)
+    best: list[ThrSearch | None] = [None] * E
+    iters = np.zeros(E, int)
+    for start in range(max(1, int(n_starts))):
+        xs = x0 if start == 0 else x0 + 0.3 * rng.standard_normal(x0.shape)
+        for e, found in enumerate(global_thr(xs, template, fixed, data, v_recs, progress)):
+            iters[e] += found.n_iter
+            if best[e] is None or found.f < best[e].f:
+                best[e] = found
+    n_valid = [float(d.n_valid) for d in datas]
+    progress("least squares", int(iters.max()), 2 * best[0].f / n_valid[0], best[0].gnorm)
+
+    warnings_out = [_thr_warnings(v_recs[e], best[e].thr, best[e], sigma[e]) for e in range(E)]
+    x = [best[e].x for e in range(E)]
+    thr = [best[e].thr for e in range(E)]
+    converged = [best[e].converged for e in range(E)]
+    gnorm = [best[e].gnorm for e in range(E)]
     # torques fitted to rounding: noise-free data, for which the likelihood degenerates (sigma_M -> 0)
-    exact = math.sqrt(2.0 * f_ls / float(data.n_valid)) < _EXACT_RMS
-    eiv = sigma_angle > _NOISE_FREE_DEG and bool(measured.any()) and not exact
-    log_sM = None
-    if eiv:
-        sigma_v = velocity_sd(data, measured, sigma_angle, experiment.T_sp_s)
-        prior = velocity_prior(trial_velocities(data, experiment.T_sp_s), np.asarray(sigma_v), np.asarray(data.mask))
-        sM0 = math.sqrt(max(2.0 * f_ls / float(data.n_valid), 1e-16)) * float(data.torque_scale_Nm)
-        xf0 = jnp.concatenate([x, jnp.asarray([thr, math.log(sM0), LOG_RHO_PRIOR[0], 0.0])])
-        r = eiv_fit(xf0, template, fixed, data, prior, POLISH_ITERS)
-        iters += int(r.n_iter)
-        progress("errors in variables", iters, float(r.f), float(r.gnorm))
-        x, thr_j, log_sM, log_rho, logit_q = eiv_split(r.x)
-        thr = float(thr_j)
-        converged, gnorm = bool(r.converged), float(r.gnorm)
-    params = params_at(x, template, fixed, jnp.asarray(thr, jnp.float64))
-    f_final = float(loss_exact(params, data, None))
-    if not math.isfinite(f_final):
-        raise RuntimeError("the fit diverged (non-finite loss)")
-    message = (
-        (
-            f"converged: errors-in-variables likelihood (Newton decrement below {DECREMENT_TOL:g} nats)"
-            if eiv
-            else f"converged: least squares, gradient max-norm {gnorm:.2e}"
-        )
-        if converged
-        else f"not converged: gradient max-norm {gnorm:.2e} after {iters} iterations"
-    )
-    progress.done(message)
+    exact = [math.sqrt(2.0 * best[e].f / n_valid[e]) < _EXACT_RMS for e in range(E)]
+    eiv = [sigma[e] > _NOISE_FREE_DEG and bool(measured[e].any()) and not exact[e] for e in range(E)]
+    sel = [e for e in range(E) if eiv[e]]
+    nuisance = {}
+    if sel:
+        priors = [
+            velocity_prior(
+                trial_velocities(datas[e], T_sp),
+                np.asarray(velocity_sd(datas[e], measured[e], sigma[e], T_sp)),
+                np.asarray(datas[e].mask),
+            )
+            for e in sel
+        ]
+        prior = _stack(pad_priors(priors))
+        xf0 = []
+        for e in sel:
+            sM0 = math.sqrt(max(2.0 * best[e].f / n_valid[e], 1e-16)) * float(datas[e].torque_scale_Nm)
+            xf0.append(np.concatenate([x[e], [thr[e], math.log(sM0), LOG_RHO_PRIOR[0], 0.0]]))
+        sub = (_take(template, sel), _take(fixed, sel), _take(data, sel))
+        r = eiv_fit(jnp.asarray(np.stack(xf0)), *sub, prior, POLISH_ITERS)
+        for j, e in enumerate(sel):
+            iters[e] += int(r.n_iter[j])
+            x_e, thr_e, log_sM, log_rho, logit_q = eiv_split(np.asarray(r.x[j]))
+            x[e], thr[e] = x_e, float(thr_e)
+            converged[e], gnorm[e] = bool(r.converged[j]), float(r.gnorm[j])
+            nuisance[e] = [float(thr_e), float(log_sM), float(log_rho), float(logit_q)]
+        progress("errors in variables", int(iters.max()), float(r.f[0]), float(r.gnorm[0]))
 
-    if eiv:
-        layout = natural_layout(params, free_set)
-        labels = natural_labels(layout) + ["thr_deg_per_s"]
-        nuisance = [thr, float(log_sM), float(log_rho), float(logit_q)]
-        theta = jnp.concatenate([natural_vector(params, layout), jnp.asarray(nuisance)])
-        H = np.asarray(eiv_hessian(theta, params, tuple(layout), data, prior))
-        cov_full = inverse_curvature(H)
-        cov = cov_full[:-N_NUISANCE, :-N_NUISANCE]
-        sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-        ok = np.isfinite(sd) & (np.diag(cov) > 0)
-        for lab, good in zip(labels, ok, strict=True):
-            if not good:
-                warnings_out.append(f"parameter {lab} is not identifiable from these data (no standard error)")
-        sd = np.where(ok, sd, np.nan)
-        corr = uncertainty.correlation(cov)
-        warnings_out.extend(uncertainty.correlation_warnings(corr, labels))
-        se = se_dict(layout, sd[:-1])
-        se["thr_deg_per_s"] = float(sd[-1])
-        thr_interval = thr_profile_interval(
-            np.asarray(theta), H, len(labels) - 1, float(sd[-1]), velocity_gap(v_rec, thr), params, tuple(layout), data, prior
+    params = [params_at(jnp.asarray(x[e]), templates[e], fixeds[e], jnp.asarray(thr[e], jnp.float64)) for e in range(E)]
+    f_final = [float(loss_exact(params[e], datas[e])) for e in range(E)]
+    if not all(math.isfinite(f) for f in f_final):
+        raise RuntimeError("the fit diverged (non-finite loss)")
+    messages = [
+        (
+            (
+                f"converged: errors-in-variables likelihood (Newton decrement below {DECREMENT_TOL:g} nats)"
+                if eiv[e]
+                else f"converged: least squares, gradient max-norm {gnorm[e]:.2e}"
+            )
+            if converged[e]
+            else f"not converged: gradient max-norm {gnorm[e]:.2e} after {iters[e]} iterations"
         )
-        sM2 = (math.exp(float(log_sM)) / float(data.torque_scale_Nm)) ** 2
-        covariance = uncertainty.Covariance(tuple(labels), cov, ok, sM2, np.where(measured, sigma_angle, 0.0))
-    else:
-        se, corr, labels, covariance = _standard_errors(params, data, None, free_set, experiment, angle_noise_deg, warnings_out)
-        thr_interval = velocity_gap(v_rec, thr)
-        if not math.isfinite(thr_interval[0]):
-            thr_interval = (0.0, thr_interval[1])
-    return FitResult(
-        params=params,
-        loss=f_final,
-        iterations=iters,
-        evaluations=iters,
-        converged=bool(converged),
-        standard_errors=se,
-        thr_interval_deg_per_s=thr_interval,
-        correlation=corr,
-        correlation_labels=tuple(labels),
-        warnings=tuple(warnings_out),
-        message=message,
-        method="teacher",
-        covariance=covariance,
-    )
+        for e in range(E)
+    ]
+    progress.done(messages[0] if E == 1 else f"{sum(converged)} of {E} fits converged")
+
+    errors = {}
+    if sel:
+        layout = natural_layout(params[0], free_set)
+        labels = natural_labels(layout) + ["thr_deg_per_s"]
+        theta = np.stack([np.concatenate([np.asarray(natural_vector(params[e], layout)), nuisance[e]]) for e in sel])
+        p_sel = _stack([params[e] for e in sel])
+        H = np.asarray(eiv_hessian(jnp.asarray(theta), p_sel, tuple(layout), sub[2], prior))
+        sds, gaps = [], []
+        for j, e in enumerate(sel):
+            cov = inverse_curvature(H[j])[:-N_NUISANCE, :-N_NUISANCE]
+            sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+            ok = np.isfinite(sd) & (np.diag(cov) > 0)
+            for lab, good in zip(labels, ok, strict=True):
+                if not good:
+                    warnings_out[e].append(f"parameter {lab} is not identifiable from these data (no standard error)")
+            sd = np.where(ok, sd, np.nan)
+            corr = uncertainty.correlation(cov)
+            warnings_out[e].extend(uncertainty.correlation_warnings(corr, labels))
+            se = se_dict(layout, sd[:-1])
+            se["thr_deg_per_s"] = float(sd[-1])
+            sM2 = (math.exp(nuisance[e][1]) / float(datas[e].torque_scale_Nm)) ** 2
+            cov_obj = uncertainty.Covariance(tuple(labels), cov, ok, sM2, np.where(measured[e], sigma[e], 0.0))
+            errors[e] = [se, corr, labels, cov_obj]
+            sds.append(float(sd[-1]))
+            gaps.append(velocity_gap(v_recs[e], thr[e]))
+        intervals = thr_profile_intervals(theta, H, len(labels) - 1, sds, gaps, p_sel, tuple(layout), sub[2], prior)
+        for j, e in enumerate(sel):
+            errors[e].append(intervals[j])
+    for e in range(E):
+        if e in errors:
+            continue
+        se, corr, labels, cov_obj = _standard_errors(
+            params[e], datas[e], None, free_set, experiments[e], angle_noise_deg, warnings_out[e]
+        )
+        gap = velocity_gap(v_recs[e], thr[e])
+        errors[e] = [se, corr, labels, cov_obj, gap if math.isfinite(gap[0]) else (0.0, gap[1])]
+    return [
+        FitResult(
+            params=params[e],
+            loss=f_final[e],
+            iterations=int(iters[e]),
+            evaluations=int(iters[e]),
+            converged=bool(converged[e]),
+            standard_errors=errors[e][0],
+            thr_interval_deg_per_s=errors[e][4],
+            correlation=errors[e][1],
+            correlation_labels=tuple(errors[e][2]),
+            warnings=tuple(warnings_out[e]),
+            message=messages[e],
+            method="teacher",
+            covariance=errors[e][3],
+        )
+        for e in range(E)
+    ]

@@ -60,6 +60,7 @@ from ..simulate import simulate_imposed
 __all__ = [
     "VelocityPrior",
     "velocity_prior",
+    "pad_priors",
     "log_density_slope",
     "upper_branch_probability",
     "branch_log_contributions",
@@ -113,6 +114,20 @@ def velocity_prior(v_rec: np.ndarray, sigma_v: np.ndarray, mask: np.ndarray) -> 
         jnp.asarray(np.ones(v.size) if noisy.any() else np.zeros(1)),
         jnp.asarray(max(_KERNEL_SD * s, _MIN_BANDWIDTH)),
     )
+
+
+def pad_priors(priors: list[VelocityPrior]) -> list[VelocityPrior]:
+    """The same priors with their recorded velocities padded (weight 0) to
+    one length, so the priors of several experiments stack into one batch."""
+    m = max(p.noisy_v_deg_per_s.shape[0] for p in priors)
+
+    def pad(p: VelocityPrior) -> VelocityPrior:
+        k = m - p.noisy_v_deg_per_s.shape[0]
+        return VelocityPrior(
+            p.sigma_v_deg_per_s, jnp.pad(p.noisy_v_deg_per_s, (0, k)), jnp.pad(p.weight, (0, k)), p.bandwidth_deg_per_s
+        )
+
+    return [pad(p) for p in priors]
 
 
 def log_density_slope(prior: VelocityPrior, thr: Array) -> Array:

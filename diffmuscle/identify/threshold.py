@@ -8,6 +8,7 @@ Levenberg-Marquardt for each candidate, the candidates vmapped."""
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -44,17 +45,19 @@ def _ls_value(x, template, fixed, data, thr):
 
 @eqx.filter_jit
 def _profile_thr(x0s, thrs, template, fixed, data, max_iter: int):
-    """Levenberg-Marquardt from each start `x0s[i]` at the fixed threshold
-    `thrs[i]`, all candidates as one vmapped program.
+    """Levenberg-Marquardt from each start ``x0s[e, i]`` at the fixed
+    threshold ``thrs[e, i]``, for every experiment e (the leading axis of
+    `template`, `fixed` and `data`) and candidate i, as one vmapped program.
 
-    **Returns:** a `newton.NewtonResult` with a leading candidate axis.
+    **Returns:** a `newton.NewtonResult` with leading axes ``(E, L)``.
     """
     model = newton.least_squares_model(_ls_residuals)
 
-    def one(x0, thr):
+    def one(x0, thr, template, fixed, data):
         return newton.damped_newton(model, _ls_value, x0, template, fixed, data, thr, max_iter=max_iter)
 
-    return jax.vmap(one)(x0s, thrs)
+    lanes = jax.vmap(one, in_axes=(0, 0, None, None, None))
+    return jax.vmap(lanes)(x0s, thrs, template, fixed, data)
 
 
 def _thr_candidates(velocities: np.ndarray) -> np.ndarray:
@@ -67,25 +70,83 @@ def _thr_candidates(velocities: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.5 * v[0]], mids, [v[-1] + max(1.0, 0.05 * v[-1])]])
 
 
-def _profile_lanes(idx, starts, cand, template, fixed, data, max_iter):
-    """`_profile_thr` over candidate indices `idx` from `starts` (one row
-    each), in batches of `_PROFILE_COARSE` lanes (the last padded), so every
-    pass reuses one compiled program. **Returns:** ``(f, x)`` per candidate."""
-    f_out, x_out = [], []
-    for k in range(0, len(idx), _PROFILE_COARSE):
-        part, xs = list(idx[k : k + _PROFILE_COARSE]), list(starts[k : k + _PROFILE_COARSE])
-        n = len(part)
-        part += [part[-1]] * (_PROFILE_COARSE - n)
-        xs += [xs[-1]] * (_PROFILE_COARSE - n)
-        r = _profile_thr(jnp.asarray(np.stack(xs)), jnp.asarray(cand[part]), template, fixed, data, max_iter)
-        f = np.asarray(r.f)[:n]
-        f_out += list(np.where(np.isfinite(f), f, np.inf))
-        x_out += [np.asarray(x) for x in r.x[:n]]
+def _coarse_indices(cand: np.ndarray) -> np.ndarray:
+    """At most `_PROFILE_COARSE` candidates spread geometrically in velocity
+    (not in gap index: most gaps lie among the near-zero velocities of rests,
+    where no muscle puts its threshold)."""
+    if cand.size <= _PROFILE_COARSE:
+        return np.arange(cand.size)
+    lo = max(_THR_MIN_DEG_PER_S, float(cand[0]))
+    targets = np.geomspace(lo, max(float(cand[-1]), 2.0 * lo), _PROFILE_COARSE)
+    return np.unique(np.clip(np.searchsorted(cand, targets), 0, cand.size - 1))
+
+
+def _fine_indices(idx: np.ndarray, f: list, n_cand: int) -> list[int]:
+    """Every gap between the coarse neighbours of the two best coarse
+    candidates not yet tried (at most `_PROFILE_FINE_MAX`, the nearest first)."""
+    seen, fine = {int(i) for i in idx}, []
+    for j in np.argsort(f)[:2]:
+        lo_i = int(idx[j - 1]) if j > 0 else 0
+        hi_i = int(idx[j + 1]) if j + 1 < idx.size else n_cand - 1
+        window = [i for i in range(lo_i, hi_i + 1) if i not in seen]
+        window.sort(key=lambda i: abs(i - int(idx[j])))
+        for i in window[: _PROFILE_FINE_MAX // 2]:
+            seen.add(i)
+            fine.append(i)
+    return fine
+
+
+def _profile_lanes(thrs, starts, fallback, template, fixed, data, max_iter, width=_PROFILE_COARSE):
+    """`_profile_thr` at the thresholds ``thrs[e]`` (a list per experiment,
+    lengths may differ) from the starts ``starts[e]`` (one row each), in
+    blocks of `width` lanes per experiment (short lists padded, an empty one
+    with the experiment's `fallback` start), so every pass reuses one
+    compiled program. **Returns:** ``(f, x)``, per experiment a list per candidate."""
+    E = len(thrs)
+    f_out, x_out = [[] for _ in range(E)], [[] for _ in range(E)]
+    longest = max(len(t) for t in thrs)
+    for k in range(0, longest, width):
+        T, X, counts = [], [], []
+        for e in range(E):
+            part, xs = list(thrs[e][k : k + width]), list(starts[e][k : k + width])
+            counts.append(len(part))
+            if not part:
+                part, xs = [1.0], [fallback[e]]
+            part += [part[-1]] * (width - len(part))
+            xs += [xs[-1]] * (width - len(xs))
+            T.append(part)
+            X.append(np.stack(xs))
+        r = _profile_thr(jnp.asarray(np.stack(X)), jnp.asarray(np.asarray(T, float)), template, fixed, data, max_iter)
+        f, x = np.asarray(r.f), np.asarray(r.x)
+        for e in range(E):
+            n = counts[e]
+            f_out[e] += list(np.where(np.isfinite(f[e, :n]), f[e, :n], np.inf))
+            x_out[e] += list(x[e, :n])
     return f_out, x_out
 
 
-def global_thr(x0, template, fixed, data, velocities, progress):
-    """The best gap for thr, each candidate with the other parameters re-fitted.
+class ThrSearch(NamedTuple):
+    """The outcome of [`global_thr`][] for one experiment: the best `thr`
+    (deg/s, the midpoint of its gap), the free values `x` there, the
+    least-squares value `f` (half the sum of squared residuals), whether the
+    polish converged, its gradient max-norm, the Levenberg-Marquardt
+    iterations, and the profile (candidate thr, value) for the
+    multimodality check."""
+
+    thr: float
+    x: np.ndarray
+    f: float
+    converged: bool
+    gnorm: float
+    n_iter: int
+    profile: tuple[np.ndarray, np.ndarray]
+
+
+def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearch]:
+    """The best gap for thr in each experiment, every candidate with the
+    other parameters re-fitted; the experiments (leading axis of `x0`
+    `(E, P)`, `template`, `fixed`, `data`; `velocities` a list of E arrays of
+    recorded velocities) are searched together, each pass one program.
 
     1. Coarse: `_PROFILE_COARSE` candidates spread geometrically over the
        recorded velocities, from `x0`.
@@ -95,54 +156,77 @@ def global_thr(x0, template, fixed, data, velocities, progress):
        candidates (at most `_PROFILE_FINE_MAX`, the nearest first).
     4. Polish: the `_POLISH_LANES` best gaps to convergence; the lowest wins
        (near-ties between neighbouring gaps are decided only there).
-
-    **Returns:** ``(thr, x, f, converged, gnorm, n_iter, profile)``, `profile`
-    the candidates and their losses (for the multimodality check).
     """
-    cand = _thr_candidates(velocities)
-    idx = np.arange(cand.size)
-    if cand.size > _PROFILE_COARSE:
-        # spread in velocity (geometrically), not in gap index: most gaps lie among the
-        # near-zero velocities of rests, where no muscle puts its threshold
-        lo = max(_THR_MIN_DEG_PER_S, float(cand[0]))
-        targets = np.geomspace(lo, max(float(cand[-1]), 2.0 * lo), _PROFILE_COARSE)
-        idx = np.unique(np.clip(np.searchsorted(cand, targets), 0, cand.size - 1))
     x0 = np.asarray(x0)
-    f1, x1 = _profile_lanes(idx, [x0] * idx.size, cand, template, fixed, data, _PROFILE_ITERS)
-    warm = x1[int(np.argmin(f1))]
-    f2, x2 = _profile_lanes(idx, [warm] * idx.size, cand, template, fixed, data, _PROFILE_ITERS)
-    progress("thr profile (coarse)", 2 * _PROFILE_ITERS, float(min(f2)), float("nan"))
-    # fine: every gap between the coarse neighbours of the two best coarse candidates
-    seen, fine = {int(i) for i in idx}, []
-    for j in np.argsort(f2)[:2]:
-        lo_i = int(idx[j - 1]) if j > 0 else 0
-        hi_i = int(idx[j + 1]) if j + 1 < idx.size else cand.size - 1
-        window = [i for i in range(lo_i, hi_i + 1) if i not in seen]
-        window.sort(key=lambda i: abs(i - int(idx[j])))
-        for i in window[: _PROFILE_FINE_MAX // 2]:
-            seen.add(i)
-            fine.append(i)
-    best_x = x2[int(np.argmin(f2))]
-    f3, x3 = _profile_lanes(fine, [best_x] * len(fine), cand, template, fixed, data, _PROFILE_ITERS) if fine else ([], [])
-    all_idx, all_f, all_x = list(idx) + fine, f2 + f3, x2 + x3
-    progress("thr profile (fine)", len(all_idx), float(min(all_f)), float("nan"))
-    top = np.argsort(all_f)[:_POLISH_LANES]
-    lanes = [all_idx[j] for j in top]
-    starts = [all_x[j] for j in top]
-    n = len(lanes)
-    lanes += [lanes[-1]] * (_POLISH_LANES - n)
-    starts += [starts[-1]] * (_POLISH_LANES - n)
-    mids = np.array([gap_midpoint(velocities, float(cand[i])) for i in lanes])
-    r = _profile_thr(jnp.asarray(np.stack(starts)), jnp.asarray(mids), template, fixed, data, POLISH_ITERS)
-    f = np.where(np.isfinite(np.asarray(r.f)), np.asarray(r.f), np.inf)[:n]
-    b = int(np.argmin(f))
-    for j, i in enumerate(lanes[:n]):
-        all_f[all_idx.index(i)] = f[j]
-    n_iter = 2 * _PROFILE_ITERS + (_PROFILE_ITERS if fine else 0) + int(np.max(np.asarray(r.n_iter)))
-    profile = (cand[np.asarray(all_idx)], np.asarray(all_f))
-    return float(mids[b]), r.x[b], float(f[b]), bool(r.converged[b]), float(r.gnorm[b]), n_iter, profile
+    E = x0.shape[0]
+    cand = [_thr_candidates(v) for v in velocities]
+    idx = [_coarse_indices(c) for c in cand]
+    coarse = [c[i] for c, i in zip(cand, idx, strict=True)]
+    f1, x1 = _profile_lanes(coarse, [[x0[e]] * idx[e].size for e in range(E)], x0, template, fixed, data, _PROFILE_ITERS)
+    warm = [x1[e][int(np.argmin(f1[e]))] for e in range(E)]
+    f2, x2 = _profile_lanes(coarse, [[warm[e]] * idx[e].size for e in range(E)], x0, template, fixed, data, _PROFILE_ITERS)
+    progress("thr profile (coarse)", 2 * _PROFILE_ITERS, float(min(min(f) for f in f2)), float("nan"))
+    fine = [_fine_indices(idx[e], f2[e], cand[e].size) for e in range(E)]
+    best_x = [x2[e][int(np.argmin(f2[e]))] for e in range(E)]
+    if any(fine):
+        f3, x3 = _profile_lanes(
+            [cand[e][fine[e]] for e in range(E)],
+            [[best_x[e]] * len(fine[e]) for e in range(E)],
+            x0,
+            template,
+            fixed,
+            data,
+            _PROFILE_ITERS,
+        )
+    else:
+        f3, x3 = [[] for _ in range(E)], [[] for _ in range(E)]
+    all_idx = [list(idx[e]) + fine[e] for e in range(E)]
+    all_f = [f2[e] + f3[e] for e in range(E)]
+    all_x = [x2[e] + x3[e] for e in range(E)]
+    progress("thr profile (fine)", max(len(i) for i in all_idx), float(min(min(f) for f in all_f)), float("nan"))
+    lanes, starts, mids = [], [], []
+    for e in range(E):
+        top = np.argsort(all_f[e])[:_POLISH_LANES]
+        ln = [all_idx[e][j] for j in top]
+        st = [all_x[e][j] for j in top]
+        lanes.append(ln)
+        starts.append(st)
+        mids.append([gap_midpoint(velocities[e], float(cand[e][i])) for i in ln])
+    pad = [_POLISH_LANES - len(ln) for ln in lanes]
+    r = _profile_thr(
+        jnp.asarray(np.stack([np.stack(st + [st[-1]] * k) for st, k in zip(starts, pad, strict=True)])),
+        jnp.asarray(np.asarray([m + [m[-1]] * k for m, k in zip(mids, pad, strict=True)], float)),
+        template,
+        fixed,
+        data,
+        POLISH_ITERS,
+    )
+    f_polish = np.where(np.isfinite(np.asarray(r.f)), np.asarray(r.f), np.inf)
+    out = []
+    for e in range(E):
+        n = len(lanes[e])
+        f = f_polish[e, :n]
+        b = int(np.argmin(f))
+        for j, i in enumerate(lanes[e]):
+            all_f[e][all_idx[e].index(i)] = f[j]
+        n_iter = 2 * _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + int(np.max(np.asarray(r.n_iter[e, :n])))
+        profile = (cand[e][np.asarray(all_idx[e])], np.asarray(all_f[e]))
+        out.append(
+            ThrSearch(
+                thr=float(mids[e][b]),
+                x=np.asarray(r.x[e, b]),
+                f=float(f[b]),
+                converged=bool(r.converged[e, b]),
+                gnorm=float(r.gnorm[e, b]),
+                n_iter=n_iter,
+                profile=profile,
+            )
+        )
+    return out
 
 
 def gap_midpoint(velocities: np.ndarray, thr: float) -> float:
+    """The midpoint of the gap between recorded velocities that holds `thr`
+    (`thr` itself if it lies above them all)."""
     lo, hi = velocity_gap(velocities, thr)
     return 0.5 * (lo + hi) if (hi is not None and math.isfinite(lo)) else thr
