@@ -264,3 +264,32 @@ def test_piecewise_velocity_factor_is_fitted_through_its_own_interface(truth):
     assert len(se) == 5 and all(np.isfinite(se))
     # the knots themselves are not free
     np.testing.assert_array_equal(np.asarray(res.params.f_velocity.velocity_deg_per_s), [3.0, 8.0, 15.0, 25.0, 40.0])
+
+
+def test_cli_fits_several_folders_into_one_output_folder(experiment, truth, tmp_path, capsys):
+    """`fit D1 D2 --out F`: one result per folder, named after it, in a folder
+    marked as fit's output, each as the fit of that folder alone; folders of
+    one name are refused before anything runs."""
+    exp = _short(experiment, 16)
+    dirs = [tmp_path / "left" / "cat1", tmp_path / "right" / "cat2"]
+    for d in dirs:
+        write_experiment(d, exp)
+    start = eqx.tree_at(lambda p: p.a, truth, jnp.asarray(0.3))
+    init = tmp_path / "init.json"
+    write_params(init, start)
+    out = tmp_path / "fits"
+    rc = cli.main(["fit", *map(str, dirs), "--out", str(out), "--init", str(init), "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == [".diffmuscle-output.json", "cat1.json", "cat2.json"]
+    alone = F.fit(exp, start, quiet=True)
+    for name in ("cat1.json", "cat2.json"):
+        params, block = read_param_file(out / name)
+        np.testing.assert_allclose(float(params.a), float(alone.params.a), rtol=1e-9)
+        np.testing.assert_allclose(
+            float(params.f_velocity.thr_deg_per_s), float(alone.params.f_velocity.thr_deg_per_s), rtol=1e-9
+        )
+        assert block["converged"]
+    twin = tmp_path / "other" / "cat1"
+    write_experiment(twin, exp)
+    assert cli.main(["fit", str(dirs[0]), str(twin), "--out", str(tmp_path / "fits2"), "--quiet"]) == 2
+    assert "collide" in capsys.readouterr().err and not (tmp_path / "fits2").exists()

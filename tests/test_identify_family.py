@@ -52,7 +52,9 @@ def test_noise_free_family_corners_are_recovered():
 def test_error_bars_calibrated_on_family_truths_at_002_deg():
     family = truth_family(5, 0)
     truths = [family[1], family[4]]  # thr 4.3 deg/s (low), and thr 6.3 deg/s with h2 +0.0023 s/deg
-    table = calibration(truths, range(3), noise_angle_deg=0.02, noise_torque_frac=0.01, fit_fn=_fit)
+    table = calibration(
+        truths, range(3), noise_angle_deg=0.02, noise_torque_frac=0.01
+    )  # the default: fit_many, all seeds of a truth as one batch
     _check_calibration(table, min_coverage=0.85, max_abs_mean_z=1.0, min_interval=4 / 6)
 
 
@@ -72,7 +74,7 @@ def test_second_noisy_fit_of_same_shaped_data_compiles_nothing(monkeypatch):
 @pytest.mark.slow
 @pytest.mark.parametrize("noise_angle_deg,min_coverage", [(0.02, 0.90), (0.1, 0.85)])
 def test_calibration_sweep(noise_angle_deg, min_coverage):
-    table = calibration(truth_family(5, 0), range(20), noise_angle_deg=noise_angle_deg, noise_torque_frac=0.01, fit_fn=_fit)
+    table = calibration(truth_family(5, 0), range(20), noise_angle_deg=noise_angle_deg, noise_torque_frac=0.01)
     _check_calibration(table, min_coverage=min_coverage, max_abs_mean_z=0.5, min_interval=0.9)
 
 
@@ -89,3 +91,47 @@ def test_data_without_a_positive_velocity_warn_that_thr_is_not_identified():
     res = F.fit(iso, truth, velocity="dynamic", free={"a", "thr_deg_per_s"}, quiet=True)
     assert any("do not identify thr" in w for w in res.warnings), res.warnings
     assert res.thr_interval_deg_per_s[1] is None
+
+
+def _shortened(experiment, n_drop):
+    """The experiment with its last trial `n_drop` samples shorter (another padded length)."""
+    import dataclasses
+
+    t = experiment.trials[-1]
+    cut = {
+        k: (None if getattr(t, k) is None else getattr(t, k)[:-n_drop])
+        for k in ("t_s", "angle_deg", "torque_Nm", "pulse_width_us", "u")
+    }
+    return dataclasses.replace(experiment, trials=[*experiment.trials[:-1], dataclasses.replace(t, **cut)])
+
+
+def test_fit_many_is_the_fits_one_by_one():
+    """One batch of three experiments of one layout (two noisy, so the
+    errors-in-variables stage runs on a subset, and one noise-free; one with
+    a shorter trial, so the batch is padded) gives each experiment the fit
+    it gets alone."""
+    truth = truth_family(5, 0)[3]
+    exps = [
+        identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=21),
+        _shortened(identification_experiment(truth), 7),
+        identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=22),
+    ]
+    together = F.fit_many(exps, quiet=True)
+    for exp, many in zip(exps, together, strict=True):
+        one = _fit(exp)
+        # the messages agree but for the last digits of a gradient norm at rounding level
+        assert many.converged == one.converged and many.message.split(",")[0] == one.message.split(",")[0]
+        for a, b in zip(jax_leaves(many.params), jax_leaves(one.params), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-12)
+        assert many.standard_errors.keys() == one.standard_errors.keys()
+        for k in ("a", "h1", "tau_s", "thr_deg_per_s"):
+            if one.standard_errors.get(k) is not None:
+                np.testing.assert_allclose(many.standard_errors[k], one.standard_errors[k], rtol=1e-5)
+        np.testing.assert_allclose(many.thr_interval_deg_per_s, one.thr_interval_deg_per_s, rtol=1e-6)
+    assert "thr_deg_per_s" in together[0].standard_errors and "thr_deg_per_s" not in together[1].standard_errors
+
+
+def jax_leaves(params):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree.leaves(params)]

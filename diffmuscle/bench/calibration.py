@@ -307,7 +307,8 @@ def calibration(
     - `fit_fn`: ``fit_fn(experiment) -> result`` with `params`,
       `standard_errors` (MODEL.md keys, curves as full lists) and optionally
       `thr_interval_deg_per_s` and `converged`; default
-      ``identify.fit.fit(experiment, velocity="dynamic", quiet=True)``. If it
+      ``identify.fit.fit_many`` over all seeds of a truth at once (one batch;
+      each fit's wall time is then the batch's share). If it
       accepts a keyword `truth`, the truth is passed too (for oracles and stubs).
       An exception is recorded in the fit's [`FitRecord`][], not raised.
     - `make_experiment`: ``make_experiment(truth, seed) -> experiment``;
@@ -330,7 +331,7 @@ def calibration(
                 truth, noise_angle_deg=noise_angle_deg, noise_torque_frac=noise_torque_frac, seed=seed
             )
 
-    fit_fn = _default_fit_fn() if fit_fn is None else fit_fn
+    batched = fit_fn is None
     say = progress or (lambda msg: None)
     rows: list[tuple] = []
     fits: list[FitRecord] = []
@@ -338,18 +339,33 @@ def calibration(
     for ti, truth in enumerate(truths):
         ref = _flat_values(truth)
         thr_true = ref[_THR]
-        for seed in seeds:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", StabilityWarning)  # h2 < 0 truths
-                exp = make_experiment(truth, int(seed))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", StabilityWarning)  # h2 < 0 truths
+            exps = [make_experiment(truth, int(seed)) for seed in seeds]
+        if batched:
+            # every seed of one truth has one layout: one batch, each stage one vmapped program
+            from ..identify.fit import fit_many
+
             t0 = time.perf_counter()
             try:
-                res = _call_fit(fit_fn, exp, truth)
+                outcomes = fit_many(exps, velocity="dynamic", quiet=True)
             except Exception as e:  # noqa: BLE001 - recorded, a sweep goes on
-                fits.append(FitRecord(ti, int(seed), time.perf_counter() - t0, False, f"{type(e).__name__}: {e}"))
-                say(f"[{len(fits)}/{n_total}] truth {ti} seed {seed}: failed ({type(e).__name__}: {e})")
+                outcomes = [e] * len(exps)
+            walls = [(time.perf_counter() - t0) / len(exps)] * len(exps)
+        else:
+            outcomes, walls = [], []
+            for exp in exps:
+                t0 = time.perf_counter()
+                try:
+                    outcomes.append(_call_fit(fit_fn, exp, truth))
+                except Exception as e:  # noqa: BLE001 - recorded, a sweep goes on
+                    outcomes.append(e)
+                walls.append(time.perf_counter() - t0)
+        for seed, res, wall in zip(seeds, outcomes, walls, strict=True):
+            if isinstance(res, Exception):
+                fits.append(FitRecord(ti, int(seed), wall, False, f"{type(res).__name__}: {res}"))
+                say(f"[{len(fits)}/{n_total}] truth {ti} seed {seed}: failed ({type(res).__name__}: {res})")
                 continue
-            wall = time.perf_counter() - t0
             converged = bool(getattr(res, "converged", True))
             fits.append(FitRecord(ti, int(seed), wall, converged))
             got = _flat_values(res.params)

@@ -61,6 +61,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--n-seeds", type=int, default=4, help="noise seeds per truth for --calibration (default 4)")
     parser.add_argument("--family-seed", type=int, default=0, help="seed of the truth family (default 0)")
     parser.add_argument("--corners", action="store_true", help="start the family with its corner truths (truths.CORNERS)")
+    parser.add_argument(
+        "--batch",
+        type=int,
+        metavar="K",
+        help="time K noisy experiments of one family truth fitted one by one against fit_many (one batch), "
+        "both compiled first; with --noise-angle-deg (default 0.02) and --noise-torque-frac (default 0.01)",
+    )
 
 
 _NAMES = ("a", "tau_s", "h1", "h2_s_per_deg", "thr_deg_per_s", "M_p0_Nm", "C_p_deg_per_Nm")
@@ -241,7 +248,65 @@ def run_family(args) -> dict:
     return figures
 
 
+def batch_speedup(truth, k: int, noise_angle_deg: float = 0.02, noise_torque_frac: float = 0.01, progress=None) -> dict:
+    """Wall time of fitting `k` noisy experiments of `truth` one by one
+    (`fit`) and as one batch (`fit_many`), each way compiled on a first set
+    of `k` experiments and timed on a second (new noise seeds), in this
+    process. **Returns:** ``{"k", "one_by_one_s", "batch_s", "speedup",
+    "max_param_difference"}`` (the largest relative difference between the
+    two ways' parameters)."""
+    import jax
+
+    from ..identify.fit import fit, fit_many
+    from ..protocols import identification_experiment
+
+    say = progress or (lambda m: None)
+
+    def experiments(first_seed):
+        return [
+            identification_experiment(
+                truth, noise_angle_deg=noise_angle_deg, noise_torque_frac=noise_torque_frac, seed=first_seed + i
+            )
+            for i in range(k)
+        ]
+
+    warm, timed = experiments(1000), experiments(2000)
+    say(f"compiling both ways on {k} experiments")
+    for exp in warm:
+        fit(exp, quiet=True)
+    fit_many(warm, quiet=True)
+    t0 = time.perf_counter()
+    one = [fit(exp, quiet=True) for exp in timed]
+    t1 = time.perf_counter()
+    many = fit_many(timed, quiet=True)
+    t2 = time.perf_counter()
+    diff = 0.0
+    for a, b in zip(one, many, strict=True):
+        for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+            x, y = np.asarray(x, float), np.asarray(y, float)
+            diff = max(diff, float(np.max(np.abs(x - y) / np.maximum(np.abs(x), 1e-12))))
+    return {"k": k, "one_by_one_s": t1 - t0, "batch_s": t2 - t1, "speedup": (t1 - t0) / (t2 - t1), "max_param_difference": diff}
+
+
 def run(args) -> dict:
+    if args.batch:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        from ..truths import truth_family
+
+        say = lambda m: print(f"bench fit: {m}", file=sys.stderr, flush=True)  # noqa: E731
+        noise = 0.02 if args.noise_angle_deg is None else args.noise_angle_deg[0]
+        torque = 0.01 if args.noise_torque_frac is None else args.noise_torque_frac
+        truth = truth_family(args.n_truths, args.family_seed, corners=args.corners)[0]
+        figures = batch_speedup(truth, args.batch, noise, torque, progress=say)
+        if not args.json:
+            print(
+                f"{figures['k']} noisy fits (angle sd {noise:g} deg): one by one {figures['one_by_one_s']:.2f} s, "
+                f"one batch {figures['batch_s']:.2f} s, speed-up {figures['speedup']:.2f}x "
+                f"(largest relative parameter difference {figures['max_param_difference']:.1e})"
+            )
+        return figures
     if args.calibration or args.recovery:
         return run_family(args)
     import jax

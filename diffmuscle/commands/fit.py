@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import sys
 import warnings
 
@@ -13,11 +14,18 @@ MAX_STARTS = 1000  # --starts
 
 def register(sub) -> None:
     p = sub.add_parser("fit", help="fit the model's parameters to an experiment folder (gradient or classical)")
-    p.add_argument("experiment", metavar="DIR", help="experiment folder with experiment.json and trial CSVs")
+    p.add_argument(
+        "experiment",
+        metavar="DIR",
+        nargs="+",
+        help="experiment folder with experiment.json and trial CSVs; several folders of one layout are fitted "
+        "together as one batch (the dynamic teacher fit) and --out is then a folder with one DIR-name.json each",
+    )
     p.add_argument(
         "--out",
         required=True,
-        help="parameter JSON to write, with its fit block, atomically: a new path, or an earlier output of this "
+        help="parameter JSON to write (with several DIR: a folder of them), with its fit block, atomically: a new path, "
+        "or an earlier output of this "
         "command (a parameter file whose fit block has method gradient or classical; see --force)",
     )
     p.add_argument(
@@ -118,15 +126,24 @@ def _check_start_knots(args, init, experiment, free) -> None:
     warnings.warn(f"--init {args.init}: {sentence}{note}", stacklevel=2)
 
 
-def run(args) -> int:
-    from ..identify import fit as gradient
-    from ..io import InputError, read_experiment, read_params, write_params
-    from ..outputs import claim_output
+def _result_names(dirs) -> list[str]:
+    """One result file name per experiment folder: its base name + .json, unique."""
+    from ..io import InputError
 
-    # checked before the fit runs: a refused --out costs nothing
-    target = claim_output(args.out, "fit", args.force, kind="file", inputs=[args.experiment, args.init])
-    init = read_params(args.init) if args.init else None
-    experiment = read_experiment(args.experiment, T_sp_s=None if init is None else float(init.T_sp_s), allow_nan=args.drop_nan)
+    names, seen = [], {}
+    for d in dirs:
+        base = os.path.basename(os.path.normpath(d)) or "experiment"
+        name = f"{base}.json"
+        if name in seen:
+            raise InputError(f"experiment folders {seen[name]} and {d} have the same name {base!r}: their results would collide")
+        seen[name] = d
+        names.append(name)
+    return names
+
+
+def _check_options(args, gradient) -> list[str] | None:
+    from ..io import InputError
+
     free = None
     if args.free:
         free = [s.strip() for s in args.free.split(",") if s.strip()]
@@ -141,40 +158,84 @@ def run(args) -> int:
         raise InputError(f"--max-iter must be >= 1, got {args.max_iter}")
     if args.angle_noise_deg is not None and not (math.isfinite(args.angle_noise_deg) and args.angle_noise_deg > 0):
         raise InputError(f"--angle-noise-deg must be a finite number > 0, got {args.angle_noise_deg}")
+    return free
+
+
+def _classical(args, experiment, source, gradient):
+    """The paper's procedure on one experiment: ``(params, fit block, notes)``."""
+    from ..identify.classical import classical_fit
+
+    res = classical_fit(experiment, velocity=args.velocity, allow_missing=True, drop_nan=args.drop_nan)
+    data = gradient.pack_experiment(experiment, drop_nan=args.drop_nan, source=f"{source}: ")
+    value = float(gradient.loss_exact(res.params, data))
+    block = {
+        "method": "classical",
+        "loss": value if math.isfinite(value) else None,
+        "iterations": 0,
+        "converged": True,
+        "standard_errors": {},
+        "notes": list(res.notes),
+    }
+    fv = res.params.f_velocity
+    if getattr(fv, "thr_deg_per_s", None) is not None:
+        v = gradient.recorded_velocities(data, experiment.T_sp_s)
+        lo, hi = gradient.velocity_gap(v, float(fv.thr_deg_per_s))
+        block["thr_interval_deg_per_s"] = [lo if math.isfinite(lo) else 0.0, hi]
+    _refuse_non_finite(res.params, "classical")
+    return res.params, block, res.notes
+
+
+def _report(result, label: str | None) -> None:
+    if label is not None:
+        print(f"== {label}")
+    print(_table(result.params, result.standard_errors))
+    if result.thr_interval_deg_per_s is not None:
+        lo, hi = result.thr_interval_deg_per_s
+        if "thr_deg_per_s" in result.standard_errors:
+            print(f"thr_deg_per_s 95 % interval (likelihood ratio, errors in variables): [{_fmt(lo)}, {_fmt(hi)}] deg/s")
+        else:
+            print(f"thr_deg_per_s lies in the gap between recorded velocities [{_fmt(lo)}, {_fmt(hi)}] deg/s")
+    print(f"loss {result.loss:.6g}, {result.iterations} iterations, {result.message}")
+    for w in result.warnings:
+        print(f"diffmuscle fit: warning: {w}{'' if label is None else f' ({label})'}", file=sys.stderr)
+
+
+def run(args) -> int:
+    from ..identify import fit as gradient
+    from ..io import InputError, read_experiment, read_params, write_params
+    from ..outputs import claim_output
+
+    dirs = list(args.experiment)
+    several = len(dirs) > 1
+    # checked before the fit runs: a refused --out costs nothing
+    target = claim_output(args.out, "fit", args.force, kind="folder" if several else "file", inputs=[*dirs, args.init])
+    names = _result_names(dirs) if several else None
+    init = read_params(args.init) if args.init else None
+    T_sp = None if init is None else float(init.T_sp_s)
+    experiments = [read_experiment(d, T_sp_s=T_sp, allow_nan=args.drop_nan) for d in dirs]
+    free = _check_options(args, gradient)
 
     if args.method == "classical":
-        from ..identify.classical import classical_fit
-
-        res = classical_fit(experiment, velocity=args.velocity, allow_missing=True, drop_nan=args.drop_nan)
-        data = gradient.pack_experiment(experiment, drop_nan=args.drop_nan, source=f"{args.experiment}: ")
-        value = float(gradient.loss_exact(res.params, data))
-        block = {
-            "method": "classical",
-            "loss": value if math.isfinite(value) else None,
-            "iterations": 0,
-            "converged": True,
-            "standard_errors": {},
-            "notes": list(res.notes),
-        }
-        fv = res.params.f_velocity
-        if getattr(fv, "thr_deg_per_s", None) is not None:
-            v = gradient.recorded_velocities(data, experiment.T_sp_s)
-            lo, hi = gradient.velocity_gap(v, float(fv.thr_deg_per_s))
-            block["thr_interval_deg_per_s"] = [lo if math.isfinite(lo) else 0.0, hi]
-        _refuse_non_finite(res.params, "classical")
-        write_params(target.path, res.params, fit=block)
-        print(_table(res.params, {}))
-        for note in res.notes:
-            print(f"note: {note}", file=sys.stderr)
-        print(f"wrote {args.out} (classical, loss {value:.4g})", file=sys.stderr)
+        outputs = []
+        for d, experiment in zip(dirs, experiments, strict=True):
+            params, block, notes = _classical(args, experiment, d, gradient)
+            outputs.append((params, block))
+            if several:
+                print(f"== {d}")
+            print(_table(params, {}))
+            for note in notes:
+                print(f"note: {note}", file=sys.stderr)
+        _write(target, names, outputs, write_params)
+        print(f"wrote {args.out} (classical)", file=sys.stderr)
         return 0
 
     if init is not None:
-        _check_start_knots(args, init, experiment, free)
+        for experiment in experiments:
+            _check_start_knots(args, init, experiment, free)
     try:
-        result = gradient.fit(
-            experiment,
-            init,
+        results = gradient.fit_many(
+            experiments,
+            [init] * len(experiments),
             velocity=args.velocity,
             free=free,
             method=args.objective,
@@ -186,18 +247,22 @@ def run(args) -> int:
             quiet=args.quiet,
         )
     except InputError as e:
-        raise InputError(f"{args.experiment}: {e}") from None
-    _refuse_non_finite(result.params, "gradient")
-    write_params(target.path, result.params, fit=result.fit_block())
-    print(_table(result.params, result.standard_errors))
-    if result.thr_interval_deg_per_s is not None:
-        lo, hi = result.thr_interval_deg_per_s
-        if "thr_deg_per_s" in result.standard_errors:
-            print(f"thr_deg_per_s 95 % interval (likelihood ratio, errors in variables): [{_fmt(lo)}, {_fmt(hi)}] deg/s")
-        else:
-            print(f"thr_deg_per_s lies in the gap between recorded velocities [{_fmt(lo)}, {_fmt(hi)}] deg/s")
-    print(f"loss {result.loss:.6g}, {result.iterations} iterations, {result.message}")
-    for w in result.warnings:
-        print(f"diffmuscle fit: warning: {w}", file=sys.stderr)
+        raise InputError(f"{dirs[0] if not several else ', '.join(dirs)}: {e}") from None
+    for result in results:
+        _refuse_non_finite(result.params, "gradient")
+    _write(target, names, [(r.params, r.fit_block()) for r in results], write_params)
+    for d, result in zip(dirs, results, strict=True):
+        _report(result, d if several else None)
     print(f"wrote {args.out}", file=sys.stderr)
-    return 0 if result.converged else 1
+    return 0 if all(r.converged for r in results) else 1
+
+
+def _write(target, names, outputs, write_params) -> None:
+    """One parameter file (`names` None), or a folder of them written atomically as a whole."""
+    if names is None:
+        params, block = outputs[0]
+        write_params(target.path, params, fit=block)
+        return
+    with target.folder() as tmp:
+        for name, (params, block) in zip(names, outputs, strict=True):
+            write_params(tmp / name, params, fit=block)

@@ -75,7 +75,7 @@ import dataclasses
 import math
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Literal
 
 import equinox as eqx
@@ -139,6 +139,7 @@ __all__ = [
     "LoadData",
     "FitResult",
     "fit",
+    "fit_many",
     "loss_exact",
     "pack_experiment",
     "pack_load_trials",
@@ -444,6 +445,75 @@ def fit(
         method=method,
         covariance=cov,
     )
+
+
+def fit_many(
+    experiments: Sequence[Experiment],
+    inits: Sequence[MuscleParams | None] | None = None,
+    *,
+    velocity: Literal["dynamic", "two_line", "piecewise"] = "dynamic",
+    free: Iterable[str] | None = None,
+    method: Literal["teacher", "output_error"] = "teacher",
+    drop_nan: bool = False,
+    angle_noise_deg: float | None = None,
+    n_starts: int = 1,
+    seed: int = 0,
+    quiet: bool = False,
+    **options,
+) -> list[FitResult]:
+    """Fit several experiments: one [`FitResult`][] each, in order.
+
+    The dynamic factor with thr free by teacher forcing (the default) fits
+    experiments of one layout (the same trials, the same f_angle and
+    recruitment knots) as one batch: the thr profile, the polish, the
+    errors-in-variables fit, the Hessians and the thr intervals each run as
+    one program vmapped over the experiments. Experiments of different
+    layouts form separate batches. Other fits run one by one, each
+    compiled once. Arguments as [`fit`][] (`inits` one start per experiment,
+    None entries the classical estimate; `options` the L-BFGS settings of
+    `fit`); with ``n_starts > 1`` the extra starts' perturbations are drawn
+    for the whole batch from `seed`.
+    """
+    experiments = list(experiments)
+    inits = [None] * len(experiments) if inits is None else list(inits)
+    if len(inits) != len(experiments):
+        raise ValueError(f"{len(inits)} starts for {len(experiments)} experiments")
+    batched = method == "teacher" and velocity == "dynamic"
+    kw = dict(velocity=velocity, free=free, method=method, drop_nan=drop_nan, angle_noise_deg=angle_noise_deg)
+    if batched:
+        prepared = [_prepare(ex, init, velocity, free, method, drop_nan) for ex, init in zip(experiments, inits, strict=True)]
+        batched = all("thr_deg_per_s" in p[2] for p in prepared)
+    if not batched:
+        return [
+            fit(ex, init, n_starts=n_starts, seed=seed, quiet=quiet, **kw, **options)
+            for ex, init in zip(experiments, inits, strict=True)
+        ]
+    groups: dict[tuple, list[int]] = {}
+    for i, (data, _, free_set, init) in enumerate(prepared):
+        layout = (
+            jax.tree.structure(init),
+            tuple(np.shape(x) for x in jax.tree.leaves(init)),
+            data.angle_deg.shape[0],
+            free_set,
+            float(init.T_sp_s),
+        )
+        groups.setdefault(layout, []).append(i)
+    results: list[FitResult | None] = [None] * len(experiments)
+    progress = _Progress(quiet)
+    for idx in groups.values():
+        batch = _fit_dynamic_teacher(
+            [experiments[i] for i in idx],
+            [prepared[i][3] for i in idx],
+            [prepared[i][0] for i in idx],
+            prepared[idx[0]][2],
+            angle_noise_deg,
+            progress,
+            n_starts,
+            seed,
+        )
+        for i, r in zip(idx, batch, strict=True):
+            results[i] = r
+    return results
 
 
 def _teacher_trials(experiment, load_data):
