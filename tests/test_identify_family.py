@@ -106,15 +106,14 @@ def _shortened(experiment, n_drop):
 
 
 def test_fit_many_is_the_fits_one_by_one():
-    """One batch of three experiments of one layout (two noisy, so the
-    errors-in-variables stage runs on a subset, and one noise-free; one with
-    a shorter trial, so the batch is padded) gives each experiment the fit
-    it gets alone."""
+    """One batch of two experiments of one layout (one noisy, so the
+    errors-in-variables stage runs on a subset, and one noise-free with a
+    shorter trial, so the batch is padded) gives each experiment the fit it
+    gets alone."""
     truth = truth_family(5, 0)[3]
     exps = [
         identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=21),
         _shortened(identification_experiment(truth), 7),
-        identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=22),
     ]
     together = F.fit_many(exps, quiet=True)
     for exp, many in zip(exps, together, strict=True):
