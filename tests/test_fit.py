@@ -16,6 +16,8 @@ from diffmuscle import cli
 from diffmuscle.bench.fit import _np_start_vector, np_residuals, perturbed_start, worst_relative_error
 from diffmuscle.experiment import Experiment
 from diffmuscle.identify import fit as F
+from diffmuscle.identify import objective as O
+from diffmuscle.identify import parameterisation as P
 from diffmuscle.io import InputError, read_param_file, shipped_params, write_experiment, write_params
 from diffmuscle.protocols import identification_experiment
 from diffmuscle.simulate import simulate_imposed
@@ -23,7 +25,7 @@ from diffmuscle.simulate import simulate_imposed
 
 @pytest.fixture(scope="module")
 def truth():
-    return F._as_float64(shipped_params())
+    return P.as_float64(shipped_params())
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +45,7 @@ def fitted(experiment, truth):
 
 
 def test_teacher_torque_is_the_imposed_model(truth, experiment, data):
-    u = F._stimulus_u(truth, data.stim, data.stim_is_pw)
+    u = O.stimulus_u(truth, data.stim, data.stim_is_pw)
     torque, v = F.teacher_torque(truth, data.angle_deg, u)
     for i in (7, 22):  # an imposed and a load trial (one compile per trial length)
         tr = experiment.trials[i]
@@ -51,7 +53,7 @@ def test_teacher_torque_is_the_imposed_model(truth, experiment, data):
         np.testing.assert_allclose(torque[i, : tr.n_samples], ref.torque_Nm, rtol=0, atol=1e-13)
         np.testing.assert_allclose(v[i, : tr.n_samples], ref.velocity_deg_per_s, rtol=0, atol=1e-11)
     # the noise-free synthetic torque is the teacher-forced model: zero loss at the truth
-    assert float(F._loss_exact(truth, data, None)) < 1e-28
+    assert float(F.loss_exact(truth, data, None)) < 1e-28
 
 
 def test_loss_matches_independent_numpy_residuals(truth, data, experiment):
@@ -73,13 +75,13 @@ def test_loss_matches_independent_numpy_residuals(truth, data, experiment):
 
 
 def test_reparameterisation_roundtrip_and_constraints(truth):
-    back = F._from_raw(F._to_raw(truth))
+    back = P.from_raw(P.to_raw(truth))
     for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(truth), strict=False):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
-    raw = F._to_raw(truth)
+    raw = P.to_raw(truth)
     rng = np.random.default_rng(1)
     wild = jax.tree.map(lambda x: x + 5.0 * jnp.asarray(rng.standard_normal(np.shape(x))), raw)
-    p = F._from_raw(wild)
+    p = P.from_raw(wild)
     u = np.asarray(p.recruitment.u)
     assert u[0] == 0.0 and u[-1] == 1.0 and np.all(np.diff(u) > 0)
     assert 0 < float(p.a) < 1 and 0 < float(p.f_velocity.h1) < 1
@@ -129,13 +131,13 @@ def test_two_line_fit_to_dynamic_truth(experiment, truth):
     assert res.params.f_velocity.kind == "two_line" and res.converged, res.message
     data = F.pack_experiment(experiment)
     # two lines cannot follow the dynamic factor's slow recovery: better, not exact
-    assert res.loss < 0.9 * float(F._loss_exact(start, data, None))
+    assert res.loss < 0.9 * float(F.loss_exact(start, data, None))
     # a stationary point of the exact loss: central differences in the free reals
     for get in (lambda p: p.a, lambda p: p.f_velocity.h1, lambda p: p.f_velocity.h3_s_per_deg):
         x = float(get(res.params))
         h = 1e-6 * max(abs(x), 1e-3)
-        lp = float(F._loss_exact(eqx.tree_at(get, res.params, jnp.asarray(x + h)), data, None))
-        lm = float(F._loss_exact(eqx.tree_at(get, res.params, jnp.asarray(x - h)), data, None))
+        lp = float(F.loss_exact(eqx.tree_at(get, res.params, jnp.asarray(x + h)), data, None))
+        lm = float(F.loss_exact(eqx.tree_at(get, res.params, jnp.asarray(x - h)), data, None))
         assert abs(lp - lm) / (2 * h) * max(abs(x), 1e-3) < 1e-4 * res.loss + 1e-12
     # the two-line lines meet near the dynamic threshold, h1 near the dynamic one
     assert abs(float(res.params.f_velocity.h1) - float(truth.f_velocity.h1)) < 0.05
@@ -226,3 +228,68 @@ def test_cli_fit_writes_params_and_table(experiment, truth, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "std. error" in text and "M_p0_Nm" in text
     assert cli.main(["fit", str(folder), "--out", str(out), "--free", "a,nope", "--init", str(init)]) == 2
+
+
+def _piecewise_truth(truth):
+    from diffmuscle.params import PiecewiseVelocity
+
+    fv = PiecewiseVelocity(jnp.asarray([3.0, 8.0, 15.0, 25.0, 40.0]), jnp.asarray([0.93, 0.8, 0.62, 0.45, 0.3]))
+    return eqx.tree_at(lambda p: p.f_velocity, truth, fv)
+
+
+def test_convert_velocity_to_piecewise_is_the_rested_factor(truth):
+    knots = np.array([1.0, 5.0, 12.0, 30.0])
+    p = P.convert_velocity(truth, "piecewise", knots)
+    fv = truth.f_velocity
+    # from rest (s = inf): 1 up to thr, h1 - h2*v (floored at 0) above
+    expected = np.where(knots > float(fv.thr_deg_per_s), np.maximum(float(fv.h1) - float(fv.h2_s_per_deg) * knots, 0.0), 1.0)
+    np.testing.assert_allclose(np.asarray(p.f_velocity.factor), expected, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(p.f_velocity.velocity_deg_per_s), knots)
+    with pytest.raises(ValueError, match="knots"):
+        P.convert_velocity(truth, "piecewise")
+
+
+def test_piecewise_velocity_factor_is_fitted_through_its_own_interface(truth):
+    """A free-form factor goes through the same fit: its knot values recover a
+    noise-free truth from a 15 % perturbed start, with standard errors."""
+    pw_truth = _piecewise_truth(truth)
+    exp = identification_experiment(pw_truth)
+    wrong = pw_truth.f_velocity.factor * jnp.asarray([1.15, 0.87, 1.1, 0.9, 1.12])
+    start = eqx.tree_at(lambda p: (p.f_velocity.factor, p.a), pw_truth, (wrong, pw_truth.a * 1.1))
+    res = F.fit(exp, start, velocity="piecewise", free=["f_velocity", "a", "f_angle"], quiet=True)
+    assert res.converged, res.message
+    np.testing.assert_allclose(np.asarray(res.params.f_velocity.factor), np.asarray(pw_truth.f_velocity.factor), rtol=1e-6)
+    np.testing.assert_allclose(float(res.params.a), float(pw_truth.a), rtol=1e-7)
+    se = res.standard_errors["f_velocity.factor"]
+    assert len(se) == 5 and all(np.isfinite(se))
+    # the knots themselves are not free
+    np.testing.assert_array_equal(np.asarray(res.params.f_velocity.velocity_deg_per_s), [3.0, 8.0, 15.0, 25.0, 40.0])
+
+
+def test_cli_fits_several_folders_into_one_output_folder(experiment, truth, tmp_path, capsys):
+    """`fit D1 D2 --out F`: one result per folder, named after it, in a folder
+    marked as fit's output, each as the fit of that folder alone; folders of
+    one name are refused before anything runs."""
+    exp = _short(experiment, 16)
+    dirs = [tmp_path / "left" / "cat1", tmp_path / "right" / "cat2"]
+    for d in dirs:
+        write_experiment(d, exp)
+    start = eqx.tree_at(lambda p: p.a, truth, jnp.asarray(0.3))
+    init = tmp_path / "init.json"
+    write_params(init, start)
+    out = tmp_path / "fits"
+    rc = cli.main(["fit", *map(str, dirs), "--out", str(out), "--init", str(init), "--quiet"])
+    assert rc == 0, capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == [".diffmuscle-output.json", "cat1.json", "cat2.json"]
+    alone = F.fit(exp, start, quiet=True)
+    for name in ("cat1.json", "cat2.json"):
+        params, block = read_param_file(out / name)
+        np.testing.assert_allclose(float(params.a), float(alone.params.a), rtol=1e-9)
+        np.testing.assert_allclose(
+            float(params.f_velocity.thr_deg_per_s), float(alone.params.f_velocity.thr_deg_per_s), rtol=1e-9
+        )
+        assert block["converged"]
+    twin = tmp_path / "other" / "cat1"
+    write_experiment(twin, exp)
+    assert cli.main(["fit", str(dirs[0]), str(twin), "--out", str(tmp_path / "fits2"), "--quiet"]) == 2
+    assert "collide" in capsys.readouterr().err and not (tmp_path / "fits2").exists()
