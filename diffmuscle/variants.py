@@ -24,7 +24,7 @@ from jax import Array
 
 from ._concrete import is_concrete
 from .errors import InputError
-from .params import Dynamic, MuscleParams, TwoLine
+from .params import Dynamic, MuscleParams, PiecewiseVelocity, TwoLine
 
 __all__ = [
     "VELOCITY_ERROR_NAMES",
@@ -199,9 +199,10 @@ def convert_velocity(
     tau_s=TWO_LINE_TO_DYNAMIC_TAU_S,
     missing_h3_s_per_deg=None,
     min_line_gap_s_per_deg=None,
+    knots_deg_per_s=None,
 ) -> MuscleParams:
-    """`params` with its velocity factor turned into `kind` (``"two_line"``
-    or ``"dynamic"``; None or the same kind returns `params`).
+    """`params` with its velocity factor turned into `kind` (``"two_line"``,
+    ``"dynamic"`` or ``"piecewise"``; None or the same kind returns `params`).
 
     - dynamic -> two_line keeps h1, h2, h3. A factor without h3 takes
       `missing_h3_s_per_deg` (s/deg; None: an `InputError`).
@@ -211,7 +212,11 @@ def convert_velocity(
     - two_line -> dynamic keeps h1, h2, h3, sets `tau_s` (s) and
       ``thr = (1-h1)/(h3-h2)`` (deg/s), where the two lines meet.
 
-    Other conversions (the piecewise factor) are an `InputError`.
+    - any -> piecewise takes the factor's values at `knots_deg_per_s`
+      (deg/s, increasing, > 0) from rest: the dynamic factor's recovered
+      curve, 1 up to thr and ``h1 - h2*v`` above (None: an `InputError`).
+
+    Other conversions (from a piecewise factor) are an `InputError`.
 
     ```python
     two = convert_velocity(dynamic_model, "two_line")
@@ -221,7 +226,13 @@ def convert_velocity(
     fv = params.f_velocity
     if kind is None or kind == fv.kind:
         return params
-    if kind == "two_line" and isinstance(fv, Dynamic):
+    if kind == "piecewise":
+        if knots_deg_per_s is None:
+            raise InputError("f_velocity: a piecewise velocity factor needs its knots (knots_deg_per_s)")
+        knots = jnp.asarray(knots_deg_per_s, jnp.result_type(float))
+        values, _ = fv(knots, fv.rest_state, params.T_sp_s)
+        new = PiecewiseVelocity(knots, values)
+    elif kind == "two_line" and isinstance(fv, Dynamic):
         h3 = fv.h3_s_per_deg if fv.h3_s_per_deg is not None else missing_h3_s_per_deg
         if h3 is None:
             raise InputError("f_velocity: dynamic -> two_line needs h3_s_per_deg, which this parameter set does not give")

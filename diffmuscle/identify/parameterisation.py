@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .. import variants
 from ..params import Dynamic, FAngle, MuscleParams, Passive, PiecewiseVelocity, Recruitment, TwoLine
 
 FACTORS = {cls.kind: cls for cls in (Dynamic, TwoLine, PiecewiseVelocity)}
@@ -96,31 +97,14 @@ def filter_spec(params: MuscleParams, free: frozenset) -> MuscleParams:
 
 
 def convert_velocity(params: MuscleParams, velocity: str, velocity_knots_deg_per_s=None) -> MuscleParams:
-    """A parameter set with its velocity factor turned into `velocity`
-    (``"dynamic"``, ``"two_line"`` or ``"piecewise"``), for a start of another
-    kind: a two-line start gives ``thr`` at the lines' meeting point and
-    ``tau = 1 s``; a dynamic start without h3 gives ``h3 = 0.03 s/deg``; a
-    piecewise one takes the factor's values at `velocity_knots_deg_per_s`
-    (deg/s, increasing, > 0) from rest (the dynamic factor's recovered
-    curve: 1 up to thr, ``h1 - h2*v`` above)."""
-    fv = params.f_velocity
-    if velocity == fv.kind:
-        return params
-    if velocity == "piecewise":
-        if velocity_knots_deg_per_s is None:
-            raise ValueError("a piecewise velocity factor needs its knots (velocity_knots_deg_per_s)")
-        knots = jnp.asarray(velocity_knots_deg_per_s, jnp.result_type(float))
-        values, _ = fv(knots, fv.rest_state, params.T_sp_s)
-        new = PiecewiseVelocity(knots, values)
-    elif velocity == "two_line" and isinstance(fv, Dynamic):
-        h3 = fv.h3_s_per_deg if fv.h3_s_per_deg is not None else 0.03
-        new = TwoLine(fv.h1, fv.h2_s_per_deg, jnp.maximum(h3, fv.h2_s_per_deg + 1e-3))
-    elif velocity == "dynamic" and isinstance(fv, TwoLine):
-        thr = (1.0 - fv.h1) / (fv.h3_s_per_deg - fv.h2_s_per_deg)
-        new = Dynamic(fv.h1, fv.h2_s_per_deg, 1.0, thr, fv.h3_s_per_deg)
-    else:
-        raise ValueError(f"cannot convert a {fv.kind} velocity factor to {velocity!r}")
-    return eqx.tree_at(lambda p: p.f_velocity, params, new)
+    """The fit's start of kind `velocity` from a parameter set of any kind:
+    `variants.convert_velocity` with the fit's choices, h3 = 0.03 s/deg for
+    a dynamic start without one and the two lines at least 1e-3 s/deg
+    apart (so they meet at v > 0); a piecewise start takes the factor's
+    values at `velocity_knots_deg_per_s` (deg/s)."""
+    return variants.convert_velocity(
+        params, velocity, missing_h3_s_per_deg=0.03, min_line_gap_s_per_deg=1e-3, knots_deg_per_s=velocity_knots_deg_per_s
+    )
 
 
 def velocity_knots_from_data(velocities_deg_per_s, n_knots: int = 5) -> np.ndarray:
