@@ -190,7 +190,7 @@ def _lin(lo: float, hi: float, n: int) -> np.ndarray:
 
 
 def _phi_nom(reference: MuscleParams, C: float) -> float:
-    """phi_nom (deg) that puts the reference's rest angle at 85 deg (MODEL.md's
+    """phi_nom (deg) that puts the reference's rest angle at 85 deg (docs/model.md's
     static equilibrium with the continuous load's gain C)."""
     M_p0, C_p = float(reference.passive.M_p0_Nm), float(reference.passive.C_p_deg_per_Nm)
     return _REST_ANGLE_DEG * (1.0 + C / C_p) - C * M_p0

@@ -1,4 +1,4 @@
-"""Reading and writing parameter sets and experiment folders (MODEL.md "Files"),
+"""Reading and writing parameter sets and experiment folders (docs/model.md, "Files"),
 and reading raw rig recordings (`read_recording`; their layout and sampling
 are `diffmuscle.recording`'s).
 

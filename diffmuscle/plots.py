@@ -503,7 +503,7 @@ def plot_fit(experiment, params, trials: list[str] | None = None, max_columns: i
 
     The model's torque is computed from each trial's *recorded* angle and
     stimulation, as in the imposed protocol (`simulate_imposed`; load trials
-    too), which is what the identification fits (MODEL.md, "Stability").
+    too), which is what the identification fits (docs/model.md, "Two plants, and why").
 
     **Arguments:**
     - `experiment`: an [`Experiment`][diffmuscle.experiment.Experiment].

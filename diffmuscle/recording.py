@@ -2,7 +2,7 @@
 
 A rig records angle and torque at its own rate (1-10 kHz is common) and the
 stimulator logs when each pulse was delivered and how wide it was. The model
-(MODEL.md) lives on the stimulus period: sample k is taken at pulse k's time,
+(docs/model.md) lives on the stimulus period: sample k is taken at pulse k's time,
 and its angle and torque are the values *at* that time (the response at
 sample k depends on pulses 0 .. k-1 only; pulse k first acts on sample k+1).
 This module turns one raw trial into such a trial ([`import_trial`][]) and

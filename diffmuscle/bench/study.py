@@ -105,7 +105,7 @@ def bench_config_dict(plant: str, n_sub: int, draws: int, float32: bool) -> dict
 
 
 def _impulse_invariant_np(I, B, C, T):
-    """l1, l2, l3 of MODEL.md's impulse-invariant transform, from the poles
+    """l1, l2, l3 of docs/model.md's impulse-invariant transform, from the poles
     (complex arithmetic; the critically damped limit where they coincide)."""
     disc = (B / (2 * I)) ** 2 - 1.0 / (I * C)
     root = np.sqrt(disc.astype(complex))
@@ -128,7 +128,7 @@ def numpy_closed_loop(
     T_sp: float = 0.1,
 ) -> np.ndarray:
     """A vectorised NumPy closed loop (over trials; a Python loop over time),
-    written from MODEL.md independently of the JAX code: dynamic velocity
+    written from docs/model.md independently of the JAX code: dynamic velocity
     factor, continuous (implicit Euler, exact piecewise solve) or discrete
     plant, and the controllers' one law.
 

@@ -41,7 +41,7 @@ def build_controller(
     - `reference_deg`: shape `(N,)`; the compensator inverts the model along it.
     - `K`: the PID gain (u per deg); None: [`tune_K`][] on the model's 5 deg
       step test, for `overshoot` (default 0.20 for `pid`; `combined` uses the
-      PID-alone gain for 0.10, MODEL.md "Conventions").
+      PID-alone gain for 0.10, docs/model.md, "The PID (14), (15) and the combined controller").
     - `preview`: the compensator's preview (0, the paper's; or 2), `compensator` only.
     - `zeros`: ``(z1, z2)`` to use instead of [`pid_zeros`][].
 
@@ -60,7 +60,7 @@ def build_controller(
             raise InputError("K applies to the pid and combined controllers, not the compensator")
         return Compensator(compensate(model_params, model_load, reference_deg, preview).u_raw, rc)
     if preview != 0:
-        raise InputError(f"the {kind} controller uses the compensator with preview 0 (MODEL.md); got preview={preview}")
+        raise InputError(f"the {kind} controller uses the compensator with preview 0 (docs/model.md); got preview={preview}")
     z1, z2 = pid_zeros(model_params, model_load) if zeros is None else zeros
     if K is None:
         target = overshoot if overshoot is not None else (0.20 if kind == "pid" else 0.10)

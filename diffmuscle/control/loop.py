@@ -1,4 +1,4 @@
-"""The closed loop's scan: controller and plant in one `lax.scan` (MODEL.md,
+"""The closed loop's scan: controller and plant in one `lax.scan` (docs/model.md,
 "Conventions"), and the trial or score it returns.
 
 Within sample k the plant first produces ``phi_k`` from its inputs up to
@@ -35,7 +35,7 @@ class ClosedLoopTrial(NamedTuple):
     - `u`: the controller's (clipped) u_k; `pulse_width_us`: ``R_model^{-1}(u_k)``;
       `u_plant`: ``R_plant(pw_k)``, what the plant's muscle receives.
     - `reference_deg`: r_k.
-    - `rms_deg`: the paper's score (MODEL.md "Score"), scalar.
+    - `rms_deg`: the paper's score (docs/model.md, "The score and the reference"), scalar.
     - `n_saturated_low`, `n_saturated_high`: samples whose unclipped command
       was below 0 / above 1 (beyond `SATURATION_TOL`), int scalars.
     """

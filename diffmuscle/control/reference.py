@@ -20,7 +20,7 @@ HOLD_TOP_S = 4.0
 
 @eqx.filter_jit  # one compiled program, not 7 eager ones (CLI start-up: issue 13)
 def paper_reference(rest_angle_deg, T_sp_s=0.1, N: int = 150, ramp_deg=RAMP_DEG) -> Array:
-    """MODEL.md's paper-like reference: from rest, hold 1 s, +10 deg/s for
+    """docs/model.md's paper-like reference: from rest, hold 1 s, +10 deg/s for
     `ramp_deg` (25 deg), hold 4 s, -10 deg/s back to rest, hold to the end.
 
     **Arguments:**

@@ -221,7 +221,7 @@ def pad_fit_data(datas: list[FitData]) -> list[FitData]:
 
 def trial_velocities(data: FitData, T_sp_s: float) -> np.ndarray:
     """The velocities (4) ``(phi_k - phi_{k-1})/T_sp`` (deg/s) of every
-    sample, ``v_0 = 0`` (MODEL.md's initial state), shape `(B, N)`."""
+    sample, ``v_0 = 0`` (docs/model.md's initial state), shape `(B, N)`."""
     angle = np.asarray(data.angle_deg)
     return np.concatenate([np.zeros_like(angle[:, :1]), np.diff(angle, axis=1)], axis=1) / float(T_sp_s)
 

@@ -7,7 +7,7 @@ trials or samples.
 
 **Methods.**
 - ``"teacher"`` (default, the paper's): the torque of every trial is
-  predicted from its *recorded* angles with the imposed model (MODEL.md,
+  predicted from its *recorded* angles with the imposed model (docs/model.md,
   "Stability": load trials are treated like imposed ones). Stable for every
   load. Residuals ``(M_model - M_recorded)/M_scale`` with ``M_scale`` the
   largest recorded |torque|.
@@ -198,7 +198,7 @@ class FitResult:
     - `iterations`: L-BFGS steps over all phases and starts.
     - `evaluations`: loss-and-gradient evaluations (steps and line-search points).
     - `converged`: whether the last phase met its tolerance.
-    - `standard_errors`: keyed by MODEL.md field names; curves
+    - `standard_errors`: keyed by docs/model.md field names; curves
       (``"f_angle.torque_Nm"``, ``"recruitment.u"``) as lists. None where
       the data do not identify the parameter.
     - `thr_interval_deg_per_s`: ``(lo, hi)``, the gap between recorded
@@ -225,7 +225,7 @@ class FitResult:
     covariance: uncertainty.Covariance | None = None
 
     def fit_block(self) -> dict:
-        """MODEL.md's ``"fit"`` object (JSON-ready: no NaN, no inf)."""
+        """docs/model.md's ``"fit"`` object (JSON-ready: no NaN, no inf)."""
 
         def num(x):
             return float(x) if x is not None and math.isfinite(float(x)) else None

@@ -129,7 +129,7 @@ def strong_dtypes(tree):
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)) if eqx.is_array(x) else x, tree)
 
 
-_FIELD_NAME = {"f_angle": "f_angle.torque_Nm", "f_velocity": "f_velocity.factor"}  # MODEL.md's names of the knot vectors
+_FIELD_NAME = {"f_angle": "f_angle.torque_Nm", "f_velocity": "f_velocity.factor"}  # docs/model.md's names of the knot vectors
 
 
 def natural_layout(params: MuscleParams, free: Iterable[str]) -> list[tuple[str, int]]:
@@ -206,7 +206,7 @@ def unflatten(x: Array, template):
 
 
 def se_dict(layout, sd) -> dict:
-    """Standard errors `sd` (natural units, in `layout` order) keyed by MODEL.md field names."""
+    """Standard errors `sd` (natural units, in `layout` order) keyed by docs/model.md field names."""
     se, i = {}, 0
     for name, n in layout:
         seg = sd[i : i + n]

@@ -207,7 +207,7 @@ def _errors(truth: MuscleParams, z: dict, spreads: dict) -> dict:
 
 def _perturbed(truth: MuscleParams, errors: dict, passive_pivot_deg):
     # A muscle's force does not rise with shortening velocity; h2 < 0 adds
-    # negative damping and runs a light load away (MODEL.md, "Stability").
+    # negative damping and runs a light load away (docs/model.md, "Two plants, and why").
     return perturb_plant(
         truth,
         errors,
@@ -357,7 +357,7 @@ def choose_excursions(model: MuscleParams, loads: DiscreteLoad, rest_deg, config
 def _tune_per_load(model: MuscleParams, loads: DiscreteLoad):
     """PID gains of the paper's rule for every load: zeros at the model's
     slowest poles, K for 20 % (PID alone) and 10 % (the combined controller's
-    gain, MODEL.md) overshoot of the 5 deg step test."""
+    gain, docs/model.md) overshoot of the 5 deg step test."""
 
     def one(load):
         zeros = pid_zeros(model, load)

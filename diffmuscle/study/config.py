@@ -201,7 +201,7 @@ class ReferenceSpec:
 class StudyConfig:
     """A validated study config; see the module docstring for the schema.
 
-    `model_dict` is the MODEL.md parameter object of the model (the plant's
+    `model_dict` is the docs/model.md parameter object of the model (the plant's
     nominal values), `hash` identifies the config and every file it reads."""
 
     source: str
