@@ -1,5 +1,5 @@
 """The closed loop's scan: controller and plant in one `lax.scan` (docs/model.md,
-"Conventions"), and the trial or score it returns.
+"One sample, and the index conventions"), and the trial or score it returns.
 
 Within sample k the plant first produces ``phi_k`` from its inputs up to
 k-1, then the controller computes ``u_k`` from ``phi_k + noise_k``. The
