@@ -8,7 +8,7 @@ trials or samples.
 **Methods.**
 - ``"teacher"`` (default, the paper's): the torque of every trial is
   predicted from its *recorded* angles with the imposed model (docs/model.md,
-  "Stability": load trials are treated like imposed ones). Stable for every
+  "Two plants, and why": load trials are treated like imposed ones). Stable for every
   load. Residuals ``(M_model - M_recorded)/M_scale`` with ``M_scale`` the
   largest recorded |torque|.
 - ``"output_error"``: load trials are simulated freely on the continuous
