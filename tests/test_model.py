@@ -222,3 +222,44 @@ def test_closed_form_solve_equals_the_piecewise_solve(kind, h2):
     np.testing.assert_allclose(fv1, fv2, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(s1, s2)
     assert np.sum(np.asarray(v1) > 8.0) > 100 and np.sum(np.asarray(v1) < 0) > 100  # both sides exercised
+
+
+@pytest.mark.parametrize("kind", ["dynamic", "two_line"])
+def test_continuous_plant_gradient_matches_central_differences(kind):
+    """The reverse-mode gradient of a continuous-plant trial loss (what
+    `bench sim` times) against central differences of the loss, for the
+    parameters that enter the substeps: activation, velocity factor, passive
+    and f_angle."""
+    import equinox as eqx
+
+    from diffmuscle.simulate import load_trial_loss
+
+    p = make_params(kind)
+    load = SecondOrderLoad.from_natural(400.0, 1.0, 3.0, 85.0)
+    u = np.where((K >= 10) & (K < 70), 0.8, 0.0)
+    angle, torque = np.full(N, 95.0), np.full(N, 0.1)
+    plant = ContinuousPlant(10)
+
+    def loss(q):
+        return load_trial_loss(q, load, u, angle, torque, plant)
+
+    grad = jax.jit(jax.grad(loss))(p)
+    getters = [
+        lambda q: q.a,
+        lambda q: q.f_velocity.h1,
+        lambda q: q.f_velocity.h2_s_per_deg,
+        lambda q: q.passive.M_p0_Nm,
+        lambda q: q.passive.C_p_deg_per_Nm,
+        lambda q: q.f_angle.torque_Nm[2],
+        (lambda q: q.f_velocity.tau_s) if kind == "dynamic" else (lambda q: q.f_velocity.h3_s_per_deg),
+    ]
+    loss_jit = jax.jit(loss)
+    for get in getters:
+        x0 = float(get(p))
+        step = 1e-6 * abs(x0)
+        if get is getters[5]:
+            shifted = lambda d: eqx.tree_at(lambda q: q.f_angle.torque_Nm, p, p.f_angle.torque_Nm.at[2].add(d))  # noqa: E731
+        else:
+            shifted = lambda d, get=get, x0=x0: eqx.tree_at(get, p, x0 + d)  # noqa: E731
+        fd = (float(loss_jit(shifted(step))) - float(loss_jit(shifted(-step)))) / (2 * step)
+        assert abs(float(get(grad)) - fd) <= 1e-6 * abs(fd), (float(get(grad)), fd)

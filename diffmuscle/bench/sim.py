@@ -1,10 +1,14 @@
 """`diffmuscle bench sim`: the load-protocol simulation by diffmuscle and by a
 vectorised NumPy loop over time, in the same process, on the same per-trial
 parameters; ns per trial-step, their ratio, compile time and the cost of
-``jax.grad`` of the trial loss relative to the forward pass."""
+``jax.grad`` of the trial loss relative to the forward pass, each checked
+against the speed goals (`GOALS`) at the batch sizes a goal names. The load
+average before and after is reported: on a shared machine the absolute
+times move with it, the ratios much less."""
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -18,6 +22,25 @@ from ..load import SecondOrderLoad, discretise
 from ..plant import ContinuousPlant, DiscretePlant
 from ..simulate import load_trial_loss
 from . import numpy_model
+
+# (plant, figure, batch sizes it applies to, largest value that meets it)
+GOALS = (
+    ("continuous", "grad_over_forward", (1000, 100000), 4.0),
+    ("discrete", "diffmuscle_ns_per_trial_step", (100000,), 2.0),
+)
+
+
+def goal_verdicts(results: list[dict]) -> list[dict]:
+    """Each `GOALS` entry checked on the rows of `results` (as `run` makes
+    them) of its plant and batch sizes that carry its figure."""
+    verdicts = []
+    for plant, figure, batches, target in GOALS:
+        for row in results:
+            if row["plant"] == plant and row["batch"] in batches and figure in row:
+                value = row[figure]
+                met = value <= target
+                verdicts.append(dict(plant=plant, batch=row["batch"], figure=figure, value=value, target=target, met=met))
+    return verdicts
 
 
 def add_arguments(p) -> None:
@@ -140,6 +163,7 @@ def run(args) -> dict:
     from ..study import use_cpu_devices
 
     n_dev = use_cpu_devices(args.cpu_devices)
+    load_before = os.getloadavg()
     N = args.steps
     batches = [int(b) for b in args.batches.split(",")]
     results = []
@@ -249,4 +273,21 @@ def run(args) -> dict:
                 + f", max rel diff {agree:.1e}",
                 file=sys.stderr,
             )
-    return {"bench": "sim", "dtype": str(jnp.asarray(1.0).dtype), "devices": n_dev, "results": results}
+    goals = goal_verdicts(results)
+    for g in goals:
+        print(
+            f"goal {g['plant']} B={g['batch']}: {g['figure']} {g['value']:.2f} <= {g['target']:g}: "
+            + ("met" if g["met"] else "not met"),
+            file=sys.stderr,
+        )
+    load_after = os.getloadavg()
+    print(f"load average (1, 5, 15 min) before {load_before}, after {load_after}", file=sys.stderr)
+    return {
+        "bench": "sim",
+        "dtype": str(jnp.asarray(1.0).dtype),
+        "devices": n_dev,
+        "load_average_before": list(load_before),
+        "load_average_after": list(load_after),
+        "results": results,
+        "goals": goals,
+    }
