@@ -19,13 +19,12 @@ from __future__ import annotations
 import csv
 import io as _io
 import math
-import time
 from pathlib import Path
 
 from ..io import atomic_dir, dumps_json, params_to_dict, write_params
 from ..stats import ALPHA
 from .config import CONTROLLERS, PAPER_TABLE_II
-from .pipeline import ReproduceResult, phi_nom_for_rest
+from .pipeline import ReproduceResult, Stages, phi_nom_for_rest
 
 __all__ = ["CSV_COLUMNS", "FIGURE_NUMBERS", "format_table", "results_json", "results_csv", "make_figures", "write_outputs"]
 
@@ -202,7 +201,6 @@ def write_outputs(result, out: str | Path, figures: bool = True, progress=None) 
     `diffmuscle.outputs.claim_output`. **Returns:** the folder."""
     from .. import plots  # matplotlib: only when figures are made
 
-    say = progress or (lambda msg: None)
     out = Path(out)
     with atomic_dir(out, command="reproduce") as tmp:
         (tmp / "results.json").write_text(dumps_json(results_json(result)) + "\n")
@@ -216,9 +214,11 @@ def write_outputs(result, out: str | Path, figures: bool = True, progress=None) 
             tmp / "fit_two_line.json", result.identification.two_line.params, fit=result.identification.two_line.fit_block()
         )
         if figures:
-            t = time.perf_counter()
-            for name, fig in make_figures(result).items():
-                fig.savefig(tmp / f"{name}.png", dpi=100)
-                plots.close(fig)
-            say(f"figures: {time.perf_counter() - t:.1f} s")
+
+            def save_figures():
+                for name, fig in make_figures(result).items():
+                    fig.savefig(tmp / f"{name}.png", dpi=100)
+                    plots.close(fig)
+
+            Stages(progress).run("figures", save_figures)
     return out
