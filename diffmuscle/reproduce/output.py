@@ -19,13 +19,12 @@ from __future__ import annotations
 import csv
 import io as _io
 import math
-import time
 from pathlib import Path
 
 from ..io import atomic_dir, dumps_json, params_to_dict, write_params
 from ..stats import ALPHA
 from .config import CONTROLLERS, PAPER_TABLE_II
-from .pipeline import ReproduceResult, phi_nom_for_rest
+from .pipeline import ReproduceResult, Stages, phi_nom_for_rest
 
 __all__ = ["CSV_COLUMNS", "FIGURE_NUMBERS", "format_table", "results_json", "results_csv", "make_figures", "write_outputs"]
 
@@ -204,7 +203,6 @@ def write_outputs(result, out: str | Path, figures: bool = True, progress=None, 
     `diffmuscle.outputs.claim_output`. **Returns:** the folder."""
     from .. import plots  # matplotlib: only when figures are made
 
-    say = progress or (lambda msg: None)
     out = Path(out)
     with atomic_dir(out, command="reproduce") as tmp:
         (tmp / "results.json").write_text(dumps_json(results_json(result)) + "\n")
@@ -218,7 +216,5 @@ def write_outputs(result, out: str | Path, figures: bool = True, progress=None, 
             tmp / "fit_two_line.json", result.identification.two_line.params, fit=result.identification.two_line.fit_block()
         )
         if figures:
-            t = time.perf_counter()
-            plots.save_figures(make_figures(result), tmp, formats, dpi=100)
-            say(f"figures: {time.perf_counter() - t:.1f} s")
+            Stages(progress).run("figures", lambda: plots.save_figures(make_figures(result), tmp, formats, dpi=100))
     return out
