@@ -229,3 +229,15 @@ def test_new_values_compile_nothing_new(monkeypatch):
     assert Ks[:2] == [0.02, 0.03] and Ks[2] < Ks[3]  # the values did change: more overshoot, more gain
     # one build with a fixed K, one with the tuning rule (None is structure); one chunk for all
     assert counts == {"build": 2, "chunk": 1}
+
+
+@pytest.mark.slow
+def test_bench_study_reports_peak_rss(capsys):
+    """`bench study` runs the study in a child process and reports its peak RSS."""
+    from diffmuscle.cli import main
+
+    argv = ["bench", "study", "--n-trials", "400", "--numpy-trials", "40", "--chunk-size", "50", "--float64", "--json"]
+    assert main(argv) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["trials"] == 400 and 50 < figures["rss_after_warmup_mb"] <= figures["peak_rss_mb"] < 4096
+    assert figures["max_abs_rms_diff_deg"] < 1e-6  # float64: the study and the NumPy closed loop agree

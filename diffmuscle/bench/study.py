@@ -288,7 +288,14 @@ def run(args) -> dict:
     """The benchmark in a fresh Python process (`_bench`), so that the peak
     RSS it reports is the study's own; returns its figures."""
     spec = {k: getattr(args, k) for k in ("plant", "n_sub", "n_trials", "numpy_trials", "max_memory_mb", "chunk_size")}
-    spec.update(float32=not args.float64, cpu_devices=args.cpu_devices)
+    import jax
+
+    # the child compiles with the persistent cache where this command does (not with --no-cache)
+    spec.update(
+        float32=not args.float64,
+        cpu_devices=args.cpu_devices,
+        cache=bool(jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir),
+    )
     with tempfile.TemporaryDirectory(prefix="diffmuscle-bench-study-") as tmp:
         (Path(tmp) / "spec.json").write_text(json.dumps(spec))
         subprocess.run([sys.executable, "-m", "diffmuscle.bench.study", tmp], check=True)
@@ -317,6 +324,10 @@ def _bench(folder: str) -> None:
 
     folder = Path(folder)
     spec = json.loads((folder / "spec.json").read_text())
+    if spec["cache"]:
+        from ..cli import enable_compilation_cache
+
+        enable_compilation_cache()
     use_cpu_devices(spec["cpu_devices"])
     float32 = spec["float32"]
     jax.config.update("jax_enable_x64", not float32)
