@@ -111,3 +111,24 @@ def test_killed_process_and_rerun_resumes(tmp_path):
     ref = single(d)
     with np.load(out / "results.npz") as z:
         np.testing.assert_allclose(z["rms_deg"], ref["rms_deg"], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "flags, needle",
+    [
+        (["--coordinator", "127.0.0.1:1"], "need --distributed"),
+        (["--distributed", "--coordinator", "127.0.0.1:1"], "together, or none of them"),
+        (
+            ["--distributed", "--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"],
+            "--process-id must be in",
+        ),
+        (["--distributed", "--coordinator", "h:1", "--num-processes", "0", "--process-id", "0"], "--num-processes must be >= 1"),
+    ],
+)
+def test_distributed_flags_are_checked_first(tmp_path, capsys, flags, needle):
+    from diffmuscle.cli import main
+
+    (tmp_path / "c.json").write_text(json.dumps(CONFIG))
+    assert main(["study", str(tmp_path / "c.json"), "--out", str(tmp_path / "o"), *flags]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "o").exists()

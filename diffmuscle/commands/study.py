@@ -5,11 +5,13 @@ new or an earlier output of this command (its manifest
 ``.diffmuscle-output.json`` names ``study``; see `diffmuscle.outputs`):
 the manifest first, then ``chunks/`` and
 ``study_state.json`` (the checkpoint, after every chunk), then
-``results.npz`` and ``results.csv`` (one row per trial: every factor,
-status ``ok``/``diverged``, rms_deg, the saturation counts and K; empty
-cells where a value is missing or does not apply), ``summary.json`` (per
-controller n, n_diverged, mean, sd, median rms), ``config.json`` and
-``plots/*.png``. Rerunning the same command resumes; a changed config is
+``results.npz`` and, up to ``CSV_MAX_ROWS`` trials, ``results.csv`` (one
+row per trial: every factor, status ``ok``/``diverged``, rms_deg, the
+saturation counts and K; empty cells where a value is missing or does not
+apply), ``summary.json`` (per controller n, n_diverged, mean, sd, median
+rms), ``config.json`` and ``plots/*.png``, all streamed from the chunks.
+With ``--distributed`` the same command runs in every process and process
+0 alone writes. Rerunning the same command resumes; a changed config is
 refused unless ``--restart``, which deletes only the study's own files. One
 run at a time per folder: ``study.lock`` (a second run exits 2).
 """
