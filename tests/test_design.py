@@ -82,6 +82,24 @@ def test_information_matches_finite_differences(truth):
     assert info[1][6, 6] * s[6] ** 2 < 1e-20 and info[1][1, 1] == 0.0
 
 
+def test_information_does_not_retrace_for_new_values(truth, monkeypatch):
+    trials = [protocols.isometric_train(truth, 120.0, 100.0, duration_s=1.0), protocols.isokinetic_ramp(truth, 30.0)]
+    calls = []
+    real = design.residuals
+
+    def counted(*args, **kwargs):
+        calls.append(1)  # runs only while `_information` is traced
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(design, "residuals", counted)
+    first = design.trial_information(truth, trials, ("a", "h1", "f_angle"), 0.002)
+    traced = len(calls)
+    other = eqx.tree_at(lambda p: (p.a, p.f_velocity.h1), truth, (jnp.asarray(0.3), jnp.asarray(0.75)))
+    second = design.trial_information(other, trials, ("a", "h1", "f_angle"), 0.003)
+    assert traced >= 1 and len(calls) == traced
+    assert not np.allclose(first, second)
+
+
 def test_criterion_closed_form():
     d = np.array([4.0, 9.0, 25.0])
     s = np.array([0.5, 2.0, 1.0])
