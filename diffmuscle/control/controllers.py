@@ -79,6 +79,12 @@ class Compensator(AbstractController):
         return carry, jnp.clip(c_k, 0.0, 1.0), c_k
 
 
+def _feedback_init(dtype):
+    """The feedback law's carry at the start: ``w_{-1} = e_{-1} = e_{-2} = 0``."""
+    z = jnp.zeros((), dtype)
+    return (z, z, z)
+
+
 def _feedback_step(gains: PIDGains, carry, c_k, r_e_k, phi_k):
     """The feedback law's sample: ``(carry, u_k, raw_k)`` (module docstring)."""
     w1, e1, e2 = carry
@@ -96,8 +102,7 @@ class AbstractFeedback(AbstractController):
     in the subclasses' constructors)."""
 
     def init(self, dtype):
-        z = jnp.zeros((), dtype)
-        return (z, z, z)
+        return _feedback_init(dtype)
 
     def step(self, carry, c_k, r_e_k, phi_k):
         return _feedback_step(self.gains, carry, c_k, r_e_k, phi_k)
@@ -156,8 +161,7 @@ class Scheduled(AbstractController):
         return self.c, self.r_e
 
     def init(self, dtype):
-        z = jnp.zeros((), dtype)
-        return (z, z, z)
+        return _feedback_init(dtype)
 
     def step(self, carry, c_k, r_e_k, phi_k):
         carry, u, raw = _feedback_step(self.gains, carry, c_k, r_e_k, phi_k)
