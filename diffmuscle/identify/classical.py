@@ -43,8 +43,8 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
+from ..errors import InputError
 from ..experiment import Experiment, Trial
-from ..io import InputError
 from ..params import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
 
 __all__ = [

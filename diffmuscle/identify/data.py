@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ..errors import InputError
 from ..experiment import Experiment
-from ..io import InputError
 from ..load import SecondOrderLoad
 
 MIN_SAMPLES = 3  # a trial needs two velocities (4) and a torque to say anything

@@ -84,8 +84,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .._dtypes import strong
+from ..errors import InputError
 from ..experiment import Experiment
-from ..io import InputError
 from ..params import MuscleParams
 from . import uncertainty
 from .classical import classical_fit
@@ -127,7 +128,6 @@ from .parameterisation import (
     natural_vector,
     se_dict,
     set_natural,
-    strong_dtypes,
     to_raw_jit,
     velocity_knots_from_data,
 )
@@ -623,7 +623,7 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
     measured = [_measured_trials(ex, d) for ex, d in zip(experiments, datas, strict=True)]
     given = [_recorded_noise(ex, angle_noise_deg) for ex in experiments]
     sigma = [_angle_noise(ex, d, m, g) for ex, d, m, g in zip(experiments, datas, measured, given, strict=True)]
-    raws = [strong_dtypes(to_raw_jit(init)) for init in inits]
+    raws = [strong(to_raw_jit(init)) for init in inits]
     spec = filter_spec(raws[0], free_set - {"thr_deg_per_s"})
     templates, fixeds = zip(*(eqx.partition(r, spec) for r in raws), strict=True)
     template, fixed, data = _stack(templates), _stack(fixeds), _stack(datas)

@@ -12,8 +12,9 @@ import jax.numpy as jnp
 import optax
 import optax.tree_utils as otu
 
+from .._dtypes import strong
 from .objective import loss
-from .parameterisation import from_raw, strong_dtypes
+from .parameterisation import from_raw
 
 _ANNEAL_GTOL = 1e-7
 _ANNEAL_MAX_ITER = 200
@@ -63,9 +64,9 @@ def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, f
 
 
 def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk, memory_size, progress, phase):
-    free, fixed = eqx.partition(strong_dtypes(raw), spec)
+    free, fixed = eqx.partition(strong(raw), spec)
     opt = _lbfgs(memory_size)
-    state = strong_dtypes(opt.init(free))
+    state = strong(opt.init(free))
     total, last_good, f, g, stalled = 0, free, math.inf, math.inf, False
     temp = jnp.asarray(temp, jnp.float64)
     gtol_a, ftol_a = jnp.asarray(gtol, jnp.float64), jnp.asarray(ftol, jnp.float64)
@@ -74,7 +75,7 @@ def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk,
         free_new, state, k, f_j, g_j, st_j, n_j = _lbfgs_run(
             free, state, fixed, data, load_data, temp, jnp.asarray(steps, jnp.int64), gtol_a, ftol_a, opt
         )
-        free_new, state = strong_dtypes(free_new), strong_dtypes(state)
+        free_new, state = strong(free_new), strong(state)
         total += int(k)
         progress.evaluations += int(n_j)
         f, g, stalled = float(f_j), float(g_j), bool(st_j)

@@ -123,12 +123,6 @@ def as_float64(params: MuscleParams) -> MuscleParams:
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), params)
 
 
-def strong_dtypes(tree):
-    """Every array leaf with a fixed (not weak) dtype: a weak-typed leaf is a
-    different signature for `filter_jit`, i.e. a recompilation."""
-    return jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)) if eqx.is_array(x) else x, tree)
-
-
 _FIELD_NAME = {"f_angle": "f_angle.torque_Nm", "f_velocity": "f_velocity.factor"}  # docs/model.md's names of the knot vectors
 
 
