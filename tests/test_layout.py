@@ -20,10 +20,9 @@ def _run(code: str) -> str:
 
 
 def test_numerics_do_not_import_io_or_the_applications():
-    code = (
-        f"import sys\nfor m in {NUMERICS!r}: __import__(m)\nprint(sorted(m for m in sys.modules if m.startswith('diffmuscle')))"
-    )
-    loaded = eval(_run(code))  # noqa: S307 - our own subprocess's repr of a list of names
+    code = f"import sys, json\nfor m in {NUMERICS!r}: __import__(m)\n"
+    code += "print(json.dumps(sorted(m for m in sys.modules if m.startswith('diffmuscle'))))"
+    loaded = json.loads(_run(code))
     assert not [m for m in loaded if m.startswith(EDGES)], loaded
 
 
