@@ -24,11 +24,21 @@ def _session_compilation_cache(tmp_path_factory):
     """``DIFFMUSCLE_CACHE_DIR`` for the whole session: `diffmuscle` processes
     started by tests (and `main` called in-process) share one temporary cache
     folder, so they neither write into ``~/.cache`` nor read what a user's
-    earlier runs left there. A test may point it elsewhere (monkeypatch)."""
+    earlier runs left there; JAX's own cache folder for library calls is
+    another temporary one. A test may point them elsewhere (monkeypatch)."""
+    library_cache = tmp_path_factory.mktemp("jax-library-cache")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("DIFFMUSCLE_CACHE_DIR", str(tmp_path_factory.mktemp("jax-compilation-cache")))
-        mp.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
-        yield
+        # Library code (this process, the notebooks' kernels, subprocesses) shares one
+        # session cache too: a program compiled by one test is read back by the next
+        # that builds it (notebooks fit the same experiments as the fit tests).
+        mp.setenv("JAX_COMPILATION_CACHE_DIR", str(library_cache))
+        previous = jax.config.jax_compilation_cache_dir
+        jax.config.update("jax_compilation_cache_dir", str(library_cache))
+        try:
+            yield
+        finally:
+            jax.config.update("jax_compilation_cache_dir", previous)
 
 
 @pytest.fixture(scope="module")
