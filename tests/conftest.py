@@ -18,6 +18,15 @@ from helpers import make_params  # noqa: E402
 
 from diffmuscle.protocols import identification_experiment  # noqa: E402
 
+_CACHE_MIN_COMPILE_S = 0.3  # programs compiling at least this long are shared through the session cache
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The notebooks last: their kernels then read back from the session's
+    compilation cache the programs the tests before them compiled (notebook
+    03 runs the same quick reproduce as `test_reproduce`)."""
+    items.sort(key=lambda item: item.path.name == "test_notebooks.py")
+
 
 @pytest.fixture(scope="session", autouse=True)
 def _session_compilation_cache(tmp_path_factory):
@@ -33,12 +42,15 @@ def _session_compilation_cache(tmp_path_factory):
         # session cache too: a program compiled by one test is read back by the next
         # that builds it (notebooks fit the same experiments as the fit tests).
         mp.setenv("JAX_COMPILATION_CACHE_DIR", str(library_cache))
-        previous = jax.config.jax_compilation_cache_dir
+        mp.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", str(_CACHE_MIN_COMPILE_S))
+        previous = jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs
         jax.config.update("jax_compilation_cache_dir", str(library_cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", _CACHE_MIN_COMPILE_S)
         try:
             yield
         finally:
-            jax.config.update("jax_compilation_cache_dir", previous)
+            jax.config.update("jax_compilation_cache_dir", previous[0])
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", previous[1])
 
 
 @pytest.fixture(scope="module")

@@ -268,8 +268,9 @@ def test_piecewise_velocity_factor_is_fitted_through_its_own_interface(truth):
 
 def test_cli_fits_several_folders_into_one_output_folder(experiment, truth, tmp_path, capsys):
     """`fit D1 D2 --out F`: one result per folder, named after it, in a folder
-    marked as fit's output, each as the fit of that folder alone; folders of
-    one name are refused before anything runs."""
+    marked as fit's output, each recovering the truth (the batch against
+    fits one by one: `test_fit_many_is_the_fits_one_by_one`); folders of one
+    name are refused before anything runs."""
     exp = _short(experiment, 16)
     dirs = [tmp_path / "left" / "cat1", tmp_path / "right" / "cat2"]
     for d in dirs:
