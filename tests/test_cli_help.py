@@ -55,6 +55,17 @@ def test_help_points_to_the_model_document():
     assert text.count("docs/model.md") >= 4  # parameter files (simulate, synth, control), experiment, study config
 
 
+def test_fit_free_help_names_every_free_parameter():
+    """The help is written out (it may not import JAX to ask the fit); it must
+    keep up with `identify.fit.FREE_NAMES` and its velocity kinds."""
+    from diffmuscle.identify.fit import APPLIES, FREE_NAMES
+
+    fit_parser = dict(_parsers())[("fit",)]
+    actions = {a.dest: a for a in fit_parser._actions}
+    assert all(name in actions["free"].help for name in FREE_NAMES), actions["free"].help
+    assert set(actions["velocity"].choices) == set(APPLIES)
+
+
 @pytest.fixture(scope="module")
 def experiment_dir(exp, tmp_path_factory):
     folder = tmp_path_factory.mktemp("quiet") / "exp"

@@ -57,8 +57,9 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--free",
-        help="comma-separated free parameters (default all): a,tau_s,h1,h2_s_per_deg,h3_s_per_deg,"
-        "thr_deg_per_s,M_p0_Nm,C_p_deg_per_Nm,f_angle,recruitment",
+        help="comma-separated free parameters (default all that apply to --velocity): a,tau_s,h1,h2_s_per_deg,"
+        "h3_s_per_deg,thr_deg_per_s,M_p0_Nm,C_p_deg_per_Nm,f_angle,recruitment, and f_velocity (a piecewise "
+        "factor's knot values)",
     )
     p.add_argument(
         "--objective",
