@@ -486,6 +486,8 @@ def fit_many(
     if batched:
         prepared = [_prepare(ex, init, velocity, free, method, drop_nan) for ex, init in zip(experiments, inits, strict=True)]
         batched = all("thr_deg_per_s" in p[2] for p in prepared)
+        if not batched:
+            inits = [p[3] for p in prepared]  # the starts already made: no second classical fit
     if not batched:
         return [
             fit(ex, init, n_starts=n_starts, seed=seed, quiet=quiet, **kw, **options)
