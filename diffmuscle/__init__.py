@@ -19,6 +19,7 @@ __version__ = "0.1.0"
 # public name -> the submodule that defines it
 _EXPORTS = {
     "DiscreteLoad": "load",
+    "NaturalLoad": "load",
     "SecondOrderLoad": "load",
     "discretise": "load",
     "impulse_invariant": "load",
@@ -54,6 +55,7 @@ def __dir__():
 
 if TYPE_CHECKING:
     from .load import DiscreteLoad as DiscreteLoad
+    from .load import NaturalLoad as NaturalLoad
     from .load import SecondOrderLoad as SecondOrderLoad
     from .load import discretise as discretise
     from .load import impulse_invariant as impulse_invariant

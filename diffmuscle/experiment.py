@@ -1,7 +1,9 @@
 """Experiments and trials as data (docs/model.md, "Files"), and their simulation.
 
-A `Trial` holds one recording as NumPy arrays plus its JSON description
-(protocol, load, plant); an `Experiment` is a stimulus period and a list of
+A `Trial` holds one recording as NumPy arrays, its protocol, and its load
+and plant as the core's objects (`diffmuscle.load`, `diffmuscle.plant`),
+converted from and to the file's JSON objects by `load_from_spec` /
+`load_to_spec` and `plant_from_spec` / `plant_to_spec`; an `Experiment` is a stimulus period and a list of
 trials. Reading and writing them is `diffmuscle.io`; this module has no I/O.
 """
 
@@ -15,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .load import AnyLoad, DiscreteLoad, SecondOrderLoad
+from .load import AnyLoad, DiscreteLoad, NaturalLoad, SecondOrderLoad
 from .params import MuscleParams
 from .plant import AbstractPlant, ContinuousPlant, DiscretePlant
 from .simulate import simulate_imposed, simulate_load
@@ -25,7 +27,10 @@ __all__ = [
     "Trial",
     "Experiment",
     "load_from_spec",
+    "load_to_spec",
     "plant_from_spec",
+    "plant_to_spec",
+    "trial_plant",
     "simulate_trial",
     "simulate_experiment",
     "non_finite_samples",
@@ -35,20 +40,63 @@ PROTOCOLS = ("isometric", "imposed", "load")
 
 
 def load_from_spec(spec: dict[str, Any]) -> AnyLoad:
-    """Build a load Module from a (validated) experiment.json load object."""
+    """The load of a (validated) experiment.json load object (docs/model.md,
+    "Files"): a [`NaturalLoad`][] for (C, zeta, f_n, phi_nom), a
+    [`SecondOrderLoad`][] for (I, B, C, phi_nom), a [`DiscreteLoad`][] for
+    (l1, l2, l3, phi_nom). The inverse of [`load_to_spec`][]."""
     transform = spec.get("transform", "impulse")
     if "l1" in spec:
         return DiscreteLoad(spec["l1"], spec["l2"], spec["l3"], spec["phi_nom_deg"])
     if "zeta" in spec:
-        return SecondOrderLoad.from_natural(spec["C_deg_per_Nm"], spec["zeta"], spec["f_n_hz"], spec["phi_nom_deg"], transform)
+        return NaturalLoad(spec["C_deg_per_Nm"], spec["zeta"], spec["f_n_hz"], spec["phi_nom_deg"], transform)
     return SecondOrderLoad(spec["I_Nm_s2_per_deg"], spec["B_Nm_s_per_deg"], spec["C_deg_per_Nm"], spec["phi_nom_deg"], transform)
 
 
-def plant_from_spec(spec: dict[str, Any] | None) -> AbstractPlant:
-    """Build a plant from a trial's ``plant`` object (None: the discrete model)."""
-    if spec is None or spec.get("kind", "discrete") == "discrete":
+# The fields each load is written with, in the order docs/model.md gives them.
+_LOAD_FIELDS = {
+    NaturalLoad: ("C_deg_per_Nm", "zeta", "f_n_hz", "phi_nom_deg"),
+    SecondOrderLoad: ("I_Nm_s2_per_deg", "B_Nm_s_per_deg", "C_deg_per_Nm", "phi_nom_deg"),
+    DiscreteLoad: ("l1", "l2", "l3", "phi_nom_deg"),
+}
+
+
+def load_to_spec(load: AnyLoad) -> dict[str, Any]:
+    """The experiment.json object of a load (one load, scalar fields): its
+    own form's fields as floats, and ``"transform"`` where it is not the
+    default ``"impulse"``. The inverse of [`load_from_spec`][]."""
+    fields = _LOAD_FIELDS.get(type(load))
+    if fields is None:
+        raise TypeError(f"expected a NaturalLoad, SecondOrderLoad or DiscreteLoad, got {type(load).__name__}")
+    spec = {k: float(getattr(load, k)) for k in fields}
+    if not isinstance(load, DiscreteLoad) and load.transform != "impulse":
+        spec["transform"] = load.transform
+    return spec
+
+
+def plant_from_spec(spec: dict[str, Any] | None) -> AbstractPlant | None:
+    """The plant of a (validated) trial ``plant`` object; None stays None
+    (no plant given: the trial runs on the discrete model). The inverse of
+    [`plant_to_spec`][]."""
+    if spec is None:
+        return None
+    if spec["kind"] == "discrete":
         return DiscretePlant()
-    return ContinuousPlant(int(spec.get("n_sub", 10)))
+    return ContinuousPlant(int(spec.get("n_sub", ContinuousPlant.n_sub)))
+
+
+def plant_to_spec(plant: AbstractPlant) -> dict[str, Any]:
+    """The experiment.json object of a plant: ``{"kind": "discrete"}`` or
+    ``{"kind": "continuous", "n_sub": n}``."""
+    if isinstance(plant, ContinuousPlant):
+        return {"kind": plant.kind, "n_sub": plant.n_sub}
+    if isinstance(plant, DiscretePlant):
+        return {"kind": plant.kind}
+    raise TypeError(f"expected a DiscretePlant or ContinuousPlant, got {type(plant).__name__}")
+
+
+def trial_plant(trial: Trial) -> AbstractPlant:
+    """The plant a trial runs on: its own, else the discrete model."""
+    return DiscretePlant() if trial.plant is None else trial.plant
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,8 +108,11 @@ class Trial:
       (the CSV's name in its experiment folder).
     - `t_s`, `angle_deg`, `torque_Nm`: arrays of shape `(N,)`.
     - `pulse_width_us` or `u`: the stimulation, shape `(N,)`; exactly one is set.
-    - `load`: the experiment.json load object (load trials), else None.
-    - `plant`: the experiment.json plant object, or None (the discrete model).
+    - `load`: the load (load trials: a [`NaturalLoad`][],
+      [`SecondOrderLoad`][] or [`DiscreteLoad`][]), else None.
+    - `plant`: the plant it was recorded or simulated on (a
+      [`DiscretePlant`][] or [`ContinuousPlant`][]), or None: none given, the
+      discrete model ([`trial_plant`][]).
     """
 
     name: str
@@ -72,8 +123,8 @@ class Trial:
     torque_Nm: np.ndarray
     pulse_width_us: np.ndarray | None = None
     u: np.ndarray | None = None
-    load: dict[str, Any] | None = None
-    plant: dict[str, Any] | None = None
+    load: AnyLoad | None = None
+    plant: AbstractPlant | None = None
 
     def __post_init__(self):
         if (self.pulse_width_us is None) == (self.u is None):
@@ -82,6 +133,10 @@ class Trial:
             raise ValueError(f"trial {self.name!r}: protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
         if self.protocol == "load" and self.load is None:
             raise ValueError(f"trial {self.name!r}: a load trial needs a load")
+        if self.load is not None and not isinstance(self.load, AnyLoad):
+            raise TypeError(f"trial {self.name!r}: load must be a load object (load_from_spec reads a JSON one)")
+        if self.plant is not None and not isinstance(self.plant, AbstractPlant):
+            raise TypeError(f"trial {self.name!r}: plant must be a plant object (plant_from_spec reads a JSON one)")
 
     @property
     def n_samples(self) -> int:
@@ -92,11 +147,6 @@ class Trial:
         if self.u is not None:
             return jnp.asarray(self.u)
         return _recruit(params.recruitment, jnp.asarray(self.pulse_width_us))
-
-    def load_model(self) -> AnyLoad:
-        if self.load is None:
-            raise ValueError(f"trial {self.name!r} ({self.protocol}) has no load")
-        return load_from_spec(self.load)
 
     def replace(self, **changes) -> Trial:
         return dataclasses.replace(self, **changes)
@@ -168,10 +218,10 @@ def simulate_trial(params: MuscleParams, trial: Trial, plant: AbstractPlant | No
     if trial.protocol != "load":
         return _simulate_imposed_trial(params, trial)
     u = trial.recruitment(params)
-    chosen = plant if plant is not None else plant_from_spec(trial.plant)
+    chosen = plant if plant is not None else trial_plant(trial)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        out = simulate_load(params, trial.load_model(), u, chosen)
+        out = simulate_load(params, trial.load, u, chosen)
     for w in caught:
         warnings.warn(f"trial {trial.name!r}: {w.message}", w.category, stacklevel=2)
     angle = np.asarray(out.angle_deg, dtype=float)

@@ -47,9 +47,11 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError
-from .experiment import PROTOCOLS, Experiment, Trial
+from .experiment import PROTOCOLS, Experiment, Trial, load_from_spec, load_to_spec, plant_from_spec, plant_to_spec
+from .load import DiscreteLoad
 from .outputs import TrialFiles, atomic_dir, atomic_file, check_inside, check_trial_files
 from .params import Dynamic, FAngle, MuscleParams, Passive, PiecewiseVelocity, Recruitment, TwoLine
+from .plant import ContinuousPlant
 
 __all__ = [
     "InputError",
@@ -478,9 +480,13 @@ def validate_load(spec: Any, w: _Where, field: str) -> dict:
 
 
 def validate_plant(spec: Any, w: _Where, field: str) -> dict:
+    """Check a plant object: ``{"kind": "discrete"}`` or ``{"kind":
+    "continuous"}`` with an optional ``n_sub``."""
     w.obj(spec, field, {"kind"}, {"n_sub"})
     if spec["kind"] not in ("discrete", "continuous"):
         raise w.err(f"{field}.kind", f"must be discrete or continuous, got {_short(spec['kind'])}")
+    if spec["kind"] == "discrete" and "n_sub" in spec:
+        raise w.err(f"{field}.n_sub", "only the continuous plant takes substeps")
     n_sub = spec.get("n_sub", 1)
     if not isinstance(n_sub, int) or isinstance(n_sub, bool) or not 1 <= n_sub <= MAX_N_SUB:
         raise w.err(f"{field}.n_sub", f"must be an integer from 1 to {MAX_N_SUB}, got {_short(n_sub)}")
@@ -603,7 +609,8 @@ def _trial_entry(td: Any, i: int, w: _Where, names: set, files: TrialFiles, opti
     take the fields `optional` too): its name (unique in `names`), protocol,
     file (a plain name, unique in `files`), load and plant.
 
-    **Returns:** ``(name, field, load, plant)``: `field` names the entry in messages.
+    **Returns:** ``(name, field, load, plant)``: `field` names the entry in
+    messages; `load` and `plant` are the core's objects (or None).
     """
     name = td.get("name", f"#{i}") if isinstance(td, dict) else f"#{i}"
     if not isinstance(name, str) or not name.strip() or len(name) > _MAX_NAME or not name.isprintable():
@@ -625,9 +632,9 @@ def _trial_entry(td: Any, i: int, w: _Where, names: set, files: TrialFiles, opti
         raise w.err(field, "a load trial needs a load")
     if td["protocol"] != "load" and "load" in td:
         raise w.err(f"{field}.load", f"only load trials take a load ({td['protocol']} trial)")
-    load = validate_load(td["load"], w, f"{field}.load") if "load" in td else None
-    plant = validate_plant(td["plant"], w, f"{field}.plant") if "plant" in td else None
-    if plant is not None and plant["kind"] == "continuous" and load is not None and "l1" in load:
+    load = load_from_spec(validate_load(td["load"], w, f"{field}.load")) if "load" in td else None
+    plant = plant_from_spec(validate_plant(td["plant"], w, f"{field}.plant")) if "plant" in td else None
+    if isinstance(plant, ContinuousPlant) and isinstance(load, DiscreteLoad):
         raise w.err(f"{field}.plant", "a direct l1, l2, l3 load cannot drive the continuous plant")
     return name, field, load, plant
 
@@ -686,9 +693,9 @@ def write_experiment(
     for t in experiment.trials:
         td = {"name": t.name, "protocol": t.protocol, "file": t.file}
         if t.load is not None:
-            td["load"] = t.load
+            td["load"] = load_to_spec(t.load)
         if t.plant is not None:
-            td["plant"] = t.plant
+            td["plant"] = plant_to_spec(t.plant)
         meta["trials"].append(td)
     with atomic_dir(folder, overwrite=overwrite, command=command) as tmp:
         (tmp / "experiment.json").write_text(dumps_json(meta) + "\n")

@@ -6,62 +6,51 @@ N*m*s^2/deg, B in N*m*s/deg, C in deg/(N*m), angles in deg.
 Discrete: ``phi_k = l1*phi_{k-1} + l2*phi_{k-2} + l3*M_{k-1} + (1-l1-l2)*phi_nom``.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations` here: equinox reads the
+# `AbstractVar` annotations of `AbstractSecondOrderLoad` as objects, not strings.
 from typing import Literal
 
 import equinox as eqx
 import jax.numpy as jnp
+from equinox import AbstractVar
 from jax import Array
 
-__all__ = ["SecondOrderLoad", "DiscreteLoad", "AnyLoad", "discretise", "impulse_invariant"]
+__all__ = [
+    "AbstractSecondOrderLoad",
+    "SecondOrderLoad",
+    "NaturalLoad",
+    "DiscreteLoad",
+    "AnyLoad",
+    "discretise",
+    "impulse_invariant",
+]
 
 Transform = Literal["impulse", "gain_matched"]
 _TRANSFORMS = ("impulse", "gain_matched")
 
 
-class SecondOrderLoad(eqx.Module):
-    """A mass-spring-damper load, eq. (7).
+class AbstractSecondOrderLoad(eqx.Module):
+    """A mass-spring-damper load, eq. (7): what [`SecondOrderLoad`][] (given
+    by I, B, C) and [`NaturalLoad`][] (given by C, zeta, f_n) share.
 
-    **Fields:**
-    - `I_Nm_s2_per_deg`, `B_Nm_s_per_deg`, `C_deg_per_Nm`, `phi_nom_deg`.
-    - `transform` (static): how the discrete model discretises it,
-      ``"impulse"`` (the paper's impulse-invariant transform, whose static
-      gain is not C) or ``"gain_matched"`` (l3 rescaled so the gain is C).
-
-    Build from natural parameters with [`SecondOrderLoad.from_natural`][].
+    **Fields** (of every concrete load): `I_Nm_s2_per_deg`,
+    `B_Nm_s_per_deg`, `C_deg_per_Nm`, `phi_nom_deg`, `zeta`, `f_n_hz`, and
+    `transform` (static): how the discrete model discretises it,
+    ``"impulse"`` (the paper's impulse-invariant transform, whose static gain
+    is not C) or ``"gain_matched"`` (l3 rescaled so the gain is C).
     """
 
-    I_Nm_s2_per_deg: Array = eqx.field(converter=jnp.asarray)
-    B_Nm_s_per_deg: Array = eqx.field(converter=jnp.asarray)
-    C_deg_per_Nm: Array = eqx.field(converter=jnp.asarray)
-    phi_nom_deg: Array = eqx.field(converter=jnp.asarray)
-    transform: Transform = eqx.field(default="impulse", static=True)
+    I_Nm_s2_per_deg: AbstractVar[Array]
+    B_Nm_s_per_deg: AbstractVar[Array]
+    C_deg_per_Nm: AbstractVar[Array]
+    phi_nom_deg: AbstractVar[Array]
+    zeta: AbstractVar[Array]
+    f_n_hz: AbstractVar[Array]
+    transform: AbstractVar[Transform]
 
     def __check_init__(self):
         if self.transform not in _TRANSFORMS:
             raise ValueError(f"load transform must be one of {_TRANSFORMS}, got {self.transform!r}")
-
-    @classmethod
-    def from_natural(cls, C_deg_per_Nm, zeta, f_n_hz, phi_nom_deg, transform: Transform = "impulse"):
-        """From compliance, damping ratio and natural frequency:
-        ``w = 2*pi*f_n``, ``I = 1/(C*w^2)``, ``B = 2*zeta/(C*w)``.
-
-        ```python
-        load = SecondOrderLoad.from_natural(200.0, 1.0, 1.0, 85.0)
-        ```
-        """
-        C = jnp.asarray(C_deg_per_Nm)
-        w = 2.0 * jnp.pi * jnp.asarray(f_n_hz)
-        return cls(1.0 / (C * w * w), 2.0 * jnp.asarray(zeta) / (C * w), C, phi_nom_deg, transform)
-
-    @property
-    def zeta(self) -> Array:
-        return self.B_Nm_s_per_deg / 2.0 * jnp.sqrt(self.C_deg_per_Nm / self.I_Nm_s2_per_deg)
-
-    @property
-    def f_n_hz(self) -> Array:
-        return 1.0 / (2.0 * jnp.pi * jnp.sqrt(self.I_Nm_s2_per_deg * self.C_deg_per_Nm))
 
     def rest_angle_deg(self, M_p0_Nm, C_p_deg_per_Nm) -> Array:
         """Static equilibrium with the passive torque only, gain C:
@@ -75,6 +64,80 @@ class SecondOrderLoad(eqx.Module):
         disc = alpha**2 - 1.0 / (self.I_Nm_s2_per_deg * self.C_deg_per_Nm)
         root = jnp.sqrt(disc.astype(jnp.result_type(disc, 1j)))
         return -alpha + root, -alpha - root
+
+
+class SecondOrderLoad(AbstractSecondOrderLoad):
+    """A mass-spring-damper load, eq. (7), given by its inertia, damping and
+    compliance.
+
+    **Fields:** `I_Nm_s2_per_deg`, `B_Nm_s_per_deg`, `C_deg_per_Nm`,
+    `phi_nom_deg`, `transform` (static; see [`AbstractSecondOrderLoad`][]).
+    `zeta` and `f_n_hz` are derived from them.
+
+    Build from natural parameters with [`SecondOrderLoad.from_natural`][].
+    """
+
+    I_Nm_s2_per_deg: Array = eqx.field(converter=jnp.asarray)
+    B_Nm_s_per_deg: Array = eqx.field(converter=jnp.asarray)
+    C_deg_per_Nm: Array = eqx.field(converter=jnp.asarray)
+    phi_nom_deg: Array = eqx.field(converter=jnp.asarray)
+    transform: Transform = eqx.field(default="impulse", static=True)
+
+    @classmethod
+    def from_natural(cls, C_deg_per_Nm, zeta, f_n_hz, phi_nom_deg, transform: Transform = "impulse"):
+        """From compliance, damping ratio and natural frequency (the
+        conversion of [`NaturalLoad`][]).
+
+        ```python
+        load = SecondOrderLoad.from_natural(200.0, 1.0, 1.0, 85.0)
+        ```
+        """
+        natural = NaturalLoad(C_deg_per_Nm, zeta, f_n_hz, phi_nom_deg, transform)
+        return cls(natural.I_Nm_s2_per_deg, natural.B_Nm_s_per_deg, natural.C_deg_per_Nm, natural.phi_nom_deg, transform)
+
+    @property
+    def zeta(self) -> Array:
+        return self.B_Nm_s_per_deg / 2.0 * jnp.sqrt(self.C_deg_per_Nm / self.I_Nm_s2_per_deg)
+
+    @property
+    def f_n_hz(self) -> Array:
+        return 1.0 / (2.0 * jnp.pi * jnp.sqrt(self.I_Nm_s2_per_deg * self.C_deg_per_Nm))
+
+
+class NaturalLoad(AbstractSecondOrderLoad):
+    """A mass-spring-damper load, eq. (7), given by its compliance, damping
+    ratio and natural frequency (the experiment file's usual form): ``w =
+    2*pi*f_n``, ``I = 1/(C*w^2)``, ``B = 2*zeta/(C*w)``.
+
+    **Fields:** `C_deg_per_Nm`, `zeta` (-), `f_n_hz`, `phi_nom_deg`,
+    `transform` (static; see [`AbstractSecondOrderLoad`][]), and
+    `I_Nm_s2_per_deg`, `B_Nm_s_per_deg` computed from them when it is built
+    (so a simulation sees the same numbers as with
+    [`SecondOrderLoad.from_natural`][]; build a new one to change a value).
+
+    ```python
+    load = NaturalLoad(200.0, 1.0, 1.0, 85.0)
+    ```
+    """
+
+    C_deg_per_Nm: Array
+    zeta: Array
+    f_n_hz: Array
+    phi_nom_deg: Array
+    I_Nm_s2_per_deg: Array
+    B_Nm_s_per_deg: Array
+    transform: Transform = eqx.field(static=True)
+
+    def __init__(self, C_deg_per_Nm, zeta, f_n_hz, phi_nom_deg, transform: Transform = "impulse"):
+        C = jnp.asarray(C_deg_per_Nm)
+        w = 2.0 * jnp.pi * jnp.asarray(f_n_hz)
+        self.C_deg_per_Nm = C
+        self.zeta = jnp.asarray(zeta)
+        self.f_n_hz = jnp.asarray(f_n_hz)
+        self.phi_nom_deg = jnp.asarray(phi_nom_deg)
+        self.I_Nm_s2_per_deg = 1.0 / (C * w * w)
+        self.B_Nm_s_per_deg = 2.0 * self.zeta / (C * w)
+        self.transform = transform
 
 
 class DiscreteLoad(eqx.Module):
@@ -104,7 +167,7 @@ class DiscreteLoad(eqx.Module):
         return self.l1 * phi1 + self.l2 * phi2 + self.l3 * M1 + (1.0 - self.l1 - self.l2) * self.phi_nom_deg
 
 
-AnyLoad = SecondOrderLoad | DiscreteLoad
+AnyLoad = AbstractSecondOrderLoad | DiscreteLoad
 
 # Series switch-over for the cosh/sinhc below: |q| < 1e-4 keeps the truncated
 # series error below q^3/720 ~ 1e-15.
@@ -129,7 +192,7 @@ def _sinhc_sqrt(q: Array) -> Array:
     return jnp.where(small, 1.0 + q / 6.0 + q * q / 120.0, big)
 
 
-def impulse_invariant(load: SecondOrderLoad, T_sp_s) -> tuple[Array, Array, Array]:
+def impulse_invariant(load: AbstractSecondOrderLoad, T_sp_s) -> tuple[Array, Array, Array]:
     """The paper's impulse-invariant (l1, l2, l3) of a second-order load.
 
     With the poles ``p = -alpha +- sqrt(d)``, ``alpha = B/(2I)``,
@@ -154,7 +217,7 @@ def impulse_invariant(load: SecondOrderLoad, T_sp_s) -> tuple[Array, Array, Arra
 def discretise(load: AnyLoad, T_sp_s) -> DiscreteLoad:
     """The discrete load (8) the paper's model uses for `load`.
 
-    A `DiscreteLoad` is returned as it is; a `SecondOrderLoad` is transformed
+    A `DiscreteLoad` is returned as it is; a second-order load is transformed
     as its `transform` says: impulse-invariant, or impulse-invariant with l3
     scaled so that the static gain ``l3/(1-l1-l2)`` equals C.
     """

@@ -24,7 +24,7 @@ from jax import Array
 
 from . import model
 from ._piecewise import HingeCurve
-from .load import AnyLoad, DiscreteLoad, SecondOrderLoad, discretise
+from .load import AbstractSecondOrderLoad, AnyLoad, DiscreteLoad, discretise
 from .model import Sample, muscle_torque
 from .params import MuscleParams
 
@@ -63,7 +63,7 @@ class AbstractPlant(eqx.Module):
 
 
 class DiscretePlant(AbstractPlant):
-    """The paper's discrete model as a plant. A `SecondOrderLoad` is
+    """The paper's discrete model as a plant. A second-order load is
     discretised by its own `transform`; a `DiscreteLoad` is used as given."""
 
     kind: ClassVar[str] = "discrete"
@@ -92,7 +92,7 @@ class ContinuousState(NamedTuple):
     fv_state: Array
 
 
-def _implicit_coefficients(params: MuscleParams, load: SecondOrderLoad, phi_n, v_n, h):
+def _implicit_coefficients(params: MuscleParams, load: AbstractSecondOrderLoad, phi_n, v_n, h):
     # I*(v - v_n)/h + B*v + (phi_n + h*v - phi_nom)/C
     #   = K*fv(v) + M_p0 - (phi_n + h*v)/C_p     rearranged as  alpha*v + beta = K*fv(v)
     I, B, C = load.I_Nm_s2_per_deg, load.B_Nm_s_per_deg, load.C_deg_per_Nm
@@ -102,7 +102,7 @@ def _implicit_coefficients(params: MuscleParams, load: SecondOrderLoad, phi_n, v
     return alpha, beta
 
 
-def substep_residual(params: MuscleParams, load: SecondOrderLoad, A, phi_n, v_n, s_n, h, v):
+def substep_residual(params: MuscleParams, load: AbstractSecondOrderLoad, A, phi_n, v_n, s_n, h, v):
     """Residual (N*m) of the implicit substep equation at a velocity ``v``."""
     alpha, beta = _implicit_coefficients(params, load, phi_n, v_n, h)
     fv, _ = params.f_velocity(v, s_n, h)
@@ -122,7 +122,7 @@ class _SubstepConstants(NamedTuple):
 class ContinuousPlant(AbstractPlant):
     """The physical plant: load ODE (7) and muscle, implicit Euler in the
     velocity with `n_sub` substeps per stimulus period (default 10: the
-    paper's 100 Hz load at T_sp = 0.1 s). Needs a `SecondOrderLoad`.
+    paper's 100 Hz load at T_sp = 0.1 s). Needs a second-order load.
 
     Within period k the activation is A_k; the sample at t_k reports phi_k and
     ``M_k = A_k*f_angle(phi_k)*fv_k + M_p0 - phi_k/C_p`` with fv_k from the
@@ -138,23 +138,23 @@ class ContinuousPlant(AbstractPlant):
             raise ValueError(f"n_sub must be a positive integer, got {self.n_sub!r}")
 
     def prepare(self, params, load):
-        if not isinstance(load, SecondOrderLoad):
+        if not isinstance(load, AbstractSecondOrderLoad):
             raise ValueError(
                 "the continuous plant needs a load given as (I, B, C, phi_nom) or (C, zeta, f_n, phi_nom); "
                 "a direct (l1, l2, l3) load cannot drive it"
             )
         return load
 
-    def rest_angle_deg(self, params, prepared: SecondOrderLoad):
+    def rest_angle_deg(self, params, prepared: AbstractSecondOrderLoad):
         return prepared.rest_angle_deg(params.passive.M_p0_Nm, params.passive.C_p_deg_per_Nm)
 
-    def init(self, params, prepared: SecondOrderLoad):
+    def init(self, params, prepared: AbstractSecondOrderLoad):
         phi = self.rest_angle_deg(params, prepared)
         phi = jnp.asarray(phi, jnp.result_type(phi, params.a))
         zero = jnp.zeros_like(phi)
         return ContinuousState(zero, zero, phi, zero, zero + params.f_velocity.rest_state)
 
-    def constants(self, params: MuscleParams, load: SecondOrderLoad) -> _SubstepConstants:
+    def constants(self, params: MuscleParams, load: AbstractSecondOrderLoad) -> _SubstepConstants:
         """What the substeps of a trial share: the implicit equation's
         ``alpha`` and the coefficients of ``beta``, and f_angle's hinges."""
         I, B, C = load.I_Nm_s2_per_deg, load.B_Nm_s_per_deg, load.C_deg_per_Nm
@@ -171,7 +171,7 @@ class ContinuousPlant(AbstractPlant):
             params.with_hinges().f_angle,
         )
 
-    def substep(self, params, load: SecondOrderLoad, A, phi, v, s, consts: _SubstepConstants | None = None):
+    def substep(self, params, load: AbstractSecondOrderLoad, A, phi, v, s, consts: _SubstepConstants | None = None):
         """One implicit-Euler substep of length ``h = T_sp/n_sub`` at
         activation A from ``(phi, v, s)``.
 
@@ -184,7 +184,7 @@ class ContinuousPlant(AbstractPlant):
         v_new, fv, s_new = params.f_velocity.solve_implicit(c.alpha, c.inv_alpha, beta, K, s, c.h)
         return phi + c.h * v_new, v_new, s_new, fv
 
-    def substeps(self, params, load: SecondOrderLoad, A, phi, v, s, trace: bool = False):
+    def substeps(self, params, load: AbstractSecondOrderLoad, A, phi, v, s, trace: bool = False):
         """Integrate one stimulus period at activation A from ``(phi, v, s)``.
 
         **Returns:** ``(phi, v, s, fv, angles)``: the state and factor at the
@@ -201,11 +201,11 @@ class ContinuousPlant(AbstractPlant):
         (phi, v, s, fv), angles = jax.lax.scan(sub, init, None, length=self.n_sub)
         return phi, v, s, fv, angles
 
-    def step(self, params, prepared: SecondOrderLoad, state: ContinuousState, u_prev):
+    def step(self, params, prepared: AbstractSecondOrderLoad, state: ContinuousState, u_prev):
         state, sample, _ = self.traced_step(params, prepared, state, u_prev, trace=False)
         return state, sample
 
-    def traced_step(self, params, prepared: SecondOrderLoad, state: ContinuousState, u_prev, trace: bool = True):
+    def traced_step(self, params, prepared: AbstractSecondOrderLoad, state: ContinuousState, u_prev, trace: bool = True):
         """`step`, and with `trace` (static) the angle after every substep of
         the period that ends at this sample, shape `(n_sub,)` (else None).
 

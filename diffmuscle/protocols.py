@@ -283,8 +283,9 @@ def _loaded(truth, load_spec, pw, n_sub, torque_source, name) -> Trial:
     T = _T(truth)
     n = pw.shape[0]
     load = load_from_spec(load_spec)
+    plant = ContinuousPlant(int(n_sub))
     u = truth.recruitment(jnp.asarray(_padded(pw, 0.0)))
-    out = simulate_load(truth, load, u, ContinuousPlant(n_sub))
+    out = simulate_load(truth, load, u, plant)
     angle = np.asarray(out.angle_deg, dtype=float)[:n]
     if not np.all(np.isfinite(angle)):
         raise ValueError(f"trial {name!r}: the continuous plant diverged (non-finite angle)")
@@ -294,7 +295,7 @@ def _loaded(truth, load_spec, pw, n_sub, torque_source, name) -> Trial:
         torque = np.asarray(out.torque_Nm, dtype=float)[:n]
     else:
         raise ValueError(f"torque_source must be 'model' or 'plant', got {torque_source!r}")
-    return _trial(name, "load", T, angle, torque, pw, load=dict(load_spec), plant={"kind": "continuous", "n_sub": int(n_sub)})
+    return _trial(name, "load", T, angle, torque, pw, load=load, plant=plant)
 
 
 def _load_name(load_spec: dict) -> str:

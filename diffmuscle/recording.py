@@ -82,12 +82,13 @@ import dataclasses
 import math
 import os
 import warnings
-from typing import Any
 
 import numpy as np
 
+from .errors import InputError
 from .experiment import Experiment, Trial
-from .outputs import InputError
+from .load import AnyLoad
+from .plant import AbstractPlant
 
 __all__ = [
     "RawTrial",
@@ -123,7 +124,8 @@ class RawTrial:
     """One trial as the rig recorded it.
 
     **Fields:**
-    - `name`, `protocol`, `load`, `plant`: as the trial of an experiment.json.
+    - `name`, `protocol`, `load`, `plant`: as in [`Trial`][] (the load and
+      plant as the core's objects, or None).
     - `file`: the raw CSV (as messages name it); `pulse_file`: where the
       pulses come from (the same CSV, or the pulse-event file).
     - `time_s`, `angle_deg`, `torque_Nm`: the rig's samples, shape `(M,)`.
@@ -142,8 +144,8 @@ class RawTrial:
     pulse_width_us: np.ndarray
     pulse_row: np.ndarray
     pulse_file: str
-    load: dict[str, Any] | None = None
-    plant: dict[str, Any] | None = None
+    load: AnyLoad | None = None
+    plant: AbstractPlant | None = None
     t0_s: float | None = None
 
     def replace(self, **changes) -> RawTrial:

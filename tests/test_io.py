@@ -6,6 +6,7 @@ import os
 import stat
 from pathlib import Path
 
+import equinox as eqx
 import numpy as np
 import pytest
 from helpers import make_params
@@ -13,6 +14,8 @@ from helpers import make_params
 from diffmuscle import io
 from diffmuscle.cli import main
 from diffmuscle.experiment import Experiment, Trial, simulate_experiment
+from diffmuscle.load import DiscreteLoad, NaturalLoad, SecondOrderLoad
+from diffmuscle.plant import ContinuousPlant, DiscretePlant
 
 FITS = Path(__file__).resolve().parent.parent / "fits"
 GOOD = json.loads((FITS / "paper_experiment_II.json").read_text())
@@ -98,8 +101,8 @@ def _experiment(n=40):
             np.zeros(n),
             np.zeros(n),
             pulse_width_us=pw,
-            load={"C_deg_per_Nm": 200, "zeta": 1, "f_n_hz": 1, "phi_nom_deg": 85},
-            plant={"kind": "continuous", "n_sub": 10},
+            load=NaturalLoad(200.0, 1.0, 1.0, 85.0),
+            plant=ContinuousPlant(10),
         ),
         Trial(
             "burst2",
@@ -109,7 +112,7 @@ def _experiment(n=40):
             np.zeros(n),
             np.zeros(n),
             pulse_width_us=pw,
-            load={"l1": 1.3, "l2": -0.45, "l3": 4.0, "phi_nom_deg": 85},
+            load=DiscreteLoad(1.3, -0.45, 4.0, 85.0),
         ),
     )
     return simulate_experiment(make_params(), Experiment(0.1, trials))
@@ -125,8 +128,99 @@ def test_experiment_round_trip_is_exact(tmp_path):
     for t0, t1 in zip(exp.trials, back.trials, strict=False):
         np.testing.assert_array_equal(t0.angle_deg, t1.angle_deg)
         np.testing.assert_array_equal(t0.torque_Nm, t1.torque_Nm)
-    assert back.trial("burst1").plant == {"kind": "continuous", "n_sub": 10}
+    assert back.trial("burst1").plant == ContinuousPlant(10)
     assert back.trial("sine").u is not None and back.trial("sine").pulse_width_us is None
+
+
+# Every load form and plant of docs/model.md, with the experiment.json object
+# each must be written as (fields in the documented order, floats).
+TYPED_LOADS = [
+    (NaturalLoad(200.0, 1.0, 2.0, 86.7), {"C_deg_per_Nm": 200.0, "zeta": 1.0, "f_n_hz": 2.0, "phi_nom_deg": 86.7}),
+    (
+        NaturalLoad(123.456789012345, 0.7, 2.2, 85.1, "gain_matched"),
+        {"C_deg_per_Nm": 123.456789012345, "zeta": 0.7, "f_n_hz": 2.2, "phi_nom_deg": 85.1, "transform": "gain_matched"},
+    ),
+    (
+        SecondOrderLoad(0.0012, 0.01, 300.0, 86.0),
+        {"I_Nm_s2_per_deg": 0.0012, "B_Nm_s_per_deg": 0.01, "C_deg_per_Nm": 300.0, "phi_nom_deg": 86.0},
+    ),
+    (
+        SecondOrderLoad(0.0012, 0.01, 300.0, 86.0, "gain_matched"),
+        {
+            "I_Nm_s2_per_deg": 0.0012,
+            "B_Nm_s_per_deg": 0.01,
+            "C_deg_per_Nm": 300.0,
+            "phi_nom_deg": 86.0,
+            "transform": "gain_matched",
+        },
+    ),
+    (DiscreteLoad(1.3, -0.45, 4.0, 85.0), {"l1": 1.3, "l2": -0.45, "l3": 4.0, "phi_nom_deg": 85.0}),
+]
+TYPED_PLANTS = [(None, None), (DiscretePlant(), {"kind": "discrete"}), (ContinuousPlant(3), {"kind": "continuous", "n_sub": 3})]
+
+
+def test_typed_loads_and_plants_round_trip_through_the_file_format(tmp_path):
+    n = 5
+    t, zero = 0.1 * np.arange(n), np.zeros(n)
+    cases = [(ld, ls, pl, ps) for ld, ls in TYPED_LOADS for pl, ps in TYPED_PLANTS]
+    cases = [c for c in cases if not (isinstance(c[0], DiscreteLoad) and isinstance(c[2], ContinuousPlant))]
+    trials = tuple(
+        Trial(f"b{i}", "load", f"b{i}.csv", t, zero, zero, pulse_width_us=zero, load=ld, plant=pl)
+        for i, (ld, _, pl, _) in enumerate(cases)
+    )
+    io.write_experiment(tmp_path / "a", Experiment(0.1, trials))
+    text = (tmp_path / "a" / "experiment.json").read_text()
+    written = json.loads(text)["trials"]
+    back = io.read_experiment(tmp_path / "a")
+    for entry, tr, (ld, ls, pl, ps) in zip(written, back.trials, cases, strict=True):
+        assert list(entry["load"].items()) == list(ls.items())  # values and field order
+        assert entry.get("plant") == ps
+        assert type(tr.load) is type(ld) and eqx.tree_equal(tr.load, ld)
+        assert tr.plant == pl
+    io.write_experiment(tmp_path / "b", back)
+    assert (tmp_path / "b" / "experiment.json").read_text() == text
+
+
+MALFORMED_FIELDS = [
+    (0, "load", {"C_deg_per_Nm": 200.0, "zeta": "one", "f_n_hz": 2.0, "phi_nom_deg": 85.0}, "load.zeta: must be a number"),
+    (
+        1,
+        "load",
+        {"I_Nm_s2_per_deg": -1.0, "B_Nm_s_per_deg": 0.01, "C_deg_per_Nm": 300.0, "phi_nom_deg": 85.0},
+        "load.I_Nm_s2_per_deg",
+    ),
+    (
+        0,
+        "load",
+        {"C_deg_per_Nm": 200.0, "zeta": 1.0, "f_n_hz": 2.0, "phi_nom_deg": 85.0, "transform": "tustin"},
+        "load.transform",
+    ),
+    (2, "load", {"l1": 1.3, "l2": -0.45, "l3": [4.0], "phi_nom_deg": 85.0}, "load.l3: must be a number"),
+    (0, "plant", {"kind": "analog"}, "plant.kind: must be discrete or continuous"),
+    (0, "plant", {"kind": "continuous", "n_sub": 0}, "plant.n_sub: must be an integer"),
+    (0, "plant", {"kind": "discrete", "n_sub": 10}, "plant.n_sub: only the continuous plant"),
+]
+
+
+@pytest.mark.parametrize("i,key,value,field", MALFORMED_FIELDS)
+def test_a_malformed_load_or_plant_names_file_trial_and_field(tmp_path, capsys, i, key, value, field):
+    n = 5
+    t, zero = 0.1 * np.arange(n), np.zeros(n)
+    loads = [TYPED_LOADS[0][0], TYPED_LOADS[2][0], TYPED_LOADS[4][0]]
+    trials = tuple(Trial(f"b{j}", "load", f"b{j}.csv", t, zero, zero, pulse_width_us=zero, load=ld) for j, ld in enumerate(loads))
+    folder = tmp_path / "exp"
+    io.write_experiment(folder, Experiment(0.1, trials))
+    meta = json.loads((folder / "experiment.json").read_text())
+    meta["trials"][i][key] = value
+    (folder / "experiment.json").write_text(json.dumps(meta))
+    with pytest.raises(io.InputError) as e:
+        io.read_experiment(folder)
+    assert str(e.value).startswith(f"{folder / 'experiment.json'}: trials[{i}] (b{i}).{field}")
+    params = tmp_path / "p.json"
+    io.write_params(params, make_params("two_line"))
+    assert main(["simulate", "--params", str(params), "--experiment", str(folder), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and f"trials[{i}] (b{i}).{field}" in err and "Traceback" not in err
 
 
 def _write(tmp_path, meta_edit=None, csv_edit=None):

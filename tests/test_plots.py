@@ -11,7 +11,7 @@ from helpers import make_params
 
 from diffmuscle import plots
 from diffmuscle.control import ClosedLoopTrial
-from diffmuscle.experiment import Experiment, Trial
+from diffmuscle.experiment import Experiment, Trial, load_from_spec
 from diffmuscle.load import SecondOrderLoad
 from diffmuscle.params import FAngle
 from diffmuscle.plant import ContinuousPlant
@@ -55,7 +55,7 @@ def test_plot_trial_data_and_overlay(params):
     t = T * np.arange(n)
     pw = np.where((np.arange(n) >= 3) & (np.arange(n) < 20), 150.0, 0.0)
     spec = {"C_deg_per_Nm": 200.0, "zeta": 1.0, "f_n_hz": 2.0, "phi_nom_deg": 85.0}
-    rec = Trial("b", "load", "b.csv", t, 90.0 + np.sin(t), 0.1 * np.cos(t), pulse_width_us=pw, load=spec)
+    rec = Trial("b", "load", "b.csv", t, 90.0 + np.sin(t), 0.1 * np.cos(t), pulse_width_us=pw, load=load_from_spec(spec))
     sim = rec.replace(angle_deg=rec.angle_deg + 1.0, torque_Nm=rec.torque_Nm - 0.02)
     fig = plots.plot_trial(rec, sim)
     ax_s, ax_m, ax_a = fig.axes

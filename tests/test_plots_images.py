@@ -29,7 +29,7 @@ from matplotlib.testing.compare import compare_images
 
 from diffmuscle import plots
 from diffmuscle.control import ClosedLoopTrial
-from diffmuscle.experiment import Experiment, Trial
+from diffmuscle.experiment import Experiment, Trial, load_from_spec
 from diffmuscle.outputs import add_format_argument, figure_formats
 from diffmuscle.params import Dynamic, FAngle, TwoLine
 
@@ -56,7 +56,7 @@ def _trial():
     t = T * np.arange(n)
     pw = np.where((np.arange(n) >= 3) & (np.arange(n) < 20), 150.0, 0.0)
     spec = {"C_deg_per_Nm": 200.0, "zeta": 1.0, "f_n_hz": 2.0, "phi_nom_deg": 85.0}
-    rec = Trial("load_b", "load", "b.csv", t, 90.0 + np.sin(t), 0.1 * np.cos(t), pulse_width_us=pw, load=spec)
+    rec = Trial("load_b", "load", "b.csv", t, 90.0 + np.sin(t), 0.1 * np.cos(t), pulse_width_us=pw, load=load_from_spec(spec))
     sim = rec.replace(angle_deg=rec.angle_deg + 0.5 * np.sin(2 * t), torque_Nm=rec.torque_Nm - 0.02)
     return plots.plot_trial(rec, sim)
 

@@ -9,6 +9,7 @@ from helpers import FA_ANG, FA_TQ, RC_PW, RC_U, make_params
 
 from diffmuscle import SecondOrderLoad, simulate_imposed, simulate_load
 from diffmuscle.cli import main
+from diffmuscle.experiment import load_from_spec
 from diffmuscle.io import read_experiment, write_params
 from diffmuscle.plant import ContinuousPlant
 from diffmuscle.protocols import (
@@ -52,12 +53,12 @@ def test_protocol_set_shapes(exp):
         np.testing.assert_array_equal(np.nonzero(t.pulse_width_us > 0)[0], np.arange(10, 60))
     # Loaded bursts: 1 s rest, 5 s maximal stimulation, 1.5 s rest, on the continuous plant.
     for t in lbursts:
-        assert t.n_samples == 75 and t.plant == {"kind": "continuous", "n_sub": 10}
+        assert t.n_samples == 75 and t.plant == ContinuousPlant(10)
         np.testing.assert_array_equal(t.pulse_width_us, np.r_[np.zeros(10), np.full(50, 200.0), np.zeros(15)])
     # Loaded trains: the truth's recruitment is the stated level during the train.
     u = np.array([np.interp(t.pulse_width_us[30], RC_PW, RC_U) for t in ltrains])
     np.testing.assert_allclose(u, DEFAULT_U_LEVELS, atol=1e-12)
-    assert all(t.load == PAPER_LOADS[0] for t in ltrains)
+    assert all(t.load == load_from_spec(PAPER_LOADS[0]) for t in ltrains)
     total = sum(t.n_samples for t in exp.trials)
     assert 2000 <= total <= 15000
 
@@ -116,10 +117,10 @@ def test_paper_loads_cover_table_IA(truth):
 
 def test_load_trials_teacher_forced(truth, exp):
     for t in by_prefix(exp, "load_"):
-        load = SecondOrderLoad.from_natural(t.load["C_deg_per_Nm"], t.load["zeta"], t.load["f_n_hz"], t.load["phi_nom_deg"])
-        C = t.load["C_deg_per_Nm"]
+        load = t.load
+        C = float(load.C_deg_per_Nm)
         # Starts at the continuous load's rest angle (gain C), closed form.
-        rest = (t.load["phi_nom_deg"] + C * M_P0) / (1 + C / C_P)
+        rest = (float(load.phi_nom_deg) + C * M_P0) / (1 + C / C_P)
         np.testing.assert_allclose(t.angle_deg[:11], rest, atol=1e-12)
         assert t.angle_deg.max() > rest + 5.0
         u = truth.recruitment(t.pulse_width_us)

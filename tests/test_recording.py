@@ -18,7 +18,7 @@ from helpers import make_params
 
 from diffmuscle import ContinuousPlant, DiscretePlant, simulate_imposed, simulate_load
 from diffmuscle.cli import main
-from diffmuscle.experiment import Experiment, load_from_spec
+from diffmuscle.experiment import Experiment, load_from_spec, load_to_spec
 from diffmuscle.identify.fit import fit
 from diffmuscle.io import InputError, read_experiment, read_recording, write_experiment
 from diffmuscle.outputs import MANIFEST_NAME
@@ -59,10 +59,10 @@ def synth_raw(truth, ideal, *, noise_angle_deg=0.0, noise_torque_Nm=0.0, jitter_
     (teacher-forced) torques, white sensor noise, and the pulses logged with
     uniform jitter of +-`jitter_s`. Two periods of rest are recorded after
     the trial, so that its last sample has a whole window."""
-    n_sub = ideal.plant["n_sub"]  # the rig's rate: n_sub/T_sp
+    n_sub = ideal.plant.n_sub  # the rig's rate: n_sub/T_sp
     pw = np.concatenate([ideal.pulse_width_us, np.zeros(2)])
     u = truth.recruitment(jnp.asarray(pw))
-    out, dense = simulate_load_substeps(truth, load_from_spec(ideal.load), u, ContinuousPlant(n_sub))
+    out, dense = simulate_load_substeps(truth, ideal.load, u, ideal.plant)
     torque_k = np.asarray(simulate_imposed(truth, out.angle_deg, u).torque_Nm)
     n = pw.shape[0]
     t = ((np.arange(n)[:, None] - 1) + (np.arange(n_sub)[None, :] + 1) / n_sub).ravel() * T
@@ -336,7 +336,7 @@ def simple_raw(rate_hz=1000.0, protocol="load", seed=0, **changes) -> RawTrial:
         pulse_width_us=np.full(20, 150.0),
         pulse_row=np.arange(20) + 1,
         pulse_file="burst_pulses.csv",
-        load=dict(PAPER_LOADS[0]) if protocol == "load" else None,
+        load=load_from_spec(PAPER_LOADS[0]) if protocol == "load" else None,
     )
     return raw.replace(**changes)
 
@@ -450,7 +450,7 @@ def write_raw(folder, raws, *, events: bool) -> None:
     for r in raws:
         entry = {"name": r.name, "protocol": r.protocol, "file": f"{r.name}.csv"}
         if r.load is not None:
-            entry["load"] = r.load
+            entry["load"] = load_to_spec(r.load)
         cols = {"time_s": r.time_s, "angle_deg": r.angle_deg, "torque_Nm": r.torque_Nm}
         if events:
             entry["pulses"] = f"{r.name}_pulses.csv"
@@ -477,7 +477,7 @@ def test_read_recording_reads_both_layouts(tmp_path, events):
     assert T_sp == T and [r.name for r in raws] == ["burst", "sine"]
     np.testing.assert_allclose(raws[0].pulse_time_s, raw.pulse_time_s, atol=1e-12)
     np.testing.assert_array_equal(raws[0].angle_deg, raw.angle_deg)
-    assert raws[0].load == PAPER_LOADS[0] and raws[1].load is None
+    assert raws[0].load == load_from_spec(PAPER_LOADS[0]) and raws[1].load is None
     if events:
         assert raws[0].pulse_file.endswith("burst_pulses.csv") and list(raws[0].pulse_row) == list(range(1, 21))
     else:

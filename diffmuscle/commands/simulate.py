@@ -37,6 +37,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..experiment import non_finite_samples, simulate_experiment
     from ..io import MAX_N_SUB, InputError, read_experiment, read_params, write_experiment
+    from ..load import DiscreteLoad
     from ..outputs import claim_output
     from ..plant import ContinuousPlant, DiscretePlant
 
@@ -55,7 +56,7 @@ def run(args) -> int:
     elif args.plant == "continuous":
         plant = ContinuousPlant(n_sub)
         for t in experiment.trials:
-            if t.load is not None and "l1" in t.load:
+            if isinstance(t.load, DiscreteLoad):
                 raise InputError(
                     f"{args.experiment}: trial {t.name!r}: a direct l1, l2, l3 load cannot drive the continuous plant"
                 )
@@ -70,11 +71,12 @@ def run(args) -> int:
 
 def _diverged_message(args, experiment, bad) -> str:
     """Name the trials whose simulation diverged, and the likely cause."""
+    from ..experiment import trial_plant
+
     trials = {t.name: t for t in experiment.trials}
 
     def on_discrete_plant(t) -> bool:
-        own = (t.plant or {}).get("kind", "discrete")
-        return t.protocol == "load" and (args.plant or own) == "discrete"
+        return t.protocol == "load" and (args.plant or trial_plant(t).kind) == "discrete"
 
     listed = ", ".join(f"{name!r} ({column}, sample {k})" for name, column, k in bad[:5])
     more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""

@@ -10,7 +10,7 @@ import numpy as np
 
 from .._concrete import is_concrete
 from ..errors import InputError, ReferenceRangeWarning
-from ..load import AnyLoad, DiscreteLoad, SecondOrderLoad
+from ..load import AbstractSecondOrderLoad, AnyLoad, DiscreteLoad
 from ..params import MuscleParams
 
 __all__ = ["ReferenceRangeWarning", "is_concrete", "check_load", "check_reference"]
@@ -22,7 +22,7 @@ def check_load(load: AnyLoad, what: str = "load") -> None:
     """Refuse a nonsensical or unstable load (concrete values only)."""
     if not is_concrete(load):
         return
-    if isinstance(load, SecondOrderLoad):
+    if isinstance(load, AbstractSecondOrderLoad):
         C = np.asarray(load.C_deg_per_Nm)
         I = np.asarray(load.I_Nm_s2_per_deg)
         B = np.asarray(load.B_Nm_s_per_deg)
@@ -41,7 +41,7 @@ def check_load(load: AnyLoad, what: str = "load") -> None:
         if not np.all(stable):
             raise InputError(f"{what}: the discrete load (l1={l1}, l2={l2}) is unstable (a pole on or outside the unit circle)")
     else:
-        raise TypeError(f"{what}: expected a SecondOrderLoad or DiscreteLoad, got {type(load).__name__}")
+        raise TypeError(f"{what}: expected a second-order or discrete load, got {type(load).__name__}")
 
 
 def check_reference(params: MuscleParams, reference_deg, what: str = "reference") -> None:

@@ -13,7 +13,8 @@ from jax import Array
 
 from ..errors import InputError
 from ..experiment import Experiment
-from ..load import SecondOrderLoad
+from ..load import AbstractSecondOrderLoad, SecondOrderLoad
+from ..plant import ContinuousPlant
 
 MIN_SAMPLES = 3  # a trial needs two velocities (4) and a torque to say anything
 
@@ -169,14 +170,15 @@ def pack_load_trials(
         return None
     loads, n_subs = [], set()
     for t in trials:
-        load = t.load_model()
-        if not isinstance(load, SecondOrderLoad):
+        load = t.load
+        if not isinstance(load, AbstractSecondOrderLoad):
             raise InputError(
                 f"{source}trial {t.name!r}: output-error fitting needs a continuous load "
                 "(C, zeta, f_n or I, B, C), not l1, l2, l3"
             )
         loads.append(SecondOrderLoad(load.I_Nm_s2_per_deg, load.B_Nm_s_per_deg, load.C_deg_per_Nm, load.phi_nom_deg))
-        n_subs.add(int((t.plant or {}).get("n_sub", 10)))
+        # the output-error fit runs every load trial on the continuous plant
+        n_subs.add(t.plant.n_sub if isinstance(t.plant, ContinuousPlant) else ContinuousPlant().n_sub)
     if len(n_subs) > 1:
         raise InputError(f"{source}load trials use different n_sub {sorted(n_subs)}; output-error fitting needs one")
     data = pack_experiment(experiment, drop_nan=drop_nan, trials=trials, source=source)
