@@ -17,7 +17,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import jax
@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
+from ..params import MuscleParams
 from ..plant import ContinuousPlant, DiscretePlant
 from .batch import _get_run_chunk, build_controllers, controller_gain, truth_params
 from .checkpoint import (
@@ -228,73 +229,125 @@ def run_study(
     return result
 
 
-def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks) -> StudyResult:
-    """`run_study`'s work, with `out` (a Path or None) already locked."""
-    t0 = time.perf_counter()
+@dataclasses.dataclass(frozen=True)
+class _RunContext:
+    """What every chunk of a run shares: the truth, the dtype, the device
+    layout, the factor columns fed to the compiled chunk (`names` in the
+    chunk, `x_cols` in the table) and the compiled chunk itself."""
+
+    config: StudyConfig
+    table: Table
+    truth: MuscleParams
+    dtype: type
+    n_dev: int
+    row_sh: NamedSharding
+    rep_sh: NamedSharding
+    mat_sh: NamedSharding
+    absolute: dict[str, bool]
+    names: tuple[str, ...]
+    x_cols: tuple[str, ...]
+    model_cols: tuple[str, ...]
+    has_noise: bool
+    per_chunk_models: bool
+    run_chunk: Callable
+
+    @property
+    def itemsize(self) -> int:
+        return 4 if self.config.float32 else 8
+
+
+def _run_context(config: StudyConfig, table: Table) -> _RunContext:
+    """The run's shared context; refuses a float64 study without x64."""
     dtype = jnp.float32 if config.float32 else jnp.float64
     if not config.float32 and not jax.config.jax_enable_x64:
         raise RuntimeError("run_study: float64 study needs jax_enable_x64 (or set float32 in the config)")
-    truth = truth_params(config, dtype)
+    mesh = batch_mesh()
+    err_names = list(config.errors)
+    return _RunContext(
+        config=config,
+        table=table,
+        truth=truth_params(config, dtype),
+        dtype=dtype,
+        n_dev=mesh.devices.size,
+        row_sh=NamedSharding(mesh, PartitionSpec("batch")),
+        rep_sh=NamedSharding(mesh, PartitionSpec()),
+        mat_sh=NamedSharding(mesh, PartitionSpec("batch", None)),
+        absolute={k: (f.absolute or ERROR_KEYS[k][0] == "absolute") for k, f in config.errors.items()},
+        names=tuple(LOAD_KEYS) + tuple(err_names) + ("noise_deg",),
+        x_cols=tuple(LOAD_KEYS) + tuple(error_column(k) for k in err_names) + ("noise_deg",),
+        model_cols=("model_velocity", "model_transform", *LOAD_KEYS),
+        has_noise=config.noise.bounds()[1] > 0,
+        per_chunk_models=any(config.loads[k].is_random for k in LOAD_KEYS),
+        run_chunk=_get_run_chunk(),
+    )
+
+
+def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks) -> StudyResult:
+    """`run_study`'s work, with `out` (a Path or None) already locked."""
+    t0 = time.perf_counter()
+    ctx = _run_context(config, table)
     n_rows = table.n_rows
     writer = jax.process_index() == 0
     done = _open_checkpoint(out, config, n_rows, restart) if out is not None else []
     n_resumed = sum(s.stop - s.start for s in done)
-    mesh = batch_mesh()
-    n_dev = mesh.devices.size
-    row_sh = NamedSharding(mesh, PartitionSpec("batch"))
-    rep_sh = NamedSharding(mesh, PartitionSpec())
-    mat_sh = NamedSharding(mesh, PartitionSpec("batch", None))
-    absolute = {k: (f.absolute or ERROR_KEYS[k][0] == "absolute") for k, f in config.errors.items()}
-    err_names = list(config.errors)
-    names = tuple(LOAD_KEYS) + tuple(err_names) + ("noise_deg",)
-    x_cols = tuple(LOAD_KEYS) + tuple(error_column(k) for k in err_names) + ("noise_deg",)
-    model_cols = ("model_velocity", "model_transform", *LOAD_KEYS)
-    has_noise = config.noise.bounds()[1] > 0
-    per_chunk_models = any(config.loads[k].is_random for k in LOAD_KEYS)
     prog = _Progress(n_rows, n_resumed, quiet=not progress)
-    run_chunk = _get_run_chunk()
     new: list[Segment] = []
-    itemsize = 4 if config.float32 else 8
     with ChunkWriter(out, config, n_rows) if out is not None and writer else contextlib.nullcontext() as chunks:
         for g in table.groups:
             pending = _pending_ranges(g.start, g.stop, done)
             if not pending:
                 continue
-            plant = ContinuousPlant(g.n_sub) if g.plant == "continuous" else DiscretePlant()
-            if not per_chunk_models:
-                # grid loads: the group's models are its grid of model factors, built once
-                mcols, model_of = table.models(g)
-                built = _device_controllers(truth, g, mcols, plant, dtype, rep_sh)
-            rows_per_chunk = chunk_rows or chunk_rows_for_memory(g.reference.N, g.n_sub, max_memory_mb, itemsize)
-            size = min(rows_per_chunk, sum(b - a for a, b in pending))
-            size = -(-size // n_dev) * n_dev
-            for a, b in _split(pending, size):
-                n = b - a
-                cols = table.rows(a, b, (*x_cols, "seed", "draw", *model_cols))
-                if per_chunk_models:
-                    ctrl_all, refs_all, Kvals, of_row = _device_controllers(truth, g, cols, plant, dtype, rep_sh, size)
-                else:
-                    ctrl_all, refs_all, Kvals, of_model = built
-                    of_row = of_model[model_of(a, b)]
-                pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])  # one shape per group: no retrace
-                X = np.stack([cols[k][pad] for k in x_cols], axis=1)
-                X = put_global(np.asarray(X, dtype), mat_sh)
-                sd = np.stack([cols["seed"][pad], cols["draw"][pad]], axis=1).astype(np.uint32)
-                sd = put_global(sd, mat_sh)
-                idx = put_global(of_row[pad].astype(np.int32), row_sh)
-                rms, lo, hi = run_chunk(ctrl_all, refs_all, truth, idx, X, names, sd, plant, absolute, has_noise)
-                rms, lo, hi = gather(rms)[:n], gather(lo)[:n], gather(hi)[:n]
-                K = Kvals[of_row] if Kvals is not None else np.full(n, np.nan)
-                values = {"rms_deg": rms, "n_saturated_low": lo, "n_saturated_high": hi, "K": K}
+            for a, b, values in _run_group(ctx, g, pending, chunk_rows, max_memory_mb):
                 if out is not None:
                     new.append(Segment(a, b, chunks.submit(a, b, values), a) if writer else Segment(a, b))
                 else:
                     new.append(Segment(a, b, values=values, first=a))
-                prog.update(n, f"{g.controller.name}/{g.reference.name}/{g.plant}{g.n_sub or ''}")
+                prog.update(b - a, f"{g.controller.name}/{g.reference.name}/{g.plant}{g.n_sub or ''}")
                 if stop_after_chunks is not None and len(new) >= stop_after_chunks:
                     raise KeyboardInterrupt(f"stopped after {len(new)} chunks")
     segments = sorted(done + new, key=lambda s: s.start)
     return StudyResult(table, segments, n_rows - n_resumed, n_resumed, time.perf_counter() - t0)
+
+
+def _run_group(ctx: _RunContext, g, pending: list[tuple[int, int]], chunk_rows, max_memory_mb):
+    """Run the `pending` row ranges of group `g` chunk by chunk.
+
+    **Yields:** ``(start, stop, values)`` per chunk, `values` its raw results
+    (`RESULT_KEYS`) on the host."""
+    plant = ContinuousPlant(g.n_sub) if g.plant == "continuous" else DiscretePlant()
+    built = model_of = None
+    if not ctx.per_chunk_models:
+        # grid loads: the group's models are its grid of model factors, built once
+        mcols, model_of = ctx.table.models(g)
+        built = _device_controllers(ctx.truth, g, mcols, plant, ctx.dtype, ctx.rep_sh)
+    rows_per_chunk = chunk_rows or chunk_rows_for_memory(g.reference.N, g.n_sub, max_memory_mb, ctx.itemsize)
+    size = min(rows_per_chunk, sum(b - a for a, b in pending))
+    size = -(-size // ctx.n_dev) * ctx.n_dev
+    for a, b in _split(pending, size):
+        cols = ctx.table.rows(a, b, (*ctx.x_cols, "seed", "draw", *ctx.model_cols))
+        if ctx.per_chunk_models:
+            ctrl_all, refs_all, Kvals, of_row = _device_controllers(ctx.truth, g, cols, plant, ctx.dtype, ctx.rep_sh, size)
+        else:
+            ctrl_all, refs_all, Kvals, of_model = built
+            of_row = of_model[model_of(a, b)]
+        yield a, b, _run_rows(ctx, cols, b - a, size, ctrl_all, refs_all, Kvals, of_row, plant)
+
+
+def _run_rows(ctx: _RunContext, cols, n: int, size: int, ctrl_all, refs_all, Kvals, of_row, plant) -> dict[str, np.ndarray]:
+    """One chunk: its `n` rows (columns `cols`) padded to `size`, placed on
+    the devices, run by the compiled chunk and gathered back.
+
+    **Returns:** the raw results of the `n` rows (`RESULT_KEYS`)."""
+    pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])  # one shape per group: no retrace
+    X = np.stack([cols[k][pad] for k in ctx.x_cols], axis=1)
+    X = put_global(np.asarray(X, ctx.dtype), ctx.mat_sh)
+    sd = np.stack([cols["seed"][pad], cols["draw"][pad]], axis=1).astype(np.uint32)
+    sd = put_global(sd, ctx.mat_sh)
+    idx = put_global(of_row[pad].astype(np.int32), ctx.row_sh)
+    rms, lo, hi = ctx.run_chunk(ctrl_all, refs_all, ctx.truth, idx, X, ctx.names, sd, plant, ctx.absolute, ctx.has_noise)
+    rms, lo, hi = gather(rms)[:n], gather(lo)[:n], gather(hi)[:n]
+    K = Kvals[of_row] if Kvals is not None else np.full(n, np.nan)
+    return {"rms_deg": rms, "n_saturated_low": lo, "n_saturated_high": hi, "K": K}
 
 
 def _open_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool) -> list[Segment]:
