@@ -34,6 +34,8 @@ __all__ = [
     "simulate_trial",
     "simulate_experiment",
     "non_finite_samples",
+    "padded_length",
+    "pad_last",
 ]
 
 PROTOCOLS = ("isometric", "imposed", "load")
@@ -190,14 +192,28 @@ def _recruit(recruitment, pulse_width_us):
 PAD_IMPOSED = 128
 
 
+def padded_length(n: int, bucket: int = PAD_IMPOSED) -> int:
+    """`n` samples rounded up to a multiple of `bucket` (0 stays 0): the
+    length a causal scan is run at so that trials of different lengths share
+    one compiled program."""
+    return -(-n // bucket) * bucket if n else 0
+
+
 def _pad_last(x, n: int) -> np.ndarray:
     x = np.asarray(x)
     return np.concatenate([x, np.repeat(x[-1:], n - x.shape[0], axis=0)]) if n > x.shape[0] else x
 
 
+def pad_last(x, n: int | None = None) -> np.ndarray:
+    """`x` (shape `(N, ...)`) with its last sample repeated up to `n`
+    samples (default `padded_length(N)`)."""
+    x = np.asarray(x)
+    return _pad_last(x, padded_length(x.shape[0]) if n is None else n)
+
+
 def _simulate_imposed_trial(params: MuscleParams, trial: Trial) -> Trial:
     n = trial.n_samples
-    m = -(-n // PAD_IMPOSED) * PAD_IMPOSED if n else 0
+    m = padded_length(n)
     padded = trial.replace(
         t_s=_pad_last(trial.t_s, m),
         angle_deg=_pad_last(trial.angle_deg, m),

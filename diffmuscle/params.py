@@ -28,6 +28,7 @@ __all__ = [
     "PiecewiseVelocity",
     "Passive",
     "MuscleParams",
+    "activation_step",
 ]
 
 
@@ -509,6 +510,11 @@ class MuscleParams(eqx.Module):
         return -jnp.log(self.a) / (2.0 * jnp.pi * self.T_sp_s)
 
     def activation_step(self, A1: Array, A2: Array, u_prev: Array) -> Array:
-        """Eq. (2): ``A_k = 2a*A_{k-1} - a^2*A_{k-2} + (1-a)^2*u_{k-1}``."""
-        a = self.a
-        return 2.0 * a * A1 - a * a * A2 + (1.0 - a) ** 2 * u_prev
+        """Eq. (2) with this set's pole (see [`activation_step`][])."""
+        return activation_step(self.a, A1, A2, u_prev)
+
+
+def activation_step(a: Array, A1: Array, A2: Array, u_prev: Array) -> Array:
+    """Eq. (2): ``A_k = 2a*A_{k-1} - a^2*A_{k-2} + (1-a)^2*u_{k-1}`` for the
+    activation pole `a` (0 < a < 1); any shapes that broadcast."""
+    return 2.0 * a * A1 - a * a * A2 + (1.0 - a) ** 2 * u_prev

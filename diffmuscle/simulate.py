@@ -19,13 +19,15 @@ from . import model
 from .errors import StabilityWarning
 from .load import AnyLoad, DiscreteLoad
 from .model import Sample
-from .params import MuscleParams
+from .params import AbstractVelocityFactor, MuscleParams, activation_step
 from .plant import AbstractPlant, ContinuousPlant, DiscretePlant
 
 __all__ = [
     "simulate_imposed",
     "simulate_load",
     "simulate_load_substeps",
+    "simulate_activation",
+    "simulate_velocity_factor",
     "load_trial_loss",
     "previous_inputs",
     "discrete_loop_gain",
@@ -68,6 +70,54 @@ def simulate_imposed(params: MuscleParams, angle_deg: Array, u: Array, *, unroll
     ```
     """
     return _simulate_imposed(params, jnp.asarray(angle_deg), jnp.asarray(u), unroll)
+
+
+@jax.jit
+def _simulate_activation(a, u):
+    def body(carry, u_prev):
+        A1, A2 = carry
+        A = activation_step(a, A1, A2, u_prev)
+        return (A, A1), A
+
+    zero = jnp.zeros(u.shape[:-1], jnp.result_type(a, u))
+    _, A = jax.lax.scan(body, (zero, zero), jnp.moveaxis(previous_inputs(u), -1, 0))
+    return jnp.moveaxis(A, 0, -1)
+
+
+def simulate_activation(a, u: Array) -> Array:
+    """Recursion (2) from rest (``A_{-1} = A_{-2} = 0``, ``u_{-1} = 0``).
+
+    **Arguments:** `a`: the activation pole (0 < a < 1, a scalar); `u`:
+    recruitment u_k, shape `(..., N)` (time last; leading axes are trials).
+    **Returns:** A_k, the shape of `u`.
+
+    ```python
+    A = simulate_activation(0.2, jnp.ones(20))   # rises to 1
+    ```
+    """
+    return _simulate_activation(jnp.asarray(a), jnp.asarray(u))
+
+
+@eqx.filter_jit
+def _simulate_velocity_factor(f_velocity, v, dt):
+    def body(state, v_k):
+        fv, state = f_velocity(v_k, state, dt)
+        return state, fv
+
+    state = jnp.zeros(v.shape[:-1], jnp.result_type(v, dt)) + f_velocity.rest_state
+    _, fv = jax.lax.scan(body, state, jnp.moveaxis(v, -1, 0))
+    return jnp.moveaxis(fv, 0, -1)
+
+
+def simulate_velocity_factor(f_velocity: AbstractVelocityFactor, v_deg_per_s: Array, T_sp_s) -> Array:
+    """A velocity factor run along velocities v_k (deg/s) from its rest state
+    (``s_{-1} = +inf``), one sample every `T_sp_s` (s).
+
+    **Arguments:** `v_deg_per_s`: shape `(..., N)` (time last; leading axes
+    are trials).
+    **Returns:** fv_k, the shape of `v_deg_per_s`.
+    """
+    return _simulate_velocity_factor(f_velocity, jnp.asarray(v_deg_per_s), jnp.asarray(T_sp_s))
 
 
 @eqx.filter_jit

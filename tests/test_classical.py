@@ -20,6 +20,7 @@ from diffmuscle.identify.classical import (
 )
 from diffmuscle.io import InputError
 from diffmuscle.protocols import identification_experiment, isometric_train, passive_sinusoid
+from diffmuscle.simulate import simulate_activation, simulate_velocity_factor
 
 T = 0.1
 
@@ -49,6 +50,25 @@ def test_activation_matches_recursion():
             A1, A2, u1 = A[k], A1, u[k]
         np.testing.assert_allclose(activation(u, a), A, atol=1e-12)
         np.testing.assert_allclose(activation(u[:100], a), A[:100], atol=1e-14)
+
+
+def test_core_scans_run_each_trial_of_a_batch():
+    # simulate_activation / simulate_velocity_factor over a (trials, N) array:
+    # every row is recursion (2) and eq. (19) stepped sample by sample.
+    rng = np.random.default_rng(2)
+    u = rng.uniform(0, 1, (3, 40))
+    v = rng.choice([-5.0, 0.0, 7.9, 8.1, 20.0], (3, 40))
+    A, fvs = np.asarray(simulate_activation(0.3, u)), np.asarray(simulate_velocity_factor(Dynamic(0.7, 0.002, 1.0, 8.0), v, T))
+    for i in range(3):
+        A1 = A2 = u1 = 0.0
+        s = np.inf
+        for k in range(40):
+            ref = 2 * 0.3 * A1 - 0.09 * A2 + 0.49 * u1
+            A1, A2, u1 = ref, A1, u[i, k]
+            assert A[i, k] == pytest.approx(ref, abs=1e-14)
+            s = 0.0 if v[i, k] > 8.0 else s + T
+            fv = max(0.7 - 0.002 * v[i, k], 0.0) if v[i, k] > 8.0 else 1 - 0.3 * np.exp(-s / 1.0)
+            assert fvs[i, k] == pytest.approx(fv, abs=1e-14)
 
 
 def test_dynamic_factor_matches_module():

@@ -30,7 +30,9 @@ different curves. The criterion is the torque-domain residual of the best
 line through the above-threshold points (below the threshold the dynamic
 factor is hysteretic by design, eq. 19, so those points are left out).
 
-The procedure is NumPy throughout: it runs once, on a few thousand samples,
+The procedure is NumPy around the core's own rules (the activation
+recursion, the velocity factors, the recruitment, angle and passive curves,
+called jitted on the recordings): it runs once, on a few thousand samples,
 before the gradient fit (`diffmuscle.identify.fit`) polishes its result.
 """
 
@@ -41,11 +43,16 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Literal, NamedTuple
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import Array
 
 from ..errors import InputError
-from ..experiment import Experiment, Trial
+from ..experiment import Experiment, Trial, pad_last, padded_length
 from ..params import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
+from ..simulate import simulate_activation, simulate_velocity_factor
 
 __all__ = [
     "ClassicalResult",
@@ -133,40 +140,67 @@ class ClassicalResult:
 # --------------------------------------------------------------------------- numerics on recordings
 
 
-def activation(u: np.ndarray, a: float) -> np.ndarray:
-    """Recursion (2) from rest: ``A_k = 2a*A_{k-1} - a^2*A_{k-2} + (1-a)^2*u_{k-1}``.
+# The core's rules run on recordings: each call pads its samples (the last
+# one repeated; the scans are causal, so the kept samples are unchanged) to a
+# multiple of `experiment.PAD_IMPOSED`, so that recordings of different
+# lengths share one compiled program.
 
-    Written as the convolution with its impulse response
-    ``h_m = (1-a)^2 * m * a^(m-1)`` (the double pole), so it is vectorised.
+
+class _Stacked(NamedTuple):
+    """Recordings of different lengths as one array: `x` of shape `(R, M)`
+    (each padded with its last sample) and their lengths `n`."""
+
+    x: np.ndarray
+    n: tuple[int, ...]
+
+    @classmethod
+    def of(cls, xs: Sequence[np.ndarray]) -> _Stacked:
+        m = padded_length(max(np.shape(x)[0] for x in xs))
+        return cls(np.stack([pad_last(np.asarray(x, dtype=float), m) for x in xs]), tuple(np.shape(x)[0] for x in xs))
+
+    def split(self, y) -> list[np.ndarray]:
+        """Rows of `y` (shape `(R, M)`) cut back to their recordings' lengths."""
+        y = np.asarray(y)
+        return [y[i, :n] for i, n in enumerate(self.n)]
+
+
+def activation(u: np.ndarray, a: float) -> np.ndarray:
+    """Recursion (2) from rest (the core's [`simulate_activation`][]) on a
+    recording.
 
     **Arguments:** `u`: recruitment u_k, shape `(N,)`; `a`: the pole.
     **Returns:** A_k, shape `(N,)`.
     """
-    u = np.asarray(u, dtype=float)
-    n = u.shape[0]
-    m = np.arange(n, dtype=float)
-    with np.errstate(under="ignore"):
-        h = (1.0 - a) ** 2 * m * np.power(a, np.maximum(m - 1.0, 0.0))
-    if n <= 512:
-        return np.convolve(u, h)[:n]
-    size = 1 << int(math.ceil(math.log2(2 * n)))
-    return np.fft.irfft(np.fft.rfft(u, size) * np.fft.rfft(h, size), size)[:n]
+    return _activations(_Stacked.of([u]), a)[0]
+
+
+def _activations(us: _Stacked, a: float) -> list[np.ndarray]:
+    """Recursion (2) from rest on each of several recordings, in one call."""
+    return us.split(simulate_activation(a, us.x))
+
+
+def _factor(f_velocity, v: np.ndarray, T_sp: float) -> np.ndarray:
+    """The velocity factor `f_velocity` run along a recording from rest (the
+    core's [`simulate_velocity_factor`][])."""
+    vs = _Stacked.of([v])
+    return vs.split(simulate_velocity_factor(f_velocity, vs.x, T_sp))[0]
+
+
+@eqx.filter_jit
+def _apply_curve(curve, x):
+    return curve(x)
+
+
+def _on_samples(curve, x) -> np.ndarray:
+    """A core curve (recruitment, f_angle, passive torque) at a recording's samples."""
+    x = np.asarray(x, dtype=float)
+    return np.asarray(_apply_curve(curve, pad_last(x)))[: x.shape[0]]
 
 
 def dynamic_factor(v: np.ndarray, h1, h2, tau, thr, T_sp: float) -> np.ndarray:
-    """Eq. (19) along a recording from rest (``s_{-1} = +inf``), vectorised:
-    ``s_k`` is the time since the last sample with ``v > thr``."""
-    v = np.asarray(v, dtype=float)
-    k = np.arange(v.shape[0])
-    above = v > thr
-    last = np.maximum.accumulate(np.where(above, k, -1))
-    s = np.where(last >= 0, (k - last) * T_sp, np.inf)
-    recovery = 1.0 - (1.0 - h1) * np.exp(-s / tau)
-    return np.where(above, np.maximum(h1 - h2 * v, 0.0), recovery)
-
-
-def _two_line_factor(v, h1, h2, h3):
-    return np.where(v <= 0.0, 1.0, np.maximum(np.maximum(1.0 - h3 * v, h1 - h2 * v), 0.0))
+    """Eq. (19) along a recording from rest (``s_{-1} = +inf``): ``s_k`` is
+    the time since the last sample with ``v > thr``."""
+    return _factor(Dynamic(h1, h2, tau, thr), v, T_sp)
 
 
 def _golden(f: Callable[[float], float], lo: float, hi: float, n_grid: int = 41, tol: float = 1e-10) -> float:
@@ -231,7 +265,13 @@ def _level(trial: Trial) -> float:
 def _u(trial: Trial, rec: Recruitment) -> np.ndarray:
     if trial.u is not None:
         return np.asarray(trial.u, dtype=float)
-    return np.interp(trial.pulse_width_us, np.asarray(rec.pulse_width_us), np.asarray(rec.u))
+    return _on_samples(rec, trial.pulse_width_us)
+
+
+def _stimulated_u(trial: Trial, rec: Recruitment) -> float:
+    """The median u over the stimulated window (first to last stimulated sample)."""
+    k_on, k_off = _window(trial)
+    return float(np.median(_u(trial, rec)[k_on : k_off + 1]))
 
 
 def _velocity(trial: Trial, T: float) -> np.ndarray:
@@ -240,11 +280,11 @@ def _velocity(trial: Trial, T: float) -> np.ndarray:
 
 
 def _f_angle_np(fa: FAngle, angle):
-    return np.interp(angle, np.asarray(fa.angle_deg), np.asarray(fa.torque_Nm))
+    return _on_samples(fa, angle)
 
 
 def _passive_np(passive: Passive, angle):
-    return float(passive.M_p0_Nm) - np.asarray(angle) / float(passive.C_p_deg_per_Nm)
+    return _on_samples(passive, angle)
 
 
 class _Decomposed(NamedTuple):
@@ -564,7 +604,7 @@ def f_angle_from_bursts(bursts: Sequence[Trial], T_sp_s: float, rec: Recruitment
     ang = np.array([float(np.median(t.angle_deg)) for t in bursts])
     val = []
     for t in bursts:
-        u = float(np.median(_u(t, rec)[_window(t)[0] : _window(t)[1] + 1]))
+        u = _stimulated_u(t, rec)
         val.append(_steady_minus_rest(t, T_sp_s, "isometric burst") / u)
     keys, inv = np.unique(np.round(ang, 6), return_inverse=True)
     return keys, np.bincount(inv, weights=np.array(val)) / np.bincount(inv)
@@ -648,10 +688,11 @@ def activation_from_isometric_rise(iso: Sequence[Trial], T_sp_s: float, rec: Rec
     if not data:
         return None
 
+    us = _Stacked.of([u for u, _ in data])
+
     def sse(a):
         total = 0.0
-        for u, Ma in data:
-            A = activation(u, a)
+        for A, (_, Ma) in zip(_activations(us, a), data, strict=True):
             AA = np.dot(A, A)
             if AA > 0:
                 total += np.dot(Ma, Ma) - np.dot(A, Ma) ** 2 / AA
@@ -690,8 +731,10 @@ def activation_from_hysteresis(
     Ma_all = np.concatenate([d[2][d[4]] for d in data])
     scale = float(Ma_all @ Ma_all)
 
+    us = _Stacked.of([d[0] for d in data])
+
     def crit(a):
-        D = np.concatenate([(activation(u, a) * f)[sel] for u, f, _, _, sel in data])
+        D = np.concatenate([(A * f)[sel] for A, (_, f, _, _, sel) in zip(_activations(us, a), data, strict=True)])
         v = np.concatenate([d[3][d[4]] for d in data])
         return _line_sse(Ma_all, D, v)[0] / scale
 
@@ -854,6 +897,17 @@ def velocity_lines(v: np.ndarray, Ma: np.ndarray, D: np.ndarray) -> tuple[float,
     return float(h1), float(h2)
 
 
+@eqx.filter_jit
+def _factor_over_thresholds(f_velocity: Dynamic, thr: Array, v: Array, T_sp_s) -> Array:
+    """The dynamic factor with each threshold of `thr` (shape `(M,)`) run
+    along the recordings `v` (shape `(R, N)`): shape `(M, R, N)`."""
+
+    def one(t):
+        return simulate_velocity_factor(eqx.tree_at(lambda f: f.thr_deg_per_s, f_velocity, t), v, T_sp_s)
+
+    return jax.vmap(one)(thr)
+
+
 def threshold_between_velocities(
     decomposed: Sequence[_Decomposed], h1: float, h2: float, tau: float, T_sp_s: float, lo: float, hi: float
 ) -> tuple[float, tuple[float, float], float]:
@@ -870,14 +924,14 @@ def threshold_between_velocities(
         return 0.5 * (lo + hi), (lo, hi), math.nan
     mids = 0.5 * (cand_v[:-1] + cand_v[1:])
 
-    def sse(thr):
-        total = 0.0
-        for d in decomposed:
-            r = d.Ma - d.drive * dynamic_factor(d.v, h1, h2, tau, thr, T_sp_s)
-            total += float(r @ r)
-        return total
-
-    costs = np.array([sse(m) for m in mids])
+    vs = _Stacked.of([d.v for d in decomposed])
+    # candidates padded like the samples: one compiled program for any count of them
+    thr = pad_last(mids, padded_length(mids.size, 16))
+    fvs = np.asarray(_factor_over_thresholds(Dynamic(h1, h2, tau, 0.0), jnp.asarray(thr), jnp.asarray(vs.x), T_sp_s))
+    fvs = fvs[: mids.size]
+    costs = np.array(
+        [sum(float(r @ r) for r in (d.Ma - d.drive * fv for d, fv in zip(decomposed, vs.split(f), strict=True))) for f in fvs]
+    )
     best = float(costs.min())
     tied = np.nonzero(costs <= best + 1e-12 * max(best, 1e-30) + 1e-28)[0]
     # The tied run that contains the first minimum.
@@ -1066,119 +1120,20 @@ def classical_fit(
     """
     if velocity not in ("dynamic", "two_line"):
         raise InputError(f"velocity must be 'dynamic' or 'two_line', got {velocity!r}")
-    filled: list[str] = []
-    if drop_nan:
-        experiment, filled = _fill_nan(experiment)
-    _check_finite(experiment)
+    experiment, P, notes = _protocols_of(experiment, allow_missing, drop_nan)
     T = float(experiment.T_sp_s)
-    P = _sort(experiment)
-    missing = [k for k in ("trains", "passive", "bursts", "ramps", "loaded_bursts", "loaded_trains") if not getattr(P, k)]
-    if missing and not allow_missing:
-        raise InputError(
-            "the classical procedure needs protocol(s) this experiment lacks: "
-            + "; ".join(PROTOCOL_NAMES[k] for k in missing)
-            + ". Pass allow_missing=True to use stated defaults instead."
-        )
-    notes = filled + [f"missing: {PROTOCOL_NAMES[k]}" for k in missing]
-
-    # Step 1.
-    if P.trains:
-        rec, n = recruitment_from_trains(P.trains, T, recruitment_knots_us)
-        notes += n
-    else:
-        levels = sorted({_level(t) for t in experiment.trials if t.pulse_width_us is not None and _window(t) is not None})
-        hi = levels[-1] if levels else 200.0
-        lo = levels[0] if len(levels) > 1 else hi / 4.0
-        knots = np.asarray(recruitment_knots_us, float) if recruitment_knots_us is not None else np.array([lo, hi])
-        rec = Recruitment(knots, np.linspace(0.0, 1.0, knots.size))
-        notes.append(f"recruitment: no isometric trains; linear from {knots[0]:g} us (u = 0) to {knots[-1]:g} us (u = 1) assumed")
-
-    # Step 2.
-    moving = [t for t in experiment.trials if t.protocol == "load"] or list(experiment.trials)
-    rng = angular_range(moving)
-    notes.append(
-        f"angular range {rng[0]:.4g} .. {rng[1]:.4g} deg ({'load' if P.loaded_bursts or P.loaded_trains else 'all'} trials)"
-    )
-
-    # Step 3.
-    rest_trials = [t for t in experiment.trials if t not in P.passive]
-    if P.passive:
-        passive, n = passive_from_sinusoid(P.passive, rest_trials)
-    else:
-        passive, n = _passive_from_rest(experiment.trials)
-    notes += n
-
+    rec = _recruitment_step(experiment, P, T, recruitment_knots_us, notes)
+    rng = _angular_range_step(experiment, P, notes)
+    passive = _passive_step(experiment, P, notes)
     # a: the isometric rise, a cross-check and the start of the velocity steps.
     a_iso = activation_from_isometric_rise(P.isometric, T, rec)
-
     # Step 4, eq. (16).
-    if P.bursts:
-        b_ang, b_val = f_angle_from_bursts(P.bursts, T, rec)
-    else:
-        b_ang, b_val = np.zeros(0), np.zeros(0)
-    if f_angle_knots_deg is not None:
-        knots = np.asarray(f_angle_knots_deg, dtype=float)
-        if knots.ndim != 1 or knots.size < 2 or np.any(np.diff(knots) <= 0):
-            raise InputError(f"f_angle_knots_deg must be at least 2 strictly increasing angles, got {list(knots)}")
-    elif b_ang.size >= 2:
-        knots = b_ang
-    else:
-        knots = None  # decided once the loaded trains are in
-
-    def f_angle_from(points_ang, points_val, knots, weight=None):
-        if knots is None:
-            if points_ang.size >= 2:
-                knots = np.unique(np.round(points_ang, 6))
-                notes.append("f_angle: knots at the angles of the available points (no isometric bursts at 2 angles)")
-            else:
-                ref = P.trains or P.isometric
-                val = _DEFAULT_F_ANGLE_NM
-                if points_val.size:
-                    val = float(points_val[0])
-                elif ref:
-                    t = max(ref, key=_level)
-                    val = _steady_minus_rest(t, T, "isometric trial") / float(
-                        np.median(_u(t, rec)[_window(t)[0] : _window(t)[1] + 1])
-                    )
-                notes.append(f"f_angle: no data at 2 angles; constant {val:.4g} N*m assumed over the angular range")
-                return FAngle(np.array([rng[0], max(rng[1], rng[0] + 1.0)]), np.array([val, val]))
-        vals, n = fit_f_angle_knots(knots, points_ang, points_val, weight)
-        notes.extend(n)
-        return FAngle(knots, vals)
-
-    fa = f_angle_from(b_ang, b_val, knots)
-    a_start = a_iso if a_iso is not None else 0.25
-    vel = _velocity_steps(P, T, rec, fa, passive, a_start, velocity)
-
-    # Eq. (17) with the velocity factor just found, then f_angle from all points.
+    b_ang, b_val = f_angle_from_bursts(P.bursts, T, rec) if P.bursts else (np.zeros(0), np.zeros(0))
+    knots = _f_angle_knots(f_angle_knots_deg, b_ang)
+    fa = _f_angle_step(P, T, rec, rng, b_ang, b_val, knots, None, notes)
+    vel = _velocity_steps(P, T, rec, fa, passive, a_iso if a_iso is not None else 0.25, velocity)
     if P.loaded_trains:
-        if velocity == "dynamic":
-
-            def fv_of(v):
-                return dynamic_factor(v, vel.h1, vel.h2, vel.tau, vel.thr, T)
-        else:
-
-            def fv_of(v):
-                return _two_line_factor(v, vel.h1, vel.h2, vel.h3)
-
-        t_ang, t_val, t_w = f_angle_from_loaded_trains(P.loaded_trains, T, rec, vel.a, passive, fv_of)
-        if knots is None and b_ang.size + len(P.loaded_trains) >= 2:
-            # One knot per burst angle and per train's mean equilibrium angle.
-            n_st = t_ang.size // len(P.loaded_trains)
-            eq = [float(np.mean(x)) for x in np.array_split(t_ang, len(P.loaded_trains))] if n_st else []
-            knots = np.unique(np.round(np.concatenate([b_ang, eq]), 6))
-        fa = f_angle_from(
-            np.concatenate([b_ang, t_ang]), np.concatenate([b_val, t_val]), knots, np.concatenate([np.ones(b_ang.size), t_w])
-        )
-        vel = _velocity_steps(P, T, rec, fa, passive, vel.a, velocity)
-        eq_ang = [float(np.mean(x)) for x in np.array_split(t_ang, len(P.loaded_trains))]
-        notes.append(
-            f"f_angle: {b_ang.size} burst angles (16) and {len(P.loaded_trains)} loaded-train equilibria near "
-            + ", ".join(f"{x:.4g}" for x in eq_ang)
-            + " deg (17), least squares at knots "
-            + ", ".join(f"{x:g}" for x in np.asarray(fa.angle_deg))
-            + " deg"
-        )
+        fa, vel = _loaded_trains_step(P, T, rec, passive, rng, b_ang, b_val, knots, vel, velocity, notes)
     else:
         notes.append(
             f"f_angle: {b_ang.size} burst angles (16) at knots " + ", ".join(f"{x:g}" for x in np.asarray(fa.angle_deg)) + " deg"
@@ -1191,10 +1146,136 @@ def classical_fit(
     notes += vel.notes
     if a_iso is not None:
         notes.append(f"a = {a_iso:.5g} from the rise of isometric torque (cross-check)")
-
-    if velocity == "dynamic":
-        fvel = Dynamic(vel.h1, vel.h2, vel.tau, vel.thr, vel.h3)
-    else:
-        fvel = TwoLine(vel.h1, vel.h2, vel.h3)
-    params = MuscleParams(T, vel.a, rec, fa, fvel, passive)
+    params = MuscleParams(T, vel.a, rec, fa, _velocity_factor(vel, velocity), passive)
     return ClassicalResult(params, notes, vel.points, vel.thr_interval, rng, a_iso)
+
+
+def _protocols_of(experiment: Experiment, allow_missing: bool, drop_nan: bool) -> tuple[Experiment, _Protocols, list[str]]:
+    """The experiment (NaN samples filled if `drop_nan`), its trials sorted
+    into protocols, and the first notes (what was filled, what is missing).
+    A missing protocol raises `InputError` unless `allow_missing`."""
+    filled: list[str] = []
+    if drop_nan:
+        experiment, filled = _fill_nan(experiment)
+    _check_finite(experiment)
+    P = _sort(experiment)
+    missing = [k for k in ("trains", "passive", "bursts", "ramps", "loaded_bursts", "loaded_trains") if not getattr(P, k)]
+    if missing and not allow_missing:
+        raise InputError(
+            "the classical procedure needs protocol(s) this experiment lacks: "
+            + "; ".join(PROTOCOL_NAMES[k] for k in missing)
+            + ". Pass allow_missing=True to use stated defaults instead."
+        )
+    return experiment, P, filled + [f"missing: {PROTOCOL_NAMES[k]}" for k in missing]
+
+
+def _recruitment_step(experiment: Experiment, P: _Protocols, T: float, knots_us, notes: list[str]) -> Recruitment:
+    """Step 1: the recruitment curve from the isometric trains, else a
+    straight line over the recorded pulse widths (noted)."""
+    if P.trains:
+        rec, n = recruitment_from_trains(P.trains, T, knots_us)
+        notes += n
+        return rec
+    levels = sorted({_level(t) for t in experiment.trials if t.pulse_width_us is not None and _window(t) is not None})
+    hi = levels[-1] if levels else 200.0
+    lo = levels[0] if len(levels) > 1 else hi / 4.0
+    knots = np.asarray(knots_us, float) if knots_us is not None else np.array([lo, hi])
+    notes.append(f"recruitment: no isometric trains; linear from {knots[0]:g} us (u = 0) to {knots[-1]:g} us (u = 1) assumed")
+    return Recruitment(knots, np.linspace(0.0, 1.0, knots.size))
+
+
+def _angular_range_step(experiment: Experiment, P: _Protocols, notes: list[str]) -> tuple[float, float]:
+    """Step 2: the span of the load trials' angles (of all trials without any)."""
+    moving = [t for t in experiment.trials if t.protocol == "load"] or list(experiment.trials)
+    rng = angular_range(moving)
+    notes.append(
+        f"angular range {rng[0]:.4g} .. {rng[1]:.4g} deg ({'load' if P.loaded_bursts or P.loaded_trains else 'all'} trials)"
+    )
+    return rng
+
+
+def _passive_step(experiment: Experiment, P: _Protocols, notes: list[str]) -> Passive:
+    """Step 3: the passive torque from the sinusoid (and rest samples), else from rest."""
+    if P.passive:
+        passive, n = passive_from_sinusoid(P.passive, [t for t in experiment.trials if t not in P.passive])
+    else:
+        passive, n = _passive_from_rest(experiment.trials)
+    notes += n
+    return passive
+
+
+def _f_angle_knots(given_deg, b_ang: np.ndarray) -> np.ndarray | None:
+    """The f_angle knots: those given (checked), else the burst angles, else
+    None (decided once the loaded trains are in)."""
+    if given_deg is not None:
+        knots = np.asarray(given_deg, dtype=float)
+        if knots.ndim != 1 or knots.size < 2 or np.any(np.diff(knots) <= 0):
+            raise InputError(f"f_angle_knots_deg must be at least 2 strictly increasing angles, got {list(knots)}")
+        return knots
+    return b_ang if b_ang.size >= 2 else None
+
+
+def _f_angle_step(P: _Protocols, T: float, rec, rng, points_ang, points_val, knots, weight, notes: list[str]) -> FAngle:
+    """f_angle through the points (angle, torque) at `knots`; without knots,
+    at the points' angles, or constant over the angular range `rng` when
+    there are points at fewer than 2 angles (noted)."""
+    if knots is None:
+        if points_ang.size >= 2:
+            knots = np.unique(np.round(points_ang, 6))
+            notes.append("f_angle: knots at the angles of the available points (no isometric bursts at 2 angles)")
+        else:
+            ref = P.trains or P.isometric
+            val = _DEFAULT_F_ANGLE_NM
+            if points_val.size:
+                val = float(points_val[0])
+            elif ref:
+                t = max(ref, key=_level)
+                val = _steady_minus_rest(t, T, "isometric trial") / _stimulated_u(t, rec)
+            notes.append(f"f_angle: no data at 2 angles; constant {val:.4g} N*m assumed over the angular range")
+            return FAngle(np.array([rng[0], max(rng[1], rng[0] + 1.0)]), np.array([val, val]))
+    vals, n = fit_f_angle_knots(knots, points_ang, points_val, weight)
+    notes.extend(n)
+    return FAngle(knots, vals)
+
+
+def _loaded_trains_step(P: _Protocols, T: float, rec, passive, rng, b_ang, b_val, knots, vel: _Velocity, velocity, notes):
+    """Eq. (17) with the velocity factor `vel` just found, then f_angle from
+    the bursts and the trains together, then the velocity steps again with
+    that f_angle.
+
+    **Returns:** ``(f_angle, velocity steps)``."""
+    fvel = _velocity_factor(vel, velocity)
+    t_ang, t_val, t_w = f_angle_from_loaded_trains(P.loaded_trains, T, rec, vel.a, passive, lambda v: _factor(fvel, v, T))
+    if knots is None and b_ang.size + len(P.loaded_trains) >= 2:
+        # One knot per burst angle and per train's mean equilibrium angle.
+        n_st = t_ang.size // len(P.loaded_trains)
+        eq = [float(np.mean(x)) for x in np.array_split(t_ang, len(P.loaded_trains))] if n_st else []
+        knots = np.unique(np.round(np.concatenate([b_ang, eq]), 6))
+    fa = _f_angle_step(
+        P,
+        T,
+        rec,
+        rng,
+        np.concatenate([b_ang, t_ang]),
+        np.concatenate([b_val, t_val]),
+        knots,
+        np.concatenate([np.ones(b_ang.size), t_w]),
+        notes,
+    )
+    vel = _velocity_steps(P, T, rec, fa, passive, vel.a, velocity)
+    eq_ang = [float(np.mean(x)) for x in np.array_split(t_ang, len(P.loaded_trains))]
+    notes.append(
+        f"f_angle: {b_ang.size} burst angles (16) and {len(P.loaded_trains)} loaded-train equilibria near "
+        + ", ".join(f"{x:.4g}" for x in eq_ang)
+        + " deg (17), least squares at knots "
+        + ", ".join(f"{x:g}" for x in np.asarray(fa.angle_deg))
+        + " deg"
+    )
+    return fa, vel
+
+
+def _velocity_factor(vel: _Velocity, velocity: str):
+    """The velocity factor Module of the velocity steps' estimates."""
+    if velocity == "dynamic":
+        return Dynamic(vel.h1, vel.h2, vel.tau, vel.thr, vel.h3)
+    return TwoLine(vel.h1, vel.h2, vel.h3)
