@@ -3,8 +3,9 @@
 A `Trial` holds one recording as NumPy arrays, its protocol, and its load
 and plant as the core's objects (`diffmuscle.load`, `diffmuscle.plant`),
 converted from and to the file's JSON objects by `load_from_spec` /
-`load_to_spec` and `plant_from_spec` / `plant_to_spec`; an `Experiment` is a stimulus period and a list of
-trials. Reading and writing them is `diffmuscle.io`; this module has no I/O.
+`load_to_spec` and `plant_from_spec` / `plant_to_spec`; an `Experiment` is
+a stimulus period and a list of trials. Reading and writing them is
+`diffmuscle.io`; this module has no I/O.
 """
 
 from __future__ import annotations

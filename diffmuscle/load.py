@@ -29,6 +29,13 @@ Transform = Literal["impulse", "gain_matched"]
 _TRANSFORMS = ("impulse", "gain_matched")
 
 
+def _rest_angle_deg(phi_nom_deg, gain_deg_per_Nm, M_p0_Nm, C_p_deg_per_Nm) -> Array:
+    """The angle (deg) where a load of static gain G (deg/(N*m)) balances the
+    passive torque alone: ``(phi_nom + G*M_p0)/(1 + G/C_p)``."""
+    G = gain_deg_per_Nm
+    return (phi_nom_deg + G * M_p0_Nm) / (1.0 + G / C_p_deg_per_Nm)
+
+
 class AbstractSecondOrderLoad(eqx.Module):
     """A mass-spring-damper load, eq. (7): what [`SecondOrderLoad`][] (given
     by I, B, C) and [`NaturalLoad`][] (given by C, zeta, f_n) share.
@@ -55,8 +62,7 @@ class AbstractSecondOrderLoad(eqx.Module):
     def rest_angle_deg(self, M_p0_Nm, C_p_deg_per_Nm) -> Array:
         """Static equilibrium with the passive torque only, gain C:
         ``(phi_nom + C*M_p0)/(1 + C/C_p)``."""
-        C = self.C_deg_per_Nm
-        return (self.phi_nom_deg + C * M_p0_Nm) / (1.0 + C / C_p_deg_per_Nm)
+        return _rest_angle_deg(self.phi_nom_deg, self.C_deg_per_Nm, M_p0_Nm, C_p_deg_per_Nm)
 
     def poles(self) -> tuple[Array, Array]:
         """The two poles (1/s) of ``I*s^2 + B*s + 1/C`` as complex numbers."""
@@ -159,8 +165,7 @@ class DiscreteLoad(eqx.Module):
     def rest_angle_deg(self, M_p0_Nm, C_p_deg_per_Nm) -> Array:
         """Static equilibrium with no activation:
         ``(phi_nom + G*M_p0)/(1 + G/C_p)``."""
-        G = self.static_gain_deg_per_Nm
-        return (self.phi_nom_deg + G * M_p0_Nm) / (1.0 + G / C_p_deg_per_Nm)
+        return _rest_angle_deg(self.phi_nom_deg, self.static_gain_deg_per_Nm, M_p0_Nm, C_p_deg_per_Nm)
 
     def step(self, phi1: Array, phi2: Array, M1: Array) -> Array:
         """Eq. (8): the angle from the two previous angles and the last torque."""
