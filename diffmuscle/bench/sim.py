@@ -67,7 +67,10 @@ def add_arguments(p) -> None:
         help="split the CPU into this many JAX devices, the batch sharded over them (default: one per core)",
     )
     p.add_argument(
-        "--chunk", type=int, default=2500, help="trials per lax.map chunk, so the scan carry stays in cache (default 2500)"
+        "--chunk",
+        type=int,
+        default=1000,
+        help="trials per lax.map chunk, so the scan carry stays in cache (default 1000)",
     )
     p.add_argument(
         "--repeats",
