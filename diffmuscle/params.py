@@ -152,6 +152,9 @@ class AbstractVelocityFactor(eqx.Module):
     kind: ClassVar[str]
     fit_fields: ClassVar[dict[str, str]]
     """A fit's names for the free-able fields (`identify.FREE_NAMES`) -> field names."""
+    has_solve_vjp: ClassVar[bool] = False
+    """Whether the factor gives the reverse pass of its implicit solve
+    (`solve_implicit_vjp`), which `diffmuscle.adjoint` uses."""
 
     @abc.abstractmethod
     def __call__(self, v: Array, state_prev: Array, dt: Array) -> tuple[Array, Array]:
@@ -312,6 +315,7 @@ class Dynamic(AbstractVelocityFactor):
     """
 
     kind: ClassVar[str] = "dynamic"
+    has_solve_vjp: ClassVar[bool] = True
     fit_fields: ClassVar[dict[str, str]] = {
         "h1": "h1",
         "h2_s_per_deg": "h2_s_per_deg",
@@ -393,6 +397,40 @@ class Dynamic(AbstractVelocityFactor):
         above = v > thr
         fv = jnp.where(above, relu(h1 - h2 * v), F)
         return v, fv, jnp.where(above, 1.0, E_below)
+
+    def solve_implicit_vjp(self, q, alpha, inv_alpha, beta, K, E_n, v, ct_v, ct_fv, ct_E):
+        """The reverse pass of [`solve_implicit`][] at its solution `v`, with
+        ``q = exp(-h/tau)`` given: the cotangents of its inputs from those of
+        its outputs ``(v, fv, E)``. Derivatives are those of the active piece
+        (the root's branch read off `v`), as reverse mode of `solve_implicit`
+        gives them.
+
+        **Returns:** the cotangents of ``(alpha, inv_alpha, beta, K, E_n)``
+        and of ``(h1, h2_s_per_deg, thr_deg_per_s, q)``, arrays of `v`'s shape.
+        """
+        h1, h2, thr = self.h1, self.h2_s_per_deg, self.thr_deg_per_s
+        E_below = E_n * q
+        F = self.recovery(E_below)
+        above = v > thr
+        line = h1 - h2 * v
+        r1 = above & (line > 0.0)  # fv = h1 - h2*v
+        r2 = above & ~(line > 0.0)  # fv = 0
+        r0 = ~above & (v != thr)  # fv = F, the root below thr (not the fallback v = thr)
+        # fv = relu(h1 - h2*v) above thr: its cotangent reaches v, h1 and h2 (relu's 1/2 at 0)
+        ct_line = jnp.where(above, jnp.where(line > 0.0, ct_fv, jnp.where(line < 0.0, 0.0, 0.5 * ct_fv)), 0.0)
+        g = ct_v - h2 * ct_line
+        ct_F = jnp.where(above, 0.0, ct_fv)
+        inv_d1 = 1.0 / jnp.where(r1, alpha + K * h2, 1.0)
+        ct_K = jnp.where(r0, g * F * inv_alpha, jnp.where(r1, g * line * inv_d1, 0.0))
+        ct_F = ct_F + jnp.where(r0, g * K * inv_alpha, 0.0)
+        ct_beta = jnp.where(r1, -g * inv_d1, jnp.where(r0 | r2, -g * inv_alpha, 0.0))
+        ct_inv_alpha = jnp.where(r0, g * (K * F - beta), jnp.where(r2, -g * beta, 0.0))
+        ct_alpha = jnp.where(r1, -g * v * inv_d1, 0.0)
+        ct_h1 = ct_line + jnp.where(r1, g * K * inv_d1, 0.0) + E_below * ct_F
+        ct_h2 = -v * ct_line - jnp.where(r1, g * K * v * inv_d1, 0.0)
+        ct_thr = jnp.where(~above & ~r0, g, 0.0)
+        ct_E_below = jnp.where(above, 0.0, ct_E) - (1.0 - h1) * ct_F
+        return (ct_alpha, ct_inv_alpha, ct_beta, ct_K, q * ct_E_below), (ct_h1, ct_h2, ct_thr, E_n * ct_E_below)
 
     @property
     def damping_slope_s_per_deg(self):

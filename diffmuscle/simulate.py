@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import model
+from .adjoint import continuous_trial_loss
 from .errors import StabilityWarning
 from .load import AnyLoad, DiscreteLoad
 from .model import Sample
@@ -180,6 +181,8 @@ def _warn_unstable(params, load, plant, out):
 def _load_trial_loss(params, load, u, angle_deg, torque_Nm, plant, unroll):
     params = params.with_hinges()
     prepared = plant.prepare(params, load)
+    if isinstance(plant, ContinuousPlant) and params.f_velocity.has_solve_vjp:
+        return continuous_trial_loss(params, prepared, previous_inputs(u), angle_deg, torque_Nm, plant)
 
     def body(carry, x):
         state, sse = carry
@@ -219,5 +222,10 @@ def load_trial_loss(
 
     **Arguments:** as [`simulate_load`][], plus the recorded `angle_deg` and
     `torque_Nm`, shape `(N,)`. **Returns:** a scalar.
+
+    On the continuous plant with a velocity factor that gives the reverse
+    pass of its solve (`Dynamic`), the loss's reverse pass is hand-written
+    (`diffmuscle.adjoint`): the same gradient, cheaper; forward-mode
+    differentiation is then not defined and `unroll` is not used.
     """
     return _load_trial_loss(params, load, jnp.asarray(u), jnp.asarray(angle_deg), jnp.asarray(torque_Nm), plant, unroll)
