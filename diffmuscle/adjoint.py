@@ -6,9 +6,9 @@ for velocity factors that give the reverse pass of their implicit solve
 (`AbstractVelocityFactor.has_solve_vjp`). The forward pass is the plant's
 own step; it keeps the state before every sample. The reverse pass runs
 backwards over samples: it recomputes the sample's substeps from that state
-(their inputs kept, three values per substep), runs back over them with the
-factor's `solve_implicit_vjp`, and carries only the state's cotangent and a
-few scalar ones through the substep loop. The cotangents of f_angle's
+(keeping their inputs and solved velocities, four values per substep),
+runs back over them with the factor's `solve_implicit_vjp`, and carries
+only the state's cotangent and a few scalar ones through the substep loop. The cotangents of f_angle's
 hinges and of the implicit equation's coefficients are reduced once per
 sample over its substeps, and mapped to the parameters and the load once per
 trial (by `jax.vjp` of `_coefficients`), instead of being accumulated at
