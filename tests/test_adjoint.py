@@ -81,8 +81,9 @@ def test_trial_loss_gradient_in_every_input_equals_reverse_mode_through_the_traj
         return jnp.sum((out.angle_deg - a) ** 2 + (out.torque_Nm - m) ** 2)
 
     args = (p, load, jnp.asarray(u), jnp.asarray(angle), jnp.asarray(torque))
-    np.testing.assert_allclose(loss(args), loss_from_trajectory(args), rtol=1e-13)
-    g, g_traj = (jax.flatten_util.ravel_pytree(jax.jit(jax.grad(f))(args))[0] for f in (loss, loss_from_trajectory))
+    (value, g), (value_traj, g_traj) = (jax.jit(jax.value_and_grad(f))(args) for f in (loss, loss_from_trajectory))
+    np.testing.assert_allclose(value, value_traj, rtol=1e-13)
+    g, g_traj = (jax.flatten_util.ravel_pytree(x)[0] for x in (g, g_traj))
     scale = float(jnp.max(jnp.abs(g_traj)))
     np.testing.assert_allclose(g, g_traj, rtol=1e-10, atol=1e-13 * scale)
     assert int(jnp.sum(g_traj != 0)) > 3 * N  # the series' cotangents are there, not just the parameters'
