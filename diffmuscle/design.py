@@ -426,10 +426,36 @@ def _scaled(info: jax.Array, scales: jax.Array) -> jax.Array:
     return s + _RIDGE * jnp.broadcast_to(jnp.eye(p, dtype=s.dtype), s.shape)
 
 
-def criterion(info: jax.Array, scales: jax.Array, kind: str = "D") -> jax.Array:
+def log_variance_ratios(info: jax.Array, scales: jax.Array) -> jax.Array:
+    """``log diag(I^-1)`` in relative units: with `scales` `(G, p)` a reference
+    protocol's standard errors, the log of each parameter's predicted variance
+    over the reference's, per guess. `info` `(G, p, p)` natural units;
+    returns `(G, p)`."""
+    s = _scaled(info, scales)
+    L = jnp.linalg.cholesky(s)
+    eye = jnp.broadcast_to(jnp.eye(s.shape[-1], dtype=s.dtype), s.shape)
+    Linv = jax.scipy.linalg.solve_triangular(L, eye, lower=True)
+    # diag(s^-1)_i = sum_k (L^-1)_{ki}^2
+    return jnp.log(jnp.sum(Linv**2, axis=-2))
+
+
+def criterion(info: jax.Array, scales: jax.Array, kind: str = "D", sharpness: float | jax.Array = 100.0) -> jax.Array:
     """The criterion to maximise of information matrices `info` `(G, p, p)`
-    (one per guess) with `scales` `(G, p)`: the mean over guesses of
-    ``log det`` (D) or of ``-trace(inverse)`` (A), relative units."""
+    (one per guess) with `scales` `(G, p)`, relative units:
+
+    - ``"D"``: the mean over guesses of ``log det``;
+    - ``"A"``: the mean over guesses of ``-trace(inverse)``;
+    - ``"R"`` (minimax ratio): ``-smax(l)`` with ``l = log_variance_ratios``
+      over every guess and parameter and ``smax(l) = logsumexp(b*l)/b`` the
+      smooth maximum of sharpness ``b`` (`sharpness`; it exceeds the hard
+      maximum by at most ``log(G*p)/b``). With `scales` the reference
+      protocol's standard errors, ``exp(max l)`` is the largest ratio of a
+      predicted variance to the reference's, over the parameters and the
+      guesses (the worst guess of a family counts, not the average).
+    """
+    if kind == "R":
+        lr = log_variance_ratios(info, scales)
+        return -jax.nn.logsumexp(sharpness * lr) / sharpness
     s = _scaled(info, scales)
     L = jnp.linalg.cholesky(s)
     if kind == "D":
@@ -439,7 +465,7 @@ def criterion(info: jax.Array, scales: jax.Array, kind: str = "D") -> jax.Array:
         eye = jnp.broadcast_to(jnp.eye(p, dtype=s.dtype), s.shape)
         Linv = jax.scipy.linalg.solve_triangular(L, eye, lower=True)
         return -jnp.mean(jnp.sum(Linv**2, axis=(-2, -1)))
-    raise ValueError(f"criterion must be D or A, got {kind!r}")
+    raise ValueError(f"criterion must be D, A or R, got {kind!r}")
 
 
 def _design_info(w, infos):
@@ -447,23 +473,30 @@ def _design_info(w, infos):
     return jnp.einsum("c,gcpq->gpq", w, infos)
 
 
+def sharpness_schedule(steps: int, start: float = 2.0, end: float = 100.0) -> np.ndarray:
+    """The annealed sharpness of criterion R per relaxation step: geometric from
+    `start` (a soft average of the log ratios: every parameter pulls) to `end`
+    (close to the hard maximum), `(steps,)`."""
+    return np.geomspace(start, end, max(int(steps), 1))
+
+
 @eqx.filter_jit
-def _relaxed(z0, infos, scales, n_samples, budget, steps, lr, kind):
+def _relaxed(z0, infos, scales, n_samples, budget, betas, lr, kind):
     opt = optax.adam(lr)
 
     def weights(z):
         return budget * jax.nn.softmax(z) / n_samples
 
-    def objective(z):
-        return -criterion(_design_info(weights(z), infos), scales, kind)
+    def objective(z, beta):
+        return -criterion(_design_info(weights(z), infos), scales, kind, beta)
 
-    def body(carry, _):
+    def body(carry, beta):
         z, state = carry
-        f, g = jax.value_and_grad(objective)(z)
+        f, g = jax.value_and_grad(objective)(z, beta)
         upd, state = opt.update(g, state, z)
         return (optax.apply_updates(z, upd), state), -f
 
-    (z, _), history = jax.lax.scan(body, (z0, opt.init(z0)), None, length=steps)
+    (z, _), history = jax.lax.scan(body, (z0, opt.init(z0)), betas)
     return weights(z), history
 
 
@@ -484,18 +517,21 @@ def relaxed_design(
     **Arguments:** `infos` `(G, C, p, p)` (one information per guess and
     candidate), `scales` `(G, p)`, `n_samples` `(C,)`; `start` the budget
     shares to start from `(C,)` (default equal shares); `steps` Adam steps
-    of rate `lr` on the logits of the shares.
+    of rate `lr` on the logits of the shares. For ``kind="R"`` the smooth
+    maximum's sharpness is annealed over the steps (`sharpness_schedule`).
 
     **Returns:** ``(w, history)``: the repetitions `(C,)` and the criterion
-    after each step `(steps,)` (history[0] is one step from the start).
+    after each step `(steps,)` (history[0] is one step from the start; for
+    R each at its step's sharpness).
     """
     n_samples = np.asarray(n_samples, float)
     C = n_samples.size
     share = np.full(C, 1.0 / C) if start is None else np.asarray(start, float)
     z0 = jnp.log(jnp.maximum(jnp.asarray(share / share.sum()), 1e-12))
+    betas = jnp.asarray(sharpness_schedule(steps))
     w, hist = _relaxed(
         z0, jnp.asarray(infos), jnp.asarray(scales), jnp.asarray(n_samples), jnp.asarray(float(budget_samples)),
-        int(steps), jnp.asarray(float(lr)), kind,
+        betas, jnp.asarray(float(lr)), kind,
     )  # fmt: skip
     return np.asarray(w), np.asarray(hist)
 
@@ -511,6 +547,20 @@ def _gains(reps, infos, scales, kind):
     return jax.vmap(lambda e: criterion(_design_info(reps + e, infos), scales, kind))(eye)
 
 
+@eqx.filter_jit
+def _exchange_values(reps, infos, scales, kind):
+    """The criterion after one trial of candidate r is exchanged for one of
+    candidate c, `(C, C)` [r, c]: one row per removal (`lax.map`, so memory
+    stays one row of information matrices), each row a vmap over additions."""
+    base = _design_info(reps, infos)  # (G, p, p)
+
+    def row(r):
+        less = base - infos[:, r]
+        return jax.vmap(lambda c: criterion(less + infos[:, c], scales, kind), in_axes=0)(jnp.arange(reps.shape[0]))
+
+    return jax.lax.map(row, jnp.arange(reps.shape[0]))
+
+
 def round_design(
     w: np.ndarray,
     infos: np.ndarray,
@@ -521,6 +571,7 @@ def round_design(
     kind: str = "D",
     required: np.ndarray | None = None,
     min_required: int = 0,
+    max_exchanges: int = 200,
 ) -> np.ndarray:
     """Whole repetitions from relaxed ones, within the budget.
 
@@ -528,6 +579,13 @@ def round_design(
     largest criterion gain per sample that still fits is added. If
     `min_required` > 0, candidates marked in `required` `(C,)` are added
     first (best gain per sample) until that many are in the design.
+
+    Then exchanges (`max_exchanges` at most): while removing one trial and
+    adding another (within the budget, keeping `min_required`) improves the
+    criterion, the best such pair is made, and freed samples are filled
+    greedily again. Why: flooring loses every candidate the relaxation gave
+    less than one repetition, and for criterion R a greedy fill that only
+    adds cannot take back a trial that no longer helps the worst parameter.
 
     **Returns:** integer repetitions `(C,)` with ``sum(reps*n_samples) <= budget_samples``.
     """
@@ -554,6 +612,22 @@ def round_design(
     everything = np.ones(n.size, bool)
     while add_best(everything):
         pass
+    req = np.zeros(n.size, bool) if required is None else np.asarray(required, bool)
+    for _ in range(int(max_exchanges)):
+        base = float(_criterion_of_reps(jnp.asarray(reps, float), infos_j, scales_j, kind))
+        vals = np.asarray(_exchange_values(jnp.asarray(reps, float), infos_j, scales_j, kind))
+        left = budget_samples - int(np.sum(reps * n))
+        ok = (reps[:, None] > 0) & (n[None, :] - n[:, None] <= left) & ~np.eye(n.size, dtype=bool)
+        if min_required > 0 and int(np.sum(reps[req])) <= min_required:
+            ok &= ~req[:, None] | req[None, :]  # a required trial goes only for another
+        vals = np.where(ok & np.isfinite(vals), vals, -np.inf)
+        r, c = np.unravel_index(int(np.argmax(vals)), vals.shape)
+        if not vals[r, c] > base + 1e-9 * max(1.0, abs(base)):
+            break
+        reps[r] -= 1
+        reps[c] += 1
+        while add_best(everything):
+            pass
     return reps
 
 
@@ -588,13 +662,19 @@ class DesignResult:
     - `n_samples`: the samples of the design (<= the budget); `budget_samples`.
     - `labels`: the designed-for parameters (`parameter_labels`).
     - `criterion`, `kind`: the criterion's value (relaxed start, relaxed end,
-      rounded design, Methods B at the same budget) and ``"D"`` or ``"A"``.
+      rounded design, Methods B at the same budget; for R also
+      ``max_se_ratio``, the hard maximum of `se_ratio`) and ``"D"``, ``"A"``
+      or ``"R"``.
     - `predicted_se`: per label, the design's predicted standard error
       (natural units; root mean square over the guesses).
     - `methods_b_se`, `methods_b_se_at_budget`, `methods_b_n_samples`: the
       same for Methods B ([`protocols.identification_experiment`][] of each
       guess) at its own length, and scaled to the design's budget
       (``* sqrt(n_B/budget)``: the same trials run proportionally shorter).
+    - `se_ratio`: per label, the largest over the guesses of the design's
+      predicted standard error over Methods B's at its full length (the
+      square root of what criterion R bounds; NaN where either is
+      unidentified).
     - `sigma_M_Nm`: the torque noise sd used per guess; `history`: the relaxed
       criterion per step.
     """
@@ -610,6 +690,7 @@ class DesignResult:
     methods_b_se: dict
     methods_b_se_at_budget: dict
     methods_b_n_samples: int
+    se_ratio: dict
     sigma_M_Nm: tuple[float, ...]
     history: np.ndarray
 
@@ -640,6 +721,7 @@ class DesignResult:
                 "predicted_standard_errors": clean(self.methods_b_se),
                 "predicted_standard_errors_at_budget": clean(self.methods_b_se_at_budget),
             },
+            "se_ratio_to_methods_b": clean(self.se_ratio),
             "sigma_M_Nm": list(self.sigma_M_Nm),
             "not_designed_for": ["thr_deg_per_s"],
         }
@@ -659,7 +741,7 @@ def design_protocol(
     reference: MuscleParams | None = None,
     noise_torque_frac: float = 0.01,
     min_load_trials: int = 2,
-    units: str = "guess",
+    units: str | None = None,
     steps: int = 1500,
     progress: Callable[[str], None] | None = None,
 ) -> DesignResult:
@@ -671,17 +753,21 @@ def design_protocol(
       [`truths.truth_family`][diffmuscle.truths.truth_family]: a Bayesian
       design); dynamic velocity factors with the same knot counts.
     - `budget_samples`: the most samples the protocol may take.
-    - `kind`: ``"D"`` or ``"A"``; `free`: names from `DESIGN_NAMES`.
+    - `kind`: ``"D"``, ``"A"`` or ``"R"`` (minimax ratio: the largest ratio
+      of a predicted variance to Methods B's at its full length, over the
+      chosen parameters and the guesses, `criterion`); `free`: names from
+      `DESIGN_NAMES`.
     - `limits`: the rig ([`RigLimits`][], default its defaults).
     - `reference`: sets the loads' phi_nom (default the first guess).
     - `noise_torque_frac`: torque noise sd as a fraction of each guess's
       ``max(f_angle)`` (the `protocols` convention).
     - `min_load_trials`: load trials the rounded design keeps at least (thr).
     - `units`: the criterion's parameter units: ``"guess"``
-      (`parameter_scales`) or ``"methods_b"`` (each parameter in units of
-      Methods B's predicted standard error for that guess, so that A is the
-      sum of the squared ratios of the design's standard errors to Methods
-      B's; D does not depend on units).
+      (`parameter_scales`; the default for D and A) or ``"methods_b"`` (each
+      parameter in units of Methods B's predicted standard error for that
+      guess, so that A is the sum of the squared ratios of the design's
+      standard errors to Methods B's; D does not depend on units; R is
+      defined in these units only, and they are its default).
     - `steps`: Adam steps of the relaxation.
 
     **Returns:** a [`DesignResult`][].
@@ -697,8 +783,13 @@ def design_protocol(
     if not noise_torque_frac > 0:
         raise ValueError(f"noise_torque_frac must be > 0, got {noise_torque_frac}")
     free = _check_free(free)
+    if kind not in ("D", "A", "R"):
+        raise ValueError(f"criterion must be D, A or R, got {kind!r}")
+    units = units or ("methods_b" if kind == "R" else "guess")
     if units not in ("guess", "methods_b"):
         raise ValueError(f"units must be guess or methods_b, got {units!r}")
+    if kind == "R" and units != "methods_b":
+        raise ValueError("criterion R compares with Methods B: its units are methods_b")
     limits = limits or RigLimits()
     reference = reference or guesses[0]
     specs = candidate_specs(limits, reference)
@@ -760,8 +851,9 @@ def design_protocol(
     used = reps > 0
     info_design = np.einsum("c,gcpq->gpq", reps.astype(float), infos)
     labels = parameter_labels(guesses[0], free)
-    se = _rms(predicted_standard_errors(info_design))
-    se_b = _rms(predicted_standard_errors(mb_infos))
+    se_each, se_b_each = predicted_standard_errors(info_design), predicted_standard_errors(mb_infos)
+    se, se_b = _rms(se_each), _rms(se_b_each)
+    worst_ratio = np.max(se_each / se_b_each, axis=0)  # NaN where either is unidentified
     ratio = math.sqrt(n_b / budget_samples)
     crit = {
         "relaxed_start": float(_criterion_of_reps(jnp.asarray(budget_samples / n_samples.size / n_samples), infos, scales, kind)),
@@ -769,6 +861,8 @@ def design_protocol(
         "rounded": float(_criterion_of_reps(jnp.asarray(reps, float), infos, scales, kind)),
         "methods_b_at_budget": float(criterion(jnp.asarray(mb_infos * budget_samples / n_b), jnp.asarray(scales), kind)),
     }
+    if kind == "R":
+        crit["max_se_ratio"] = float(np.nanmax(worst_ratio)) if np.all(np.isfinite(worst_ratio)) else math.inf
     say(f"rounded: {int(reps.sum())} trials, {int(np.sum(reps * n_samples))} samples, criterion {crit['rounded']:.4g}")
     return DesignResult(
         specs=tuple(s for s, u in zip(specs, used, strict=True) if u),
@@ -782,6 +876,7 @@ def design_protocol(
         methods_b_se=dict(zip(labels, map(float, se_b), strict=True)),
         methods_b_se_at_budget=dict(zip(labels, map(float, se_b * ratio), strict=True)),
         methods_b_n_samples=int(n_b),
+        se_ratio=dict(zip(labels, map(float, worst_ratio), strict=True)),
         sigma_M_Nm=tuple(float(s) for s in sig),
         history=hist,
     )

@@ -38,8 +38,18 @@ def add_arguments(p) -> None:
     p.add_argument("--truth-seed", type=int, default=101, help="seed of the fitted members (default 101)")
     p.add_argument("--design-seed", type=int, default=0, help="seed of the design's draws (default 0)")
     p.add_argument("--budget-frac", type=float, default=0.5, help="the design's budget / Methods B's samples (default 0.5)")
-    p.add_argument("--criterion", choices=["D", "A"], default="D", help="design criterion (default D)")
-    p.add_argument("--units", choices=["guess", "methods_b"], default="guess", help="the criterion's units (default guess)")
+    p.add_argument(
+        "--criterion",
+        choices=["R", "D", "A"],
+        default="R",
+        help="design criterion: R minimax ratio to Methods B's variances (default), D log det, A trace",
+    )
+    p.add_argument(
+        "--units",
+        choices=["guess", "methods_b"],
+        default=None,
+        help="the criterion's units (default methods_b for R, else guess)",
+    )
     p.add_argument("--noise-angle-deg", type=float, default=0.0, help="angle noise sd of load trials, deg (default 0)")
     p.add_argument("--noise-torque-frac", type=float, default=0.01, help="torque noise sd / max f_angle (default 0.01)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -61,7 +71,7 @@ def _check(args) -> None:
 
 def run(args) -> dict:
     from .. import design, protocols, truths
-    from ..identify.fit import fit
+    from ..identify.fit import fit_many
     from ..io import shipped_params
     from .fit import perturbed_start
 
@@ -75,7 +85,8 @@ def run(args) -> dict:
     reference = shipped_params()
     n_b = sum(t.n_samples for t in protocols.identification_experiment(reference).trials)
     budget = int(round(args.budget_frac * n_b))
-    opts = dict(kind=args.criterion, units=args.units, noise_torque_frac=args.noise_torque_frac)
+    units = args.units or ("methods_b" if args.criterion == "R" else "guess")
+    opts = dict(kind=args.criterion, units=units, noise_torque_frac=args.noise_torque_frac)
     if args.mode == "family":
         say(f"designing for {args.draws} family draws, budget {budget} samples (Methods B: {n_b})")
         family_result = design.design_protocol(
@@ -84,10 +95,11 @@ def run(args) -> dict:
     free = design.DESIGN_NAMES
     members = truths.truth_family(args.truths, seed=args.truth_seed)
     designs = []
+    # per protocol and member: errors (seeds, p+1) and predicted standard errors (p,)
     err = {"design": [], "methods_b": []}
     pred = {"design": [], "methods_b": []}
     converged = {"design": 0, "methods_b": 0}
-    fit_s = {"design": 0.0, "methods_b": 0.0}
+    fit_s = 0.0
     for i, truth in enumerate(members):
         start = perturbed_start(truth, 1000 + i)
         if args.mode == "family":
@@ -105,50 +117,42 @@ def run(args) -> dict:
                 design.predicted_standard_errors(design.trial_information(truth, exp.trials, free, sigma).sum(axis=0))
             )
         true_vec = np.append(np.asarray(design.parameter_vector(truth, free)), float(truth.f_velocity.thr_deg_per_s))
-        for seed in range(args.seeds):
-            # a seed of its own per member: the same seed would draw the same noise for same-shaped trials
-            seed = 1000 * i + seed
-            noisy = {
-                "design": design.design_experiment(
-                    result, truth, noise_angle_deg=args.noise_angle_deg, noise_torque_frac=args.noise_torque_frac, seed=seed
-                ),
-                "methods_b": protocols.identification_experiment(
-                    truth, noise_angle_deg=args.noise_angle_deg, noise_torque_frac=args.noise_torque_frac, seed=seed
-                ),
-            }
-            for key, exp in noisy.items():
-                t1 = time.perf_counter()
-                r = fit(exp, start, angle_noise_deg=args.noise_angle_deg, quiet=True)
-                fit_s[key] += time.perf_counter() - t1
-                converged[key] += int(r.converged)
-                est = np.append(np.asarray(design.parameter_vector(r.params, free)), float(r.params.f_velocity.thr_deg_per_s))
-                err[key].append(est - true_vec)
-            say(f"member {i + 1}/{len(members)}, noise seed {seed} fitted")
+        noise = dict(noise_angle_deg=args.noise_angle_deg, noise_torque_frac=args.noise_torque_frac)
+        # a seed of its own per member: the same seed would draw the same noise for same-shaped trials
+        seeds = [1000 * i + s for s in range(args.seeds)]
+        noisy = {
+            "design": [design.design_experiment(result, truth, seed=s, **noise) for s in seeds],
+            "methods_b": [protocols.identification_experiment(truth, seed=s, **noise) for s in seeds],
+        }
+        t1 = time.perf_counter()
+        # one call: fit_many batches each protocol's seeds (one layout each)
+        fits = fit_many(
+            noisy["design"] + noisy["methods_b"], [start] * (2 * len(seeds)), angle_noise_deg=args.noise_angle_deg, quiet=True
+        )
+        fit_s += time.perf_counter() - t1
+        for key, rs in (("design", fits[: len(seeds)]), ("methods_b", fits[len(seeds) :])):
+            converged[key] += sum(int(r.converged) for r in rs)
+            est = [
+                np.append(np.asarray(design.parameter_vector(r.params, free)), float(r.params.f_velocity.thr_deg_per_s))
+                for r in rs
+            ]
+            err[key].append(np.asarray(est) - true_vec)
+        say(f"member {i + 1}/{len(members)}: {2 * len(seeds)} fits")
     n_fits = len(members) * args.seeds
-    rows = []
-    for j, lab in enumerate(labels):
-        row = {"parameter": lab}
-        for key in ("design", "methods_b"):
-            e = np.asarray(err[key])[:, j]
-            row[f"{key}_rms_error"] = float(np.sqrt(np.mean(e**2)))
-            row[f"{key}_mean_error"] = float(np.mean(e))
-            if j < len(result.labels):
-                p = float(np.sqrt(np.mean(np.asarray(pred[key])[:, j] ** 2)))
-                row[f"{key}_predicted_se"] = p
-                row[f"{key}_measured_over_predicted"] = row[f"{key}_rms_error"] / p
-        row["design_no_worse"] = row["design_rms_error"] <= row["methods_b_rms_error"]
-        rows.append(row)
+    rows = _rows(labels, len(result.labels), err, pred)
     figures = {
         "budget_samples": budget,
         "n_samples": n_samples,
         "n_fits_each": n_fits,
         "converged": converged,
-        "fit_seconds_mean": {k: v / n_fits for k, v in fit_s.items()},
+        "fit_seconds_mean": fit_s / (2 * n_fits),
+        "sd_relative_standard_error": 1.0 / math.sqrt(2.0 * len(members) * max(args.seeds - 1, 1)),
         "noise_angle_deg": args.noise_angle_deg,
         "noise_torque_frac": args.noise_torque_frac,
         "mode": args.mode,
         "criterion": args.criterion,
-        "units": args.units,
+        "units": units,
+        "predicted_max_se_ratio": [d.criterion.get("max_se_ratio") for d in designs],
         "design_trials": [
             [dict(s.to_dict(), repetitions=r) for s, r in zip(d.specs, d.repetitions, strict=True)] for d in designs
         ],
@@ -166,6 +170,36 @@ def run(args) -> dict:
     return figures
 
 
+def _rows(labels, n_predicted, err, pred) -> list[dict]:
+    """Per parameter: the measured spread of each protocol's errors, pooled over
+    the members (the root mean square of each member's sample sd, ddof 1: the
+    members' different truths do not count as spread), the predicted standard
+    error (root mean square over the members), their ratio (the pooled sd of
+    the errors divided by each member's own prediction), and the design's
+    measured sd over Methods B's."""
+    rows = []
+    for j, lab in enumerate(labels):
+        row = {"parameter": lab}
+        for key in ("design", "methods_b"):
+            e = np.stack([m[:, j] for m in err[key]])  # (members, seeds)
+            row[f"{key}_sd_error"] = float(np.sqrt(np.mean(np.var(e, axis=1, ddof=1))))
+            row[f"{key}_rms_error"] = float(np.sqrt(np.mean(e**2)))
+            row[f"{key}_mean_error"] = float(np.mean(e))
+            if j < n_predicted:
+                p = np.asarray(pred[key])[:, j]
+                row[f"{key}_predicted_se"] = float(np.sqrt(np.mean(p**2)))
+                z = e / p[:, None]
+                row[f"{key}_measured_over_predicted"] = float(np.sqrt(np.mean(np.var(z, axis=1, ddof=1))))
+        # thr may be estimated at the same value from every seed (the same velocity gap)
+        b_sd = row["methods_b_sd_error"]
+        row["design_over_methods_b"] = row["design_sd_error"] / b_sd if b_sd > 0 else None
+        row["design_no_worse"] = row["design_sd_error"] <= row["methods_b_sd_error"]
+        if j < n_predicted:
+            row["predicted_design_over_methods_b"] = row["design_predicted_se"] / row["methods_b_predicted_se"]
+        rows.append(row)
+    return rows
+
+
 def _print(f: dict, file) -> None:
     print(
         f"bench design ({f['mode']}, {f['criterion']}): {f['n_fits_each']} fits each; design {f['n_samples']['design']} samples, "
@@ -173,21 +207,23 @@ def _print(f: dict, file) -> None:
         file=file,
     )
     print(
-        f"{'parameter':<22} {'rms err D':>10} {'pred D':>10} {'D/pred':>7} {'rms err B':>10} {'pred B':>10} {'B/pred':>7}  D<=B",
+        f"{'parameter':<22} {'sd err D':>10} {'pred D':>10} {'D/pred':>7} {'sd err B':>10} {'pred B':>10} {'B/pred':>7} "
+        f"{'D/B':>6} {'pred':>6}  D<=B",
         file=file,
     )
     for r in f["parameters"]:
         print(
-            f"{r['parameter']:<22} {_cell(r, 'design_rms_error', '10.3g')} {_cell(r, 'design_predicted_se', '>10.3g')} "
-            f"{_cell(r, 'design_measured_over_predicted', '>7.2f')} {_cell(r, 'methods_b_rms_error', '10.3g')} "
-            f"{_cell(r, 'methods_b_predicted_se', '>10.3g')} {_cell(r, 'methods_b_measured_over_predicted', '>7.2f')}  "
+            f"{r['parameter']:<22} {_cell(r, 'design_sd_error', '10.3g')} {_cell(r, 'design_predicted_se', '>10.3g')} "
+            f"{_cell(r, 'design_measured_over_predicted', '>7.2f')} {_cell(r, 'methods_b_sd_error', '10.3g')} "
+            f"{_cell(r, 'methods_b_predicted_se', '>10.3g')} {_cell(r, 'methods_b_measured_over_predicted', '>7.2f')} "
+            f"{_cell(r, 'design_over_methods_b', '>6.2f')} {_cell(r, 'predicted_design_over_methods_b', '>6.2f')}  "
             f"{'yes' if r['design_no_worse'] else 'NO'}",
             file=file,
         )
     conv, n, secs, goal = f["converged"], f["n_fits_each"], f["fit_seconds_mean"], f["goal_prediction_within_20pct"]
     print(
         f"converged: design {conv['design']}/{n}, Methods B {conv['methods_b']}/{n}; "
-        f"mean fit {secs['design']:.1f} s / {secs['methods_b']:.1f} s; "
+        f"mean fit {secs:.1f} s (batched); an sd's relative standard error {f['sd_relative_standard_error']:.2f}; "
         f"goals: no worse everywhere {'yes' if f['goal_no_worse_all'] else 'NO'}, "
         f"prediction within 20 % (design/B) {goal['design']}/{goal['methods_b']}",
         file=file,
@@ -196,4 +232,5 @@ def _print(f: dict, file) -> None:
 
 def _cell(row: dict, key: str, fmt: str) -> str:
     v = row.get(key)
-    return format(v, fmt) if v is not None else "-"
+    width = "".join(c for c in fmt.lstrip("<>^").split(".")[0] if c.isdigit())
+    return format(v, fmt) if v is not None else format("-", f">{width or 1}")
