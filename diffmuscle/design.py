@@ -542,23 +542,24 @@ def _criterion_of_reps(reps, infos, scales, kind):
 
 
 @eqx.filter_jit
-def _gains(reps, infos, scales, kind):
-    eye = jnp.eye(reps.shape[0], dtype=reps.dtype)
+def _gains(reps, infos, scales, kind, sign=1.0):
+    # the criterion with one trial more (sign 1) or fewer (sign -1) of each candidate
+    eye = sign * jnp.eye(reps.shape[0], dtype=reps.dtype)
     return jax.vmap(lambda e: criterion(_design_info(reps + e, infos), scales, kind))(eye)
 
 
 @eqx.filter_jit
-def _exchange_values(reps, infos, scales, kind):
-    """The criterion after one trial of candidate r is exchanged for one of
-    candidate c, `(C, C)` [r, c]: one row per removal (`lax.map`, so memory
-    stays one row of information matrices), each row a vmap over additions."""
+def _exchange_values(reps, removals, infos, scales, kind):
+    """The criterion after one trial of candidate ``removals[k]`` is exchanged
+    for one of candidate c, `(K, C)`: one row per removal (`lax.map`, so
+    memory stays one row of information matrices), each a vmap over additions."""
     base = _design_info(reps, infos)  # (G, p, p)
 
     def row(r):
         less = base - infos[:, r]
-        return jax.vmap(lambda c: criterion(less + infos[:, c], scales, kind), in_axes=0)(jnp.arange(reps.shape[0]))
+        return jax.vmap(lambda c: criterion(less + infos[:, c], scales, kind))(jnp.arange(reps.shape[0]))
 
-    return jax.lax.map(row, jnp.arange(reps.shape[0]))
+    return jax.lax.map(row, removals)
 
 
 def round_design(
@@ -572,6 +573,7 @@ def round_design(
     required: np.ndarray | None = None,
     min_required: int = 0,
     max_exchanges: int = 200,
+    cover: tuple[np.ndarray, float, float, float] | None = None,
 ) -> np.ndarray:
     """Whole repetitions from relaxed ones, within the budget.
 
@@ -579,6 +581,13 @@ def round_design(
     largest criterion gain per sample that still fits is added. If
     `min_required` > 0, candidates marked in `required` `(C,)` are added
     first (best gain per sample) until that many are in the design.
+
+    With `cover` ``(pulse_width_us (C,), lo, hi, max_gap_us)``, trials are
+    then added (best gain per sample) until the pulse widths of the chosen
+    candidates with a finite one (the submaximal trains), with `lo` and `hi`,
+    leave no gap wider than `max_gap_us` that a candidate could fill (if
+    the budget is spent, the trial whose loss costs the criterion least
+    makes room); an exchange never opens one.
 
     Then exchanges (`max_exchanges` at most): while removing one trial and
     adding another (within the budget, keeping `min_required`) improves the
@@ -592,6 +601,7 @@ def round_design(
     n = np.asarray(n_samples, int)
     reps = np.floor(np.asarray(w) + 1e-9).astype(int)
     infos_j, scales_j = jnp.asarray(infos), jnp.asarray(scales)
+    req = np.zeros(n.size, bool) if required is None else np.asarray(required, bool)
     while int(np.sum(reps * n)) > budget_samples:  # floats' rounding can exceed by a sample
         reps[int(np.argmax(np.where(reps > 0, n, -1)))] -= 1
 
@@ -609,17 +619,46 @@ def round_design(
         req = np.asarray(required, bool)
         while int(np.sum(reps[req])) < min_required and add_best(req):
             pass
+    if cover is not None:
+        pw_c, lo, hi, gap = np.asarray(cover[0], float), float(cover[1]), float(cover[2]), float(cover[3])
+        for _ in range(10 * n.size):
+            gaps = _open_gaps(pw_c, reps > 0, lo, hi, gap)
+            if not gaps:
+                break
+            g = gaps[0]
+            if not add_best((pw_c > g[0]) & (pw_c < g[1])):
+                # no room: give up the trial whose loss costs the criterion least (not a covering one)
+                drop = np.asarray(_gains(jnp.asarray(reps, float), infos_j, scales_j, kind, -1.0))
+                can = (reps > 0) & ~np.isfinite(pw_c) & ~(req & (int(np.sum(reps[req])) <= min_required))
+                if not can.any():
+                    break
+                reps[int(np.argmax(np.where(can, drop, -np.inf)))] -= 1
     everything = np.ones(n.size, bool)
     while add_best(everything):
         pass
-    req = np.zeros(n.size, bool) if required is None else np.asarray(required, bool)
     for _ in range(int(max_exchanges)):
         base = float(_criterion_of_reps(jnp.asarray(reps, float), infos_j, scales_j, kind))
-        vals = np.asarray(_exchange_values(jnp.asarray(reps, float), infos_j, scales_j, kind))
+        used = np.flatnonzero(reps > 0)
+        # rows only for the candidates in the design, padded to a multiple of 16 (few compilations)
+        removals = np.resize(used, -(-used.size // 16) * 16)
+        rows = np.asarray(_exchange_values(jnp.asarray(reps, float), jnp.asarray(removals), infos_j, scales_j, kind))
+        vals = np.full((n.size, n.size), -np.inf)
+        vals[removals] = rows
         left = budget_samples - int(np.sum(reps * n))
         ok = (reps[:, None] > 0) & (n[None, :] - n[:, None] <= left) & ~np.eye(n.size, dtype=bool)
         if min_required > 0 and int(np.sum(reps[req])) <= min_required:
             ok &= ~req[:, None] | req[None, :]  # a required trial goes only for another
+        if cover is not None:
+            # a removal may not open a gap: only the last trial of a covering candidate matters
+            for r in np.flatnonzero((reps == 1) & np.isfinite(pw_c)):
+                before = set(_open_gaps(pw_c, reps > 0, lo, hi, gap))
+                less = (reps > 0) & (np.arange(n.size) != r)
+                if set(_open_gaps(pw_c, less, lo, hi, gap)) <= before:
+                    continue
+                for c in np.flatnonzero(ok[r]):
+                    swapped = less.copy()
+                    swapped[c] = True
+                    ok[r, c] = set(_open_gaps(pw_c, swapped, lo, hi, gap)) <= before
         vals = np.where(ok & np.isfinite(vals), vals, -np.inf)
         r, c = np.unravel_index(int(np.argmax(vals)), vals.shape)
         if not vals[r, c] > base + 1e-9 * max(1.0, abs(base)):
@@ -629,6 +668,15 @@ def round_design(
         while add_best(everything):
             pass
     return reps
+
+
+def _open_gaps(pw: np.ndarray, used: np.ndarray, lo: float, hi: float, gap: float) -> list[tuple[float, float]]:
+    """The intervals wider than `gap` between consecutive pulse widths (us) of
+    the used candidates with a finite one (`lo` and `hi` included) that some
+    candidate could fill, the widest first."""
+    x = np.unique(np.concatenate([[lo, hi], pw[used & np.isfinite(pw)]]))
+    out = [(float(a), float(b)) for a, b in zip(x[:-1], x[1:], strict=True) if b - a > gap and np.any((pw > a) & (pw < b))]
+    return sorted(out, key=lambda ab: ab[0] - ab[1])
 
 
 def predicted_standard_errors(info: np.ndarray, rcond: float = 1e-12) -> np.ndarray:
@@ -741,6 +789,7 @@ def design_protocol(
     reference: MuscleParams | None = None,
     noise_torque_frac: float = 0.01,
     min_load_trials: int = 2,
+    max_pulse_width_gap_us: float | None = None,
     units: str | None = None,
     steps: int = 1500,
     progress: Callable[[str], None] | None = None,
@@ -762,6 +811,15 @@ def design_protocol(
     - `noise_torque_frac`: torque noise sd as a fraction of each guess's
       ``max(f_angle)`` (the `protocols` convention).
     - `min_load_trials`: load trials the rounded design keeps at least (thr).
+    - `max_pulse_width_gap_us`: the widest gap the rounded design may leave
+      between the pulse widths of its submaximal trains (isometric and
+      loaded), the range's ends included; default 30 us with several
+      guesses, none with one. Why: the recruitment knots move with the
+      muscle, and a knot with no train inside its support is unidentified.
+      The truth family's knots are at least 16.7 us apart, so every knot's
+      support is at least 33 us wide, and with gaps of 30 us every member
+      (drawn or not) has a train strictly inside each support: a family
+      design is not singular on a member it was not designed for.
     - `units`: the criterion's parameter units: ``"guess"``
       (`parameter_scales`; the default for D and A) or ``"methods_b"`` (each
       parameter in units of Methods B's predicted standard error for that
@@ -845,9 +903,17 @@ def design_protocol(
     w, hist = relaxed_design(infos, scales, n_samples, budget_samples, kind=kind, steps=steps)
     say(f"relaxed criterion {hist[0]:.4g} -> {hist[-1]:.4g} ({kind})")
     is_load = np.array([s.kind == "loaded_burst" for s in specs])
+    gap = (30.0 if len(guesses) > 1 else math.inf) if max_pulse_width_gap_us is None else float(max_pulse_width_gap_us)
+    cover = None
+    if math.isfinite(gap):
+        pw_top = float(limits.pulse_width_us[1])
+        pw = np.array([float(s.settings.get("pulse_width_us", np.nan)) for s in specs])
+        is_sub = np.array([s.kind in ("isometric_train", "loaded_burst") for s in specs]) & (pw < pw_top)
+        cover = (np.where(is_sub, pw, np.nan), float(limits.pulse_width_us[0]), pw_top, gap)
     reps = round_design(
-        w, infos, scales, n_samples, int(budget_samples), kind=kind, required=is_load, min_required=min_load_trials
-    )
+        w, infos, scales, n_samples, int(budget_samples), kind=kind, required=is_load, min_required=min_load_trials,
+        cover=cover,
+    )  # fmt: skip
     used = reps > 0
     info_design = np.einsum("c,gcpq->gpq", reps.astype(float), infos)
     labels = parameter_labels(guesses[0], free)

@@ -117,14 +117,106 @@ def test_criterion_closed_form():
     assert np.isnan(se[0]) and np.isnan(se[1]) and se[2] == pytest.approx(1.0 / 3.0)
 
 
+def _spd(rng, G, p):
+    A = rng.normal(size=(G, p + 3, p))
+    return np.einsum("gnp,gnq->gpq", A, A)
+
+
+def test_criterion_R_against_numpy():
+    rng = np.random.default_rng(4)
+    G, p = 2, 4
+    info, ref = _spd(rng, G, p), 0.5 * _spd(rng, G, p)
+    se_ref = np.sqrt(np.diagonal(np.linalg.inv(ref), axis1=-2, axis2=-1))  # the reference's standard errors
+    log_ratio = np.log(np.diagonal(np.linalg.inv(info), axis1=-2, axis2=-1) / se_ref**2)
+    got = np.asarray(design.log_variance_ratios(jnp.asarray(info), jnp.asarray(se_ref)))
+    np.testing.assert_allclose(got, log_ratio, rtol=1e-6, atol=1e-8)
+    for b in (1.0, 30.0):
+        m = np.max(b * log_ratio)
+        expected = -(m + np.log(np.sum(np.exp(b * log_ratio - m)))) / b
+        R = float(design.criterion(jnp.asarray(info), jnp.asarray(se_ref), "R", b))
+        np.testing.assert_allclose(R, expected, rtol=1e-6)
+        # a smooth maximum: above the hard one by at most log(G*p)/b
+        assert log_ratio.max() <= -R <= log_ratio.max() + np.log(G * p) / b + 1e-9
+    # the reference itself scores log 1 on every ratio; twice its information, log 1/2
+    R_ref = float(design.criterion(jnp.asarray(2.0 * ref), jnp.asarray(se_ref), "R", 1e4))
+    np.testing.assert_allclose(R_ref, np.log(2.0), atol=1e-3)
+    with pytest.raises(ValueError, match="D, A or R"):
+        design.criterion(jnp.asarray(info), jnp.asarray(se_ref), "E")
+
+
+def test_exchanges_and_coverage_in_rounding():
+    rng = np.random.default_rng(1)
+    C, p = 8, 3
+    A = rng.normal(size=(C, 4, p)) * rng.uniform(0.2, 2.0, size=(C, 1, 1))
+    infos = np.einsum("cnp,cnq->cpq", A, A)[None]
+    scales = np.ones((1, p))
+    n = np.array([20, 30, 40, 50, 20, 30, 40, 50])
+    w = np.zeros(C)
+    budget = 160
+    plain = design.round_design(w, infos, scales, n, budget, kind="R", max_exchanges=0)
+    better = design.round_design(w, infos, scales, n, budget, kind="R")
+
+    def R(reps):
+        return float(design.criterion(jnp.asarray(np.einsum("c,gcpq->gpq", reps.astype(float), infos)), jnp.asarray(scales), "R"))
+
+    assert np.sum(better * n) <= budget and np.sum(plain * n) <= budget
+    assert R(better) >= R(plain) - 1e-12
+    # no single exchange improves the result further (within the budget)
+    for r in np.flatnonzero(better > 0):
+        for c in range(C):
+            trial = better.copy()
+            trial[r] -= 1
+            trial[c] += 1
+            if c != r and np.sum(trial * n) <= budget:
+                assert R(trial) <= R(better) + 1e-9 * abs(R(better))
+    # coverage: candidates 0-3 are trains at 60, 100, 140, 180 us that inform little, so that
+    # unforced the design leaves a gap; forced, no gap over 45 us in [40, 200]
+    weak = infos * np.where(np.arange(C) < 4, 1e-4, 1.0)[None, :, None, None]
+    pw = np.array([60.0, 100.0, 140.0, 180.0, np.nan, np.nan, np.nan, np.nan])
+
+    def widest(reps):
+        x = np.sort(np.concatenate([[40.0, 200.0], pw[(reps > 0) & np.isfinite(pw)]]))
+        return np.max(np.diff(x))
+
+    free_design = design.round_design(w, weak, scales, n, budget, kind="R")
+    covered = design.round_design(w, weak, scales, n, budget, kind="R", cover=(pw, 40.0, 200.0, 45.0))
+    assert widest(free_design) > 45.0 and widest(covered) <= 45.0 and np.sum(covered * n) <= budget
+
+
 @pytest.fixture(scope="module")
 def small_design(truth):
     return design.design_protocol([truth], 600, limits=SMALL, steps=300)
 
 
-def test_design_improves_respects_budget_and_bounds(truth, small_design):
-    r = small_design
-    assert r.criterion["relaxed"] > r.criterion["relaxed_start"] + 1.0
+@pytest.fixture(scope="module")
+def small_design_R(truth):
+    return design.design_protocol([truth], 600, limits=SMALL, steps=300, kind="R")
+
+
+def test_minimax_design_ratios_against_methods_b(truth, small_design, small_design_R):
+    r = small_design_R
+    assert r.kind == "R" and r.criterion["rounded"] > r.criterion["relaxed_start"] + 0.1
+    # the ratios, from the information of the simulated design and of Methods B
+    sigma = 0.01 * protocols.max_isometric_torque_Nm(truth)
+    se = design.predicted_standard_errors(
+        design.trial_information(truth, design.design_experiment(r, truth).trials, design.DESIGN_NAMES, sigma).sum(axis=0)
+    )
+    mb = protocols.identification_experiment(truth)
+    se_b = design.predicted_standard_errors(design.trial_information(truth, mb.trials, design.DESIGN_NAMES, sigma).sum(axis=0))
+    np.testing.assert_allclose([r.se_ratio[k] for k in r.labels], se / se_b, rtol=1e-6)
+    np.testing.assert_allclose(r.criterion["max_se_ratio"], np.max(se / se_b), rtol=1e-6)
+    # the rounded criterion is the smooth maximum of the log variance ratios (sharpness 100)
+    assert (
+        np.log(np.max(se / se_b) ** 2) <= -r.criterion["rounded"] <= np.log(np.max(se / se_b) ** 2) + np.log(se.size) / 100 + 1e-6
+    )
+    # at the same budget R's worst ratio is no worse than the D design's
+    assert r.criterion["max_se_ratio"] <= max(small_design.se_ratio.values()) + 1e-9
+
+
+@pytest.mark.parametrize("which", ["small_design", "small_design_R"])
+def test_design_improves_respects_budget_and_bounds(truth, which, request):
+    r = request.getfixturevalue(which)
+    assert r.criterion["relaxed"] > r.criterion["relaxed_start"] + (1.0 if r.kind == "D" else 0.1)
     assert r.history[-1] >= r.history[0]
     assert 0 < r.n_samples <= 600
     exp = design.design_experiment(r, truth)
@@ -166,9 +258,11 @@ def test_rounding_keeps_whole_repetitions_and_fills_the_budget(truth, small_desi
     infos = np.einsum("cnp,cnq->cpq", A, A)[None]
     n = np.array([30, 50, 70, 40, 60])
     w = np.array([2.0, 1.0, 0.0, 3.0, 0.0])
-    reps = design.round_design(w, infos, np.ones((1, p)), n, 500)
+    reps = design.round_design(w, infos, np.ones((1, p)), n, 500, max_exchanges=0)
     assert np.all(reps >= w) and np.sum(reps * n) <= 500
     assert 500 - np.sum(reps * n) < n.min()  # nothing more fits
+    swapped = design.round_design(w, infos, np.ones((1, p)), n, 500)
+    assert np.sum(swapped * n) <= 500 and 500 - np.sum(swapped * n) < n.min()
 
 
 def test_design_refuses_bad_input(truth):
@@ -232,3 +326,27 @@ def test_cli_writes_an_experiment_and_keeps_foreign_paths(tmp_path, capsys):
     capsys.readouterr()
     assert _run(["synth", "--truth", "cat_soleus_default", "--design", str(bad), "--out", str(tmp_path / "s3")]) == 2
     assert "trials[0].kind" in capsys.readouterr().err and not (tmp_path / "s3").exists()
+
+
+# held-out members with h2 < 0 warn that a light load could run away; their trials stay in range
+@pytest.mark.filterwarnings("ignore::diffmuscle.errors.StabilityWarning")
+def test_family_design_is_well_conditioned_on_held_out_draws():
+    from diffmuscle import truths
+
+    rig = design.RigLimits(
+        pulse_width_us=(40.0, 230.0), angle_deg=(80.0, 130.0), ramp_speed_deg_per_s=(5.0, 40.0), C_deg_per_Nm=(150.0, 300.0),
+        zeta=(1.0, 1.0), f_n_hz=(2.0, 3.0), n_pulse_widths=9, n_angles=2, n_speeds=2, n_C=2, n_zeta=1, n_f_n=2,
+        n_load_levels=1, durations_s=(1.0,),
+    )  # fmt: skip
+    reference = io.shipped_params()
+    r = design.design_protocol(truths.truth_family(2, seed=3), 700, kind="R", limits=rig, reference=reference, steps=200)
+    assert r.n_samples <= 700
+    pw = sorted({s.settings["pulse_width_us"] for s in r.specs if s.settings.get("pulse_width_us", 230.0) < 230.0})
+    assert np.max(np.diff([40.0, *pw, 230.0])) <= 30.0
+    for held_out in truths.truth_family(2, seed=11):
+        sigma = 0.01 * protocols.max_isometric_torque_Nm(held_out)
+        info = design.trial_information(held_out, design.design_experiment(r, held_out).trials, design.DESIGN_NAMES, sigma)
+        info = info.sum(axis=0)
+        assert np.all(np.isfinite(design.predicted_standard_errors(info)))
+        d = np.sqrt(np.diag(info))
+        assert np.linalg.cond(info / np.outer(d, d)) < 1e6

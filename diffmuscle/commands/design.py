@@ -16,11 +16,14 @@ def register(sub) -> None:
         help="design an identification protocol by its predicted Fisher information, within a sample budget",
         description=(
             "Choose trials (isometric trains, bursts, isokinetic ramps, loaded bursts and trains, the passive sinusoid) "
-            "on a grid of the rig's settings, and how often to run each, so as to maximise log det (D) or minimise the "
-            "trace of the inverse (A) of the predicted information J^T J / sigma^2 of the fit's residuals, for one "
-            "parameter guess or averaged over truth-family draws. Writes an experiment folder (the trials as the guess "
-            "predicts them: inputs for a rig, or for `diffmuscle simulate`) and design.json with the predicted standard "
-            "errors next to those of Methods B. thr is not designed for (the residual is piecewise constant in it)."
+            "on a grid of the rig's settings, and how often to run each, so as to maximise log det (D), minimise the "
+            "trace of the inverse (A) of the predicted information J^T J / sigma^2 of the fit's residuals, or minimise "
+            "the largest ratio of a predicted variance to Methods B's at its full length (R), for one parameter guess "
+            "or over truth-family draws (R: the worst draw counts). A family design keeps its submaximal trains' "
+            "pulse widths at most 30 us apart, so that members it was not designed for are identified too. Writes an "
+            "experiment folder (the trials as the guess predicts them: inputs for a rig, or for `diffmuscle simulate`) "
+            "and design.json with the predicted standard errors next to those of Methods B. thr is not designed for "
+            "(the residual is piecewise constant in it)."
         ),
     )
     p.add_argument("--budget-samples", type=int, required=True, help="the most samples the protocol may take")
@@ -29,7 +32,13 @@ def register(sub) -> None:
     who.add_argument("--family", action="store_true", help="average the criterion over truth-family draws (Bayesian design)")
     p.add_argument("--family-draws", type=int, default=6, help="truth-family draws with --family (default 6)")
     p.add_argument("--family-seed", type=int, default=0, help="seed of the truth-family draws (default 0)")
-    p.add_argument("--criterion", choices=["D", "A"], default="D", help="D: log det; A: trace of the inverse (default D)")
+    p.add_argument(
+        "--criterion",
+        choices=["D", "A", "R"],
+        default="D",
+        help="D: log det; A: trace of the inverse; R (minimax ratio): the largest ratio of a predicted variance to "
+        "Methods B's at its full length, over the parameters and the guesses (default D)",
+    )
     p.add_argument("--free", help="comma-separated parameters to design for (default all but thr: a,tau_s,h1,...)")
     p.add_argument(
         "--noise-torque-frac", type=float, default=0.01, help="torque noise sd as a fraction of max f_angle (default 0.01)"
