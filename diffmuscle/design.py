@@ -18,8 +18,22 @@ at the guess.
 parameter divided by its scale, `parameter_scales`): ``"D"`` maximises
 ``log det I``; ``"A"`` minimises ``trace(I^-1)``, the sum of the squared
 relative standard errors. With several guesses (draws of the truth family,
-a Bayesian design robust to a wrong guess) the criterion is averaged over
-them.
+a Bayesian design robust to a wrong guess) these are averaged over them.
+``"R"`` (minimax ratio) aims at "no parameter worse than the reference":
+with every parameter in units of the reference protocol's predicted
+standard error (Methods B at its full length, per guess), it minimises a
+smooth maximum (log-sum-exp, its sharpness annealed from 2 to 100 over the
+relaxation) of the log ratios of the design's predicted variances to the
+reference's, over the parameters and over the guesses (the worst guess
+counts). D and A trade parameters against each other: a design can gain
+log det on the easy parameters and lose on the one that matters.
+
+**Families: the recruitment knots move with the muscle.** A knot is only
+informed by trains whose pulse width lies inside its support, so a design
+over a few draws can leave a member it was not designed for unidentified.
+With several guesses the rounded design keeps its submaximal trains' pulse
+widths at most 30 us apart (`design_protocol`'s `max_pulse_width_gap_us`),
+which puts a train inside every knot's support of every family member.
 
 **Discrete choices: a candidate library with relaxed weights.** The rig's
 ranges are gridded into candidate trials (`candidate_specs`); each gets a
@@ -33,10 +47,14 @@ while the settings enter nonconvexly (the recruitment and angle curves are
 piecewise linear; the loads act through the continuous plant) and a
 gradient there stops at the nearest local optimum. The weights are then
 rounded to whole trials: floors first, then the remaining samples filled
-greedily by the largest criterion gain per sample (`round_design`). The
-grid step bounds what the continuous settings lose.
+greedily by the largest criterion gain per sample, then single exchanges
+(one trial out, one in) while they improve the criterion (`round_design`).
+The grid step bounds what the continuous settings lose. Under the
+relaxation the information scales with the budget, so R's worst variance
+ratio is inversely proportional to it: the budget that reaches ratio 1 is
+the budget times the relaxed optimum's worst ratio.
 
-**The threshold thr is not in the criterion.** The teacher-forced residual is
+**The threshold thr is not in the criterion** (nor in R's ratios). The teacher-forced residual is
 piecewise constant in thr (it changes only when thr crosses a recorded
 velocity), so its Jacobian column is zero; the fit handles thr by a global
 search over velocity gaps (and, with angle noise, the errors-in-variables

@@ -2,21 +2,29 @@
 
 For each of `--truths` family members (seed `--truth-seed`) a pilot guess is
 the member perturbed in its unconstrained coordinates, thr at 10.5 deg/s
-(`bench.fit.perturbed_start`). The design (`design.design_protocol`) at
-`--budget-frac` of Methods B's samples is, with ``--mode guess`` (the
-default), designed for that guess; with ``--mode family``, one Bayesian
-design averaged over `--draws` other family members (seed `--design-seed`)
-serves every member. For each of `--seeds` noise seeds both protocols are
-synthesised from the member (the same noise model, `protocols.add_noise`,
-noise seeds ``1000*i + 0 .. seeds-1`` for member i)
-and fitted by `identify.fit.fit` from the guess, with the angle noise sd
-given. Printed per parameter: the measured root mean
-square of the error (estimate - truth, pooled over members and seeds) for
-both protocols; the predicted standard errors (the root mean square over the
-members of ``sqrt(diag(I^-1))`` at each member, `design.trial_information`);
-the ratio measured/predicted. Goals: the design's measured error no larger
-than Methods B's for every parameter; measured within 20 % of predicted.
-thr has no prediction (the design does not target it).
+(`bench.fit.perturbed_start`). The design (`design.design_protocol`,
+criterion R by default: the largest ratio of a predicted variance to
+Methods B's at its full length) at `--budget-frac` of Methods B's samples
+is, with ``--mode guess`` (the default), designed for that guess; with
+``--mode family``, one design over `--draws` other family members (seed
+`--design-seed`) serves every member. For each of `--seeds` noise seeds
+both protocols are synthesised from the member (the same noise model,
+`protocols.add_noise`, noise seeds ``1000*i + 0 .. seeds-1`` for member i)
+and fitted from the guess with the angle noise sd given, each protocol's
+seeds as one `identify.fit.fit_many` batch.
+
+Printed per parameter, for both protocols: the measured sd of the error
+(estimate - truth), pooled over the members (the root mean square of each
+member's sample sd, so that the members' different truths are not spread);
+the predicted standard error (the root mean square over the members of
+``sqrt(diag(I^-1))`` at each member, `design.trial_information`); measured
+over predicted (the pooled sd of the errors in units of each member's
+prediction); the design's measured sd over Methods B's, and the same
+predicted. With ``m`` members of ``s`` seeds an sd is uncertain by about
+``1/sqrt(2*m*(s-1))`` (relative), printed; a ratio of two independent sds by
+sqrt(2) times that. Goals: the design's measured sd no larger than Methods
+B's for every parameter; measured within 20 % of predicted. thr has no
+prediction (the design does not target it).
 """
 
 from __future__ import annotations
