@@ -350,3 +350,24 @@ def test_family_design_is_well_conditioned_on_held_out_draws():
         assert np.all(np.isfinite(design.predicted_standard_errors(info)))
         d = np.sqrt(np.diag(info))
         assert np.linalg.cond(info / np.outer(d, d)) < 1e6
+
+
+def test_bench_pools_each_members_spread():
+    from diffmuscle.bench.design import _rows
+
+    rng = np.random.default_rng(2)
+    # two members with different truths (offsets) and spreads; the last column a thr found in one gap
+    err = {k: [rng.normal(0.0, s, size=(6, 2)) + 5.0 * m for m, s in enumerate((1.0, 2.0))] for k in ("design", "methods_b")}
+    for m in err["methods_b"]:
+        m[:, 1] = 0.25
+    pred = {k: [np.array([1.0]), np.array([2.0])] for k in ("design", "methods_b")}
+    rows = _rows(["a", "thr_deg_per_s"], 1, err, pred)
+    for key in ("design", "methods_b"):
+        e = [m[:, 0] for m in err[key]]
+        sd = np.sqrt((np.var(e[0], ddof=1) + np.var(e[1], ddof=1)) / 2)  # the offsets are not spread
+        assert rows[0][f"{key}_sd_error"] == pytest.approx(sd)
+        z = np.sqrt((np.var(e[0], ddof=1) + np.var(e[1] / 2.0, ddof=1)) / 2)
+        assert rows[0][f"{key}_measured_over_predicted"] == pytest.approx(z)
+        assert rows[0][f"{key}_predicted_se"] == pytest.approx(np.sqrt(2.5))
+    assert rows[0]["design_over_methods_b"] == pytest.approx(rows[0]["design_sd_error"] / rows[0]["methods_b_sd_error"])
+    assert rows[1]["methods_b_sd_error"] == 0.0 and rows[1]["design_over_methods_b"] is None
