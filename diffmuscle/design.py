@@ -18,8 +18,22 @@ at the guess.
 parameter divided by its scale, `parameter_scales`): ``"D"`` maximises
 ``log det I``; ``"A"`` minimises ``trace(I^-1)``, the sum of the squared
 relative standard errors. With several guesses (draws of the truth family,
-a Bayesian design robust to a wrong guess) the criterion is averaged over
-them.
+a Bayesian design robust to a wrong guess) these are averaged over them.
+``"R"`` (minimax ratio) aims at "no parameter worse than the reference":
+with every parameter in units of the reference protocol's predicted
+standard error (Methods B at its full length, per guess), it minimises a
+smooth maximum (log-sum-exp, its sharpness annealed from 2 to 100 over the
+relaxation) of the log ratios of the design's predicted variances to the
+reference's, over the parameters and over the guesses (the worst guess
+counts). D and A trade parameters against each other: a design can gain
+log det on the easy parameters and lose on the one that matters.
+
+**Families: the recruitment knots move with the muscle.** A knot is only
+informed by trains whose pulse width lies inside its support, so a design
+over a few draws can leave a member it was not designed for unidentified.
+With several guesses the rounded design keeps its submaximal trains' pulse
+widths at most 30 us apart (`design_protocol`'s `max_pulse_width_gap_us`),
+which puts a train inside every knot's support of every family member.
 
 **Discrete choices: a candidate library with relaxed weights.** The rig's
 ranges are gridded into candidate trials (`candidate_specs`); each gets a
@@ -33,10 +47,14 @@ while the settings enter nonconvexly (the recruitment and angle curves are
 piecewise linear; the loads act through the continuous plant) and a
 gradient there stops at the nearest local optimum. The weights are then
 rounded to whole trials: floors first, then the remaining samples filled
-greedily by the largest criterion gain per sample (`round_design`). The
-grid step bounds what the continuous settings lose.
+greedily by the largest criterion gain per sample, then single exchanges
+(one trial out, one in) while they improve the criterion (`round_design`).
+The grid step bounds what the continuous settings lose. Under the
+relaxation the information scales with the budget, so R's worst variance
+ratio is inversely proportional to it: the budget that reaches ratio 1 is
+the budget times the relaxed optimum's worst ratio.
 
-**The threshold thr is not in the criterion.** The teacher-forced residual is
+**The threshold thr is not in the criterion** (nor in R's ratios). The teacher-forced residual is
 piecewise constant in thr (it changes only when thr crosses a recorded
 velocity), so its Jacobian column is zero; the fit handles thr by a global
 search over velocity gaps (and, with angle noise, the errors-in-variables
@@ -426,10 +444,36 @@ def _scaled(info: jax.Array, scales: jax.Array) -> jax.Array:
     return s + _RIDGE * jnp.broadcast_to(jnp.eye(p, dtype=s.dtype), s.shape)
 
 
-def criterion(info: jax.Array, scales: jax.Array, kind: str = "D") -> jax.Array:
+def log_variance_ratios(info: jax.Array, scales: jax.Array) -> jax.Array:
+    """``log diag(I^-1)`` in relative units: with `scales` `(G, p)` a reference
+    protocol's standard errors, the log of each parameter's predicted variance
+    over the reference's, per guess. `info` `(G, p, p)` natural units;
+    returns `(G, p)`."""
+    s = _scaled(info, scales)
+    L = jnp.linalg.cholesky(s)
+    eye = jnp.broadcast_to(jnp.eye(s.shape[-1], dtype=s.dtype), s.shape)
+    Linv = jax.scipy.linalg.solve_triangular(L, eye, lower=True)
+    # diag(s^-1)_i = sum_k (L^-1)_{ki}^2
+    return jnp.log(jnp.sum(Linv**2, axis=-2))
+
+
+def criterion(info: jax.Array, scales: jax.Array, kind: str = "D", sharpness: float | jax.Array = 100.0) -> jax.Array:
     """The criterion to maximise of information matrices `info` `(G, p, p)`
-    (one per guess) with `scales` `(G, p)`: the mean over guesses of
-    ``log det`` (D) or of ``-trace(inverse)`` (A), relative units."""
+    (one per guess) with `scales` `(G, p)`, relative units:
+
+    - ``"D"``: the mean over guesses of ``log det``;
+    - ``"A"``: the mean over guesses of ``-trace(inverse)``;
+    - ``"R"`` (minimax ratio): ``-smax(l)`` with ``l = log_variance_ratios``
+      over every guess and parameter and ``smax(l) = logsumexp(b*l)/b`` the
+      smooth maximum of sharpness ``b`` (`sharpness`; it exceeds the hard
+      maximum by at most ``log(G*p)/b``). With `scales` the reference
+      protocol's standard errors, ``exp(max l)`` is the largest ratio of a
+      predicted variance to the reference's, over the parameters and the
+      guesses (the worst guess of a family counts, not the average).
+    """
+    if kind == "R":
+        lr = log_variance_ratios(info, scales)
+        return -jax.nn.logsumexp(sharpness * lr) / sharpness
     s = _scaled(info, scales)
     L = jnp.linalg.cholesky(s)
     if kind == "D":
@@ -439,7 +483,7 @@ def criterion(info: jax.Array, scales: jax.Array, kind: str = "D") -> jax.Array:
         eye = jnp.broadcast_to(jnp.eye(p, dtype=s.dtype), s.shape)
         Linv = jax.scipy.linalg.solve_triangular(L, eye, lower=True)
         return -jnp.mean(jnp.sum(Linv**2, axis=(-2, -1)))
-    raise ValueError(f"criterion must be D or A, got {kind!r}")
+    raise ValueError(f"criterion must be D, A or R, got {kind!r}")
 
 
 def _design_info(w, infos):
@@ -447,23 +491,30 @@ def _design_info(w, infos):
     return jnp.einsum("c,gcpq->gpq", w, infos)
 
 
+def sharpness_schedule(steps: int, start: float = 2.0, end: float = 100.0) -> np.ndarray:
+    """The annealed sharpness of criterion R per relaxation step: geometric from
+    `start` (a soft average of the log ratios: every parameter pulls) to `end`
+    (close to the hard maximum), `(steps,)`."""
+    return np.geomspace(start, end, max(int(steps), 1))
+
+
 @eqx.filter_jit
-def _relaxed(z0, infos, scales, n_samples, budget, steps, lr, kind):
+def _relaxed(z0, infos, scales, n_samples, budget, betas, lr, kind):
     opt = optax.adam(lr)
 
     def weights(z):
         return budget * jax.nn.softmax(z) / n_samples
 
-    def objective(z):
-        return -criterion(_design_info(weights(z), infos), scales, kind)
+    def objective(z, beta):
+        return -criterion(_design_info(weights(z), infos), scales, kind, beta)
 
-    def body(carry, _):
+    def body(carry, beta):
         z, state = carry
-        f, g = jax.value_and_grad(objective)(z)
+        f, g = jax.value_and_grad(objective)(z, beta)
         upd, state = opt.update(g, state, z)
         return (optax.apply_updates(z, upd), state), -f
 
-    (z, _), history = jax.lax.scan(body, (z0, opt.init(z0)), None, length=steps)
+    (z, _), history = jax.lax.scan(body, (z0, opt.init(z0)), betas)
     return weights(z), history
 
 
@@ -484,18 +535,21 @@ def relaxed_design(
     **Arguments:** `infos` `(G, C, p, p)` (one information per guess and
     candidate), `scales` `(G, p)`, `n_samples` `(C,)`; `start` the budget
     shares to start from `(C,)` (default equal shares); `steps` Adam steps
-    of rate `lr` on the logits of the shares.
+    of rate `lr` on the logits of the shares. For ``kind="R"`` the smooth
+    maximum's sharpness is annealed over the steps (`sharpness_schedule`).
 
     **Returns:** ``(w, history)``: the repetitions `(C,)` and the criterion
-    after each step `(steps,)` (history[0] is one step from the start).
+    after each step `(steps,)` (history[0] is one step from the start; for
+    R each at its step's sharpness).
     """
     n_samples = np.asarray(n_samples, float)
     C = n_samples.size
     share = np.full(C, 1.0 / C) if start is None else np.asarray(start, float)
     z0 = jnp.log(jnp.maximum(jnp.asarray(share / share.sum()), 1e-12))
+    betas = jnp.asarray(sharpness_schedule(steps))
     w, hist = _relaxed(
         z0, jnp.asarray(infos), jnp.asarray(scales), jnp.asarray(n_samples), jnp.asarray(float(budget_samples)),
-        int(steps), jnp.asarray(float(lr)), kind,
+        betas, jnp.asarray(float(lr)), kind,
     )  # fmt: skip
     return np.asarray(w), np.asarray(hist)
 
@@ -506,9 +560,24 @@ def _criterion_of_reps(reps, infos, scales, kind):
 
 
 @eqx.filter_jit
-def _gains(reps, infos, scales, kind):
-    eye = jnp.eye(reps.shape[0], dtype=reps.dtype)
+def _gains(reps, infos, scales, kind, sign=1.0):
+    # the criterion with one trial more (sign 1) or fewer (sign -1) of each candidate
+    eye = sign * jnp.eye(reps.shape[0], dtype=reps.dtype)
     return jax.vmap(lambda e: criterion(_design_info(reps + e, infos), scales, kind))(eye)
+
+
+@eqx.filter_jit
+def _exchange_values(reps, removals, infos, scales, kind):
+    """The criterion after one trial of candidate ``removals[k]`` is exchanged
+    for one of candidate c, `(K, C)`: one row per removal (`lax.map`, so
+    memory stays one row of information matrices), each a vmap over additions."""
+    base = _design_info(reps, infos)  # (G, p, p)
+
+    def row(r):
+        less = base - infos[:, r]
+        return jax.vmap(lambda c: criterion(less + infos[:, c], scales, kind))(jnp.arange(reps.shape[0]))
+
+    return jax.lax.map(row, removals)
 
 
 def round_design(
@@ -521,6 +590,8 @@ def round_design(
     kind: str = "D",
     required: np.ndarray | None = None,
     min_required: int = 0,
+    max_exchanges: int = 200,
+    cover: tuple[np.ndarray, float, float, float] | None = None,
 ) -> np.ndarray:
     """Whole repetitions from relaxed ones, within the budget.
 
@@ -529,11 +600,26 @@ def round_design(
     `min_required` > 0, candidates marked in `required` `(C,)` are added
     first (best gain per sample) until that many are in the design.
 
+    With `cover` ``(pulse_width_us (C,), lo, hi, max_gap_us)``, trials are
+    then added (best gain per sample) until the pulse widths of the chosen
+    candidates with a finite one (the submaximal trains), with `lo` and `hi`,
+    leave no gap wider than `max_gap_us` that a candidate could fill (if
+    the budget is spent, the trial whose loss costs the criterion least
+    makes room); an exchange never opens one.
+
+    Then exchanges (`max_exchanges` at most): while removing one trial and
+    adding another (within the budget, keeping `min_required`) improves the
+    criterion, the best such pair is made, and freed samples are filled
+    greedily again. Why: flooring loses every candidate the relaxation gave
+    less than one repetition, and for criterion R a greedy fill that only
+    adds cannot take back a trial that no longer helps the worst parameter.
+
     **Returns:** integer repetitions `(C,)` with ``sum(reps*n_samples) <= budget_samples``.
     """
     n = np.asarray(n_samples, int)
     reps = np.floor(np.asarray(w) + 1e-9).astype(int)
     infos_j, scales_j = jnp.asarray(infos), jnp.asarray(scales)
+    req = np.zeros(n.size, bool) if required is None else np.asarray(required, bool)
     while int(np.sum(reps * n)) > budget_samples:  # floats' rounding can exceed by a sample
         reps[int(np.argmax(np.where(reps > 0, n, -1)))] -= 1
 
@@ -551,10 +637,64 @@ def round_design(
         req = np.asarray(required, bool)
         while int(np.sum(reps[req])) < min_required and add_best(req):
             pass
+    if cover is not None:
+        pw_c, lo, hi, gap = np.asarray(cover[0], float), float(cover[1]), float(cover[2]), float(cover[3])
+        for _ in range(10 * n.size):
+            gaps = _open_gaps(pw_c, reps > 0, lo, hi, gap)
+            if not gaps:
+                break
+            g = gaps[0]
+            if not add_best((pw_c > g[0]) & (pw_c < g[1])):
+                # no room: give up the trial whose loss costs the criterion least (not a covering one)
+                drop = np.asarray(_gains(jnp.asarray(reps, float), infos_j, scales_j, kind, -1.0))
+                can = (reps > 0) & ~np.isfinite(pw_c) & ~(req & (int(np.sum(reps[req])) <= min_required))
+                if not can.any():
+                    break
+                reps[int(np.argmax(np.where(can, drop, -np.inf)))] -= 1
     everything = np.ones(n.size, bool)
     while add_best(everything):
         pass
+    for _ in range(int(max_exchanges)):
+        base = float(_criterion_of_reps(jnp.asarray(reps, float), infos_j, scales_j, kind))
+        used = np.flatnonzero(reps > 0)
+        # rows only for the candidates in the design, padded to a multiple of 16 (few compilations)
+        removals = np.resize(used, -(-used.size // 16) * 16)
+        rows = np.asarray(_exchange_values(jnp.asarray(reps, float), jnp.asarray(removals), infos_j, scales_j, kind))
+        vals = np.full((n.size, n.size), -np.inf)
+        vals[removals] = rows
+        left = budget_samples - int(np.sum(reps * n))
+        ok = (reps[:, None] > 0) & (n[None, :] - n[:, None] <= left) & ~np.eye(n.size, dtype=bool)
+        if min_required > 0 and int(np.sum(reps[req])) <= min_required:
+            ok &= ~req[:, None] | req[None, :]  # a required trial goes only for another
+        if cover is not None:
+            # a removal may not open a gap: only the last trial of a covering candidate matters
+            for r in np.flatnonzero((reps == 1) & np.isfinite(pw_c)):
+                before = set(_open_gaps(pw_c, reps > 0, lo, hi, gap))
+                less = (reps > 0) & (np.arange(n.size) != r)
+                if set(_open_gaps(pw_c, less, lo, hi, gap)) <= before:
+                    continue
+                for c in np.flatnonzero(ok[r]):
+                    swapped = less.copy()
+                    swapped[c] = True
+                    ok[r, c] = set(_open_gaps(pw_c, swapped, lo, hi, gap)) <= before
+        vals = np.where(ok & np.isfinite(vals), vals, -np.inf)
+        r, c = np.unravel_index(int(np.argmax(vals)), vals.shape)
+        if not vals[r, c] > base + 1e-9 * max(1.0, abs(base)):
+            break
+        reps[r] -= 1
+        reps[c] += 1
+        while add_best(everything):
+            pass
     return reps
+
+
+def _open_gaps(pw: np.ndarray, used: np.ndarray, lo: float, hi: float, gap: float) -> list[tuple[float, float]]:
+    """The intervals wider than `gap` between consecutive pulse widths (us) of
+    the used candidates with a finite one (`lo` and `hi` included) that some
+    candidate could fill, the widest first."""
+    x = np.unique(np.concatenate([[lo, hi], pw[used & np.isfinite(pw)]]))
+    out = [(float(a), float(b)) for a, b in zip(x[:-1], x[1:], strict=True) if b - a > gap and np.any((pw > a) & (pw < b))]
+    return sorted(out, key=lambda ab: ab[0] - ab[1])
 
 
 def predicted_standard_errors(info: np.ndarray, rcond: float = 1e-12) -> np.ndarray:
@@ -588,13 +728,19 @@ class DesignResult:
     - `n_samples`: the samples of the design (<= the budget); `budget_samples`.
     - `labels`: the designed-for parameters (`parameter_labels`).
     - `criterion`, `kind`: the criterion's value (relaxed start, relaxed end,
-      rounded design, Methods B at the same budget) and ``"D"`` or ``"A"``.
+      rounded design, Methods B at the same budget; for R also
+      ``max_se_ratio``, the hard maximum of `se_ratio`) and ``"D"``, ``"A"``
+      or ``"R"``.
     - `predicted_se`: per label, the design's predicted standard error
       (natural units; root mean square over the guesses).
     - `methods_b_se`, `methods_b_se_at_budget`, `methods_b_n_samples`: the
       same for Methods B ([`protocols.identification_experiment`][] of each
       guess) at its own length, and scaled to the design's budget
       (``* sqrt(n_B/budget)``: the same trials run proportionally shorter).
+    - `se_ratio`: per label, the largest over the guesses of the design's
+      predicted standard error over Methods B's at its full length (the
+      square root of what criterion R bounds; NaN where either is
+      unidentified).
     - `sigma_M_Nm`: the torque noise sd used per guess; `history`: the relaxed
       criterion per step.
     """
@@ -610,6 +756,7 @@ class DesignResult:
     methods_b_se: dict
     methods_b_se_at_budget: dict
     methods_b_n_samples: int
+    se_ratio: dict
     sigma_M_Nm: tuple[float, ...]
     history: np.ndarray
 
@@ -640,6 +787,7 @@ class DesignResult:
                 "predicted_standard_errors": clean(self.methods_b_se),
                 "predicted_standard_errors_at_budget": clean(self.methods_b_se_at_budget),
             },
+            "se_ratio_to_methods_b": clean(self.se_ratio),
             "sigma_M_Nm": list(self.sigma_M_Nm),
             "not_designed_for": ["thr_deg_per_s"],
         }
@@ -659,7 +807,8 @@ def design_protocol(
     reference: MuscleParams | None = None,
     noise_torque_frac: float = 0.01,
     min_load_trials: int = 2,
-    units: str = "guess",
+    max_pulse_width_gap_us: float | None = None,
+    units: str | None = None,
     steps: int = 1500,
     progress: Callable[[str], None] | None = None,
 ) -> DesignResult:
@@ -671,17 +820,30 @@ def design_protocol(
       [`truths.truth_family`][diffmuscle.truths.truth_family]: a Bayesian
       design); dynamic velocity factors with the same knot counts.
     - `budget_samples`: the most samples the protocol may take.
-    - `kind`: ``"D"`` or ``"A"``; `free`: names from `DESIGN_NAMES`.
+    - `kind`: ``"D"``, ``"A"`` or ``"R"`` (minimax ratio: the largest ratio
+      of a predicted variance to Methods B's at its full length, over the
+      chosen parameters and the guesses, `criterion`); `free`: names from
+      `DESIGN_NAMES`.
     - `limits`: the rig ([`RigLimits`][], default its defaults).
     - `reference`: sets the loads' phi_nom (default the first guess).
     - `noise_torque_frac`: torque noise sd as a fraction of each guess's
       ``max(f_angle)`` (the `protocols` convention).
     - `min_load_trials`: load trials the rounded design keeps at least (thr).
+    - `max_pulse_width_gap_us`: the widest gap the rounded design may leave
+      between the pulse widths of its submaximal trains (isometric and
+      loaded), the range's ends included; default 30 us with several
+      guesses, none with one. Why: the recruitment knots move with the
+      muscle, and a knot with no train inside its support is unidentified.
+      The truth family's knots are at least 16.7 us apart, so every knot's
+      support is at least 33 us wide, and with gaps of 30 us every member
+      (drawn or not) has a train strictly inside each support: a family
+      design is not singular on a member it was not designed for.
     - `units`: the criterion's parameter units: ``"guess"``
-      (`parameter_scales`) or ``"methods_b"`` (each parameter in units of
-      Methods B's predicted standard error for that guess, so that A is the
-      sum of the squared ratios of the design's standard errors to Methods
-      B's; D does not depend on units).
+      (`parameter_scales`; the default for D and A) or ``"methods_b"`` (each
+      parameter in units of Methods B's predicted standard error for that
+      guess, so that A is the sum of the squared ratios of the design's
+      standard errors to Methods B's; D does not depend on units; R is
+      defined in these units only, and they are its default).
     - `steps`: Adam steps of the relaxation.
 
     **Returns:** a [`DesignResult`][].
@@ -697,8 +859,13 @@ def design_protocol(
     if not noise_torque_frac > 0:
         raise ValueError(f"noise_torque_frac must be > 0, got {noise_torque_frac}")
     free = _check_free(free)
+    if kind not in ("D", "A", "R"):
+        raise ValueError(f"criterion must be D, A or R, got {kind!r}")
+    units = units or ("methods_b" if kind == "R" else "guess")
     if units not in ("guess", "methods_b"):
         raise ValueError(f"units must be guess or methods_b, got {units!r}")
+    if kind == "R" and units != "methods_b":
+        raise ValueError("criterion R compares with Methods B: its units are methods_b")
     limits = limits or RigLimits()
     reference = reference or guesses[0]
     specs = candidate_specs(limits, reference)
@@ -754,14 +921,23 @@ def design_protocol(
     w, hist = relaxed_design(infos, scales, n_samples, budget_samples, kind=kind, steps=steps)
     say(f"relaxed criterion {hist[0]:.4g} -> {hist[-1]:.4g} ({kind})")
     is_load = np.array([s.kind == "loaded_burst" for s in specs])
+    gap = (30.0 if len(guesses) > 1 else math.inf) if max_pulse_width_gap_us is None else float(max_pulse_width_gap_us)
+    cover = None
+    if math.isfinite(gap):
+        pw_top = float(limits.pulse_width_us[1])
+        pw = np.array([float(s.settings.get("pulse_width_us", np.nan)) for s in specs])
+        is_sub = np.array([s.kind in ("isometric_train", "loaded_burst") for s in specs]) & (pw < pw_top)
+        cover = (np.where(is_sub, pw, np.nan), float(limits.pulse_width_us[0]), pw_top, gap)
     reps = round_design(
-        w, infos, scales, n_samples, int(budget_samples), kind=kind, required=is_load, min_required=min_load_trials
-    )
+        w, infos, scales, n_samples, int(budget_samples), kind=kind, required=is_load, min_required=min_load_trials,
+        cover=cover,
+    )  # fmt: skip
     used = reps > 0
     info_design = np.einsum("c,gcpq->gpq", reps.astype(float), infos)
     labels = parameter_labels(guesses[0], free)
-    se = _rms(predicted_standard_errors(info_design))
-    se_b = _rms(predicted_standard_errors(mb_infos))
+    se_each, se_b_each = predicted_standard_errors(info_design), predicted_standard_errors(mb_infos)
+    se, se_b = _rms(se_each), _rms(se_b_each)
+    worst_ratio = np.max(se_each / se_b_each, axis=0)  # NaN where either is unidentified
     ratio = math.sqrt(n_b / budget_samples)
     crit = {
         "relaxed_start": float(_criterion_of_reps(jnp.asarray(budget_samples / n_samples.size / n_samples), infos, scales, kind)),
@@ -769,6 +945,8 @@ def design_protocol(
         "rounded": float(_criterion_of_reps(jnp.asarray(reps, float), infos, scales, kind)),
         "methods_b_at_budget": float(criterion(jnp.asarray(mb_infos * budget_samples / n_b), jnp.asarray(scales), kind)),
     }
+    if kind == "R":
+        crit["max_se_ratio"] = float(np.nanmax(worst_ratio)) if np.all(np.isfinite(worst_ratio)) else math.inf
     say(f"rounded: {int(reps.sum())} trials, {int(np.sum(reps * n_samples))} samples, criterion {crit['rounded']:.4g}")
     return DesignResult(
         specs=tuple(s for s, u in zip(specs, used, strict=True) if u),
@@ -782,6 +960,7 @@ def design_protocol(
         methods_b_se=dict(zip(labels, map(float, se_b), strict=True)),
         methods_b_se_at_budget=dict(zip(labels, map(float, se_b * ratio), strict=True)),
         methods_b_n_samples=int(n_b),
+        se_ratio=dict(zip(labels, map(float, worst_ratio), strict=True)),
         sigma_M_Nm=tuple(float(s) for s in sig),
         history=hist,
     )
