@@ -88,7 +88,7 @@ def damped_newton(
     value_fn: Callable[..., Array],
     x0: Array,
     *args,
-    max_iter: int = 100,
+    max_iter: int | Array = 100,
     gtol: float = 1e-10,
     ftol: float = 1e-14,
     lam0: float = 1e-3,
@@ -101,7 +101,9 @@ def damped_newton(
     - `model(x, *args) -> (f, g, H)`: value, gradient `(P,)`, curvature `(P, P)`.
     - `value_fn(x, *args) -> f`: the same value alone (for trial steps).
     - `x0`: start, shape `(P,)`.
-    - `max_iter`: outer iterations (one `model` evaluation each), at most.
+    - `max_iter`: outer iterations (one `model` evaluation each), at most; a
+      traced integer is allowed (one program serves every limit; 0 returns `x0`
+      with ``f = inf`` without evaluating anything).
     - `gtol`: stop when ``max|g| <= gtol*max(1, |f|)``.
     - `ftol`: stop when a nearly undamped step lowers `f` by less than ``ftol*max(1, |f|)``.
     - `max_tries`: damping increases (x4) per iteration before giving up.

@@ -21,6 +21,7 @@ from .objective import residuals
 from .parameterisation import from_raw, leaf, unflatten
 
 _PROFILE_COARSE = 32  # candidate gaps in the coarse pass (at quantiles of the recorded velocities)
+_LANES = 32  # lanes of the one compiled profile program (a pass takes as many blocks as it needs)
 _PROFILE_FINE_MAX = 96  # gaps in the fine pass, around the two best coarse candidates
 _THR_MIN_DEG_PER_S = 0.5  # lowest coarse candidate (a lower gap is still reachable in the fine pass)
 _PROFILE_ITERS = 8  # Levenberg-Marquardt steps per candidate
@@ -44,20 +45,27 @@ def _ls_value(x, template, fixed, data, thr):
 
 
 @eqx.filter_jit
-def _profile_thr(x0s, thrs, template, fixed, data, max_iter: int):
+def _profile_thr(x0s, thrs, max_iters, template, fixed, data):
     """Levenberg-Marquardt from each start ``x0s[e, i]`` at the fixed
-    threshold ``thrs[e, i]``, for every experiment e (the leading axis of
-    `template`, `fixed` and `data`) and candidate i, as one vmapped program.
+    threshold ``thrs[e, i]`` for at most ``max_iters[e, i]`` iterations, for
+    every experiment e (the leading axis of `template`, `fixed` and `data`)
+    and lane i, as one program. The lanes run one after another (`lax.map`),
+    so each stops at its own convergence and a lane with ``max_iters = 0``
+    costs nothing: every pass of the search, the polish included, is this one
+    compiled program at one lane count.
 
     **Returns:** a `newton.NewtonResult` with leading axes ``(E, L)``.
     """
     model = newton.least_squares_model(_ls_residuals)
 
-    def one(x0, thr, template, fixed, data):
-        return newton.damped_newton(model, _ls_value, x0, template, fixed, data, thr, max_iter=max_iter)
+    def lanes(x0s, thrs, max_iters, template, fixed, data):
+        def one(lane):
+            x0, thr, max_iter = lane
+            return newton.damped_newton(model, _ls_value, x0, template, fixed, data, thr, max_iter=max_iter)
 
-    lanes = jax.vmap(one, in_axes=(0, 0, None, None, None))
-    return jax.vmap(lanes)(x0s, thrs, template, fixed, data)
+        return jax.lax.map(one, (x0s, thrs, max_iters))
+
+    return jax.vmap(lanes)(x0s, thrs, max_iters, template, fixed, data)
 
 
 def _thr_candidates(velocities: np.ndarray) -> np.ndarray:
@@ -96,33 +104,38 @@ def _fine_indices(idx: np.ndarray, f: list, n_cand: int) -> list[int]:
     return fine
 
 
-def _profile_lanes(thrs, starts, fallback, template, fixed, data, max_iter, width=_PROFILE_COARSE):
+def _profile_lanes(thrs, starts, n_params, template, fixed, data, max_iter):
     """`_profile_thr` at the thresholds ``thrs[e]`` (a list per experiment,
     lengths may differ) from the starts ``starts[e]`` (one row each), in
-    blocks of `width` lanes per experiment (short lists padded, an empty one
-    with the experiment's `fallback` start), so every pass reuses one
-    compiled program. **Returns:** ``(f, x)``, per experiment a list per candidate."""
+    blocks of `_LANES` lanes per experiment (`n_params` free values each);
+    the unused lanes of a block get no iterations, so every pass reuses one
+    compiled program.
+
+    **Returns:** per experiment, one `newton.NewtonResult` of NumPy arrays
+    with a leading axis over its candidates (a non-finite `f` as inf)."""
     E = len(thrs)
-    f_out, x_out = [[] for _ in range(E)], [[] for _ in range(E)]
+    empty = newton.NewtonResult(np.zeros((0, n_params)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool))
+    parts: list[list] = [[empty] for _ in range(E)]
     longest = max(len(t) for t in thrs)
-    for k in range(0, longest, width):
-        T, X, counts = [], [], []
+    for k in range(0, longest, _LANES):
+        T, X, M, counts = np.ones((E, _LANES)), np.zeros((E, _LANES, n_params)), np.zeros((E, _LANES), np.int64), []
         for e in range(E):
-            part, xs = list(thrs[e][k : k + width]), list(starts[e][k : k + width])
-            counts.append(len(part))
-            if not part:
-                part, xs = [1.0], [fallback[e]]
-            part += [part[-1]] * (width - len(part))
-            xs += [xs[-1]] * (width - len(xs))
-            T.append(part)
-            X.append(np.stack(xs))
-        r = _profile_thr(jnp.asarray(np.stack(X)), jnp.asarray(np.asarray(T, float)), template, fixed, data, max_iter)
-        f, x = np.asarray(r.f), np.asarray(r.x)
+            part = thrs[e][k : k + _LANES]
+            n = len(part)
+            counts.append(n)
+            if n:
+                T[e, :n] = part
+                X[e, :n] = np.stack(starts[e][k : k + _LANES])
+                M[e, :n] = max_iter
+        r = _profile_thr(jnp.asarray(X), jnp.asarray(T), jnp.asarray(M), template, fixed, data)
+        r = jax.tree.map(np.asarray, r)
         for e in range(E):
-            n = counts[e]
-            f_out[e] += list(np.where(np.isfinite(f[e, :n]), f[e, :n], np.inf))
-            x_out[e] += list(x[e, :n])
-    return f_out, x_out
+            parts[e].append(jax.tree.map(lambda a, e=e, n=counts[e]: a[e, :n], r))
+    out = []
+    for e in range(E):
+        res = jax.tree.map(lambda *a: np.concatenate(a), *parts[e])
+        out.append(eqx.tree_at(lambda q: q.f, res, np.where(np.isfinite(res.f), res.f, np.inf)))
+    return out
 
 
 class ThrSearch(NamedTuple):
@@ -158,68 +171,45 @@ def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearc
        (near-ties between neighbouring gaps are decided only there).
     """
     x0 = np.asarray(x0)
-    E = x0.shape[0]
+    E, P = x0.shape
     cand = [_thr_candidates(v) for v in velocities]
     idx = [_coarse_indices(c) for c in cand]
     coarse = [c[i] for c, i in zip(cand, idx, strict=True)]
-    f1, x1 = _profile_lanes(coarse, [[x0[e]] * idx[e].size for e in range(E)], x0, template, fixed, data, _PROFILE_ITERS)
-    warm = [x1[e][int(np.argmin(f1[e]))] for e in range(E)]
-    f2, x2 = _profile_lanes(coarse, [[warm[e]] * idx[e].size for e in range(E)], x0, template, fixed, data, _PROFILE_ITERS)
-    progress("thr profile (coarse)", 2 * _PROFILE_ITERS, float(min(min(f) for f in f2)), float("nan"))
-    fine = [_fine_indices(idx[e], f2[e], cand[e].size) for e in range(E)]
-    best_x = [x2[e][int(np.argmin(f2[e]))] for e in range(E)]
-    if any(fine):
-        f3, x3 = _profile_lanes(
-            [cand[e][fine[e]] for e in range(E)],
-            [[best_x[e]] * len(fine[e]) for e in range(E)],
-            x0,
-            template,
-            fixed,
-            data,
-            _PROFILE_ITERS,
-        )
-    else:
-        f3, x3 = [[] for _ in range(E)], [[] for _ in range(E)]
+
+    def profile(thrs, starts, max_iter):
+        return _profile_lanes(thrs, starts, P, template, fixed, data, max_iter)
+
+    r1 = profile(coarse, [[x0[e]] * idx[e].size for e in range(E)], _PROFILE_ITERS)
+    warm = [r1[e].x[int(np.argmin(r1[e].f))] for e in range(E)]
+    r2 = profile(coarse, [[warm[e]] * idx[e].size for e in range(E)], _PROFILE_ITERS)
+    progress("thr profile (coarse)", 2 * _PROFILE_ITERS, float(min(np.min(r.f) for r in r2)), float("nan"))
+    fine = [_fine_indices(idx[e], r2[e].f, cand[e].size) for e in range(E)]
+    best_x = [r2[e].x[int(np.argmin(r2[e].f))] for e in range(E)]
+    r3 = profile([cand[e][fine[e]] for e in range(E)], [[best_x[e]] * len(fine[e]) for e in range(E)], _PROFILE_ITERS)
     all_idx = [list(idx[e]) + fine[e] for e in range(E)]
-    all_f = [f2[e] + f3[e] for e in range(E)]
-    all_x = [x2[e] + x3[e] for e in range(E)]
-    progress("thr profile (fine)", max(len(i) for i in all_idx), float(min(min(f) for f in all_f)), float("nan"))
-    lanes, starts, mids = [], [], []
-    for e in range(E):
-        top = np.argsort(all_f[e])[:_POLISH_LANES]
-        ln = [all_idx[e][j] for j in top]
-        st = [all_x[e][j] for j in top]
-        lanes.append(ln)
-        starts.append(st)
-        mids.append([gap_midpoint(velocities[e], float(cand[e][i])) for i in ln])
-    pad = [_POLISH_LANES - len(ln) for ln in lanes]
-    r = _profile_thr(
-        jnp.asarray(np.stack([np.stack(st + [st[-1]] * k) for st, k in zip(starts, pad, strict=True)])),
-        jnp.asarray(np.asarray([m + [m[-1]] * k for m, k in zip(mids, pad, strict=True)], float)),
-        template,
-        fixed,
-        data,
-        POLISH_ITERS,
-    )
-    f_polish = np.where(np.isfinite(np.asarray(r.f)), np.asarray(r.f), np.inf)
+    all_f = [np.concatenate([r2[e].f, r3[e].f]) for e in range(E)]
+    all_x = [np.concatenate([r2[e].x, r3[e].x]) for e in range(E)]
+    progress("thr profile (fine)", max(len(i) for i in all_idx), float(min(np.min(f) for f in all_f)), float("nan"))
+    lanes = [[all_idx[e][j] for j in np.argsort(all_f[e])[:_POLISH_LANES]] for e in range(E)]
+    mids = [[gap_midpoint(velocities[e], float(cand[e][i])) for i in lanes[e]] for e in range(E)]
+    starts = [[all_x[e][all_idx[e].index(i)] for i in lanes[e]] for e in range(E)]
+    polished = profile(mids, starts, POLISH_ITERS)
     out = []
     for e in range(E):
-        n = len(lanes[e])
-        f = f_polish[e, :n]
-        b = int(np.argmin(f))
+        r = polished[e]
+        b = int(np.argmin(r.f))
         for j, i in enumerate(lanes[e]):
-            all_f[e][all_idx[e].index(i)] = f[j]
-        n_iter = 2 * _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + int(np.max(np.asarray(r.n_iter[e, :n])))
-        profile = (cand[e][np.asarray(all_idx[e])], np.asarray(all_f[e]))
+            all_f[e][all_idx[e].index(i)] = r.f[j]
+        n_iter = 2 * _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + int(np.max(r.n_iter))
         out.append(
             ThrSearch(
                 thr=float(mids[e][b]),
-                x=np.asarray(r.x[e, b]),
-                f=float(f[b]),
-                converged=bool(r.converged[e, b]),
-                gnorm=float(r.gnorm[e, b]),
+                x=r.x[b],
+                f=float(r.f[b]),
+                converged=bool(r.converged[b]),
+                gnorm=float(r.gnorm[b]),
                 n_iter=n_iter,
-                profile=profile,
+                profile=(cand[e][np.asarray(all_idx[e])], all_f[e]),
             )
         )
     return out
