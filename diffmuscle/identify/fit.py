@@ -165,27 +165,32 @@ def loss_exact(params: MuscleParams, data: FitData, load_data: LoadData | None =
 @eqx.filter_jit
 def _jacobians(params, data, load_data, theta, layout):
     """Residuals, their Jacobian in natural units and the two diagonals of
-    ``dr/dphi`` (teacher trials), all at the exact model."""
+    ``dr/dphi`` (teacher trials), all at the exact model, from one forward
+    pass with a tangent per parameter and two along the angles."""
     layout = list(layout)
+    B, N = data.angle_deg.shape
+    P = theta.shape[0]
 
-    def r_of(th):
-        return residuals(set_natural(params, layout, th), data, 0.0, load_data)
+    def r_of(th, angle):
+        return residuals(set_natural(params, layout, th), eqx.tree_at(lambda d: d.angle_deg, data, angle), 0.0, load_data)
 
-    r = r_of(theta)
-    J = jax.jacfwd(r_of)(theta)
-
-    def r_of_angle(angle):
-        return residuals(params, eqx.tree_at(lambda d: d.angle_deg, data, angle))
-
-    N = data.angle_deg.shape[1]
     even = jnp.broadcast_to((jnp.arange(N) % 2 == 0).astype(data.angle_deg.dtype), data.angle_deg.shape)
-    _, t_even = jax.jvp(r_of_angle, (data.angle_deg,), (even,))
-    _, t_odd = jax.jvp(r_of_angle, (data.angle_deg,), (1.0 - even,))
+    # tangents: the P unit vectors of theta, then the even and the odd samples' angles
+    t_theta = jnp.concatenate([jnp.eye(P, dtype=theta.dtype), jnp.zeros((2, P), theta.dtype)])
+    t_angle = jnp.concatenate([jnp.zeros((P, B, N), even.dtype), jnp.stack([even, 1.0 - even])])
+    r, t = jax.vmap(lambda a, b: jax.jvp(r_of, (theta, data.angle_deg), (a, b)), out_axes=(None, 0))(t_theta, t_angle)
+    J = jnp.moveaxis(t[:P], 0, -1)
+    # the angles enter the teacher residuals only, which come first
+    t_even, t_odd = (jnp.reshape(t[P + i].ravel()[: B * N], (B, N)) for i in (0, 1))
     # r_k depends on phi_k and phi_{k-1} only: split the two diagonals by parity.
     is_even = even > 0
     d0 = jnp.where(is_even, t_even, t_odd)
     d1 = jnp.where(is_even, t_odd, t_even)
     return r, J, d0, d1
+
+
+_params_at = eqx.filter_jit(params_at)  # one program instead of some 20 eager operations
+_natural_vector = eqx.filter_jit(natural_vector)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -525,14 +530,33 @@ def _teacher_trials(experiment, load_data):
     return experiment.trials if load_data is None else [t for t in experiment.trials if t.protocol != "load"]
 
 
-def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_deg, warnings_out):
+def _teacher_jacobians(params, data, free_set):
+    """``(loss, r, J, d0, d1)`` of [`_jacobians`][] (teacher forcing) as NumPy,
+    the loss their mean squared residual; None without free parameters."""
+    layout = natural_layout(params, free_set)
+    if not layout:
+        return None
+    r, J, d0, d1 = (np.asarray(x) for x in _jacobians(params, data, None, _natural_vector(params, layout), tuple(layout)))
+    return float(np.sum(r**2) / float(data.n_valid)), r, J, d0, d1
+
+
+def _finite_loss(f: float) -> float:
+    if not math.isfinite(f):
+        raise RuntimeError("the fit diverged (non-finite loss)")
+    return f
+
+
+def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_deg, warnings_out, jac=None):
+    """Gauss-Newton standard errors, correlations and covariance of a
+    least-squares fit; `jac` the ``(r, J, d0, d1)`` of [`_jacobians`][] if
+    already computed."""
     layout = natural_layout(params, free_set)
     labels = natural_labels(layout)
     if not layout:
         return {}, np.zeros((0, 0)), labels, None
-    theta = natural_vector(params, layout)
-    r, J, d0, d1 = _jacobians(params, data, load_data, theta, tuple(layout))
-    r, J, d0, d1 = (np.asarray(x) for x in (r, J, d0, d1))
+    if jac is None:
+        jac = _jacobians(params, data, load_data, _natural_vector(params, layout), tuple(layout))
+    r, J, d0, d1 = (np.asarray(x) for x in jac)
     n_valid = int(round(float(n_valid_residuals(data, load_data))))
     if load_data is None:
         mask = np.asarray(data.mask)
@@ -613,130 +637,223 @@ def _thr_warnings(v_rec, thr, search: ThrSearch, sigma_angle) -> list[str]:
     return out
 
 
+@dataclasses.dataclass
+class _Batch:
+    """Experiments of one layout, packed for the dynamic teacher fit: the
+    data padded to one length (`datas`, and `data` stacked), the recorded
+    velocities, which trials have measured angles, the angle noise (given,
+    and the value used), and the free values' templates (one per experiment,
+    and stacked) with thr left out (it is searched)."""
+
+    experiments: list
+    T_sp_s: float
+    datas: list
+    data: FitData
+    v_recs: list
+    measured: list
+    given: list
+    sigma: list
+    templates: tuple
+    fixeds: tuple
+    template: MuscleParams
+    fixed: MuscleParams
+    x0: np.ndarray
+    n_valid: list
+
+    @classmethod
+    def pack(cls, experiments, inits, datas, free_set, angle_noise_deg) -> _Batch:
+        T_sp = experiments[0].T_sp_s
+        datas = pad_fit_data(datas)
+        measured = [_measured_trials(ex, d) for ex, d in zip(experiments, datas, strict=True)]
+        given = [_recorded_noise(ex, angle_noise_deg) for ex in experiments]
+        sigma = [_angle_noise(ex, d, m, g) for ex, d, m, g in zip(experiments, datas, measured, given, strict=True)]
+        raws = [strong(to_raw_jit(init)) for init in inits]
+        spec = filter_spec(raws[0], free_set - {"thr_deg_per_s"})
+        templates, fixeds = zip(*(eqx.partition(r, spec) for r in raws), strict=True)
+        return cls(
+            experiments=list(experiments),
+            T_sp_s=T_sp,
+            datas=datas,
+            data=_stack(datas),
+            v_recs=[recorded_velocities(d, T_sp) for d in datas],
+            measured=measured,
+            given=given,
+            sigma=sigma,
+            templates=templates,
+            fixeds=fixeds,
+            template=_stack(templates),
+            fixed=_stack(fixeds),
+            x0=np.stack([np.asarray(flatten(t)) for t in templates]),
+            n_valid=[float(d.n_valid) for d in datas],
+        )
+
+    def rows(self, sel):
+        """(template, fixed, data) of the experiments `sel`, stacked."""
+        return _take(self.template, sel), _take(self.fixed, sel), _take(self.data, sel)
+
+
+@dataclasses.dataclass
+class _Estimate:
+    """Where one experiment's fit stands: the free values `x`, thr, the
+    iterations so far, convergence and gradient max-norm of the last stage,
+    whether the errors-in-variables stage applies (`eiv`) and its nuisance
+    values ``[thr, log sigma_M, log rho, logit q]``."""
+
+    x: np.ndarray
+    thr: float
+    iterations: int
+    converged: bool
+    gnorm: float
+    f_ls: float
+    eiv: bool = False
+    nuisance: list | None = None
+
+
+def _search_thr(batch: _Batch, progress, n_starts, seed) -> list[ThrSearch]:
+    """The global thr search from every start (the first the given one, the
+    others perturbed by N(0, 0.3^2), seeded), the lowest least-squares value
+    per experiment; `n_iter` sums the iterations of all starts."""
+    E = len(batch.experiments)
+    rng = np.random.default_rng(seed)
+    best: list[ThrSearch | None] = [None] * E
+    iters = np.zeros(E, int)
+    for start in range(max(1, int(n_starts))):
+        xs = batch.x0 if start == 0 else batch.x0 + 0.3 * rng.standard_normal(batch.x0.shape)
+        for e, found in enumerate(global_thr(xs, batch.template, batch.fixed, batch.data, batch.v_recs, progress)):
+            iters[e] += found.n_iter
+            if best[e] is None or found.f < best[e].f:
+                best[e] = found
+    progress("least squares", int(iters.max()), 2 * best[0].f / batch.n_valid[0], best[0].gnorm)
+    return [b._replace(n_iter=int(i)) for b, i in zip(best, iters, strict=True)]
+
+
+def _least_squares_estimates(batch: _Batch, found: list[ThrSearch]) -> list[_Estimate]:
+    """The estimate of each experiment after the thr search, flagged for the
+    errors-in-variables stage where its load trials' angles are noisy and its
+    torques are not fitted to rounding (noise-free data, for which the
+    likelihood degenerates: sigma_M -> 0)."""
+    out = []
+    for e, b in enumerate(found):
+        exact = math.sqrt(2.0 * b.f / batch.n_valid[e]) < _EXACT_RMS
+        eiv = batch.sigma[e] > _NOISE_FREE_DEG and bool(batch.measured[e].any()) and not exact
+        out.append(_Estimate(b.x, b.thr, b.n_iter, b.converged, b.gnorm, b.f, eiv))
+    return out
+
+
+def _eiv_priors(batch: _Batch, sel):
+    """The velocity priors of the experiments `sel`, padded and stacked."""
+    priors = [
+        velocity_prior(
+            trial_velocities(batch.datas[e], batch.T_sp_s),
+            np.asarray(velocity_sd(batch.datas[e], batch.measured[e], batch.sigma[e], batch.T_sp_s)),
+            np.asarray(batch.datas[e].mask),
+        )
+        for e in sel
+    ]
+    return _stack(pad_priors(priors))
+
+
+def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, progress) -> None:
+    """Maximum likelihood of the errors-in-variables model for the
+    experiments `sel`, from their least-squares estimates (sigma_M from the
+    residuals, the atom's nuisance values at their priors); updates `est`."""
+    xf0 = []
+    for e in sel:
+        sM0 = math.sqrt(max(2.0 * est[e].f_ls / batch.n_valid[e], 1e-16)) * float(batch.datas[e].torque_scale_Nm)
+        xf0.append(np.concatenate([est[e].x, [est[e].thr, math.log(sM0), LOG_RHO_PRIOR[0], 0.0]]))
+    r = eiv_fit(jnp.asarray(np.stack(xf0)), *batch.rows(sel), prior, POLISH_ITERS)
+    r = jax.tree.map(np.asarray, r)
+    for j, e in enumerate(sel):
+        x_e, thr_e, log_sM, log_rho, logit_q = eiv_split(r.x[j])
+        est[e].x, est[e].thr = x_e, float(thr_e)
+        est[e].iterations += int(r.n_iter[j])
+        est[e].converged, est[e].gnorm = bool(r.converged[j]), float(r.gnorm[j])
+        est[e].nuisance = [float(thr_e), float(log_sM), float(log_rho), float(logit_q)]
+    progress("errors in variables", max(est[e].iterations for e in sel), float(r.f[0]), float(r.gnorm[0]))
+
+
+def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) -> dict:
+    """Standard errors, correlations, covariance and the thr interval of the
+    experiments `sel` from the exact Hessian of the likelihood:
+    ``{e: [se, corr, labels, covariance, interval]}``."""
+    layout = natural_layout(params[sel[0]], free_set)
+    labels = natural_labels(layout) + ["thr_deg_per_s"]
+    theta = np.stack([np.concatenate([np.asarray(_natural_vector(params[e], layout)), est[e].nuisance]) for e in sel])
+    p_sel = _stack([params[e] for e in sel])
+    data = batch.rows(sel)[2]
+    H = np.asarray(eiv_hessian(jnp.asarray(theta), p_sel, tuple(layout), data, prior))
+    errors, sds, gaps = {}, [], []
+    for j, e in enumerate(sel):
+        cov = inverse_curvature(H[j])[:-N_NUISANCE, :-N_NUISANCE]
+        sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+        ok = np.isfinite(sd) & (np.diag(cov) > 0)
+        for lab, good in zip(labels, ok, strict=True):
+            if not good:
+                warnings_out[e].append(f"parameter {lab} is not identifiable from these data (no standard error)")
+        sd = np.where(ok, sd, np.nan)
+        corr = uncertainty.correlation(cov)
+        warnings_out[e].extend(uncertainty.correlation_warnings(corr, labels))
+        se = se_dict(layout, sd[:-1])
+        se["thr_deg_per_s"] = float(sd[-1])
+        sM2 = (math.exp(est[e].nuisance[1]) / float(batch.datas[e].torque_scale_Nm)) ** 2
+        cov_obj = uncertainty.Covariance(tuple(labels), cov, ok, sM2, np.where(batch.measured[e], batch.sigma[e], 0.0))
+        errors[e] = [se, corr, labels, cov_obj]
+        sds.append(float(sd[-1]))
+        gaps.append(velocity_gap(batch.v_recs[e], est[e].thr))
+    intervals = thr_profile_intervals(theta, H, len(labels) - 1, sds, gaps, p_sel, tuple(layout), data, prior)
+    for j, e in enumerate(sel):
+        errors[e].append(intervals[j])
+    return errors
+
+
+def _message(est: _Estimate) -> str:
+    if not est.converged:
+        return f"not converged: gradient max-norm {est.gnorm:.2e} after {est.iterations} iterations"
+    if est.eiv:
+        return f"converged: errors-in-variables likelihood (Newton decrement below {DECREMENT_TOL:g} nats)"
+    return f"converged: least squares, gradient max-norm {est.gnorm:.2e}"
+
+
 def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, progress, n_starts, seed) -> list[FitResult]:
     """The dynamic factor with thr free, by teacher forcing, for experiments
     of one layout together: the global profile over thr, the
     Levenberg-Marquardt polish, and with angle noise the errors-in-variables
     maximum likelihood; every compiled stage runs over all experiments at once."""
+    batch = _Batch.pack(experiments, inits, datas, free_set, angle_noise_deg)
     E = len(experiments)
-    T_sp = experiments[0].T_sp_s
-    datas = pad_fit_data(datas)
-    v_recs = [recorded_velocities(d, T_sp) for d in datas]
-    measured = [_measured_trials(ex, d) for ex, d in zip(experiments, datas, strict=True)]
-    given = [_recorded_noise(ex, angle_noise_deg) for ex in experiments]
-    sigma = [_angle_noise(ex, d, m, g) for ex, d, m, g in zip(experiments, datas, measured, given, strict=True)]
-    raws = [strong(to_raw_jit(init)) for init in inits]
-    spec = filter_spec(raws[0], free_set - {"thr_deg_per_s"})
-    templates, fixeds = zip(*(eqx.partition(r, spec) for r in raws), strict=True)
-    template, fixed, data = _stack(templates), _stack(fixeds), _stack(datas)
-    x0 = np.stack([np.asarray(flatten(t)) for t in templates])
-    rng = np.random.default_rng(seed)
-    best: list[ThrSearch | None] = [None] * E
-    iters = np.zeros(E, int)
-    for start in range(max(1, int(n_starts))):
-        xs = x0 if start == 0 else x0 + 0.3 * rng.standard_normal(x0.shape)
-        for e, found in enumerate(global_thr(xs, template, fixed, data, v_recs, progress)):
-            iters[e] += found.n_iter
-            if best[e] is None or found.f < best[e].f:
-                best[e] = found
-    n_valid = [float(d.n_valid) for d in datas]
-    progress("least squares", int(iters.max()), 2 * best[0].f / n_valid[0], best[0].gnorm)
-
-    warnings_out = [_thr_warnings(v_recs[e], best[e].thr, best[e], sigma[e]) for e in range(E)]
-    x = [best[e].x for e in range(E)]
-    thr = [best[e].thr for e in range(E)]
-    converged = [best[e].converged for e in range(E)]
-    gnorm = [best[e].gnorm for e in range(E)]
-    # torques fitted to rounding: noise-free data, for which the likelihood degenerates (sigma_M -> 0)
-    exact = [math.sqrt(2.0 * best[e].f / n_valid[e]) < _EXACT_RMS for e in range(E)]
-    eiv = [sigma[e] > _NOISE_FREE_DEG and bool(measured[e].any()) and not exact[e] for e in range(E)]
-    sel = [e for e in range(E) if eiv[e]]
-    nuisance = {}
+    found = _search_thr(batch, progress, n_starts, seed)
+    warnings_out = [_thr_warnings(batch.v_recs[e], found[e].thr, found[e], batch.sigma[e]) for e in range(E)]
+    est = _least_squares_estimates(batch, found)
+    sel = [e for e in range(E) if est[e].eiv]
+    prior = _eiv_priors(batch, sel) if sel else None
     if sel:
-        priors = [
-            velocity_prior(
-                trial_velocities(datas[e], T_sp),
-                np.asarray(velocity_sd(datas[e], measured[e], sigma[e], T_sp)),
-                np.asarray(datas[e].mask),
-            )
-            for e in sel
-        ]
-        prior = _stack(pad_priors(priors))
-        xf0 = []
-        for e in sel:
-            sM0 = math.sqrt(max(2.0 * best[e].f / n_valid[e], 1e-16)) * float(datas[e].torque_scale_Nm)
-            xf0.append(np.concatenate([x[e], [thr[e], math.log(sM0), LOG_RHO_PRIOR[0], 0.0]]))
-        sub = (_take(template, sel), _take(fixed, sel), _take(data, sel))
-        r = eiv_fit(jnp.asarray(np.stack(xf0)), *sub, prior, POLISH_ITERS)
-        for j, e in enumerate(sel):
-            iters[e] += int(r.n_iter[j])
-            x_e, thr_e, log_sM, log_rho, logit_q = eiv_split(np.asarray(r.x[j]))
-            x[e], thr[e] = x_e, float(thr_e)
-            converged[e], gnorm[e] = bool(r.converged[j]), float(r.gnorm[j])
-            nuisance[e] = [float(thr_e), float(log_sM), float(log_rho), float(logit_q)]
-        progress("errors in variables", int(iters.max()), float(r.f[0]), float(r.gnorm[0]))
-
-    params = [params_at(jnp.asarray(x[e]), templates[e], fixeds[e], jnp.asarray(thr[e], jnp.float64)) for e in range(E)]
-    f_final = [float(loss_exact(params[e], datas[e])) for e in range(E)]
-    if not all(math.isfinite(f) for f in f_final):
-        raise RuntimeError("the fit diverged (non-finite loss)")
-    messages = [
-        (
-            (
-                f"converged: errors-in-variables likelihood (Newton decrement below {DECREMENT_TOL:g} nats)"
-                if eiv[e]
-                else f"converged: least squares, gradient max-norm {gnorm[e]:.2e}"
-            )
-            if converged[e]
-            else f"not converged: gradient max-norm {gnorm[e]:.2e} after {iters[e]} iterations"
-        )
-        for e in range(E)
-    ]
-    progress.done(messages[0] if E == 1 else f"{sum(converged)} of {E} fits converged")
-
-    errors = {}
-    if sel:
-        layout = natural_layout(params[0], free_set)
-        labels = natural_labels(layout) + ["thr_deg_per_s"]
-        theta = np.stack([np.concatenate([np.asarray(natural_vector(params[e], layout)), nuisance[e]]) for e in sel])
-        p_sel = _stack([params[e] for e in sel])
-        H = np.asarray(eiv_hessian(jnp.asarray(theta), p_sel, tuple(layout), sub[2], prior))
-        sds, gaps = [], []
-        for j, e in enumerate(sel):
-            cov = inverse_curvature(H[j])[:-N_NUISANCE, :-N_NUISANCE]
-            sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-            ok = np.isfinite(sd) & (np.diag(cov) > 0)
-            for lab, good in zip(labels, ok, strict=True):
-                if not good:
-                    warnings_out[e].append(f"parameter {lab} is not identifiable from these data (no standard error)")
-            sd = np.where(ok, sd, np.nan)
-            corr = uncertainty.correlation(cov)
-            warnings_out[e].extend(uncertainty.correlation_warnings(corr, labels))
-            se = se_dict(layout, sd[:-1])
-            se["thr_deg_per_s"] = float(sd[-1])
-            sM2 = (math.exp(nuisance[e][1]) / float(datas[e].torque_scale_Nm)) ** 2
-            cov_obj = uncertainty.Covariance(tuple(labels), cov, ok, sM2, np.where(measured[e], sigma[e], 0.0))
-            errors[e] = [se, corr, labels, cov_obj]
-            sds.append(float(sd[-1]))
-            gaps.append(velocity_gap(v_recs[e], thr[e]))
-        intervals = thr_profile_intervals(theta, H, len(labels) - 1, sds, gaps, p_sel, tuple(layout), sub[2], prior)
-        for j, e in enumerate(sel):
-            errors[e].append(intervals[j])
+        _eiv_stage(batch, est, sel, prior, progress)
+    params = [_params_at(jnp.asarray(est[e].x), batch.templates[e], batch.fixeds[e], jnp.asarray(est[e].thr)) for e in range(E)]
+    f_final: list[float] = [math.nan] * E
+    for e in sel:
+        f_final[e] = _finite_loss(float(loss_exact(params[e], batch.datas[e])))
+    errors = _eiv_errors(batch, est, params, sel, prior, free_set, warnings_out) if sel else {}
     for e in range(E):
         if e in errors:
             continue
+        jac = _teacher_jacobians(params[e], batch.datas[e], free_set)
+        # the residuals of the error bars' Jacobian give the loss: no second compiled program
+        f_final[e] = _finite_loss(float(loss_exact(params[e], batch.datas[e])) if jac is None else jac[0])
+        jac = None if jac is None else jac[1:]
         se, corr, labels, cov_obj = _standard_errors(
-            params[e], datas[e], None, free_set, experiments[e], given[e], warnings_out[e]
+            params[e], batch.datas[e], None, free_set, experiments[e], batch.given[e], warnings_out[e], jac=jac
         )
-        gap = velocity_gap(v_recs[e], thr[e])
+        gap = velocity_gap(batch.v_recs[e], est[e].thr)
         errors[e] = [se, corr, labels, cov_obj, gap if math.isfinite(gap[0]) else (0.0, gap[1])]
+    messages = [_message(x) for x in est]
+    progress.done(messages[0] if E == 1 else f"{sum(x.converged for x in est)} of {E} fits converged")
     return [
         FitResult(
             params=params[e],
             loss=f_final[e],
-            iterations=int(iters[e]),
-            evaluations=int(iters[e]),
-            converged=bool(converged[e]),
+            iterations=est[e].iterations,
+            evaluations=est[e].iterations,
+            converged=est[e].converged,
             standard_errors=errors[e][0],
             thr_interval_deg_per_s=errors[e][4],
             correlation=errors[e][1],
