@@ -9,7 +9,13 @@ Jacobian) on a vectorised NumPy implementation of the same teacher-forcing
 residuals (a loop over samples, vectorised over trials) in the same
 unconstrained coordinates. Figures: wall time, function evaluations, worst
 relative parameter error (thr excluded, reported as in/out of its gap; a
-parameter whose truth is 0 is compared with 1e-3 of its unit).
+parameter whose truth is 0 is compared with 1e-3 of its unit). Then two
+noisy experiments of the same truth (angle sd 0.02 deg, torque sd 1 %), each
+fitted by the errors-in-variables estimator from a perturbed start: the
+first includes compiling its programs, the second is timed warm
+(``--skip-noisy`` leaves them out). The goals: the first noise-free fit
+under 10 s including compilation, the second under 0.36 s (what scipy needs
+when handed thr), the second noisy fit under 2 s.
 
 ``--calibration``: the error bars' calibration over a truth family
 (`truths.truth_family`): mean and sd of z = (estimate - truth)/SE and 2-SE
@@ -22,6 +28,7 @@ the current estimator, `identify.fit.fit(..., velocity="dynamic")`.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 
@@ -42,6 +49,7 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the start's perturbation and the noise")
     parser.add_argument("--skip-scipy", action="store_true", help="time only the gradient fit")
+    parser.add_argument("--skip-noisy", action="store_true", help="skip the two noisy (errors-in-variables) fits")
     parser.add_argument(
         "--compare-seeds",
         type=int,
@@ -70,6 +78,7 @@ def add_arguments(parser) -> None:
     )
 
 
+_NOISY_ANGLE_DEG = 0.02  # angle sd (deg) of the noisy fits' experiments (torque sd 1 %)
 _NAMES = ("a", "tau_s", "h1", "h2_s_per_deg", "thr_deg_per_s", "M_p0_Nm", "C_p_deg_per_Nm")
 
 
@@ -362,6 +371,19 @@ def run(args) -> dict:
         res = F.fit(exp, init, quiet=True)
         wall = time.perf_counter() - t0
         figures[key] = summarise(res.params, wall, res.evaluations, {"iterations": res.iterations, "converged": res.converged})
+    if not args.skip_noisy:
+        # errors in variables: two noisy experiments of the same truth, the second timed (the first compiles)
+        for key, k, what in (("noisy_first", 1, "first (includes compilation)"), ("noisy_second", 2, "second")):
+            noisy = identification_experiment(truth, noise_angle_deg=_NOISY_ANGLE_DEG, noise_torque_frac=0.01, seed=args.seed + k)
+            say(f"noisy gradient fit (angle sd {_NOISY_ANGLE_DEG} deg, torque sd 1 %), {what}")
+            t0 = time.perf_counter()
+            res = F.fit(noisy, perturbed_start(truth, args.seed + k), quiet=True)
+            figures[key] = {
+                "wall_s": time.perf_counter() - t0,
+                "iterations": res.iterations,
+                "converged": res.converged,
+                "errors_in_variables": "errors-in-variables" in res.message,
+            }
 
     if not args.skip_scipy:
         from scipy.optimize import least_squares
@@ -381,8 +403,12 @@ def run(args) -> dict:
     g1, g2 = figures["gradient_first"], figures["gradient_second"]
     figures["goals"] = {
         "first_under_10_s_at_1pct": bool(g1["wall_s"] < 10 and g1["worst_relative_error"] < 0.01 and g1["thr_in_true_gap"]),
-        "second_under_1_s": bool(g2["wall_s"] < 1.0),
+        "second_under_0.36_s": bool(g2["wall_s"] < 0.36),
     }
+    if "noisy_second" in figures:
+        n2 = figures["noisy_second"]
+        figures["goals"]["noisy_under_2_s"] = bool(n2["wall_s"] < 2.0 and n2["errors_in_variables"])
+    figures["load_average"] = list(os.getloadavg())
     if not args.json:
         for key in ("gradient_first", "gradient_second", "scipy_least_squares"):
             if key in figures:
@@ -392,6 +418,13 @@ def run(args) -> dict:
                     f"worst rel. error {f['worst_relative_error']:.2e} ({f['worst_parameter']})  thr {f['thr_deg_per_s']:.4g} "
                     f"{'in' if f['thr_in_true_gap'] else 'NOT in'} its gap"
                 )
+        for key in ("noisy_first", "noisy_second"):
+            if key in figures:
+                f = figures[key]
+                how = "errors in variables" if f["errors_in_variables"] else "least squares"
+                print(f"{key:<22s} wall {f['wall_s']:7.2f} s  iterations {f['iterations']:5d}  {how}, converged {f['converged']}")
+        goals = ", ".join(f"{k} {v}" for k, v in figures["goals"].items())
+        print(f"goals: {goals} (load average {figures['load_average'][0]:.1f})")
         if "scipy_least_squares" in figures:
             print(
                 f"speed-up of the first gradient fit over scipy: {figures['scipy_least_squares']['wall_s'] / g1['wall_s']:.2f}x"

@@ -806,6 +806,22 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
     return errors
 
 
+def _least_squares_errors(batch: _Batch, e, params, thr, free_set, warnings_out):
+    """The loss and the Gauss-Newton error bars of experiment e's
+    least-squares fit, thr's interval the gap that holds it:
+    ``(loss, [se, corr, labels, covariance, interval])``."""
+    data = batch.datas[e]
+    jac = _teacher_jacobians(params, data, free_set)
+    # the residuals of the error bars' Jacobian give the loss: no second compiled program
+    f = _finite_loss(float(loss_exact(params, data)) if jac is None else jac[0])
+    jac = None if jac is None else jac[1:]
+    se, corr, labels, cov = _standard_errors(
+        params, data, None, free_set, batch.experiments[e], batch.given[e], warnings_out, jac=jac
+    )
+    gap = velocity_gap(batch.v_recs[e], thr)
+    return f, [se, corr, labels, cov, gap if math.isfinite(gap[0]) else (0.0, gap[1])]
+
+
 def _message(est: _Estimate) -> str:
     if not est.converged:
         return f"not converged: gradient max-norm {est.gnorm:.2e} after {est.iterations} iterations"
@@ -834,17 +850,8 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
         f_final[e] = _finite_loss(float(loss_exact(params[e], batch.datas[e])))
     errors = _eiv_errors(batch, est, params, sel, prior, free_set, warnings_out) if sel else {}
     for e in range(E):
-        if e in errors:
-            continue
-        jac = _teacher_jacobians(params[e], batch.datas[e], free_set)
-        # the residuals of the error bars' Jacobian give the loss: no second compiled program
-        f_final[e] = _finite_loss(float(loss_exact(params[e], batch.datas[e])) if jac is None else jac[0])
-        jac = None if jac is None else jac[1:]
-        se, corr, labels, cov_obj = _standard_errors(
-            params[e], batch.datas[e], None, free_set, experiments[e], batch.given[e], warnings_out[e], jac=jac
-        )
-        gap = velocity_gap(batch.v_recs[e], est[e].thr)
-        errors[e] = [se, corr, labels, cov_obj, gap if math.isfinite(gap[0]) else (0.0, gap[1])]
+        if e not in errors:
+            f_final[e], errors[e] = _least_squares_errors(batch, e, params[e], est[e].thr, free_set, warnings_out[e])
     messages = [_message(x) for x in est]
     progress.done(messages[0] if E == 1 else f"{sum(x.converged for x in est)} of {E} fits converged")
     return [
