@@ -63,6 +63,75 @@ def eiv_fit(xf0, template, fixed, data, prior, max_iter: int):
     return jax.vmap(one)(xf0, template, fixed, data, prior)
 
 
+def _with_thr(xr, thr):
+    """The flat vector ``[x, thr, nuisance]`` from ``xr = [x, nuisance]`` and a fixed `thr`."""
+    k = xr.shape[0] - N_NUISANCE
+    return jnp.concatenate([xr[:k], jnp.reshape(thr, (1,)).astype(xr.dtype), xr[k:]])
+
+
+def _without_thr(xf):
+    k = xf.shape[0] - N_NUISANCE - 1
+    return jnp.concatenate([xf[:k], xf[k + 1 :]])
+
+
+def _fixed_thr_contributions(xr, thr, template, fixed, data, prior):
+    return _eiv_contributions(_with_thr(xr, thr), template, fixed, data, prior)
+
+
+def _fixed_thr_nll(xr, thr, template, fixed, data, prior):
+    return -jnp.sum(_fixed_thr_contributions(xr, thr, template, fixed, data, prior)) + _eiv_penalty(xr)
+
+
+@eqx.filter_jit
+def eiv_profile(xf_hat, thr_grid, template, fixed, data, prior, max_iter: int):
+    """The profile negative log-likelihood of thr: at every ``thr_grid[e, k]``
+    the likelihood maximised over every other parameter (nuisance included)
+    with thr held, for every experiment e (the leading axis of every
+    argument), all points as one vmapped program.
+
+    Each point starts on the ridge of the outer-product model at the maximum
+    ``xf_hat[e]`` (``x + (thr - thr_hat)*d``, ``d = -H_oo^{-1} H_o,thr``), so
+    a few damped Newton steps reach it; every step only lowers the value, so
+    the profile is never above the linear ridge the start lies on.
+
+    **Returns:** ``(xf, nll, converged)``: the maximising flat vectors
+    `(E, K, P)` (thr included) and the values and flags, `(E, K)`.
+    """
+    model = newton.outer_product_model(_eiv_contributions, _eiv_penalty)
+    fixed_model = newton.outer_product_model(_fixed_thr_contributions, lambda xr, *_: _eiv_penalty(xr))
+
+    def one(xf_hat, grid, template, fixed, data, prior):
+        i = xf_hat.shape[0] - N_NUISANCE - 1
+        _, _, H = model(xf_hat, template, fixed, data, prior)
+        H_oo = _without_thr(_without_thr(H).T)
+        h = _without_thr(H[:, i])
+        scale = jnp.sqrt(jnp.maximum(jnp.diag(H_oo), 1e-300))
+        # scaled to unit diagonal: C_p and h2 differ by six orders of magnitude
+        d = -jnp.linalg.lstsq(H_oo / jnp.outer(scale, scale), h / scale)[0] / scale
+        xr_hat = _without_thr(xf_hat)
+
+        def at(thr):
+            xr0 = xr_hat + (thr - xf_hat[i]) * d
+            r = newton.damped_newton(
+                fixed_model,
+                _fixed_thr_nll,
+                xr0,
+                thr,
+                template,
+                fixed,
+                data,
+                prior,
+                max_iter=max_iter,
+                gtol=1e-9,
+                decrement_tol=DECREMENT_TOL,
+            )
+            return _with_thr(r.x, thr), r.f, r.converged
+
+        return jax.vmap(at)(grid)
+
+    return jax.vmap(one)(xf_hat, thr_grid, template, fixed, data, prior)
+
+
 def _eiv_nll_natural(theta, params, layout, data, prior):
     """The same objective in natural units ``[free parameters, thr, log sigma_M, log rho, logit q]``."""
     p = set_natural(params, layout, theta[:-4])
@@ -151,6 +220,92 @@ def thr_profile_intervals(theta, H, i_thr, se_thr, gaps, params, layout, data, p
     thetas = jnp.asarray(np.stack([t for _, t in lines]))
     nll = np.asarray(_eiv_nll_along(thetas, params, layout, data, prior))
     return [_interval_from_profile(lines[e][0], nll[e], float(theta[e][i_thr]), gaps[e]) for e in range(len(gaps))]
+
+
+WALL_TOL = 1e-6  # deg/s: thr this close to an imposed trial's exact velocity sits on that wall
+
+
+def settle_on_walls(r: newton.NewtonResult, walls, template, fixed, data, prior) -> newton.NewtonResult:
+    """Experiments whose errors-in-variables maximum did not converge because
+    thr ran into a wall (within `WALL_TOL` of one of ``walls[e]``, the exact
+    velocities of imposed trials, where the likelihood jumps): the maximum
+    over every other parameter with thr held there (`eiv_profile`), which is
+    the likelihood's maximum on its side of the wall when that converges.
+    Other experiments are returned as they are. `r` has a leading axis E."""
+    thr = np.asarray(r.x)[:, -N_NUISANCE - 1]
+    on_wall = [
+        (not bool(r.converged[e])) and w.size > 0 and float(np.min(np.abs(w - thr[e]))) <= WALL_TOL for e, w in enumerate(walls)
+    ]
+    if not any(on_wall):
+        return r
+    xf, f, ok = eiv_profile(r.x, jnp.asarray(thr)[:, None], template, fixed, data, prior, PROFILE_ITERS)
+    use = jnp.asarray(on_wall) & ok[:, 0]
+    return newton.NewtonResult(
+        jnp.where(use[:, None], xf[:, 0], r.x),
+        jnp.where(use, f[:, 0], r.f),
+        r.gnorm,
+        r.n_iter,
+        r.converged | use,
+    )
+
+
+_PROFILE_FRACTIONS = (0.5, 1.0, 1.6, 2.4, 3.5)  # profile points per side, in units of the ridge interval's half-width
+PROFILE_ITERS = 20
+
+
+def _profile_interval(thr_grid, nll, nll_hat, thr_hat, ridge) -> tuple[float, float]:
+    """The 95 % likelihood-ratio interval from the exact profile at `thr_grid`
+    (sorted, `thr_hat` among them at `nll_hat`): the level crossing on each
+    side by linear interpolation, never narrower than the `ridge` interval
+    (the profile lies below the ridge everywhere); where the profile stays
+    below the level out to the last point, the interval reaches that point."""
+    order = np.argsort(thr_grid)
+    g, f = np.asarray(thr_grid)[order], np.asarray(nll)[order]
+    f = np.where(np.isfinite(f), f, np.inf)
+    lr = 2.0 * (f - min(float(nll_hat), float(np.min(f))))
+    j0 = int(np.argmin(np.abs(g - thr_hat)))
+
+    def walk(step):
+        j = j0
+        while 0 <= j + step < g.size and lr[j + step] <= _CHI2_95:
+            j += step
+        if not 0 <= j + step < g.size:
+            return g[j]
+        a, b = lr[j], lr[j + step]
+        return g[j] + (g[j + step] - g[j]) * (_CHI2_95 - a) / (b - a) if math.isfinite(b) and b > a else g[j]
+
+    lo, hi = min(walk(-1), ridge[0]), max(walk(+1), ridge[1])
+    return max(0.0, float(lo)), float(hi)
+
+
+def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior, min_half) -> list[tuple[float, float]]:
+    """95 % intervals for thr from the exact profile likelihood (`eiv_profile`:
+    every other parameter re-maximised at each point), for every experiment e.
+
+    `ridge[e]` is the cheap interval along the local quadratic model's ridge
+    (`thr_profile_intervals`); the exact profile is evaluated at
+    `_PROFILE_FRACTIONS` of its half-width on each side of ``thr_hat[e]``, so
+    a profile flatter than its quadratic model (a maximum pressed against an
+    imposed trial's exact velocity, where thr's curvature says little about
+    the other side) widens the interval. `nll_hat[e]` is the negative
+    log-likelihood at the maximum ``xf_hat[e]``; `min_half[e]` (deg/s) a
+    floor on the half-width the points span (the velocity noise's sd: a
+    maximum on a wall has no useful curvature).
+    """
+    fr = np.asarray(_PROFILE_FRACTIONS)
+    grids = []
+    for (lo, hi), t, m in zip(ridge, thr_hat, min_half, strict=True):
+        up, down = max(hi - t, m, 1e-3), max(t - lo, m, 1e-3)
+        grids.append(np.concatenate([t - down * fr[::-1], t + up * fr]))
+    grids = np.maximum(np.stack(grids), 0.0)
+    _, nll, _ = eiv_profile(xf_hat, jnp.asarray(grids), template, fixed, data, prior, PROFILE_ITERS)
+    nll = np.asarray(nll)
+    out = []
+    for e in range(len(ridge)):
+        g = np.append(grids[e], thr_hat[e])
+        f = np.append(nll[e], nll_hat[e])
+        out.append(_profile_interval(g, f, nll_hat[e], thr_hat[e], ridge[e]))
+    return out
 
 
 @eqx.filter_jit

@@ -49,9 +49,12 @@ probability of the upper branch from an empirical-Bayes prior of the true
 velocities. That likelihood is smooth in ``thr``; its maximum (damped
 Newton with the outer-product curvature, from the least-squares fit) gives
 every parameter, thr included, and its exact Hessian the standard errors.
-``thr_interval_deg_per_s`` is then a 95 % likelihood-ratio interval along
-the profile ridge (never narrower than the gap holding thr); without noise
-it is that gap, and thr has no standard error.
+``thr_interval_deg_per_s`` is then a 95 % interval from the exact profile
+likelihood (every other parameter re-maximised at each thr; never narrower
+than the gap holding thr), and thr's standard error is the larger of the
+curvature's and the interval's width / 3.92 (a maximum pressed against an
+imposed trial's exact velocity has a sharp curvature on one side only);
+without noise the interval is that gap, and thr has no standard error.
 
 **Optimiser.** Teacher-forcing fits of the dynamic factor with thr free
 use the second-order loop of `newton` (tens of iterations). Other fits
@@ -109,6 +112,8 @@ from .eiv import (
     eiv_hessian,
     eiv_split,
     inverse_curvature,
+    settle_on_walls,
+    thr_intervals,
     thr_profile_intervals,
     velocity_sd,
 )
@@ -152,6 +157,7 @@ __all__ = [
 ]
 
 _NOISE_FREE_DEG = 1e-6  # angle noise below this: the velocities are exact (teacher least squares)
+_Z_95 = 1.959963984540054  # the normal's 97.5 % quantile
 _EXACT_RMS = 1e-7  # normalised rms torque residual below this: noise-free data
 
 
@@ -201,8 +207,10 @@ class FitResult:
     - `standard_errors`: keyed by docs/model.md field names; curves
       (``"f_angle.torque_Nm"``, ``"recruitment.u"``) as lists. None where
       the data do not identify the parameter.
-    - `thr_interval_deg_per_s`: ``(lo, hi)``, the gap between recorded
-      velocities that holds the fitted thr (teacher forcing, thr free), else None.
+    - `thr_interval_deg_per_s`: ``(lo, hi)`` (deg/s) where thr was fitted
+      (teacher forcing, thr free), else None: with angle noise the 95 %
+      profile-likelihood interval, without it the gap between recorded
+      velocities that holds thr.
     - `correlation`: the correlation matrix, labels in `correlation_labels`.
     - `warnings`: messages (strong correlations, unidentifiable parameters,
       divergence).
@@ -562,6 +570,13 @@ def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_
     return se_dict(layout, sd), corr, labels, cov
 
 
+def _exact_velocities(data: FitData, measured: np.ndarray, T_sp_s: float) -> np.ndarray:
+    """The recorded velocities (deg/s) of the trials whose angles are imposed
+    (known exactly): where the likelihood jumps as thr crosses them."""
+    v = trial_velocities(data, T_sp_s)
+    return v[(~measured)[:, None] & (np.asarray(data.mask) > 0)]
+
+
 def _measured_trials(experiment: Experiment, data: FitData) -> np.ndarray:
     is_load = np.array([t.protocol == "load" for t in experiment.trials])
     return is_load if is_load.shape[0] == data.angle_deg.shape[0] else np.zeros(data.angle_deg.shape[0], bool)
@@ -651,7 +666,7 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
     exact = [math.sqrt(2.0 * best[e].f / n_valid[e]) < _EXACT_RMS for e in range(E)]
     eiv = [sigma[e] > _NOISE_FREE_DEG and bool(measured[e].any()) and not exact[e] for e in range(E)]
     sel = [e for e in range(E) if eiv[e]]
-    nuisance = {}
+    nuisance, on_wall = {}, set()
     if sel:
         priors = [
             velocity_prior(
@@ -668,6 +683,9 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
             xf0.append(np.concatenate([x[e], [thr[e], math.log(sM0), LOG_RHO_PRIOR[0], 0.0]]))
         sub = (_take(template, sel), _take(fixed, sel), _take(data, sel))
         r = eiv_fit(jnp.asarray(np.stack(xf0)), *sub, prior, POLISH_ITERS)
+        was_converged = np.asarray(r.converged)
+        r = settle_on_walls(r, [_exact_velocities(datas[e], measured[e], T_sp) for e in sel], *sub, prior)
+        on_wall = {e for j, e in enumerate(sel) if bool(r.converged[j]) and not was_converged[j]}
         for j, e in enumerate(sel):
             iters[e] += int(r.n_iter[j])
             x_e, thr_e, log_sM, log_rho, logit_q = eiv_split(np.asarray(r.x[j]))
@@ -683,7 +701,10 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
     messages = [
         (
             (
-                f"converged: errors-in-variables likelihood (Newton decrement below {DECREMENT_TOL:g} nats)"
+                f"converged: errors-in-variables likelihood, its maximum on the wall thr = {thr[e]:.6g} deg/s "
+                "(an imposed trial's exact velocity)"
+                if e in on_wall
+                else f"converged: errors-in-variables likelihood (Newton decrement below {DECREMENT_TOL:g} nats)"
                 if eiv[e]
                 else f"converged: least squares, gradient max-norm {gnorm[e]:.2e}"
             )
@@ -719,8 +740,15 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
             errors[e] = [se, corr, labels, cov_obj]
             sds.append(float(sd[-1]))
             gaps.append(velocity_gap(v_recs[e], thr[e]))
-        intervals = thr_profile_intervals(theta, H, len(labels) - 1, sds, gaps, p_sel, tuple(layout), sub[2], prior)
+        ridge = thr_profile_intervals(theta, H, len(labels) - 1, sds, gaps, p_sel, tuple(layout), sub[2], prior)
+        v_sd = [math.sqrt(2.0) * sigma[e] / T_sp for e in sel]
+        intervals = thr_intervals(ridge, [thr[e] for e in sel], np.asarray(r.f), r.x, *sub, prior, v_sd)
         for j, e in enumerate(sel):
+            lo, hi = intervals[j]
+            # where the profile is flatter than the curvature says (a maximum against an imposed
+            # trial's exact velocity), the interval's width is the honest error bar
+            se_thr = errors[e][0]["thr_deg_per_s"]
+            errors[e][0]["thr_deg_per_s"] = float(np.nanmax([se_thr, (hi - lo) / (2.0 * _Z_95)]))
             errors[e].append(intervals[j])
     for e in range(E):
         if e in errors:

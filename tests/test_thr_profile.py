@@ -1,0 +1,79 @@
+"""The thr interval from the exact profile likelihood: the interval rule
+against closed forms, and the profile's inner maximisation against an
+independent optimiser (scipy's BFGS on the same negative log-likelihood)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+from scipy.stats import chi2
+
+from diffmuscle.identify import eiv
+from diffmuscle.identify import fit as F
+from diffmuscle.protocols import identification_experiment
+from diffmuscle.truths import truth_family
+
+_Q = chi2.ppf(0.95, 1)
+
+
+@pytest.mark.parametrize("s_lo,s_hi", [(0.3, 0.3), (0.2, 0.7)])
+def test_interval_of_a_quadratic_profile_is_the_closed_form(s_lo, s_hi):
+    t0 = 6.0
+    g = np.linspace(t0 - 4.0, t0 + 4.0, 801)
+    s = np.where(g < t0, s_lo, s_hi)
+    nll = 10.0 + 0.5 * ((g - t0) / s) ** 2
+    lo, hi = eiv._profile_interval(g, nll, 10.0, t0, ridge=(t0 - 0.01, t0 + 0.01))
+    assert lo == pytest.approx(t0 - math.sqrt(_Q) * s_lo, abs=1e-4)
+    assert hi == pytest.approx(t0 + math.sqrt(_Q) * s_hi, abs=1e-4)
+
+
+def test_interval_stops_at_a_wall_and_is_never_narrower_than_the_ridge():
+    g = np.array([5.0, 5.5, 5.99, 6.01, 6.5, 7.0, 7.5])
+    nll = np.array([1e4, 1e4, 1e4, 0.0, 0.5, 1.0, 1.5])  # a wall below 6; flat above, still inside at 7.5
+    lo, hi = eiv._profile_interval(g, nll, 0.0, 6.01, ridge=(6.0, 6.2))
+    assert 5.99 <= lo <= 6.0
+    assert hi == 7.5  # the profile stays inside to its last point
+    lo2, hi2 = eiv._profile_interval(g, nll + 1e3 * (g > 6.02), 0.0, 6.01, ridge=(5.9, 6.3))
+    assert (lo2, hi2) == (5.9, 6.3)  # a profile narrower than the ridge's interval keeps the ridge's
+
+
+def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
+    truth = truth_family(5, 0)[4]  # thr 6.3 deg/s just above the 6 deg/s ramp, h2 +0.0023 s/deg
+    captured = {}
+    inner = F.eiv_fit
+
+    def spy(xf0, *args):
+        r = inner(xf0, *args)
+        captured.update(args=args[:-1], r=r)
+        return r
+
+    monkeypatch.setattr(F, "eiv_fit", spy)
+    exp = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=2)
+    res = F.fit(exp, velocity="dynamic", quiet=True)
+    template, fixed, data, prior = captured["args"]
+    xf_hat = np.asarray(captured["r"].x)
+    thr_hat = float(res.params.f_velocity.thr_deg_per_s)
+    thr_true = float(truth.f_velocity.thr_deg_per_s)
+    lo, hi = res.thr_interval_deg_per_s
+    assert lo <= thr_true < hi
+
+    at = thr_hat + 0.3
+    nll, _ = eiv.eiv_profile(jnp.asarray(xf_hat)[None], jnp.asarray([[at]]), template, fixed, data, prior, eiv.PROFILE_ITERS)
+    one = jax.tree.map(lambda x: x[0], (template, fixed, data, prior))
+    f = jax.jit(jax.value_and_grad(lambda xr: eiv._fixed_thr_nll(xr, at, *one)))
+    xr0 = np.asarray(eiv._without_thr(jnp.asarray(xf_hat[0])))
+    ref = minimize(
+        lambda x: tuple(np.asarray(v, float) for v in f(jnp.asarray(x))),
+        xr0,
+        jac=True,
+        method="BFGS",
+        options={"gtol": 1e-6, "maxiter": 2000},
+    )
+    assert float(nll[0, 0]) == pytest.approx(ref.fun, abs=2e-3)
+    # and the standard error reported for thr is at least the interval's width / 3.92
+    assert res.standard_errors["thr_deg_per_s"] >= (hi - lo) / 3.92 - 1e-12
