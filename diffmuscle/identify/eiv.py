@@ -223,6 +223,8 @@ def thr_profile_intervals(theta, H, i_thr, se_thr, gaps, params, layout, data, p
 
 
 WALL_TOL = 1e-6  # deg/s: thr this close to an imposed trial's exact velocity sits on that wall
+PROFILE_ITERS = 20
+SETTLE_ITERS = 60  # one point per experiment, from the last Newton point: may take longer than a profile point
 
 
 def settle_on_walls(r: newton.NewtonResult, walls, template, fixed, data, prior) -> newton.NewtonResult:
@@ -238,7 +240,7 @@ def settle_on_walls(r: newton.NewtonResult, walls, template, fixed, data, prior)
     ]
     if not any(on_wall):
         return r
-    xf, f, ok = eiv_profile(r.x, jnp.asarray(thr)[:, None], template, fixed, data, prior, PROFILE_ITERS)
+    xf, f, ok = eiv_profile(r.x, jnp.asarray(thr)[:, None], template, fixed, data, prior, SETTLE_ITERS)
     use = jnp.asarray(on_wall) & ok[:, 0]
     return newton.NewtonResult(
         jnp.where(use[:, None], xf[:, 0], r.x),
@@ -250,7 +252,6 @@ def settle_on_walls(r: newton.NewtonResult, walls, template, fixed, data, prior)
 
 
 _PROFILE_FRACTIONS = (0.5, 1.0, 1.6, 2.4, 3.5)  # profile points per side, in units of the ridge interval's half-width
-PROFILE_ITERS = 20
 
 
 def _profile_interval(thr_grid, nll, nll_hat, thr_hat, ridge) -> tuple[float, float]:
