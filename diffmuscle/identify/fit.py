@@ -49,9 +49,12 @@ probability of the upper branch from an empirical-Bayes prior of the true
 velocities. That likelihood is smooth in ``thr``; its maximum (damped
 Newton with the outer-product curvature, from the least-squares fit) gives
 every parameter, thr included, and its exact Hessian the standard errors.
-``thr_interval_deg_per_s`` is then a 95 % likelihood-ratio interval along
-the profile ridge (never narrower than the gap holding thr); without noise
-it is that gap, and thr has no standard error.
+``thr_interval_deg_per_s`` is then a 95 % interval from the exact profile
+likelihood (every other parameter re-maximised at each thr; never narrower
+than the gap holding thr), and thr's standard error is the larger of the
+curvature's and the interval's width / 3.92 (a maximum pressed against an
+imposed trial's exact velocity has a sharp curvature on one side only);
+without noise the interval is that gap, and thr has no standard error.
 
 **Optimiser.** Teacher-forcing fits of the dynamic factor with thr free
 use the second-order loop of `newton` (tens of iterations). Other fits
@@ -109,6 +112,8 @@ from .eiv import (
     eiv_hessian,
     eiv_split,
     inverse_curvature,
+    settle_on_walls,
+    thr_intervals,
     thr_profile_intervals,
     velocity_sd,
 )
@@ -152,6 +157,7 @@ __all__ = [
 ]
 
 _NOISE_FREE_DEG = 1e-6  # angle noise below this: the velocities are exact (teacher least squares)
+_Z_95 = 1.959963984540054  # the normal's 97.5 % quantile
 _EXACT_RMS = 1e-7  # normalised rms torque residual below this: noise-free data
 
 
@@ -206,8 +212,10 @@ class FitResult:
     - `standard_errors`: keyed by docs/model.md field names; curves
       (``"f_angle.torque_Nm"``, ``"recruitment.u"``) as lists. None where
       the data do not identify the parameter.
-    - `thr_interval_deg_per_s`: ``(lo, hi)``, the gap between recorded
-      velocities that holds the fitted thr (teacher forcing, thr free), else None.
+    - `thr_interval_deg_per_s`: ``(lo, hi)`` (deg/s) where thr was fitted
+      (teacher forcing, thr free), else None: with angle noise the 95 %
+      profile-likelihood interval, without it the gap between recorded
+      velocities that holds thr.
     - `correlation`: the correlation matrix, labels in `correlation_labels`.
     - `warnings`: messages (strong correlations, unidentifiable parameters,
       divergence).
@@ -586,6 +594,13 @@ def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_
     return se_dict(layout, sd), corr, labels, cov
 
 
+def _exact_velocities(data: FitData, measured: np.ndarray, T_sp_s: float) -> np.ndarray:
+    """The recorded velocities (deg/s) of the trials whose angles are imposed
+    (known exactly): where the likelihood jumps as thr crosses them."""
+    v = trial_velocities(data, T_sp_s)
+    return v[(~measured)[:, None] & (np.asarray(data.mask) > 0)]
+
+
 def _measured_trials(experiment: Experiment, data: FitData) -> np.ndarray:
     is_load = np.array([t.protocol == "load" for t in experiment.trials])
     return is_load if is_load.shape[0] == data.angle_deg.shape[0] else np.zeros(data.angle_deg.shape[0], bool)
@@ -696,8 +711,10 @@ class _Batch:
 class _Estimate:
     """Where one experiment's fit stands: the free values `x`, thr, the
     iterations so far, convergence and gradient max-norm of the last stage,
-    whether the errors-in-variables stage applies (`eiv`) and its nuisance
-    values ``[thr, log sigma_M, log rho, logit q]``."""
+    whether the errors-in-variables stage applies (`eiv`), its nuisance
+    values ``[thr, log sigma_M, log rho, logit q]``, its maximum as the flat
+    vector `xf` with its negative log-likelihood `nll`, and whether that
+    maximum lies on a wall (`on_wall`: thr at an imposed trial's exact velocity)."""
 
     x: np.ndarray
     thr: float
@@ -707,6 +724,9 @@ class _Estimate:
     f_ls: float
     eiv: bool = False
     nuisance: list | None = None
+    xf: np.ndarray | None = None
+    nll: float = math.nan
+    on_wall: bool = False
 
 
 def _search_thr(batch: _Batch, progress, n_starts, seed) -> list[ThrSearch]:
@@ -761,14 +781,19 @@ def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, progress) -> Non
     for e in sel:
         sM0 = math.sqrt(max(2.0 * est[e].f_ls / batch.n_valid[e], 1e-16)) * float(batch.datas[e].torque_scale_Nm)
         xf0.append(np.concatenate([est[e].x, [est[e].thr, math.log(sM0), LOG_RHO_PRIOR[0], 0.0]]))
-    r = eiv_fit(jnp.asarray(np.stack(xf0)), *batch.rows(sel), prior, POLISH_ITERS)
-    r = jax.tree.map(np.asarray, r)
+    rows = batch.rows(sel)
+    r = eiv_fit(jnp.asarray(np.stack(xf0)), *rows, prior, POLISH_ITERS)
+    was_converged = np.asarray(r.converged)
+    walls = [_exact_velocities(batch.datas[e], batch.measured[e], batch.T_sp_s) for e in sel]
+    r = jax.tree.map(np.asarray, settle_on_walls(r, walls, *rows, prior))
     for j, e in enumerate(sel):
         x_e, thr_e, log_sM, log_rho, logit_q = eiv_split(r.x[j])
         est[e].x, est[e].thr = x_e, float(thr_e)
         est[e].iterations += int(r.n_iter[j])
         est[e].converged, est[e].gnorm = bool(r.converged[j]), float(r.gnorm[j])
         est[e].nuisance = [float(thr_e), float(log_sM), float(log_rho), float(logit_q)]
+        est[e].xf, est[e].nll = r.x[j], float(r.f[j])
+        est[e].on_wall = bool(r.converged[j]) and not bool(was_converged[j])
     progress("errors in variables", max(est[e].iterations for e in sel), float(r.f[0]), float(r.gnorm[0]))
 
 
@@ -800,8 +825,24 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
         errors[e] = [se, corr, labels, cov_obj]
         sds.append(float(sd[-1]))
         gaps.append(velocity_gap(batch.v_recs[e], est[e].thr))
-    intervals = thr_profile_intervals(theta, H, len(labels) - 1, sds, gaps, p_sel, tuple(layout), data, prior)
+    ridge = thr_profile_intervals(theta, H, len(labels) - 1, sds, gaps, p_sel, tuple(layout), data, prior)
+    template, fixed, _ = batch.rows(sel)
+    intervals = thr_intervals(
+        ridge,
+        [est[e].thr for e in sel],
+        [est[e].nll for e in sel],
+        jnp.asarray(np.stack([est[e].xf for e in sel])),
+        template,
+        fixed,
+        data,
+        prior,
+        [math.sqrt(2.0) * batch.sigma[e] / batch.T_sp_s for e in sel],
+    )
     for j, e in enumerate(sel):
+        lo, hi = intervals[j]
+        # where the profile is flatter than the curvature says (a maximum against an imposed
+        # trial's exact velocity), the interval's width is the honest error bar
+        errors[e][0]["thr_deg_per_s"] = float(np.nanmax([errors[e][0]["thr_deg_per_s"], (hi - lo) / (2.0 * _Z_95)]))
         errors[e].append(intervals[j])
     return errors
 
@@ -825,6 +866,11 @@ def _least_squares_errors(batch: _Batch, e, params, thr, free_set, warnings_out)
 def _message(est: _Estimate) -> str:
     if not est.converged:
         return f"not converged: gradient max-norm {est.gnorm:.2e} after {est.iterations} iterations"
+    if est.on_wall:
+        return (
+            f"converged: errors-in-variables likelihood, its maximum on the wall thr = {est.thr:.6g} deg/s "
+            "(an imposed trial's exact velocity)"
+        )
     if est.eiv:
         return f"converged: errors-in-variables likelihood (Newton decrement below {DECREMENT_TOL:g} nats)"
     return f"converged: least squares, gradient max-norm {est.gnorm:.2e}"
