@@ -63,9 +63,12 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
     assert lo <= thr_true < hi
 
     at = thr_hat + 0.3
-    nll, _ = eiv.eiv_profile(jnp.asarray(xf_hat)[None], jnp.asarray([[at]]), template, fixed, data, prior, eiv.PROFILE_ITERS)
-    one = jax.tree.map(lambda x: x[0], (template, fixed, data, prior))
-    f = jax.jit(jax.value_and_grad(lambda xr: eiv._fixed_thr_nll(xr, at, *one)))
+    _, nll, _ = eiv.eiv_profile(jnp.asarray(xf_hat), jnp.asarray([[at]]), template, fixed, data, prior, eiv.PROFILE_ITERS)
+
+    def nll_of(xr):  # the batch of one experiment, as the fit holds it
+        return jax.vmap(eiv._fixed_thr_nll)(xr[None], jnp.asarray([at]), template, fixed, data, prior)[0]
+
+    f = jax.jit(jax.value_and_grad(nll_of))
     xr0 = np.asarray(eiv._without_thr(jnp.asarray(xf_hat[0])))
     ref = minimize(
         lambda x: tuple(np.asarray(v, float) for v in f(jnp.asarray(x))),
