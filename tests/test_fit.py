@@ -268,9 +268,11 @@ def test_piecewise_velocity_factor_is_fitted_through_its_own_interface(truth):
 
 def test_cli_fits_several_folders_into_one_output_folder(experiment, truth, tmp_path, capsys):
     """`fit D1 D2 --out F`: one result per folder, named after it, in a folder
-    marked as fit's output, each recovering the truth (the batch against
-    fits one by one: `test_fit_many_is_the_fits_one_by_one`); folders of one
-    name are refused before anything runs."""
+    marked as fit's output, each the fit of its folder alone (the batch of
+    every parameter against fits one by one, thr's search included:
+    `test_fit_many_is_the_fits_one_by_one`); folders of one name are refused
+    before anything runs. The subset `SUBSET` keeps this a test of the
+    command: it shares its compiled fit with the other subset tests."""
     exp = _short(experiment, 16)
     dirs = [tmp_path / "left" / "cat1", tmp_path / "right" / "cat2"]
     for d in dirs:
@@ -279,17 +281,17 @@ def test_cli_fits_several_folders_into_one_output_folder(experiment, truth, tmp_
     init = tmp_path / "init.json"
     write_params(init, start)
     out = tmp_path / "fits"
-    rc = cli.main(["fit", *map(str, dirs), "--out", str(out), "--init", str(init), "--quiet"])
+    free = ",".join(sorted(SUBSET))
+    rc = cli.main(["fit", *map(str, dirs), "--out", str(out), "--init", str(init), "--free", free, "--quiet"])
     assert rc == 0, capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == [".diffmuscle-output.json", "cat1.json", "cat2.json"]
-    alone = F.fit(exp, start, quiet=True)
+    alone = F.fit(exp, start, free=SUBSET, quiet=True)
+    np.testing.assert_allclose(float(alone.params.a), float(truth.a), rtol=1e-6)
     for name in ("cat1.json", "cat2.json"):
         params, block = read_param_file(out / name)
         np.testing.assert_allclose(float(params.a), float(alone.params.a), rtol=1e-9)
-        np.testing.assert_allclose(
-            float(params.f_velocity.thr_deg_per_s), float(alone.params.f_velocity.thr_deg_per_s), rtol=1e-9
-        )
-        assert block["converged"]
+        np.testing.assert_allclose(float(params.passive.M_p0_Nm), float(alone.params.passive.M_p0_Nm), rtol=1e-9)
+        assert block["converged"] and set(block["standard_errors"]) == SUBSET
     twin = tmp_path / "other" / "cat1"
     write_experiment(twin, exp)
     assert cli.main(["fit", str(dirs[0]), str(twin), "--out", str(tmp_path / "fits2"), "--quiet"]) == 2
