@@ -1,7 +1,11 @@
 """Test configuration: float64 everywhere and rank promotion as an error, so a
 shape mistake fails loudly instead of broadcasting. The `diffmuscle` command's
-compilation cache goes to one temporary folder per test session, never the
-user's cache folder (`_session_compilation_cache`)."""
+compilation cache goes to one temporary folder per test run, never the
+user's cache folder (`_session_compilation_cache`); with pytest-xdist
+(``-n 2``) the workers share it, and each test module (each notebook) runs
+on one worker, so its module-scoped fixtures are built once."""
+
+import os
 
 import jax
 
@@ -24,8 +28,28 @@ _CACHE_MIN_COMPILE_S = 0.3  # programs compiling at least this long are shared t
 def pytest_collection_modifyitems(session, config, items):
     """The notebooks last: their kernels then read back from the session's
     compilation cache the programs the tests before them compiled (notebook
-    03 runs the same quick reproduce as `test_reproduce`)."""
+    03 runs the same quick reproduce as `test_reproduce`). For pytest-xdist's
+    ``--dist loadgroup`` every test is in the group of its module (a module's
+    fixtures are built once, on one worker), but each notebook is a group of
+    its own, so that two workers can run two notebooks at once."""
     items.sort(key=lambda item: item.path.name == "test_notebooks.py")
+    for item in items:
+        group = item.path.stem
+        params = item.callspec.params if hasattr(item, "callspec") else {}
+        if item.path.name == "test_notebooks.py" and "name" in params:
+            group = f"{group}[{params['name']}]"
+        item.add_marker(pytest.mark.xdist_group(group))
+
+
+def _run_tmp_dir(tmp_path_factory, name: str):
+    """A new folder for this test run: pytest-xdist's workers share it (it
+    sits beside their own base folders), a run without xdist has its own."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the run's root: every worker's base folder lies in it
+    path = base / name
+    path.mkdir(exist_ok=True)
+    return path
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -35,9 +59,9 @@ def _session_compilation_cache(tmp_path_factory):
     folder, so they neither write into ``~/.cache`` nor read what a user's
     earlier runs left there; JAX's own cache folder for library calls is
     another temporary one. A test may point them elsewhere (monkeypatch)."""
-    library_cache = tmp_path_factory.mktemp("jax-library-cache")
+    library_cache = _run_tmp_dir(tmp_path_factory, "jax-library-cache")
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("DIFFMUSCLE_CACHE_DIR", str(tmp_path_factory.mktemp("jax-compilation-cache")))
+        mp.setenv("DIFFMUSCLE_CACHE_DIR", str(_run_tmp_dir(tmp_path_factory, "jax-compilation-cache")))
         # Library code (this process, the notebooks' kernels, subprocesses) shares one
         # session cache too: a program compiled by one test is read back by the next
         # that builds it (notebooks fit the same experiments as the fit tests).
