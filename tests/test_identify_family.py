@@ -58,9 +58,17 @@ def test_error_bars_calibrated_on_family_truths_at_002_deg():
     _check_calibration(table, min_coverage=0.85, max_abs_mean_z=1.0, min_interval=4 / 6)
 
 
-def test_second_noisy_fit_of_same_shaped_data_compiles_nothing(monkeypatch):
+@pytest.fixture(scope="module")
+def noisy_fit():
+    """One noisy experiment of a family truth (h2 > 0) and its fit alone,
+    shared by the no-retrace test (its first fit) and the batch test."""
     truth = truth_family(5, 0)[3]
-    _fit(identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=11))
+    experiment = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=11)
+    return truth, experiment, _fit(experiment)
+
+
+def test_second_noisy_fit_of_same_shaped_data_compiles_nothing(monkeypatch, noisy_fit):
+    truth, _, _ = noisy_fit  # its fit compiled every program a fit of this shape needs
     traced = []
     teacher, likelihood = objective.teacher_torque, eiv.branch_log_contributions
     # a Python call of either happens only while JAX traces: a compiled program runs neither
@@ -105,19 +113,15 @@ def _shortened(experiment, n_drop):
     return dataclasses.replace(experiment, trials=[*experiment.trials[:-1], dataclasses.replace(t, **cut)])
 
 
-def test_fit_many_is_the_fits_one_by_one():
+def test_fit_many_is_the_fits_one_by_one(noisy_fit):
     """One batch of two experiments of one layout (one noisy, so the
     errors-in-variables stage runs on a subset, and one noise-free with a
     shorter trial, so the batch is padded) gives each experiment the fit it
     gets alone."""
-    truth = truth_family(5, 0)[3]
-    exps = [
-        identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=21),
-        _shortened(identification_experiment(truth), 7),
-    ]
+    truth, noisy, noisy_alone = noisy_fit
+    exps = [noisy, _shortened(identification_experiment(truth), 7)]
     together = F.fit_many(exps, quiet=True)
-    for exp, many in zip(exps, together, strict=True):
-        one = _fit(exp)
+    for many, one in zip(together, [noisy_alone, _fit(exps[1])], strict=True):
         # the messages agree but for the last digits of a gradient norm at rounding level
         assert many.converged == one.converged and many.message.split(",")[0] == one.message.split(",")[0]
         for a, b in zip(jax_leaves(many.params), jax_leaves(one.params), strict=True):
