@@ -5,9 +5,12 @@ of both signs and 0, thr just above a ramp velocity, thr low) and checks
 (1) noise-free recovery: every parameter within 1 %, h2 within 1e-5 s/deg,
 thr in its true gap; (2) calibration at angle sd 0.02 deg: the truth within
 2 standard errors for at least 85 % of the scalar estimates and thr's
-interval holding the truth in at least 4 of 6 fits, no scalar with a mean z
+interval holding the truth in at least 5 of 6 fits, no scalar with a mean z
 beyond +-1. The estimator before the errors-in-variables likelihood put 60 %
-of tau's estimates and 20 % of thr's intervals there on this family.
+of tau's estimates and 20 % of thr's intervals there on this family; the
+interval along the quadratic model's ridge, before the exact profile, held
+the truth of thr 6.3 (a maximum pressed against the 6 deg/s ramp) in about
+half of the fits.
 The `slow` tests run the issue's full sweeps (`pytest -m slow`).
 """
 
@@ -55,7 +58,7 @@ def test_error_bars_calibrated_on_family_truths_at_002_deg():
     table = calibration(
         truths, range(3), noise_angle_deg=0.02, noise_torque_frac=0.01
     )  # the default: fit_many, all seeds of a truth as one batch
-    _check_calibration(table, min_coverage=0.85, max_abs_mean_z=1.0, min_interval=4 / 6)
+    _check_calibration(table, min_coverage=0.85, max_abs_mean_z=1.0, min_interval=5 / 6)
 
 
 @pytest.fixture(scope="module")
