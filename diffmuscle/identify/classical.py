@@ -968,76 +968,72 @@ def _points(decs: Sequence[_Decomposed], source: str) -> list[tuple]:
     return out
 
 
-def _velocity_steps(P: _Protocols, T: float, rec, fa, passive, a0: float | None, kind: str) -> _Velocity:
-    notes: list[str] = []
-    summaries = ramp_summaries(P.ramps, T) if P.ramps else []
-    a = a0 if a0 is not None else 0.25
-
-    def ramp_decs(a):
-        return [_decompose(s.trial, T, rec, a, fa, passive) for s in summaries]
-
-    # Ramps first: 2 s of isometric stimulation before each makes A = u there
-    # whatever a, so their factors do not depend on the still-unknown a.
-    rdecs = ramp_decs(a)
+def _ramp_factors(summaries, T, rec, a, fa, passive, notes):
+    """Each isokinetic ramp's velocity factor (the drive-weighted regression
+    of its active torque during the ramp) and the velocities the factor drops
+    between, ``(summaries, v_lo, v_hi)``. Ramps first: 2 s of isometric
+    stimulation before each makes A = u there whatever a, so their factors
+    do not depend on the still-unknown a."""
+    rdecs = [_decompose(s.trial, T, rec, a, fa, passive) for s in summaries]
     summaries = [
         s._replace(fv=float(np.dot(d.drive[s.ramp], d.Ma[s.ramp]) / np.dot(d.drive[s.ramp], d.drive[s.ramp])))
         for s, d in zip(summaries, rdecs, strict=True)
     ]
     v_lo, v_hi = _ramp_split(summaries)
     if summaries:
+        ordered = sorted(summaries, key=lambda s: s.velocity_deg_per_s)
         notes.append(
             "f_velocity: isokinetic ramps at "
-            + ", ".join(f"{s.velocity_deg_per_s:g}" for s in sorted(summaries, key=lambda s: s.velocity_deg_per_s))
+            + ", ".join(f"{s.velocity_deg_per_s:g}" for s in ordered)
             + " deg/s give fv = "
-            + ", ".join(f"{s.fv:.3f}" for s in sorted(summaries, key=lambda s: s.velocity_deg_per_s))
+            + ", ".join(f"{s.fv:.3f}" for s in ordered)
             + f"; the factor drops between {v_lo:g} and {v_hi:g} deg/s"
         )
-    # a by hysteresis in the maximal loaded bursts.
-    if P.loaded_bursts:
-        if math.isfinite(v_hi):
-            v_cut = v_hi
-        else:
-            vs = np.concatenate([_velocity(t, T) for t in P.loaded_bursts])
-            v_cut = float(np.median(vs[vs > 0])) if np.any(vs > 0) else 0.0
-            notes.append(
-                f"f_velocity: no ramp above the threshold; loaded-burst points above their median velocity "
-                f"{v_cut:.3g} deg/s taken as above it"
-            )
-        a, resid, n_pts = activation_from_hysteresis(P.loaded_bursts, T, rec, fa, passive, v_cut)
-        notes.append(
-            f"a = {a:.5g} minimises the hysteresis of (v, fv) over {n_pts} samples above {v_cut:g} deg/s of "
-            f"{len(P.loaded_bursts)} maximal loaded bursts (residual {100 * resid:.3g} % of their active torque)"
-        )
-    else:
-        v_cut = v_hi if math.isfinite(v_hi) else 0.0
+    return summaries, v_lo, v_hi
+
+
+def _hysteresis_step(P: _Protocols, T, rec, fa, passive, a0, a, v_hi, notes):
+    """a by the hysteresis of (v, fv) in the maximal loaded bursts, and the
+    velocity `v_cut` above which samples count as above thr: ``(a, v_cut)``."""
+    if not P.loaded_bursts:
         src = "from the isometric rise of torque" if a0 is not None else "assumed (no isometric trials either)"
         notes.append(f"a = {a:.5g} {src} (no loaded maximal bursts for the hysteresis criterion)")
-    rdecs = ramp_decs(a)
-    ldecs = [_decompose(t, T, rec, a, fa, passive) for t in P.loaded_bursts]
-    alld = rdecs + ldecs
-
-    def above(decs, cut):
-        vv, mm, dd = [], [], []
-        for d in decs:
-            m = (d.v >= cut) & (d.drive > 0)
-            vv.append(d.v[m])
-            mm.append(d.Ma[m])
-            dd.append(d.drive[m])
-        return (
-            np.concatenate(vv) if vv else np.zeros(0),
-            np.concatenate(mm) if mm else np.zeros(0),
-            np.concatenate(dd) if dd else np.zeros(0),
+        return a, (v_hi if math.isfinite(v_hi) else 0.0)
+    if math.isfinite(v_hi):
+        v_cut = v_hi
+    else:
+        vs = np.concatenate([_velocity(t, T) for t in P.loaded_bursts])
+        v_cut = float(np.median(vs[vs > 0])) if np.any(vs > 0) else 0.0
+        notes.append(
+            f"f_velocity: no ramp above the threshold; loaded-burst points above their median velocity "
+            f"{v_cut:.3g} deg/s taken as above it"
         )
+    a, resid, n_pts = activation_from_hysteresis(P.loaded_bursts, T, rec, fa, passive, v_cut)
+    notes.append(
+        f"a = {a:.5g} minimises the hysteresis of (v, fv) over {n_pts} samples above {v_cut:g} deg/s of "
+        f"{len(P.loaded_bursts)} maximal loaded bursts (residual {100 * resid:.3g} % of their active torque)"
+    )
+    return a, v_cut
 
-    have_velocity_data = bool(alld)
-    if not have_velocity_data:
-        dv = _DEFAULT_VELOCITY
-        notes.append("f_velocity: no ramps and no loaded bursts; Table I's typical values assumed " + str(dv))
-        pts = VelocityPoints(np.zeros(0), np.zeros(0), np.zeros(0, str), np.zeros(0, str))
-        return _Velocity(a, dv["h1"], dv["h2_s_per_deg"], dv["h3_s_per_deg"], dv["tau_s"], dv["thr_deg_per_s"], None, pts, notes)
 
-    # Two-line regression on every shortening sample (Fig. 10): h1-h3 of the
-    # original model, and h3 kept for reference by the dynamic one.
+def _above(decs, cut):
+    """Velocities, active torques and drives of the stimulated samples at or above `cut` (deg/s)."""
+    vv, mm, dd = [], [], []
+    for d in decs:
+        m = (d.v >= cut) & (d.drive > 0)
+        vv.append(d.v[m])
+        mm.append(d.Ma[m])
+        dd.append(d.drive[m])
+    return (
+        np.concatenate(vv) if vv else np.zeros(0),
+        np.concatenate(mm) if mm else np.zeros(0),
+        np.concatenate(dd) if dd else np.zeros(0),
+    )
+
+
+def _two_line_step(alld, notes):
+    """Two-line regression on every shortening sample (Fig. 10): h1-h3 of the
+    original model, and h3 kept for reference by the dynamic one."""
     allv = np.concatenate([d.v for d in alld])
     allM = np.concatenate([d.Ma for d in alld])
     allD = np.concatenate([d.drive for d in alld])
@@ -1046,21 +1042,13 @@ def _velocity_steps(P: _Protocols, T: float, rec, fa, passive, a0: float | None,
         f"two-line regression over {int(np.sum(allv > 0))} shortening samples: h1 = {t1:.4g}, "
         f"h2 = {t2:.4g} s/deg, h3 = {t3:.4g} s/deg, break {brk:.3g} deg/s"
     )
+    return t1, t2, t3
 
-    pts_list = _points(rdecs, "ramp") + _points(ldecs, "load")
-    points = VelocityPoints(*(np.concatenate([p[i] for p in pts_list]) for i in range(4)))
 
-    h1, h2 = velocity_lines(*above(alld, v_cut))
-    notes.append(f"f_velocity: h1 = {h1:.5g}, h2 = {h2:.5g} s/deg by regression over the samples at or above {v_cut:g} deg/s")
+def _recovery_and_threshold(summaries, rdecs, alld, h1, h2, T, v_lo, v_hi, notes):
+    """tau from the slow rise of torque in the holds after the fast ramps,
+    and thr in the gap between recorded velocities: ``(tau, thr, thr_interval)``."""
     tau = _DEFAULT_VELOCITY["tau_s"]
-    thr_interval = None
-    thr = _DEFAULT_VELOCITY["thr_deg_per_s"]
-    if kind == "two_line":
-        h1, h2, h3 = t1, t2, t3
-        if not h3 > h2:
-            h3 = h2 + 1e-6
-            notes.append("two-line regression gave h3 <= h2; h3 set just above h2 so the lines meet at v > 0")
-        return _Velocity(a, h1, h2, h3, tau, thr, thr_interval, points, notes)
     holds = []
     for s, d in zip(summaries, rdecs, strict=True):
         if s.velocity_deg_per_s >= v_hi and s.hold.size:
@@ -1076,6 +1064,38 @@ def _velocity_steps(P: _Protocols, T: float, rec, fa, passive, a0: float | None,
         f"thr = {thr:.4g} deg/s, the middle of the gap {thr_interval[0]:.4g} .. "
         f"{thr_interval[1]:.4g} deg/s between recorded velocities"
     )
+    return tau, thr, thr_interval
+
+
+def _velocity_steps(P: _Protocols, T: float, rec, fa, passive, a0: float | None, kind: str) -> _Velocity:
+    """The velocity factor and a: the ramps' factors, a by hysteresis, the
+    two-line regression, h1 and h2 above the threshold, and for the dynamic
+    factor tau and thr (each step in its own function, its findings in `notes`)."""
+    notes: list[str] = []
+    summaries = ramp_summaries(P.ramps, T) if P.ramps else []
+    a = a0 if a0 is not None else 0.25
+    summaries, v_lo, v_hi = _ramp_factors(summaries, T, rec, a, fa, passive, notes)
+    a, v_cut = _hysteresis_step(P, T, rec, fa, passive, a0, a, v_hi, notes)
+    rdecs = [_decompose(s.trial, T, rec, a, fa, passive) for s in summaries]
+    ldecs = [_decompose(t, T, rec, a, fa, passive) for t in P.loaded_bursts]
+    alld = rdecs + ldecs
+    if not alld:
+        dv = _DEFAULT_VELOCITY
+        notes.append("f_velocity: no ramps and no loaded bursts; Table I's typical values assumed " + str(dv))
+        pts = VelocityPoints(np.zeros(0), np.zeros(0), np.zeros(0, str), np.zeros(0, str))
+        return _Velocity(a, dv["h1"], dv["h2_s_per_deg"], dv["h3_s_per_deg"], dv["tau_s"], dv["thr_deg_per_s"], None, pts, notes)
+    t1, t2, t3 = _two_line_step(alld, notes)
+    pts_list = _points(rdecs, "ramp") + _points(ldecs, "load")
+    points = VelocityPoints(*(np.concatenate([p[i] for p in pts_list]) for i in range(4)))
+    h1, h2 = velocity_lines(*_above(alld, v_cut))
+    notes.append(f"f_velocity: h1 = {h1:.5g}, h2 = {h2:.5g} s/deg by regression over the samples at or above {v_cut:g} deg/s")
+    if kind == "two_line":
+        h3 = t3
+        if not h3 > t2:
+            h3 = t2 + 1e-6
+            notes.append("two-line regression gave h3 <= h2; h3 set just above h2 so the lines meet at v > 0")
+        return _Velocity(a, t1, t2, h3, _DEFAULT_VELOCITY["tau_s"], _DEFAULT_VELOCITY["thr_deg_per_s"], None, points, notes)
+    tau, thr, thr_interval = _recovery_and_threshold(summaries, rdecs, alld, h1, h2, T, v_lo, v_hi, notes)
     notes.append(f"h3 = {t3:.4g} s/deg from the two-line regression, kept for reference (the dynamic factor does not use it)")
     return _Velocity(a, h1, h2, t3, tau, thr, thr_interval, points, notes)
 
