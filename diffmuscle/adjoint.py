@@ -27,7 +27,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from .load import SecondOrderLoad
-from .model import muscle_torque
+from .model import muscle_torque, squared_error
 from .params import MuscleParams
 from .plant import ContinuousPlant, _SubstepConstants
 
@@ -74,7 +74,7 @@ def _forward(plant, params, load, u_prev, angle, torque):
         state, sse = carry
         u, phi_rec, M_rec = x
         new, out = plant.step(params, load, state, u)
-        return (new, sse + (out.angle_deg - phi_rec) ** 2 + (out.torque_Nm - M_rec) ** 2), state
+        return (new, sse + squared_error(out, phi_rec, M_rec)), state
 
     init = (plant.init(params, load), jnp.zeros((), jnp.result_type(params.a, u_prev)))
     (_, sse), states = jax.lax.scan(body, init, (u_prev, angle, torque))

@@ -32,6 +32,7 @@ __all__ = [
     "LoadState",
     "SAVED_IN_REVERSE",
     "muscle_torque",
+    "squared_error",
     "init_imposed",
     "step_imposed",
     "init_load",
@@ -85,6 +86,12 @@ def muscle_torque(params: MuscleParams, activation: Array, angle_deg: Array, fv:
     """Eqs. (1), (5), (6): ``A*f_angle(phi)*fv + M_p0 - phi/C_p`` in N*m."""
     f_angle = checkpoint_name(params.f_angle(angle_deg), "f_angle")
     return checkpoint_name(activation * f_angle * checkpoint_name(fv, "fv") + params.passive(angle_deg), "torque")
+
+
+def squared_error(sample: Sample, angle_deg: Array, torque_Nm: Array) -> Array:
+    """A load trial's loss at one sample: the squared error of the angle
+    (deg^2) plus that of the torque ((N*m)^2) against the recorded ones."""
+    return (sample.angle_deg - angle_deg) ** 2 + (sample.torque_Nm - torque_Nm) ** 2
 
 
 def _rest_state(params: MuscleParams, phi_deg: Array) -> DiscreteState:

@@ -238,7 +238,7 @@ def _load_trial_loss(params, load, u, angle_deg, torque_Nm, plant, unroll):
         state, sse = carry
         u_prev, phi_rec, M_rec = x
         state, out = plant.step(params, prepared, state, u_prev)
-        return (state, sse + (out.angle_deg - phi_rec) ** 2 + (out.torque_Nm - M_rec) ** 2), None
+        return (state, sse + model.squared_error(out, phi_rec, M_rec)), None
 
     if plant.checkpoint_steps:
         body = jax.checkpoint(body)

@@ -201,8 +201,8 @@ def test_resume_after_interrupt_loses_nothing(small, tmp_path):
         study.run_study(other, study.build_table(other), out, progress=False)
     summary = study.write_results(out, config, res, plots=True)
     assert summary["by_controller"][0]["n"] == 24
-    z = np.load(out / "results.npz")
-    np.testing.assert_array_equal(z["rms_deg"], res.columns["rms_deg"])
+    with np.load(out / "results.npz") as z:  # closed here: an open file found later by the GC fails another test
+        np.testing.assert_array_equal(z["rms_deg"], res.columns["rms_deg"])
     head = (out / "results.csv").read_text().splitlines()
     assert len(head) == table.n_rows + 1 and "rms_deg" in head[0].split(",")
     assert {p.name for p in (out / "plots").iterdir()} == {"rms_vs_errors.png", "rms_loads.png"}
