@@ -1,6 +1,7 @@
 """The thr interval from the exact profile likelihood: the interval rule
-against closed forms, and the profile's inner maximisation against an
-independent optimiser (scipy's BFGS on the same negative log-likelihood)."""
+against closed forms, and the profile's inner maximisation checked by the
+exact second-order conditions (jax.hessian of the same negative
+log-likelihood, not the outer-product curvature its Newton steps use)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.optimize import minimize
 from scipy.stats import chi2
 
 from diffmuscle.identify import eiv
@@ -63,20 +63,27 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
     assert lo <= thr_true < hi
 
     at = thr_hat + 0.3
-    _, nll, _ = eiv.eiv_profile(jnp.asarray(xf_hat), jnp.asarray([[at]]), template, fixed, data, prior, eiv.PROFILE_ITERS)
+    xf, nll, _ = eiv.eiv_profile(jnp.asarray(xf_hat), jnp.asarray([[at]]), template, fixed, data, prior, eiv.PROFILE_ITERS)
 
     def nll_of(xr):  # the batch of one experiment, as the fit holds it
         return jax.vmap(eiv._fixed_thr_nll)(xr[None], jnp.asarray([at]), template, fixed, data, prior)[0]
 
-    f = jax.jit(jax.value_and_grad(nll_of))
-    xr0 = np.asarray(eiv._without_thr(jnp.asarray(xf_hat[0])))
-    ref = minimize(
-        lambda x: tuple(np.asarray(v, float) for v in f(jnp.asarray(x))),
-        xr0,
-        jac=True,
-        method="BFGS",
-        options={"gtol": 1e-6, "maxiter": 2000},
-    )
-    assert float(nll[0, 0]) == pytest.approx(ref.fun, abs=2e-3)
+    xr = eiv._without_thr(xf[0, 0])
+    assert float(xf[0, 0, -eiv.N_NUISANCE - 1]) == at  # thr held
+    assert float(nll_of(xr)) == pytest.approx(float(nll[0, 0]), rel=1e-12)
+    # a maximum over the other parameters by the exact second-order conditions (jax.hessian,
+    # not the outer-product curvature the profile's Newton steps use): positive-definite
+    # curvature, and a Newton decrement of at most a few thousandths of a nat
+    g = np.asarray(jax.grad(nll_of)(xr))
+    H = np.asarray(jax.hessian(nll_of)(xr))
+    live = np.diag(H) > 0  # the recruitment's softmax has one coordinate the curve does not depend on
+    assert np.all(g[~live] == 0)
+    g, H = g[live], H[np.ix_(live, live)]
+    d = np.sqrt(np.diag(H))
+    assert np.all(np.linalg.eigvalsh(H / np.outer(d, d)) > 0)
+    assert 0.5 * g @ np.linalg.solve(H, g) <= 5e-3
+    # and the profile lies below the quadratic model's ridge start it began from
+    ridge_start = eiv._without_thr(jnp.asarray(xf_hat[0]))
+    assert float(nll[0, 0]) <= float(nll_of(ridge_start)) + 1e-9
     # and the standard error reported for thr is at least the interval's width / 3.92
     assert res.standard_errors["thr_deg_per_s"] >= (hi - lo) / 3.92 - 1e-12
