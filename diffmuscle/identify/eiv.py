@@ -318,12 +318,17 @@ def eiv_hessian(theta, params, layout, data, prior):
     return jax.vmap(lambda th, p, d, pr: one(th, p, layout, d, pr))(theta, params, data, prior)
 
 
+def velocity_noise_sd(sigma_angle_deg: float, T_sp_s: float) -> float:
+    """sd (deg/s) of a velocity (4) from two angles with independent noise of sd `sigma_angle_deg`."""
+    return math.sqrt(2.0) * sigma_angle_deg / T_sp_s
+
+
 def velocity_sd(data: FitData, measured: np.ndarray, sigma_angle_deg: float, T_sp_s: float) -> Array:
     """sd (deg/s) of each recorded velocity (4): ``sqrt(2)*sigma/T`` in trials
     whose angles are measured (load trials), 0 in imposed ones and at k = 0."""
     B, N = data.angle_deg.shape
     sv = np.zeros((B, N))
-    sv[measured, 1:] = math.sqrt(2.0) * sigma_angle_deg / T_sp_s
+    sv[measured, 1:] = velocity_noise_sd(sigma_angle_deg, T_sp_s)
     return jnp.asarray(sv)
 
 

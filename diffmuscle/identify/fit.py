@@ -115,6 +115,7 @@ from .eiv import (
     settle_on_walls,
     thr_intervals,
     thr_profile_intervals,
+    velocity_noise_sd,
     velocity_sd,
 )
 from .lbfgs import fit_start
@@ -805,7 +806,7 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
     labels = natural_labels(layout) + ["thr_deg_per_s"]
     theta = np.stack([np.concatenate([np.asarray(_natural_vector(params[e], layout)), est[e].nuisance]) for e in sel])
     p_sel = _stack([params[e] for e in sel])
-    data = batch.rows(sel)[2]
+    template, fixed, data = batch.rows(sel)
     H = np.asarray(eiv_hessian(jnp.asarray(theta), p_sel, tuple(layout), data, prior))
     errors, sds, gaps = {}, [], []
     for j, e in enumerate(sel):
@@ -826,7 +827,6 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
         sds.append(float(sd[-1]))
         gaps.append(velocity_gap(batch.v_recs[e], est[e].thr))
     ridge = thr_profile_intervals(theta, H, len(labels) - 1, sds, gaps, p_sel, tuple(layout), data, prior)
-    template, fixed, _ = batch.rows(sel)
     intervals = thr_intervals(
         ridge,
         [est[e].thr for e in sel],
@@ -836,7 +836,7 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
         fixed,
         data,
         prior,
-        [math.sqrt(2.0) * batch.sigma[e] / batch.T_sp_s for e in sel],
+        [velocity_noise_sd(batch.sigma[e], batch.T_sp_s) for e in sel],
     )
     for j, e in enumerate(sel):
         lo, hi = intervals[j]
