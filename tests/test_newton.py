@@ -5,6 +5,7 @@ and maximum are known."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from diffmuscle.identify import newton
 
@@ -58,3 +59,62 @@ def test_outer_product_model_of_gaussian_likelihood():
     _, _, H = model(out.x)
     n, s2 = y.size, float(jnp.var(y))
     np.testing.assert_allclose(float(H[0, 0]), n / s2, rtol=0.15)
+
+
+def test_exact_rows_of_the_outer_product_model_are_the_hessian():
+    # the Gaussian likelihood again: rows of `exact` coordinates must be jax.hessian's, the rest the outer product
+    y = jnp.asarray(np.random.default_rng(2).normal(1.0, 0.5, 300))
+
+    def contrib(x):
+        mu, ls, k = x
+        return -0.5 * ((y - mu - k * y**2) / jnp.exp(ls)) ** 2 - ls
+
+    def penalty(x):
+        return 0.5 * x[2] ** 2
+
+    def nll(x):
+        return -jnp.sum(contrib(x)) + penalty(x)
+
+    x = jnp.asarray([0.7, -0.4, 0.1])
+    f0, g0, H0 = newton.outer_product_model(contrib, penalty)(x)
+    f1, g1, H1 = newton.outer_product_model(contrib, penalty, exact=(-2,))(x)
+    H = jax.hessian(nll)(x)
+    assert float(f1) == float(f0) and np.array_equal(np.asarray(g1), np.asarray(g0))
+    np.testing.assert_allclose(np.asarray(H1[1]), np.asarray(H[1]), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(H1[:, 1]), np.asarray(H[:, 1]), rtol=1e-12)
+    keep = np.ix_([0, 2], [0, 2])
+    np.testing.assert_allclose(np.asarray(H1)[keep], np.asarray(H0)[keep], rtol=1e-15)
+    assert abs(float(H0[1, 1]) - float(H[1, 1])) > 1e-3 * abs(float(H[1, 1]))  # the outer product differs there
+
+
+def test_a_small_decrement_at_an_indefinite_hessian_is_not_convergence():
+    # near the saddle x1 = 0 of a double well the exact Hessian is indefinite and
+    # g^T H^-1 g / 2 is a tiny negative number: that promises nothing, so go on to a well
+    def f(x):
+        return 0.5 * x[0] ** 2 - 0.5 * x[1] ** 2 + 0.25 * x[1] ** 4
+
+    model = newton.hessian_model(f)
+    out = jax.jit(lambda x0: newton.damped_newton(model, f, x0, max_iter=100, gtol=1e-12, decrement_tol=1e-3))(
+        jnp.asarray([0.0, 0.01])
+    )
+    assert bool(out.converged)
+    # within the decrement's promise of a well's bottom (x1 = +-1, f = -1/4), far from the saddle
+    assert abs(float(out.x[1])) > 0.95 and float(out.f) < -0.25 + 1e-3
+
+
+def test_saddle_free_steps_leave_a_saddle_whose_gradient_is_below_gtol():
+    # at (0, 1e-9) the gradient is below gtol: plain Newton calls the saddle converged;
+    # with `indefinite` the curvature must be positive definite, and |H| steps go downhill
+    def f(x):
+        return 0.5 * x[0] ** 2 - 0.5 * x[1] ** 2 + 0.25 * x[1] ** 4
+
+    model = newton.hessian_model(f)
+
+    def run(indefinite):
+        return jax.jit(lambda x0: newton.damped_newton(model, f, x0, max_iter=200, gtol=1e-8, indefinite=indefinite))(
+            jnp.asarray([0.0, 1e-9])
+        )
+
+    plain, free = run(False), run(True)
+    assert bool(plain.converged) and abs(float(plain.x[1])) < 1e-6  # stopped at the saddle
+    assert bool(free.converged) and abs(float(free.x[1])) == pytest.approx(1.0, abs=1e-6)

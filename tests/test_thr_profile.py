@@ -76,14 +76,35 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
     # curvature, and a Newton decrement of at most a few thousandths of a nat
     g = np.asarray(jax.grad(nll_of)(xr))
     H = np.asarray(jax.hessian(nll_of)(xr))
-    live = np.diag(H) > 0  # the recruitment's softmax has one coordinate the curve does not depend on
+    live = np.diag(H) > 0  # the recruitment's raw vector has one coordinate the curve does not depend on
     assert np.all(g[~live] == 0)
     g, H = g[live], H[np.ix_(live, live)]
     d = np.sqrt(np.diag(H))
-    assert np.all(np.linalg.eigvalsh(H / np.outer(d, d)) > 0)
-    assert 0.5 * g @ np.linalg.solve(H, g) <= 5e-3
+    # and its softmax is unchanged by a common shift: one null direction, the rest positive
+    w = np.linalg.eigvalsh(H / np.outer(d, d))
+    assert abs(w[0]) < 1e-10 and np.all(w[1:] > 0)
+    assert 0.5 * (g / d) @ np.linalg.pinv(H / np.outer(d, d), rcond=1e-10, hermitian=True) @ (g / d) <= 5e-3
     # and the profile lies below the quadratic model's ridge start it began from
     ridge_start = eiv._without_thr(jnp.asarray(xf_hat[0]))
     assert float(nll[0, 0]) <= float(nll_of(ridge_start)) + 1e-9
     # and the standard error reported for thr is at least the interval's width / 3.92
     assert res.standard_errors["thr_deg_per_s"] >= (hi - lo) / 3.92 - 1e-12
+
+    # the interval's profile, by continuation outward from the maximum, reaches the same
+    # maxima as a point started on the ridge, and stops a side after its first point past the level
+    nll_hat = np.asarray(captured["r"].f)
+    steps = thr_hat + 0.1 * np.arange(1, 6)[None, None, :] * np.asarray([-1.0, 1.0])[None, :, None]
+    out, _ = eiv.eiv_profile_outward(
+        jnp.asarray(xf_hat), jnp.asarray(nll_hat), jnp.asarray(steps), template, fixed, data, prior, eiv.PROFILE_ITERS
+    )
+    out = np.asarray(out)[0]
+    lr = 2.0 * (out - nll_hat[0])
+    for s_lr in lr:
+        past = np.flatnonzero(s_lr > eiv._CHI2_95)
+        last = past[0] if past.size else s_lr.size - 1
+        assert np.all(np.isfinite(s_lr[: last + 1])) and np.all(np.isinf(s_lr[last + 1 :]))
+        assert np.all(s_lr[: last + 1] >= -1e-6)  # none above the maximum
+    if np.isfinite(out[1, 2]):  # thr_hat + 0.3, the point above
+        assert out[1, 2] == pytest.approx(float(nll[0, 0]), abs=2e-3)
+    # and the maximum itself took tens of Newton steps at most (the outer product alone crept for hundreds)
+    assert int(captured["r"].n_iter[0]) <= 15

@@ -19,7 +19,8 @@ from .objective import stimulus_u
 from .parameterisation import leaf, set_natural
 from .threshold import params_at
 
-DECREMENT_TOL = 1e-3  # nats the quadratic model may still promise at convergence: within ~0.05 SE of the maximum
+DECREMENT_TOL = 1e-3  # nats the exact quadratic model may still promise at convergence: within ~0.05 SE of the maximum
+EXACT_ITERS = 6  # exact-Hessian evaluations at most after the first phase (usually one: the check)
 N_NUISANCE = 3  # log sigma_M, log rho, logit q after thr in the likelihood's vector
 LOG_RHO_PRIOR = (0.0, 4.0)  # the atom at thr relative to the continuum: weak, N(0, 4^2) on log rho
 _LOGIT_Q_PRIOR_SD = 2.0
@@ -47,18 +48,46 @@ def _eiv_nll(xf, template, fixed, data, prior):
     return -jnp.sum(_eiv_contributions(xf, template, fixed, data, prior)) + _eiv_penalty(xf)
 
 
+_ATOM = (-2, -1)  # log rho, logit q: the last two entries of the flat vector, with thr or without
+
+
+def _curvature(contributions_fn):
+    """The outer-product model of a likelihood vector, with exact rows for
+    the atom's log rho and logit q (`newton.outer_product_model`): the data
+    say little about them, the outer product misjudges their curvature, and
+    the steps would creep along log rho for hundreds of iterations."""
+    return newton.outer_product_model(contributions_fn, lambda x, *_: _eiv_penalty(x), exact=_ATOM)
+
+
 @eqx.filter_jit
 def eiv_fit(xf0, template, fixed, data, prior, max_iter: int):
     """Maximum likelihood from ``xf0[e]`` (flat ``[x, thr, log sigma_M, log
     rho, logit q]``) for every experiment e (the leading axis of every
-    argument), by damped Newton with the outer-product curvature, as one
-    vmapped program. **Returns:** a `newton.NewtonResult` with a leading axis E."""
-    model = newton.outer_product_model(_eiv_contributions, _eiv_penalty)
+    argument), as one vmapped program, in two phases of damped Newton:
+
+    1. the outer-product curvature with exact rows for the atom
+       (`_curvature`; about twice an outer-product step) until its decrement
+       is below `DECREMENT_TOL`, at most `max_iter` steps;
+    2. the exact Hessian (forward over reverse, about five times a phase-1
+       step), at most `EXACT_ITERS` steps. Convergence is declared only
+       here: the exact Newton decrement below `DECREMENT_TOL` at a
+       positive-definite Hessian, so ``converged`` marks a verified local
+       maximum. From a converged phase 1 this is usually one evaluation.
+
+    **Returns:** a `newton.NewtonResult` with a leading axis E (`n_iter`
+    counts the steps of both phases)."""
+    model = _curvature(_eiv_contributions)
+    exact = newton.hessian_model(_eiv_nll)
 
     def one(xf0, template, fixed, data, prior):
-        return newton.damped_newton(
-            model, _eiv_nll, xf0, template, fixed, data, prior, max_iter=max_iter, gtol=1e-9, decrement_tol=DECREMENT_TOL
+        args = (template, fixed, data, prior)
+        r1 = newton.damped_newton(
+            model, _eiv_nll, xf0, *args, max_iter=max_iter, gtol=1e-9, decrement_tol=DECREMENT_TOL, indefinite=True
         )
+        r2 = newton.damped_newton(
+            exact, _eiv_nll, r1.x, *args, max_iter=EXACT_ITERS, gtol=1e-9, decrement_tol=DECREMENT_TOL, indefinite=True
+        )
+        return newton.NewtonResult(r2.x, r2.f, r2.gnorm, r1.n_iter + r2.n_iter - 1, r2.converged)
 
     return jax.vmap(one)(xf0, template, fixed, data, prior)
 
@@ -97,8 +126,8 @@ def eiv_profile(xf_hat, thr_grid, template, fixed, data, prior, max_iter: int):
     **Returns:** ``(xf, nll, converged)``: the maximising flat vectors
     `(E, K, P)` (thr included) and the values and flags, `(E, K)`.
     """
-    model = newton.outer_product_model(_eiv_contributions, _eiv_penalty)
-    fixed_model = newton.outer_product_model(_fixed_thr_contributions, lambda xr, *_: _eiv_penalty(xr))
+    model = _curvature(_eiv_contributions)
+    fixed_model = _curvature(_fixed_thr_contributions)
 
     def one(xf_hat, grid, template, fixed, data, prior):
         i = xf_hat.shape[0] - N_NUISANCE - 1
@@ -124,12 +153,72 @@ def eiv_profile(xf_hat, thr_grid, template, fixed, data, prior, max_iter: int):
                 max_iter=max_iter,
                 gtol=1e-9,
                 decrement_tol=DECREMENT_TOL,
+                indefinite=True,
             )
             return _with_thr(r.x, thr), r.f, r.converged
 
         return jax.vmap(at)(grid)
 
     return jax.vmap(one)(xf_hat, thr_grid, template, fixed, data, prior)
+
+
+@eqx.filter_jit
+def eiv_profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior, max_iter: int):
+    """The profile negative log-likelihood of thr along each side of the
+    maximum, by continuation: ``thr_steps[e, s]`` `(R,)` are thr values moving
+    away from ``thr_hat[e]`` (side s = 0 down, 1 up); each point starts from
+    the maximum of the point before it, moved along the ridge direction
+    ``d = -H_oo^{-1} H_o,thr`` of the curvature at ``xf_hat[e]``, so a few
+    Newton steps reach it. A side stops after its first point whose
+    likelihood ratio ``2*(nll - nll_hat[e])`` exceeds the 95 % level (the
+    interval's crossing is bracketed; later points are ``inf``, unevaluated).
+    The sides run one after another (`lax.map`), so a stopped side or a
+    point reached in two steps costs nothing more.
+
+    **Returns:** ``(nll, converged)``, each `(E, 2, R)`.
+    """
+    model = _curvature(_eiv_contributions)
+    fixed_model = _curvature(_fixed_thr_contributions)
+    E, S, R = thr_steps.shape
+
+    def ridge(xf_hat, template, fixed, data, prior):
+        i = xf_hat.shape[0] - N_NUISANCE - 1
+        _, _, H = model(xf_hat, template, fixed, data, prior)
+        H_oo = _without_thr(_without_thr(H).T)
+        h = _without_thr(H[:, i])
+        scale = jnp.sqrt(jnp.maximum(jnp.diag(H_oo), 1e-300))
+        # scaled to unit diagonal: C_p and h2 differ by six orders of magnitude
+        return -jnp.linalg.lstsq(H_oo / jnp.outer(scale, scale), h / scale)[0] / scale
+
+    d = jax.vmap(ridge)(xf_hat, template, fixed, data, prior)
+
+    def side(lane):
+        e, steps = lane // S, thr_steps.reshape(E * S, R)[lane]
+        args = jax.tree.map(lambda z: z[e], (template, fixed, data, prior))
+        i = xf_hat.shape[1] - N_NUISANCE - 1
+
+        def point(carry, thr):
+            xr, thr_prev, done = carry
+            r = newton.damped_newton(
+                fixed_model,
+                _fixed_thr_nll,
+                xr + (thr - thr_prev) * d[e],
+                thr,
+                *args,
+                max_iter=jnp.where(done, 0, max_iter),
+                gtol=1e-9,
+                decrement_tol=DECREMENT_TOL,
+                indefinite=True,
+            )
+            ok = jnp.isfinite(r.f)
+            carry = (jnp.where(ok, r.x, xr), jnp.where(ok, thr, thr_prev), done | ~ok | (2.0 * (r.f - nll_hat[e]) > _CHI2_95))
+            return carry, (r.f, r.converged & ~done)
+
+        start = (_without_thr(xf_hat[e]), xf_hat[e, i], jnp.asarray(False))
+        return jax.lax.scan(point, start, steps)[1]
+
+    nll, ok = jax.lax.map(side, jnp.arange(E * S))
+    return nll.reshape(E, S, R), ok.reshape(E, S, R)
 
 
 def _eiv_nll_natural(theta, params, layout, data, prior):
@@ -280,8 +369,10 @@ def _profile_interval(thr_grid, nll, nll_hat, thr_hat, ridge) -> tuple[float, fl
 
 
 def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior, min_half) -> list[tuple[float, float]]:
-    """95 % intervals for thr from the exact profile likelihood (`eiv_profile`:
-    every other parameter re-maximised at each point), for every experiment e.
+    """95 % intervals for thr from the exact profile likelihood
+    (`eiv_profile_outward`: every other parameter re-maximised at each
+    point, outward from the maximum until the level is crossed), for every
+    experiment e.
 
     `ridge[e]` is the cheap interval along the local quadratic model's ridge
     (`thr_profile_intervals`); the exact profile is evaluated at
@@ -294,17 +385,17 @@ def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior,
     maximum on a wall has no useful curvature).
     """
     fr = np.asarray(_PROFILE_FRACTIONS)
-    grids = []
+    steps = []
     for (lo, hi), t, m in zip(ridge, thr_hat, min_half, strict=True):
         up, down = max(hi - t, m, 1e-3), max(t - lo, m, 1e-3)
-        grids.append(np.concatenate([t - down * fr[::-1], t + up * fr]))
-    grids = np.maximum(np.stack(grids), 0.0)
-    _, nll, _ = eiv_profile(xf_hat, jnp.asarray(grids), template, fixed, data, prior, PROFILE_ITERS)
+        steps.append([np.maximum(t - down * fr, 0.0), t + up * fr])
+    steps = np.asarray(steps)
+    nll, _ = eiv_profile_outward(xf_hat, jnp.asarray(nll_hat), jnp.asarray(steps), template, fixed, data, prior, PROFILE_ITERS)
     nll = np.asarray(nll)
     out = []
     for e in range(len(ridge)):
-        g = np.append(grids[e], thr_hat[e])
-        f = np.append(nll[e], nll_hat[e])
+        g = np.concatenate([steps[e].ravel(), [thr_hat[e]]])
+        f = np.concatenate([nll[e].ravel(), [nll_hat[e]]])
         out.append(_profile_interval(g, f, nll_hat[e], thr_hat[e], ridge[e]))
     return out
 

@@ -46,9 +46,14 @@ When the load trials' angle noise (estimated from the angles, or
 `likelihood.branch_log_contributions`, which sums over every branch history
 (a forward recursion over the recovery clock) with each sample's
 probability of the upper branch from an empirical-Bayes prior of the true
-velocities. That likelihood is smooth in ``thr``; its maximum (damped
-Newton with the outer-product curvature, from the least-squares fit) gives
-every parameter, thr included, and its exact Hessian the standard errors.
+velocities. That likelihood is smooth in ``thr``; its maximum gives every
+parameter, thr included, and its exact Hessian the standard errors. The
+maximum is found from the least-squares fit by damped Newton steps with
+the outer-product curvature (exact rows for the atom's two weakly informed
+parameters, along which the outer product alone crept for hundreds of
+steps), then exact-Hessian steps, which verify it: ``converged`` only where
+the exact Newton decrement is below 1e-3 nats at a positive-definite
+Hessian (saddle-free steps elsewhere, `newton.damped_newton`).
 ``thr_interval_deg_per_s`` is then a 95 % interval from the exact profile
 likelihood (every other parameter re-maximised at each thr; never narrower
 than the gap holding thr), and thr's standard error is the larger of the

@@ -55,19 +55,35 @@ def least_squares_model(residual_fn: Callable[..., Array]) -> Callable[..., tupl
     return model
 
 
-def outer_product_model(contributions_fn: Callable[..., Array], penalty_fn: Callable[..., Array]):
+def outer_product_model(contributions_fn: Callable[..., Array], penalty_fn: Callable[..., Array], exact=()):
     """``(f, g, H)`` of ``f = -sum(c) + penalty`` with the outer-product
     (BHHH) curvature ``H = J^T J + hess(penalty)``, ``J = dc/dx`` by forward
     mode. For a likelihood in prediction-error form (``c_k = log
     p(y_k | y_<k)``) the scores of the ``c_k`` are martingale differences, so
-    ``J^T J`` estimates the Fisher information without a second derivative."""
+    ``J^T J`` estimates the Fisher information without a second derivative.
+
+    `exact`: indices of coordinates whose rows and columns of ``H`` are the
+    exact second derivatives instead (one forward-over-reverse pass each).
+    Where the outer product misjudges a weakly informed coordinate, the
+    steps oscillate along it and converge only linearly, slowly; exact rows
+    there restore fast convergence at a fraction of a full Hessian's cost."""
+    exact = tuple(int(i) for i in exact)
+
+    def value(x, *args):
+        return -jnp.sum(contributions_fn(x, *args)) + penalty_fn(x, *args)
 
     def model(x, *args):
         c = contributions_fn(x, *args).ravel()
         J = jax.jacfwd(lambda y: contributions_fn(y, *args).ravel())(x)
         pf, pg = jax.value_and_grad(penalty_fn)(x, *args)
         pH = jax.hessian(penalty_fn)(x, *args)
-        return -jnp.sum(c) + pf, -jnp.sum(J, axis=0) + pg, J.T @ J + pH
+        H = J.T @ J + pH
+        if exact:
+            idx = jnp.asarray(exact) % x.shape[0]
+            grad = jax.grad(value)
+            rows = jax.vmap(lambda v: jax.jvp(lambda y: grad(y, *args), (x,), (v,))[1])(jnp.eye(x.shape[0], dtype=x.dtype)[idx])
+            H = H.at[idx, :].set(rows).at[:, idx].set(rows.T)
+        return -jnp.sum(c) + pf, -jnp.sum(J, axis=0) + pg, H
 
     return model
 
@@ -83,6 +99,21 @@ def hessian_model(value_fn: Callable[..., Array]) -> Callable[..., tuple[Array, 
     return model
 
 
+def _marquardt(H: Array) -> Array:
+    """Marquardt's damping scale: the diagonal of H, floored relative to its largest entry."""
+    return jnp.maximum(jnp.diag(H), 1e-12 * jnp.maximum(jnp.max(jnp.diag(H), initial=0.0), 1e-300))
+
+
+def _absolute(H: Array) -> Array:
+    """``V |L| V^T`` of the eigen-decomposition of H scaled to unit diagonal
+    (so a 1e6 spread of units does not swamp the small eigenvalues), each
+    eigenvalue's size floored at 1e-12 of the largest."""
+    s = jnp.sqrt(jnp.maximum(jnp.abs(jnp.diag(H)), 1e-300))
+    w, V = jnp.linalg.eigh(H / jnp.outer(s, s))
+    a = jnp.maximum(jnp.abs(w), 1e-12 * jnp.max(jnp.abs(w)))
+    return (V * a[None, :]) @ V.T * jnp.outer(s, s)
+
+
 def damped_newton(
     model: Callable[..., tuple[Array, Array, Array]],
     value_fn: Callable[..., Array],
@@ -94,6 +125,7 @@ def damped_newton(
     lam0: float = 1e-3,
     max_tries: int = 30,
     decrement_tol: float | None = None,
+    indefinite: bool = False,
 ) -> NewtonResult:
     """Minimise `value_fn` from `x0` with damped Newton steps on `model`.
 
@@ -108,11 +140,19 @@ def damped_newton(
     - `ftol`: stop when a nearly undamped step lowers `f` by less than ``ftol*max(1, |f|)``.
     - `max_tries`: damping increases (x4) per iteration before giving up.
     - `decrement_tol`: also stop when the Newton decrement ``g^T H^-1 g / 2``
-      (the decrease the quadratic model still promises) is below it. Only for
-      a positive semi-definite `H` (`least_squares_model`,
-      `outer_product_model`). For a negative log-likelihood with the Fisher
-      information as `H` this is scale-free: a decrement ``delta`` puts the
-      estimate within about ``sqrt(2*delta)`` standard errors of the maximum.
+      (the decrease the quadratic model still promises) is below it and `H`
+      is positive definite (an indefinite exact Hessian never stops the
+      loop this way). For a negative log-likelihood with the Fisher
+      information or the exact Hessian as `H` this is scale-free: a
+      decrement ``delta`` puts the estimate within about ``sqrt(2*delta)``
+      standard errors of the maximum.
+    - `indefinite`: the curvature may be indefinite (an exact Hessian, or
+      `outer_product_model` with exact rows). Then a step at a Hessian that
+      is not positive definite uses its absolute eigenvalues (saddle-free
+      Newton: along a direction of negative curvature the step goes
+      downhill, so saddle points repel instead of attracting), and the loop
+      converges only where the Hessian is positive definite: a small
+      gradient at a saddle is not a minimum.
 
     **Returns:** a [`NewtonResult`][]. Traceable: jit or vmap it from outside.
     """
@@ -122,18 +162,27 @@ def damped_newton(
         return jnp.max(jnp.abs(g), initial=0.0) <= gtol * jnp.maximum(1.0, jnp.abs(f))
 
     # how: 0 running, 1 gradient below gtol, 2 decrease below ftol, 3 no damped
-    # step lowers the value (at a kink or at the rounding floor)
+    # step lowers the value (at a kink or at the rounding floor), 4 the same
+    # where an indefinite curvature is not positive definite (not a minimum)
     def cond(c):
         return (c[4] < max_iter) & (c[5] == 0)
 
     def body(c):
         x, _, _, lam, it, _ = c
         f, g, H = model(x, *args)
-        d = jnp.maximum(jnp.diag(H), 1e-12 * jnp.maximum(jnp.max(jnp.diag(H), initial=0.0), 1e-300))
+        d = _marquardt(H)
+        L = jnp.linalg.cholesky(H + 1e-12 * jnp.diag(d))
+        pd = jnp.all(jnp.isfinite(L))
         converged = small_grad(f, g)
+        if indefinite:
+            # saddle-free steps where H is not positive definite, and no convergence there
+            H = jnp.where(pd, H, _absolute(H))
+            d = _marquardt(H)
+            converged = converged & pd
         if decrement_tol is not None:
-            dec = 0.5 * jnp.dot(g, jnp.linalg.solve(H + 1e-12 * jnp.diag(d), g))
-            converged = converged | (jnp.isfinite(dec) & (dec <= decrement_tol))
+            # by Cholesky: an indefinite curvature promises nothing
+            dec = 0.5 * jnp.sum(jax.scipy.linalg.solve_triangular(L, g, lower=True) ** 2)
+            converged = converged | (pd & jnp.isfinite(dec) & (dec <= decrement_tol))
 
         def try_cond(t):
             lam_t, f_t, _, k = t
@@ -151,7 +200,11 @@ def damped_newton(
         x_new = jnp.where(better, x_t, x)
         f_new = jnp.where(better, f_t, f)
         tiny = better & (lam_t <= 1.0) & (f - f_t <= ftol * jnp.maximum(1.0, jnp.abs(f)))
-        how = jnp.where(converged, 1, jnp.where(tiny, 2, jnp.where(better, 0, 3)))
+        stuck = 3
+        if indefinite:
+            tiny = tiny & pd  # a negligible decrease near a saddle is no minimum either
+            stuck = jnp.where(pd, 3, 4)
+        how = jnp.where(converged, 1, jnp.where(tiny, 2, jnp.where(better, 0, stuck)))
         lam_new = jnp.where(better, jnp.maximum(lam_t / 3.0, 1e-12), lam_t)
         gnorm = jnp.max(jnp.abs(g), initial=0.0)
         return x_new, f_new, gnorm, lam_new, it + 1, how
