@@ -20,7 +20,7 @@ from .parameterisation import leaf, set_natural
 from .threshold import params_at
 
 DECREMENT_TOL = 1e-3  # nats the exact quadratic model may still promise at convergence: within ~0.05 SE of the maximum
-EXACT_ITERS = 6  # exact-Hessian evaluations at most after the first phase (usually one: the check)
+EXACT_ITERS = 6  # exact-Hessian steps at most where the exact check rejects a maximum
 N_NUISANCE = 3  # log sigma_M, log rho, logit q after thr in the likelihood's vector
 LOG_RHO_PRIOR = (0.0, 4.0)  # the atom at thr relative to the continuum: weak, N(0, 4^2) on log rho
 _LOGIT_Q_PRIOR_SD = 2.0
@@ -63,31 +63,57 @@ def _curvature(contributions_fn):
 def eiv_fit(xf0, template, fixed, data, prior, max_iter: int):
     """Maximum likelihood from ``xf0[e]`` (flat ``[x, thr, log sigma_M, log
     rho, logit q]``) for every experiment e (the leading axis of every
-    argument), as one vmapped program, in two phases of damped Newton:
+    argument), as one vmapped program: damped Newton with the outer-product
+    curvature and exact rows for the atom (`_curvature`, about twice an
+    outer-product step), saddle-free where that is indefinite, until its
+    decrement is below `DECREMENT_TOL`, at most `max_iter` steps. The fit
+    then checks the maximum with the exact Hessian (`eiv_gradient_hessian`,
+    `exact_decrement`), which the standard errors need anyway, and polishes
+    it by exact steps (`eiv_polish`) only where that check fails.
 
-    1. the outer-product curvature with exact rows for the atom
-       (`_curvature`; about twice an outer-product step) until its decrement
-       is below `DECREMENT_TOL`, at most `max_iter` steps;
-    2. the exact Hessian (forward over reverse, about five times a phase-1
-       step), at most `EXACT_ITERS` steps. Convergence is declared only
-       here: the exact Newton decrement below `DECREMENT_TOL` at a
-       positive-definite Hessian, so ``converged`` marks a verified local
-       maximum. From a converged phase 1 this is usually one evaluation.
-
-    **Returns:** a `newton.NewtonResult` with a leading axis E (`n_iter`
-    counts the steps of both phases)."""
+    **Returns:** a `newton.NewtonResult` with a leading axis E."""
     model = _curvature(_eiv_contributions)
+
+    def one(xf0, template, fixed, data, prior):
+        return newton.damped_newton(
+            model,
+            _eiv_nll,
+            xf0,
+            template,
+            fixed,
+            data,
+            prior,
+            max_iter=max_iter,
+            gtol=1e-9,
+            decrement_tol=DECREMENT_TOL,
+            indefinite=True,
+        )
+
+    return jax.vmap(one)(xf0, template, fixed, data, prior)
+
+
+@eqx.filter_jit
+def eiv_polish(xf0, template, fixed, data, prior):
+    """Exact-Hessian damped Newton steps (forward over reverse, about five
+    times an `eiv_fit` step; saddle-free where indefinite) from ``xf0[e]``,
+    at most `EXACT_ITERS`: for the fits whose maximum the exact check
+    rejected. Same arguments and result as [`eiv_fit`][]."""
     exact = newton.hessian_model(_eiv_nll)
 
     def one(xf0, template, fixed, data, prior):
-        args = (template, fixed, data, prior)
-        r1 = newton.damped_newton(
-            model, _eiv_nll, xf0, *args, max_iter=max_iter, gtol=1e-9, decrement_tol=DECREMENT_TOL, indefinite=True
+        return newton.damped_newton(
+            exact,
+            _eiv_nll,
+            xf0,
+            template,
+            fixed,
+            data,
+            prior,
+            max_iter=EXACT_ITERS,
+            gtol=1e-9,
+            decrement_tol=DECREMENT_TOL,
+            indefinite=True,
         )
-        r2 = newton.damped_newton(
-            exact, _eiv_nll, r1.x, *args, max_iter=EXACT_ITERS, gtol=1e-9, decrement_tol=DECREMENT_TOL, indefinite=True
-        )
-        return newton.NewtonResult(r2.x, r2.f, r2.gnorm, r1.n_iter + r2.n_iter - 1, r2.converged)
 
     return jax.vmap(one)(xf0, template, fixed, data, prior)
 
@@ -401,12 +427,40 @@ def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior,
 
 
 @eqx.filter_jit
-def eiv_hessian(theta, params, layout, data, prior):
-    """The exact Hessian of the negative log-likelihood in natural units at
-    ``theta[e]`` for every experiment e (leading axes), `(E, P, P)`."""
+def eiv_gradient_hessian(theta, params, layout, data, prior):
+    """The gradient and exact Hessian of the negative log-likelihood in
+    natural units at ``theta[e]`` for every experiment e (leading axes):
+    ``(g, H)``, `(E, P)` and `(E, P, P)`."""
     layout = list(layout)
-    one = jax.hessian(_eiv_nll_natural)
-    return jax.vmap(lambda th, p, d, pr: one(th, p, layout, d, pr))(theta, params, data, prior)
+
+    def grad_twice(th, p, d, pr):
+        g = jax.grad(_eiv_nll_natural)(th, p, layout, d, pr)
+        return g, g
+
+    one = jax.jacfwd(grad_twice, has_aux=True)
+    H, g = jax.vmap(one)(theta, params, data, prior)
+    return g, H
+
+
+def exact_decrement(g: np.ndarray, H: np.ndarray, held=()) -> float:
+    """The Newton decrement ``g^T H^-1 g / 2`` (nats) of the exact gradient
+    and Hessian in natural units, over every coordinate but those `held`
+    (thr on a wall) and those it does not depend on; ``inf`` where that
+    Hessian is not positive definite (no maximum there). Scaled to unit
+    diagonal first."""
+    g, H = np.asarray(g), np.asarray(H)
+    # a coordinate the likelihood does not depend on at all (zero row) has no maximum to check
+    dead = {i for i in range(g.size) if not np.any(H[i]) and g[i] == 0}
+    keep = np.array([i for i in range(g.size) if i not in {j % g.size for j in held} | dead])
+    g, H = g[keep], H[np.ix_(keep, keep)]
+    d = np.sqrt(np.abs(np.diag(H)))
+    d = np.where(d > 0, d, 1.0)
+    try:
+        L = np.linalg.cholesky(H / np.outer(d, d))
+    except np.linalg.LinAlgError:
+        return math.inf
+    y = np.linalg.solve(L, g / d)
+    return float(0.5 * y @ y)
 
 
 def velocity_noise_sd(sigma_angle_deg: float, T_sp_s: float) -> float:

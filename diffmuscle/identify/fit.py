@@ -114,8 +114,10 @@ from .eiv import (
     LOG_RHO_PRIOR,
     N_NUISANCE,
     eiv_fit,
-    eiv_hessian,
+    eiv_gradient_hessian,
+    eiv_polish,
     eiv_split,
+    exact_decrement,
     inverse_curvature,
     settle_on_walls,
     thr_intervals,
@@ -719,8 +721,10 @@ class _Estimate:
     iterations so far, convergence and gradient max-norm of the last stage,
     whether the errors-in-variables stage applies (`eiv`), its nuisance
     values ``[thr, log sigma_M, log rho, logit q]``, its maximum as the flat
-    vector `xf` with its negative log-likelihood `nll`, and whether that
-    maximum lies on a wall (`on_wall`: thr at an imposed trial's exact velocity)."""
+    vector `xf` with its negative log-likelihood `nll`, whether that
+    maximum lies on a wall (`on_wall`: thr at an imposed trial's exact
+    velocity), and the exact Hessian in natural units there with its Newton
+    decrement (`hessian`, `decrement`)."""
 
     x: np.ndarray
     thr: float
@@ -733,6 +737,8 @@ class _Estimate:
     xf: np.ndarray | None = None
     nll: float = math.nan
     on_wall: bool = False
+    hessian: np.ndarray | None = None
+    decrement: float = math.nan
 
 
 def _search_thr(batch: _Batch, progress, n_starts, seed) -> list[ThrSearch]:
@@ -779,10 +785,12 @@ def _eiv_priors(batch: _Batch, sel):
     return _stack(pad_priors(priors))
 
 
-def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, progress) -> None:
+def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, free_set, progress) -> None:
     """Maximum likelihood of the errors-in-variables model for the
     experiments `sel`, from their least-squares estimates (sigma_M from the
-    residuals, the atom's nuisance values at their priors); updates `est`."""
+    residuals, the atom's nuisance values at their priors), checked by the
+    exact Hessian and polished by exact steps where the check fails; updates
+    `est` (the estimate, and the exact gradient and Hessian at it)."""
     xf0 = []
     for e in sel:
         sM0 = math.sqrt(max(2.0 * est[e].f_ls / batch.n_valid[e], 1e-16)) * float(batch.datas[e].torque_scale_Nm)
@@ -792,27 +800,51 @@ def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, progress) -> Non
     was_converged = np.asarray(r.converged)
     walls = [_exact_velocities(batch.datas[e], batch.measured[e], batch.T_sp_s) for e in sel]
     r = jax.tree.map(np.asarray, settle_on_walls(r, walls, *rows, prior))
+    _take_eiv(batch, est, sel, r, was_converged, free_set, prior)
+    # the exact check: a positive-definite Hessian and a decrement below the tolerance
+    failed = [j for j, e in enumerate(sel) if est[e].converged and not est[e].on_wall and est[e].decrement > DECREMENT_TOL]
+    if failed:
+        rows_f = batch.rows([sel[j] for j in failed])
+        p = jax.tree.map(np.asarray, eiv_polish(jnp.asarray(r.x[failed]), *rows_f, _take(prior, failed)))
+        _take_eiv(batch, est, [sel[j] for j in failed], p, p.converged, free_set, _take(prior, failed))
+    progress("errors in variables", max(est[e].iterations for e in sel), float(r.f[0]), float(r.gnorm[0]))
+
+
+def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior) -> None:
+    """Record the errors-in-variables results `r` (leading axis over `sel`)
+    in `est`, with the exact gradient and Hessian in natural units at each
+    and the exact Newton decrement (thr held on a wall)."""
     for j, e in enumerate(sel):
         x_e, thr_e, log_sM, log_rho, logit_q = eiv_split(r.x[j])
         est[e].x, est[e].thr = x_e, float(thr_e)
         est[e].iterations += int(r.n_iter[j])
-        est[e].converged, est[e].gnorm = bool(r.converged[j]), float(r.gnorm[j])
+        est[e].gnorm = float(r.gnorm[j])
         est[e].nuisance = [float(thr_e), float(log_sM), float(log_rho), float(logit_q)]
         est[e].xf, est[e].nll = r.x[j], float(r.f[j])
         est[e].on_wall = bool(r.converged[j]) and not bool(was_converged[j])
-    progress("errors in variables", max(est[e].iterations for e in sel), float(r.f[0]), float(r.gnorm[0]))
+    params = [_params_at(jnp.asarray(est[e].x), batch.templates[e], batch.fixeds[e], jnp.asarray(est[e].thr)) for e in sel]
+    layout = natural_layout(params[0], free_set)
+    theta = np.stack(
+        [np.concatenate([np.asarray(_natural_vector(p, layout)), est[e].nuisance]) for p, e in zip(params, sel, strict=True)]
+    )
+    _, _, data = batch.rows(sel)
+    g, H = (np.asarray(z) for z in eiv_gradient_hessian(jnp.asarray(theta), _stack(params), tuple(layout), data, prior))
+    for j, e in enumerate(sel):
+        est[e].hessian = H[j]
+        est[e].decrement = exact_decrement(g[j], H[j], held=(-N_NUISANCE - 1,) if est[e].on_wall else ())
+        est[e].converged = bool(r.converged[j]) and (est[e].on_wall or est[e].decrement <= DECREMENT_TOL)
 
 
 def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) -> dict:
     """Standard errors, correlations, covariance and the thr interval of the
-    experiments `sel` from the exact Hessian of the likelihood:
-    ``{e: [se, corr, labels, covariance, interval]}``."""
+    experiments `sel` from the exact Hessian of the likelihood at their
+    maxima (`_take_eiv`): ``{e: [se, corr, labels, covariance, interval]}``."""
     layout = natural_layout(params[sel[0]], free_set)
     labels = natural_labels(layout) + ["thr_deg_per_s"]
     theta = np.stack([np.concatenate([np.asarray(_natural_vector(params[e], layout)), est[e].nuisance]) for e in sel])
     p_sel = _stack([params[e] for e in sel])
     template, fixed, data = batch.rows(sel)
-    H = np.asarray(eiv_hessian(jnp.asarray(theta), p_sel, tuple(layout), data, prior))
+    H = np.stack([est[e].hessian for e in sel])
     errors, sds, gaps = {}, [], []
     for j, e in enumerate(sel):
         cov = inverse_curvature(H[j])[:-N_NUISANCE, :-N_NUISANCE]
@@ -894,7 +926,7 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
     sel = [e for e in range(E) if est[e].eiv]
     prior = _eiv_priors(batch, sel) if sel else None
     if sel:
-        _eiv_stage(batch, est, sel, prior, progress)
+        _eiv_stage(batch, est, sel, prior, free_set, progress)
     params = [_params_at(jnp.asarray(est[e].x), batch.templates[e], batch.fixeds[e], jnp.asarray(est[e].thr)) for e in range(E)]
     f_final: list[float] = [math.nan] * E
     for e in sel:
