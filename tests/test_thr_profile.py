@@ -108,3 +108,46 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
         assert out[1, 2] == pytest.approx(float(nll[0, 0]), abs=2e-3)
     # and the maximum itself took tens of Newton steps at most (the outer product alone crept for hundreds)
     assert int(captured["r"].n_iter[0]) <= 15
+
+
+def test_exact_decrement_is_the_closed_form_and_refuses_an_indefinite_hessian():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(5, 5)) * np.array([1e3, 1.0, 1e-3, 10.0, 1.0])  # units six orders apart
+    H = A @ A.T + np.diag([1e5, 1.0, 1e-7, 1e2, 1.0])
+    g = rng.normal(size=5) * np.sqrt(np.diag(H))
+    assert eiv.exact_decrement(g, H) == pytest.approx(0.5 * g @ np.linalg.solve(H, g), rel=1e-9)
+    keep = [0, 1, 3, 4]  # thr (index 2) held on a wall
+    want = 0.5 * g[keep] @ np.linalg.solve(H[np.ix_(keep, keep)], g[keep])
+    assert eiv.exact_decrement(g, H, held=(-3,)) == pytest.approx(want, rel=1e-9)
+    Hd = np.zeros((6, 6))
+    Hd[:5, :5] = H  # a coordinate the likelihood does not depend on is left out
+    assert eiv.exact_decrement(np.append(g, 0.0), Hd) == pytest.approx(0.5 * g @ np.linalg.solve(H, g), rel=1e-9)
+    H_bad = H.copy()
+    H_bad[1, 1] = -H_bad[1, 1]
+    assert eiv.exact_decrement(g, H_bad) == math.inf
+
+
+def test_a_maximum_the_exact_check_rejects_is_polished_by_exact_steps(monkeypatch):
+    truth = truth_family(5, 0)[4]
+    exp = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=2)
+    calls = []
+    real = F.exact_decrement
+
+    def first_rejects(g, H, held=()):
+        calls.append(real(g, H, held))
+        return math.inf if len(calls) == 1 else calls[-1]
+
+    polished = []
+    real_polish = F.eiv_polish
+
+    def spy(xf0, *args):
+        r = real_polish(xf0, *args)
+        polished.append(r)
+        return r
+
+    monkeypatch.setattr(F, "exact_decrement", first_rejects)
+    monkeypatch.setattr(F, "eiv_polish", spy)
+    res = F.fit(exp, velocity="dynamic", quiet=True)
+    assert len(polished) == 1 and len(calls) == 2  # one fit: rejected once, polished, checked again
+    assert res.converged and calls[1] <= eiv.DECREMENT_TOL
+    assert bool(polished[0].converged[0])

@@ -802,7 +802,7 @@ def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, free_set, progre
     r = jax.tree.map(np.asarray, settle_on_walls(r, walls, *rows, prior))
     _take_eiv(batch, est, sel, r, was_converged, free_set, prior)
     # the exact check: a positive-definite Hessian and a decrement below the tolerance
-    failed = [j for j, e in enumerate(sel) if est[e].converged and not est[e].on_wall and est[e].decrement > DECREMENT_TOL]
+    failed = [j for j, e in enumerate(sel) if not est[e].on_wall and not est[e].decrement <= DECREMENT_TOL]
     if failed:
         rows_f = batch.rows([sel[j] for j in failed])
         p = jax.tree.map(np.asarray, eiv_polish(jnp.asarray(r.x[failed]), *rows_f, _take(prior, failed)))
