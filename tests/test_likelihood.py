@@ -11,7 +11,14 @@ import pytest
 from scipy.stats import norm as sp_norm
 
 from diffmuscle.identify.fit import teacher_torque
-from diffmuscle.identify.likelihood import branch_log_likelihood, log_density_slope, upper_branch_probability, velocity_prior
+from diffmuscle.identify.likelihood import (
+    branch_log_likelihood,
+    continuum_grid,
+    deconvolve,
+    log_continuum_density,
+    upper_branch_probability,
+    velocity_prior,
+)
 from diffmuscle.io import shipped_params
 from diffmuscle.params import Dynamic
 
@@ -96,7 +103,7 @@ def test_exact_velocities_give_teacher_forcing_gaussian():
     np.testing.assert_allclose(float(got), want, rtol=1e-12)
 
 
-def test_tilted_prior_against_the_exact_posterior_and_continuous_in_thr():
+def test_deconvolved_prior_against_the_exact_posterior_and_continuous_in_thr():
     # true velocities thinning out as they rise (density ~ exp(-0.15 v) on [0, 40]): a flat prior
     # sends too many recorded velocities above thr
     rng = np.random.default_rng(2)
@@ -104,11 +111,15 @@ def test_tilted_prior_against_the_exact_posterior_and_continuous_in_thr():
     true = -np.log(1 - rng.uniform(size=4000) * (1 - np.exp(-lam * 40))) / lam
     v_rec = true + rng.normal(0, sd, true.size)
     probe = np.linspace(5.0, 11.0, 25)
-    # the probes ride along masked out: they get a probability but do not enter the density
+    # the probes ride along masked out: they get a probability but do not enter the deconvolution
     v_all = np.concatenate([v_rec, probe])[None]
     mask = np.concatenate([np.ones(v_rec.size), np.zeros(probe.size)])[None]
     prior = velocity_prior(v_all, np.full(v_all.shape, sd), mask)
-    np.testing.assert_allclose(float(log_density_slope(prior, thr)), -lam, atol=0.05)
+    # no rest in these data (the atom takes a little of the density's edge at 0), and the
+    # continuum's density follows the true one near thr
+    assert float(jnp.exp(prior.log_rest)) < 0.03
+    dens_thr = lam * np.exp(-lam * thr) / (1 - np.exp(-lam * 40))
+    np.testing.assert_allclose(float(jnp.exp(log_continuum_density(prior, thr))), dens_thr, rtol=0.15)
     grid = np.linspace(0, 40, 80001)
     dens = np.exp(-lam * grid)
 
@@ -135,3 +146,92 @@ def test_tilted_prior_against_the_exact_posterior_and_continuous_in_thr():
     # exact velocities switch at the model's own v > thr
     exact = velocity_prior(v_all, np.zeros(v_all.shape), mask)
     np.testing.assert_array_equal(np.asarray(upper_branch_probability(exact, v, 5.0)), (v_all > 5.0).astype(float))
+
+
+def _rest_slide_sample(rng, n, sd):
+    """A load trial's velocities: 35 % resting at exactly 0, 20 % sliding at exactly
+    thr = 4.3, 45 % spread over a burst (normal around 0, sd 15); recorded with noise sd `sd`.
+    **Returns:** ``(kind, v_rec)``, kind 0 at rest, 1 sliding, 2 in the burst."""
+    kind = rng.choice(3, size=n, p=[0.35, 0.2, 0.45])
+    true = np.where(kind == 0, 0.0, np.where(kind == 1, 4.3, rng.normal(0.0, 15.0, n)))
+    return kind, true + rng.normal(0.0, sd, n)
+
+
+@pytest.mark.parametrize(("sd", "tol"), [(1.41, 0.08), (0.28, 0.02)])
+def test_rest_mass_and_probabilities_of_a_rest_and_slide_mixture(sd, tol):
+    # a low thr at an angle sd of 0.1 deg (sigma_v 1.41): rest three noise sd below thr; and 0.02 deg
+    rng = np.random.default_rng(11)
+    thr = 4.3
+    kind, v_rec = _rest_slide_sample(rng, 3000, sd)
+    s = np.full(v_rec.size, sd)
+    means = continuum_grid(float(v_rec.min()), float(v_rec.max()), max(sd, 0.5))
+    _, w_rest, w_pile, pile = deconvolve(v_rec, s, means)
+    # the masses of rest and of the pile, and where the pile is (the continuum's Gaussians, sd
+    # wide, take a little of both at the larger noise)
+    assert abs(w_rest - np.mean(kind == 0)) < tol, w_rest
+    assert abs(w_pile - np.mean(kind == 1)) < tol, w_pile
+    assert abs(pile - thr) < 0.1 * sd / 0.28, pile
+    probe = np.linspace(-2.0, 9.0, 45)
+    v_all = np.concatenate([v_rec, probe])[None]
+    mask = np.concatenate([np.ones(v_rec.size), np.zeros(probe.size)])[None]
+    prior = velocity_prior(v_all, np.full(v_all.shape, sd), mask)
+    np.testing.assert_allclose(float(jnp.exp(prior.log_rest)), w_rest / (1 - w_pile), rtol=1e-3)
+    # p_k against the exact posterior under the true prior, the atom at thr given its true mass
+    # (0.2 of all, 0.2/0.8 of the prior's rest and continuum = rho*h(thr)*sd) and all of it
+    # below thr (sliding counts as v <= thr)
+    h_thr = float(jnp.exp(log_continuum_density(prior, thr)))
+    log_rho = np.log(0.2 / 0.8 / (h_thr * sd))
+    got = np.asarray(upper_branch_probability(prior, jnp.asarray(v_all), thr, log_rho, -40.0))[0, v_rec.size :]
+    grid = np.linspace(-80, 80, 160001)
+    dv = grid[1] - grid[0]
+    cont = 0.45 * sp_norm.pdf(grid, 0.0, 15.0)
+
+    def exact(x):
+        lik = cont * sp_norm.pdf(x, grid, sd)
+        num = np.sum(lik[grid > thr]) * dv
+        return num / (np.sum(lik) * dv + 0.35 * sp_norm.pdf(x, 0.0, sd) + 0.2 * sp_norm.pdf(x, thr, sd))
+
+    want = np.array([exact(x) for x in probe])
+    assert np.max(np.abs(got - want)) < 0.03, np.c_[probe, got, want]
+
+
+def test_probability_is_the_posterior_of_its_own_prior():
+    # the closed form against a direct numerical integral of the posterior under the prior it holds
+    rng = np.random.default_rng(4)
+    sd, thr, rho, q = 1.0, 3.7, 2.5, 0.3
+    _, v_rec = _rest_slide_sample(rng, 1500, sd)
+    probe = np.linspace(-3.0, 9.0, 31)
+    v_all = np.concatenate([v_rec, probe])[None]
+    mask = np.concatenate([np.ones(v_rec.size), np.zeros(probe.size)])[None]
+    prior = velocity_prior(v_all, np.full(v_all.shape, sd), mask)
+    w = np.asarray(jnp.exp(prior.log_weight))
+    d = float(prior.spacing_deg_per_s)
+    m = float(prior.grid_start_deg_per_s) + d * np.arange(w.size)
+    t = np.full(w.size, d)
+    w_rest = float(jnp.exp(prior.log_rest))
+    np.testing.assert_allclose(w.sum() + w_rest, 1.0, rtol=1e-12)
+    grid = thr + 5e-4 * np.arange(-246000, 234001)  # -119.3 .. 120.7 deg/s, thr a node
+    h = (w[:, None] * sp_norm.pdf(grid[None], m[:, None], t[:, None])).sum(0)
+    h_thr = float(h[grid == thr][0])
+    np.testing.assert_allclose(float(jnp.exp(log_continuum_density(prior, thr))), h_thr, rtol=1e-6)
+    atom = rho * h_thr * sd
+
+    def posterior_above(x):
+        f = h * sp_norm.pdf(x, grid, sd)
+        above = grid >= thr
+        num = np.trapezoid(f[above], grid[above]) + q * atom * sp_norm.pdf(x, thr, sd)
+        den = np.trapezoid(f, grid) + w_rest * sp_norm.pdf(x, 0.0, sd) + atom * sp_norm.pdf(x, thr, sd)
+        return num / den
+
+    want = np.array([posterior_above(x) for x in probe])
+    logit_q = np.log(q / (1 - q))
+    got = np.asarray(upper_branch_probability(prior, jnp.asarray(v_all), thr, np.log(rho), logit_q))[0, v_rec.size :]
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-12)
+    # its first and second derivatives in thr (written by hand) against central differences
+    v = jnp.asarray(v_all)
+    f = lambda t: upper_branch_probability(prior, v, t, np.log(rho), logit_q)[0, v_rec.size :]  # noqa: E731
+    g, h = jax.jacfwd(f), jax.jacfwd(jax.jacrev(f))
+    eps = 1e-5
+    t0 = jnp.asarray(thr)
+    np.testing.assert_allclose(np.asarray(g(t0)), (np.asarray(f(t0 + eps)) - np.asarray(f(t0 - eps))) / (2 * eps), atol=1e-8)
+    np.testing.assert_allclose(np.asarray(h(t0)), (np.asarray(g(t0 + eps)) - np.asarray(g(t0 - eps))) / (2 * eps), atol=1e-7)

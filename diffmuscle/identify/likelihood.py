@@ -18,30 +18,55 @@ trials and differentiable (`branch_log_contributions`).
 
 **Probability of the upper branch** (`VelocityPrior`). The recorded velocity
 is ``v_rec = v + e``, ``e ~ N(0, sigma_v^2)``, so ``p_k = P(v_k > thr |
-v_rec_k)`` needs a prior for the true velocities near thr. A flat prior
-biases thr: the true velocities of a burst thin out as they rise (and pile
-up at 0 below a low thr), so a flat prior sends too many samples above thr,
-and the fit lifts thr to compensate (by about 1 deg/s at an angle sd of
-0.1 deg). The prior here has two parts:
-- a continuum with a local exponential tilt ``g(v) ~ exp(beta*(v - thr))``,
-  ``beta`` the log-density slope of the recorded velocities at thr (a
-  Gaussian kernel estimate, smooth in thr; a tilt survives the convolution
-  with the noise unchanged). Under it the posterior of ``v`` is
-  ``N(v_rec + beta*sigma_v^2, sigma_v^2)``;
-- an atom at exactly ``thr`` (the physical plant slides along ``v = thr``
-  when ``h2 > 0``), of mass ``rho`` relative to the continuum's density
-  times ``sigma_v``, a share ``q`` of it just above thr (sliding chatters
-  within a period); both are estimated with the other parameters.
-With ``z = (v_rec - thr)/sigma_v`` and ``c = exp(beta*sigma_v*z +
-(beta*sigma_v)^2/2)``: ``p_k = (c*Phi(z + beta*sigma_v) + rho*q*phi(z)) /
-(c + rho*phi(z))``. Velocities known exactly (imposed trials, ``sigma_v =
-0``) switch at the model's own ``v > thr``; then the likelihood is teacher
+v_rec_k)`` needs a prior for the true velocities. Those of load trials are
+far from a smooth density: many samples rest at exactly 0 (the load's
+equilibrium, stimulus off), many slide at exactly thr (the physical plant
+slides along ``v = thr`` when ``h2 > 0``), few lie between. A flat prior
+biases thr (the true velocities of a burst thin out as they rise, so it
+sends too many samples above thr). So did a continuum with a local
+exponential tilt (the log-slope at thr of a Gaussian kernel estimate 2
+sigma_v wide, the estimator before this one): on a truth with thr 4.3 deg/s
+at an angle sd of 0.1 deg (sigma_v 1.41 deg/s) the kernel blurred the pile
+at rest into the continuum at thr, gave the resting samples a real chance
+of being above thr (each a spurious reset of the clock) and the likelihood,
+with every other parameter at the truth, preferred thr 0.7-1 deg/s higher
+(likelihood ratio 5-12 at the truth). The prior here is deconvolved from
+the recorded velocities once, before the fit, and held fixed
+(`velocity_prior`, `deconvolve`): EM on the recorded velocities (each
+convolved with its noise) of a mixture of
+- an atom at exactly 0 of mass ``w_0`` (rest);
+- an atom at a free location ``a``, kept in [max(2 sigma_v, 0.5), 50]
+  deg/s so that it cannot take the rest (the pile of sliding samples,
+  wherever it is: the prior does not assume thr);
+- a continuum ``h``: Gaussians on a uniform grid of spacing ``d =
+  max(sigma_v, 0.5 deg/s)`` over the recorded range, each of sd ``d``, so
+  that ``h`` is smooth on the scale of the noise;
+its masses from uniform ones, 500 iterations (an early-stopped, smoothed
+NPMLE), the best of 6 starts of ``a``, every continuum weight floored at
+1e-6. The pile is then left out (rest and continuum renormalised), and
+- the likelihood adds an atom at exactly the ``thr`` it is evaluated at, of
+  mass ``rho*h(thr)*sigma_v``, a share ``q`` of it just above thr (sliding
+  chatters within a period); both are estimated with the other parameters.
+Under Gaussian j (mean ``m_j``) the posterior of ``v`` is Gaussian, mean
+``mu_j = (m_j*s^2 + v_rec*d^2)/(d^2 + s^2)``, sd ``r = d*s/sqrt(d^2 + s^2)``
+(``s = sigma_v``), so with ``w_j(v_rec) = w_j N(v_rec; m_j, d^2 + s^2)``:
+``p_k = (sum_j w_j(v_rec) Phi((mu_j - thr)/r) + c q) / (sum_j w_j(v_rec) +
+w_0 N(v_rec; 0, s^2) + c)``, ``c = rho h(thr) s N(v_rec; thr, s^2)``: closed
+form and smooth in thr (on the scale of ``r``, at least ``s/sqrt(2)``). Each
+sample sums over its 24 nearest Gaussians (the others weigh less than
+``exp(-30)`` of them), and the continuum's tail and its two derivatives in
+thr are written by hand (`_log_upper_tail`), so that the fit's forward-mode
+Jacobians and Hessian, tens of tangents, cost an array of the samples'
+shape each. Velocities known exactly (imposed trials, ``sigma_v = 0``)
+switch at the model's own ``v > thr``; then the likelihood is teacher
 forcing's least squares.
 
-Approximations, stated: the velocity errors of consecutive samples are
-treated as independent (they share an angle sample, correlation -1/2), and
-the angle noise is not propagated through ``f_angle``, the passive torque and
-``h2*v`` (each well under the torque noise for the paper's sensors; the
+Approximations, stated: the prior is an empirical-Bayes estimate from the
+same recordings, held fixed (its own uncertainty is not propagated), and
+one prior serves every noisy sample of an experiment; the velocity errors
+of consecutive samples are treated as independent (they share an angle
+sample, correlation -1/2), and the angle noise is not propagated through
+``f_angle``, the passive torque and ``h2*v`` (each well under the torque noise for the paper's sensors; the
 README's calibration table shows what this leaves).
 """
 
@@ -61,15 +86,21 @@ __all__ = [
     "VelocityPrior",
     "velocity_prior",
     "pad_priors",
-    "log_density_slope",
+    "continuum_grid",
+    "deconvolve",
+    "log_continuum_density",
     "upper_branch_probability",
     "branch_log_contributions",
     "branch_log_likelihood",
 ]
 
 _NEG = -1e30  # log of an impossible state: finite, so no inf - inf in the recursion
-_KERNEL_SD = 2.0  # kernel sd of the velocity density, in noise sd
-_MIN_BANDWIDTH = 0.25  # deg/s
+_THR_RANGE_DEG_PER_S = (-10.0, 50.0)  # the continuum's grid covers at least this: where thr can lie
+_MIN_SPACING = 0.5  # deg/s: the grid's spacing is max(sigma_v, this)
+_WINDOW = 24  # Gaussians per sample, its velocity's neighbours: the others weigh < exp(-30) of them
+_EM_ITERATIONS = 500
+_PILE_STARTS = 6  # EM starts of the pile's location, from max(2 sigma_v, 0.5) to 20 deg/s
+_WEIGHT_FLOOR = 1e-6  # of every continuum weight: log h(thr) stays finite
 _LOG_TINY = 1e-150  # probabilities are floored here before the log: 1/p^2 of the second derivative stays finite
 
 
@@ -81,81 +112,219 @@ def _safe_log(p: Array) -> Array:
 
 
 class VelocityPrior(eqx.Module):
-    """What the prior of the true velocities needs from the recordings.
+    """The prior of the true velocities (module docstring), and each recorded
+    velocity's noise sd.
 
     **Fields:**
     - `sigma_v_deg_per_s`: `(B, N)`, each recorded velocity's noise sd (0: exact).
-    - `noisy_v_deg_per_s`: `(M,)`, the noisy recorded velocities whose
-      density gives the tilt ``beta`` at thr (masked samples padded with a
-      weight of 0 in `weight`).
-    - `weight`: `(M,)`, 1 or 0.
-    - `bandwidth_deg_per_s`: the kernel's sd.
+    - `grid_start_deg_per_s`, `spacing_deg_per_s`: the continuum's Gaussians
+      have means ``start + j*spacing`` and sd `spacing`, j = 0 .. J-1.
+    - `log_weight`: `(J,)`, their log masses (padded ones -1e30).
+    - `log_rest`: the log mass of the atom at exactly 0.
+
+    The masses (continuum and rest) sum to 1; the atom at thr is the likelihood's.
     """
 
     sigma_v_deg_per_s: Array
-    noisy_v_deg_per_s: Array
-    weight: Array
-    bandwidth_deg_per_s: Array
+    grid_start_deg_per_s: Array
+    spacing_deg_per_s: Array
+    log_weight: Array
+    log_rest: Array
+
+
+def continuum_grid(v_min: float, v_max: float, spacing: float) -> np.ndarray:
+    """The means (deg/s) of the continuum's Gaussians: `spacing` apart over the
+    recorded range [`v_min`, `v_max`] and `_THR_RANGE_DEG_PER_S`, half a
+    window more on each side."""
+    lo = min(v_min, _THR_RANGE_DEG_PER_S[0]) - 0.5 * _WINDOW * spacing
+    hi = max(v_max, _THR_RANGE_DEG_PER_S[1]) + 0.5 * _WINDOW * spacing
+    start = spacing * np.floor(lo / spacing)
+    return start + spacing * np.arange(int(np.ceil((hi - start) / spacing)) + 1)
+
+
+def _window(v, start, spacing, n):
+    """Indices `(..., K)` of the `_WINDOW` Gaussians (of `n`) nearest to each `v`
+    (NumPy or JAX arrays alike; `K = min(_WINDOW, n)`)."""
+    xp = jnp if isinstance(v, jax.Array) else np
+    k = min(_WINDOW, n)
+    i0 = xp.clip(xp.round((v - start) / spacing).astype(int) - k // 2, 0, n - k)
+    return i0[..., None] + xp.reshape(xp.arange(k), (1,) * i0.ndim + (k,))
+
+
+def _normal_pdf(x, m, sd):
+    return np.exp(-0.5 * ((x - m) / sd) ** 2) / (sd * np.sqrt(2.0 * np.pi))
+
+
+def deconvolve(v: np.ndarray, s: np.ndarray, means: np.ndarray, n_iter: int = _EM_ITERATIONS):
+    """EM for the masses of an atom at 0, a movable atom (the pile of sliding
+    samples, wherever it is: its location kept in [max(2 sigma_v, 0.5), 50]
+    deg/s, away from rest) and the Gaussians of means `means` (a uniform
+    grid, sd its spacing) that, each convolved with its sample's noise (sd
+    `s`), best explain the recorded velocities `v`: maximum likelihood over
+    the masses (from uniform ones, stopped after `n_iter` iterations) and
+    the pile's location (the best of `_PILE_STARTS` starts).
+    **Returns:** ``(w, w_rest, w_pile, pile_deg_per_s)``, the masses summing to 1."""
+    d = float(means[1] - means[0])
+    idx = _window(v, float(means[0]), d, means.size)
+    sd = np.sqrt(d * d + s * s)[:, None]
+    lik = _normal_pdf(v[:, None], means[idx], sd)
+    lik_rest = _normal_pdf(v, 0.0, s)
+    lo, hi = max(2.0 * float(s.max()), _MIN_SPACING), _THR_RANGE_DEG_PER_S[1]
+    best = None
+    for a in np.linspace(lo, max(20.0, lo), _PILE_STARTS):
+        n = means.size + 2
+        w, w_rest, w_pile = np.full(means.size, 1.0 / n), 1.0 / n, 1.0 / n
+        for _ in range(n_iter):
+            lik_pile = _normal_pdf(v, a, s)
+            rc, r0, ra = lik * w[idx], lik_rest * w_rest, lik_pile * w_pile
+            total = np.maximum(rc.sum(axis=1) + r0 + ra, 1e-300)
+            rc, r0, ra = rc / total[:, None], r0 / total, ra / total
+            w = np.bincount(idx.ravel(), rc.ravel(), means.size) / v.size
+            w_rest, w_pile = r0.mean(), ra.mean()
+            if ra.sum() > 1e-12:
+                a = float(np.clip(np.sum(ra * v) / ra.sum(), lo, hi))
+        lik_pile = _normal_pdf(v, a, s)
+        log_lik = float(np.sum(np.log(np.maximum((lik * w[idx]).sum(axis=1) + lik_rest * w_rest + lik_pile * w_pile, 1e-300))))
+        if best is None or log_lik > best[0]:
+            best = (log_lik, w, w_rest, w_pile, a)
+    return best[1:]
 
 
 def velocity_prior(v_rec: np.ndarray, sigma_v: np.ndarray, mask: np.ndarray) -> VelocityPrior:
     """The [`VelocityPrior`][] of recorded velocities `v_rec` `(B, N)` (deg/s)
     with noise sd `sigma_v` `(B, N)` (0 marks an exact velocity); `mask`
-    `(B, N)` selects the samples whose velocity enters the density. The
-    kernel's sd is ``2*sigma_v`` (at least 0.25 deg/s): wide enough that the
-    atom at thr does not tilt it, narrow enough to follow the density."""
+    `(B, N)` selects the samples whose velocity enters the deconvolution
+    (`deconvolve`, on the grid of `continuum_grid` with spacing
+    ``max(sigma_v, 0.5)``). The pile EM finds is left out (the likelihood
+    puts its own atom at thr), the rest renormalised. Without noisy samples
+    the weights are uniform (no probability uses them)."""
     v_rec, sigma_v, mask = (np.asarray(x, float) for x in (v_rec, sigma_v, mask))
     noisy = (sigma_v > 0) & (mask > 0)
-    s = float(np.max(sigma_v[noisy])) if noisy.any() else 0.0
-    v = v_rec[noisy] if noisy.any() else np.zeros(1)
+    if noisy.any():
+        v, s = v_rec[noisy], sigma_v[noisy]
+        means = continuum_grid(float(v.min()), float(v.max()), max(float(s.max()), _MIN_SPACING))
+        w, w_rest, _, _ = deconvolve(v, s, means)
+    else:
+        means = continuum_grid(0.0, 0.0, 1.0)
+        w, w_rest = np.ones(means.size), 1.0
+    w = np.maximum(w, _WEIGHT_FLOOR * max(float(w.sum()), 1e-300))
+    total = w.sum() + w_rest
+    # the grid padded (weight 0) to a power of two: experiments of one design, whose recorded
+    # ranges differ a little, then share one shape and one compiled fit
+    log_w = np.full(1 << int(np.ceil(np.log2(max(w.size, 64)))), _NEG)
+    log_w[: w.size] = np.log(w / total)
     return VelocityPrior(
         jnp.asarray(np.maximum(sigma_v, 0.0)),
-        jnp.asarray(v),
-        jnp.asarray(np.ones(v.size) if noisy.any() else np.zeros(1)),
-        jnp.asarray(max(_KERNEL_SD * s, _MIN_BANDWIDTH)),
+        jnp.asarray(means[0]),
+        jnp.asarray(means[1] - means[0]),
+        jnp.asarray(log_w),
+        jnp.asarray(np.log(max(w_rest / total, 1e-300))),
     )
 
 
 def pad_priors(priors: list[VelocityPrior]) -> list[VelocityPrior]:
-    """The same priors with their recorded velocities padded (weight 0) to
-    one length, so the priors of several experiments stack into one batch."""
-    m = max(p.noisy_v_deg_per_s.shape[0] for p in priors)
+    """The same priors with their continua padded (log weight -1e30) to one
+    number of Gaussians, so the priors of several experiments stack into one batch."""
+    m = max(p.log_weight.shape[0] for p in priors)
 
     def pad(p: VelocityPrior) -> VelocityPrior:
-        k = m - p.noisy_v_deg_per_s.shape[0]
-        return VelocityPrior(
-            p.sigma_v_deg_per_s, jnp.pad(p.noisy_v_deg_per_s, (0, k)), jnp.pad(p.weight, (0, k)), p.bandwidth_deg_per_s
-        )
+        k = m - p.log_weight.shape[0]
+        log_w = jnp.pad(p.log_weight, (0, k), constant_values=_NEG)
+        return VelocityPrior(p.sigma_v_deg_per_s, p.grid_start_deg_per_s, p.spacing_deg_per_s, log_w, p.log_rest)
 
     return [pad(p) for p in priors]
 
 
-def log_density_slope(prior: VelocityPrior, thr: Array) -> Array:
-    """``d log g / dv`` at `thr` of the kernel density of the noisy recorded velocities (1/(deg/s))."""
-    b = prior.bandwidth_deg_per_s
-    d = (prior.noisy_v_deg_per_s - thr) / b
-    k = prior.weight * jnp.exp(-0.5 * d * d)
-    total = jnp.sum(k)
-    return jnp.where(total > 1e-100, jnp.sum(k * d) / b / jnp.where(total > 1e-100, total, 1.0), 0.0)
+def log_continuum_density(prior: VelocityPrior, v: Array) -> Array:
+    """``log h(v)``, the continuum's density (1/(deg/s)) at `v` (any shape), over every Gaussian."""
+    v = jnp.asarray(v)
+    d = prior.spacing_deg_per_s
+    means = prior.grid_start_deg_per_s + d * jnp.arange(prior.log_weight.shape[0], dtype=v.dtype)
+    log_w = jnp.reshape(prior.log_weight, (1,) * v.ndim + (-1,))
+    return jax.nn.logsumexp(log_w + norm.logpdf(v[..., None], jnp.reshape(means, log_w.shape), d), axis=-1)
+
+
+def _log_ndtr(u: Array) -> Array:
+    """``log Phi(u)``: from ``erfc`` down to u = -30 (``Phi`` ~ 1e-198), the
+    asymptotic series below (relative error < 1e-10); several times cheaper
+    than `norm.logcdf`."""
+    far = u < -30.0
+    uc = jnp.where(far, -30.0, u)
+    e = 0.5 * jax.scipy.special.erfc(jnp.abs(uc) / np.sqrt(2.0))  # Phi(-|u|)
+    near = jnp.where(uc > 0.0, jnp.log1p(-e), jnp.log(e))
+    uf = jnp.where(far, u, -30.0)
+    z = 1.0 / (uf * uf)
+    tail = -0.5 * uf * uf - jnp.log(-uf) - 0.5 * np.log(2.0 * np.pi) + jnp.log1p(-z * (1.0 - 3.0 * z))
+    return jnp.where(far, tail, near)
+
+
+def _log_tail_terms(thr, log_w, mu, r):
+    u = (mu - thr) / r
+    return u, log_w + norm.logpdf(u) - jnp.log(r)
+
+
+@jax.custom_jvp
+def _log_upper_tail(thr, log_w, mu, r):
+    """``log sum_j exp(log_w_j) Phi((mu_j - thr)/r_j)`` over the last axis.
+
+    Only `thr` has a derivative (the others are data, their tangents
+    ignored): written by hand, so that forward-mode tangents of many
+    parameters (the fit's Jacobians and Hessian) cost an array of the
+    samples' shape each, not one of every sample's Gaussians."""
+    return jax.nn.logsumexp(log_w + _log_ndtr((mu - thr) / r), axis=-1)
+
+
+@jax.custom_jvp
+def _upper_tail_slope(thr, log_w, mu, r):
+    """``d/dthr`` of `_log_upper_tail`: ``-sum_j w_j phi(u_j)/r_j / sum_j w_j Phi(u_j)``."""
+    g = _log_upper_tail(thr, log_w, mu, r)
+    _, log_d = _log_tail_terms(thr, log_w, mu, r)
+    return -jnp.sum(jnp.exp(log_d - g[..., None]), axis=-1)
+
+
+@_log_upper_tail.defjvp
+def _log_upper_tail_jvp(primals, tangents):
+    return _log_upper_tail(*primals), _upper_tail_slope(*primals) * tangents[0]
+
+
+@_upper_tail_slope.defjvp
+def _upper_tail_slope_jvp(primals, tangents):
+    thr, log_w, mu, r = primals
+    g = _log_upper_tail(*primals)
+    g1 = _upper_tail_slope(*primals)
+    u, log_d = _log_tail_terms(thr, log_w, mu, r)
+    # d/dthr of -sum_j w_j phi(u_j)/r_j is -sum_j w_j u_j phi(u_j)/r_j^2; divided by the tail, less g1^2
+    g2 = -jnp.sum(jnp.exp(log_d - g[..., None]) * u / r, axis=-1) - g1 * g1
+    return g1, g2 * tangents[0]
 
 
 def upper_branch_probability(
     prior: VelocityPrior, v_rec: Array, thr: Array, log_rho: Array = -jnp.inf, logit_q: Array = 0.0
 ) -> Array:
     """``P(v > thr | v_rec)`` for every sample, `(B, N)` (module docstring):
-    the tilted continuum plus the share ``q = sigmoid(logit_q)`` of the atom
-    ``rho = exp(log_rho)`` at thr; the model's own ``v_rec > thr`` where the
-    velocity is exact."""
+    the deconvolved continuum (each sample's `_WINDOW` nearest Gaussians)
+    and the atom at rest, plus the share ``q = sigmoid(logit_q)`` of the atom
+    of mass ``rho*h(thr)*sigma_v`` (``rho = exp(log_rho)``) at thr; the
+    model's own ``v_rec > thr`` where the velocity is exact."""
     noisy = prior.sigma_v_deg_per_s > 0
-    sd = jnp.where(noisy, prior.sigma_v_deg_per_s, 1.0)
-    bs = log_density_slope(prior, thr) * sd
-    z = (v_rec - thr) / sd
-    # everything relative to the continuum's density at v_rec, in logs: no under- or overflow
-    log_c = bs * z + 0.5 * bs * bs
-    log_atom = log_rho + norm.logpdf(z)
-    log_den = jnp.logaddexp(log_c, log_atom)
-    log_q = jax.nn.log_sigmoid(logit_q)
-    log_num = jnp.logaddexp(log_c + norm.logcdf(z + bs), log_atom + log_q)
+    s = jnp.where(noisy, prior.sigma_v_deg_per_s, 1.0)
+    d = prior.spacing_deg_per_s
+    idx = _window(jax.lax.stop_gradient(v_rec), prior.grid_start_deg_per_s, d, prior.log_weight.shape[0])
+    m = prior.grid_start_deg_per_s + d * idx.astype(v_rec.dtype)
+    sk, vk = s[..., None], v_rec[..., None]
+    var = d * d + sk * sk
+    # each Gaussian's share of v_rec, and the posterior of v under it
+    log_w = prior.log_weight[idx] + norm.logpdf(vk, m, jnp.sqrt(var))
+    mu = (m * sk * sk + vk * d * d) / var
+    r = d * sk / jnp.sqrt(var)
+    log_w, mu, r = (jax.lax.stop_gradient(x) for x in (log_w, mu, jnp.broadcast_to(r, mu.shape)))
+    log_cont_up = _log_upper_tail(thr, log_w, mu, r)
+    log_cont = jax.nn.logsumexp(log_w, axis=-1)
+    log_rest = prior.log_rest + norm.logpdf(v_rec, 0.0, s)
+    log_atom = log_rho + log_continuum_density(prior, thr) + jnp.log(s) + norm.logpdf(v_rec, thr, s)
+    log_den = jnp.logaddexp(jnp.logaddexp(log_cont, log_rest), log_atom)
+    log_num = jnp.logaddexp(log_cont_up, log_atom + jax.nn.log_sigmoid(logit_q))
+    log_num = jnp.where(thr < 0.0, jnp.logaddexp(log_num, log_rest), log_num)  # rest is above a negative thr
     p_noisy = jnp.clip(jnp.exp(log_num - log_den), 0.0, 1.0)
     return jnp.where(noisy, p_noisy, (v_rec > thr).astype(v_rec.dtype))
 
