@@ -47,6 +47,9 @@ NPMLE), the best of 6 starts of ``a``, every continuum weight floored at
 - the likelihood adds an atom at exactly the ``thr`` it is evaluated at, of
   mass ``rho*h(thr)*sigma_v``, a share ``q`` of it just above thr (sliding
   chatters within a period); both are estimated with the other parameters.
+On the truth above (seeds 0-5, the other parameters at the truth) the
+likelihood ratio at the true thr is then 0.0-3.4, its maximum 0-0.6 deg/s
+high; full fits hold the truth in all 6 intervals (before: none).
 Under Gaussian j (mean ``m_j``) the posterior of ``v`` is Gaussian, mean
 ``mu_j = (m_j*s^2 + v_rec*d^2)/(d^2 + s^2)``, sd ``r = d*s/sqrt(d^2 + s^2)``
 (``s = sigma_v``), so with ``w_j(v_rec) = w_j N(v_rec; m_j, d^2 + s^2)``:
