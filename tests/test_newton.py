@@ -61,8 +61,8 @@ def test_outer_product_model_of_gaussian_likelihood():
     np.testing.assert_allclose(float(H[0, 0]), n / s2, rtol=0.15)
 
 
-def test_exact_rows_of_the_outer_product_model_are_the_hessian():
-    # the Gaussian likelihood again: rows of `exact` coordinates must be jax.hessian's, the rest the outer product
+def test_exact_diagonal_of_the_outer_product_model_is_the_hessians_where_larger():
+    # the Gaussian likelihood again: the diagonal of an `exact` coordinate is max(outer product, jax.hessian)
     y = jnp.asarray(np.random.default_rng(2).normal(1.0, 0.5, 300))
 
     def contrib(x):
@@ -75,16 +75,16 @@ def test_exact_rows_of_the_outer_product_model_are_the_hessian():
     def nll(x):
         return -jnp.sum(contrib(x)) + penalty(x)
 
-    x = jnp.asarray([0.7, -0.4, 0.1])
-    f0, g0, H0 = newton.outer_product_model(contrib, penalty)(x)
-    f1, g1, H1 = newton.outer_product_model(contrib, penalty, exact=(-2,))(x)
-    H = jax.hessian(nll)(x)
-    assert float(f1) == float(f0) and np.array_equal(np.asarray(g1), np.asarray(g0))
-    np.testing.assert_allclose(np.asarray(H1[1]), np.asarray(H[1]), rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(H1[:, 1]), np.asarray(H[:, 1]), rtol=1e-12)
-    keep = np.ix_([0, 2], [0, 2])
-    np.testing.assert_allclose(np.asarray(H1)[keep], np.asarray(H0)[keep], rtol=1e-15)
-    assert abs(float(H0[1, 1]) - float(H[1, 1])) > 1e-3 * abs(float(H[1, 1]))  # the outer product differs there
+    for x in (jnp.asarray([0.7, -0.4, 0.1]), jnp.asarray([0.2, 0.3, 0.0])):
+        f0, g0, H0 = newton.outer_product_model(contrib, penalty)(x)
+        f1, g1, H1 = newton.outer_product_model(contrib, penalty, exact=(-2,))(x)
+        H = jax.hessian(nll)(x)
+        assert float(f1) == float(f0) and np.array_equal(np.asarray(g1), np.asarray(g0))
+        assert float(H1[1, 1]) == pytest.approx(max(float(H0[1, 1]), float(H[1, 1])), rel=1e-12)
+        off = ~np.eye(3, dtype=bool)
+        np.testing.assert_array_equal(np.asarray(H1)[off], np.asarray(H0)[off])
+        assert np.all(np.linalg.eigvalsh(np.asarray(H1)) > 0)  # still positive definite
+    assert float(H[1, 1]) > 1.5 * float(H0[1, 1])  # at the second point the exact curvature is the larger
 
 
 def test_a_small_decrement_at_an_indefinite_hessian_is_not_convergence():

@@ -52,10 +52,12 @@ _ATOM = (-2, -1)  # log rho, logit q: the last two entries of the flat vector, w
 
 
 def _curvature(contributions_fn):
-    """The outer-product model of a likelihood vector, with exact rows for
-    the atom's log rho and logit q (`newton.outer_product_model`): the data
-    say little about them, the outer product misjudges their curvature, and
-    the steps would creep along log rho for hundreds of iterations."""
+    """The outer-product model of a likelihood vector, with the exact
+    curvature on the diagonal for the atom's log rho and logit q where it is
+    larger (`newton.outer_product_model`): the data say little about them,
+    the outer product underestimates their curvature 2-7 fold, and the steps
+    would oscillate and creep along log rho for hundreds of iterations.
+    Positive semi-definite."""
     return newton.outer_product_model(contributions_fn, lambda x, *_: _eiv_penalty(x), exact=_ATOM)
 
 
@@ -64,15 +66,28 @@ def eiv_fit(xf0, template, fixed, data, prior, max_iter: int):
     """Maximum likelihood from ``xf0[e]`` (flat ``[x, thr, log sigma_M, log
     rho, logit q]``) for every experiment e (the leading axis of every
     argument), as one vmapped program: damped Newton with the outer-product
-    curvature and exact rows for the atom (`_curvature`, about twice an
-    outer-product step), saddle-free where that is indefinite, until its
+    curvature and the exact diagonal for the atom (`_curvature`), until its
     decrement is below `DECREMENT_TOL`, at most `max_iter` steps. The fit
     then checks the maximum with the exact Hessian (`eiv_gradient_hessian`,
     `exact_decrement`), which the standard errors need anyway, and polishes
     it by exact steps (`eiv_polish`) only where that check fails.
 
     **Returns:** a `newton.NewtonResult` with a leading axis E."""
-    model = _curvature(_eiv_contributions)
+    return _maximise(_curvature(_eiv_contributions), xf0, template, fixed, data, prior, max_iter)
+
+
+@eqx.filter_jit
+def eiv_polish(xf0, template, fixed, data, prior):
+    """Exact-Hessian damped Newton steps (forward over reverse, about five
+    times an `eiv_fit` step; saddle-free where indefinite) from ``xf0[e]``,
+    at most `EXACT_ITERS`: for the fits whose maximum the exact check
+    rejected. Same arguments and result as [`eiv_fit`][]."""
+    return _maximise(newton.hessian_model(_eiv_nll), xf0, template, fixed, data, prior, EXACT_ITERS, indefinite=True)
+
+
+def _maximise(model, xf0, template, fixed, data, prior, max_iter, indefinite=False):
+    """Damped Newton on `model` from every ``xf0[e]``, vmapped over
+    experiments (saddle-free if the curvature may be `indefinite`)."""
 
     def one(xf0, template, fixed, data, prior):
         return newton.damped_newton(
@@ -86,33 +101,7 @@ def eiv_fit(xf0, template, fixed, data, prior, max_iter: int):
             max_iter=max_iter,
             gtol=1e-9,
             decrement_tol=DECREMENT_TOL,
-            indefinite=True,
-        )
-
-    return jax.vmap(one)(xf0, template, fixed, data, prior)
-
-
-@eqx.filter_jit
-def eiv_polish(xf0, template, fixed, data, prior):
-    """Exact-Hessian damped Newton steps (forward over reverse, about five
-    times an `eiv_fit` step; saddle-free where indefinite) from ``xf0[e]``,
-    at most `EXACT_ITERS`: for the fits whose maximum the exact check
-    rejected. Same arguments and result as [`eiv_fit`][]."""
-    exact = newton.hessian_model(_eiv_nll)
-
-    def one(xf0, template, fixed, data, prior):
-        return newton.damped_newton(
-            exact,
-            _eiv_nll,
-            xf0,
-            template,
-            fixed,
-            data,
-            prior,
-            max_iter=EXACT_ITERS,
-            gtol=1e-9,
-            decrement_tol=DECREMENT_TOL,
-            indefinite=True,
+            indefinite=indefinite,
         )
 
     return jax.vmap(one)(xf0, template, fixed, data, prior)
@@ -179,7 +168,7 @@ def eiv_profile(xf_hat, thr_grid, template, fixed, data, prior, max_iter: int):
                 max_iter=max_iter,
                 gtol=1e-9,
                 decrement_tol=DECREMENT_TOL,
-                indefinite=True,
+                indefinite=False,
             )
             return _with_thr(r.x, thr), r.f, r.converged
 
@@ -234,7 +223,7 @@ def eiv_profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior
                 max_iter=jnp.where(done, 0, max_iter),
                 gtol=1e-9,
                 decrement_tol=DECREMENT_TOL,
-                indefinite=True,
+                indefinite=False,
             )
             ok = jnp.isfinite(r.f)
             carry = (jnp.where(ok, r.x, xr), jnp.where(ok, thr, thr_prev), done | ~ok | (2.0 * (r.f - nll_hat[e]) > _CHI2_95))

@@ -832,7 +832,8 @@ def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior) -> Non
     for j, e in enumerate(sel):
         est[e].hessian = H[j]
         est[e].decrement = exact_decrement(g[j], H[j], held=(-N_NUISANCE - 1,) if est[e].on_wall else ())
-        est[e].converged = bool(r.converged[j]) and (est[e].on_wall or est[e].decrement <= DECREMENT_TOL)
+        # converged is the exact check's verdict: a positive-definite Hessian, a small decrement
+        est[e].converged = bool(r.converged[j]) if est[e].on_wall else est[e].decrement <= DECREMENT_TOL
 
 
 def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) -> dict:

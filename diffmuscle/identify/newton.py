@@ -62,11 +62,13 @@ def outer_product_model(contributions_fn: Callable[..., Array], penalty_fn: Call
     p(y_k | y_<k)``) the scores of the ``c_k`` are martingale differences, so
     ``J^T J`` estimates the Fisher information without a second derivative.
 
-    `exact`: indices of coordinates whose rows and columns of ``H`` are the
-    exact second derivatives instead (one forward-over-reverse pass each).
-    Where the outer product misjudges a weakly informed coordinate, the
-    steps oscillate along it and converge only linearly, slowly; exact rows
-    there restore fast convergence at a fraction of a full Hessian's cost."""
+    `exact`: indices of coordinates whose diagonal entries of ``H`` are
+    raised to the exact second derivative where that is larger (forward over
+    forward, one pass each). Where the outer product underestimates a weakly
+    informed coordinate's curvature, the steps overshoot and oscillate along
+    it and converge only linearly, slowly; the exact diagonal there restores
+    fast convergence, and ``H`` stays positive semi-definite (a nonnegative
+    diagonal added to one)."""
     exact = tuple(int(i) for i in exact)
 
     def value(x, *args):
@@ -80,9 +82,12 @@ def outer_product_model(contributions_fn: Callable[..., Array], penalty_fn: Call
         H = J.T @ J + pH
         if exact:
             idx = jnp.asarray(exact) % x.shape[0]
-            grad = jax.grad(value)
-            rows = jax.vmap(lambda v: jax.jvp(lambda y: grad(y, *args), (x,), (v,))[1])(jnp.eye(x.shape[0], dtype=x.dtype)[idx])
-            H = H.at[idx, :].set(rows).at[:, idx].set(rows.T)
+
+            def second(v):  # v^T hess(value) v
+                return jax.jvp(lambda y: jax.jvp(lambda z: value(z, *args), (y,), (v,))[1], (x,), (v,))[1]
+
+            exact_diag = jax.vmap(second)(jnp.eye(x.shape[0], dtype=x.dtype)[idx])
+            H = H.at[idx, idx].set(jnp.maximum(H[idx, idx], exact_diag))
         return -jnp.sum(c) + pf, -jnp.sum(J, axis=0) + pg, H
 
     return model
