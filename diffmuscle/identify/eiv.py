@@ -126,6 +126,18 @@ def _fixed_thr_nll(xr, thr, template, fixed, data, prior):
     return -jnp.sum(_fixed_thr_contributions(xr, thr, template, fixed, data, prior)) + _eiv_penalty(xr)
 
 
+def _ridge_direction(model, xf_hat, template, fixed, data, prior):
+    """``d = -H_oo^{-1} H_o,thr`` of `model`'s curvature at ``xf_hat``: how
+    every other parameter moves with thr along the quadratic model's profile."""
+    i = xf_hat.shape[0] - N_NUISANCE - 1
+    _, _, H = model(xf_hat, template, fixed, data, prior)
+    H_oo = _without_thr(_without_thr(H).T)
+    h = _without_thr(H[:, i])
+    scale = jnp.sqrt(jnp.maximum(jnp.diag(H_oo), 1e-300))
+    # scaled to unit diagonal: C_p and h2 differ by six orders of magnitude
+    return -jnp.linalg.lstsq(H_oo / jnp.outer(scale, scale), h / scale)[0] / scale
+
+
 @eqx.filter_jit
 def eiv_profile(xf_hat, thr_grid, template, fixed, data, prior, max_iter: int):
     """The profile negative log-likelihood of thr: at every ``thr_grid[e, k]``
@@ -146,12 +158,7 @@ def eiv_profile(xf_hat, thr_grid, template, fixed, data, prior, max_iter: int):
 
     def one(xf_hat, grid, template, fixed, data, prior):
         i = xf_hat.shape[0] - N_NUISANCE - 1
-        _, _, H = model(xf_hat, template, fixed, data, prior)
-        H_oo = _without_thr(_without_thr(H).T)
-        h = _without_thr(H[:, i])
-        scale = jnp.sqrt(jnp.maximum(jnp.diag(H_oo), 1e-300))
-        # scaled to unit diagonal: C_p and h2 differ by six orders of magnitude
-        d = -jnp.linalg.lstsq(H_oo / jnp.outer(scale, scale), h / scale)[0] / scale
+        d = _ridge_direction(model, xf_hat, template, fixed, data, prior)
         xr_hat = _without_thr(xf_hat)
 
         def at(thr):
@@ -196,16 +203,7 @@ def eiv_profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior
     fixed_model = _curvature(_fixed_thr_contributions)
     E, S, R = thr_steps.shape
 
-    def ridge(xf_hat, template, fixed, data, prior):
-        i = xf_hat.shape[0] - N_NUISANCE - 1
-        _, _, H = model(xf_hat, template, fixed, data, prior)
-        H_oo = _without_thr(_without_thr(H).T)
-        h = _without_thr(H[:, i])
-        scale = jnp.sqrt(jnp.maximum(jnp.diag(H_oo), 1e-300))
-        # scaled to unit diagonal: C_p and h2 differ by six orders of magnitude
-        return -jnp.linalg.lstsq(H_oo / jnp.outer(scale, scale), h / scale)[0] / scale
-
-    d = jax.vmap(ridge)(xf_hat, template, fixed, data, prior)
+    d = jax.vmap(lambda *a: _ridge_direction(model, *a))(xf_hat, template, fixed, data, prior)
 
     def side(lane):
         e, steps = lane // S, thr_steps.reshape(E * S, R)[lane]
