@@ -25,16 +25,22 @@ from diffmuscle.protocols import identification_experiment  # noqa: E402
 _CACHE_MIN_COMPILE_S = 0.3  # programs compiling at least this long are shared through the session cache
 
 
+# modules whose tests fit noisy experiments of one shape: on one worker, the second module's
+# fits reuse the first's traced and compiled programs (some 45 s of compilation each)
+_SHARED_GROUPS = {"test_identify_family": "noisy_fits", "test_thr_profile": "noisy_fits"}
+
+
 def pytest_collection_modifyitems(session, config, items):
     """The notebooks last: their kernels then read back from the session's
     compilation cache the programs the tests before them compiled (notebook
     03 runs the same quick reproduce as `test_reproduce`). For pytest-xdist's
     ``--dist loadgroup`` every test is in the group of its module (a module's
-    fixtures are built once, on one worker), but each notebook is a group of
-    its own, so that two workers can run two notebooks at once."""
+    fixtures are built once, on one worker; `_SHARED_GROUPS` joins modules
+    that compile the same programs), but each notebook is a group of its
+    own, so that two workers can run two notebooks at once."""
     items.sort(key=lambda item: item.path.name == "test_notebooks.py")
     for item in items:
-        group = item.path.stem
+        group = _SHARED_GROUPS.get(item.path.stem, item.path.stem)
         params = item.callspec.params if hasattr(item, "callspec") else {}
         if item.path.name == "test_notebooks.py" and "name" in params:
             group = f"{group}[{params['name']}]"

@@ -55,9 +55,9 @@ def test_noise_free_family_corners_are_recovered():
 def test_error_bars_calibrated_on_family_truths_at_002_deg():
     family = truth_family(5, 0)
     truths = [family[1], family[4]]  # thr 4.3 deg/s (low), and thr 6.3 deg/s with h2 +0.0023 s/deg
-    table = calibration(
-        truths, range(3), noise_angle_deg=0.02, noise_torque_frac=0.01
-    )  # the default: fit_many, all seeds of a truth as one batch
+    # one by one: the programs of a single fit, which the module's other fits share (the
+    # batched path, fit_many, is `test_fit_many_is_the_fits_one_by_one`'s)
+    table = calibration(truths, range(3), noise_angle_deg=0.02, noise_torque_frac=0.01, fit_fn=_fit)
     _check_calibration(table, min_coverage=0.85, max_abs_mean_z=1.0, min_interval=5 / 6)
 
 

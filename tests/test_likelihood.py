@@ -210,6 +210,8 @@ def test_probability_is_the_posterior_of_its_own_prior():
     t = np.full(w.size, d)
     w_rest = float(jnp.exp(prior.log_rest))
     np.testing.assert_allclose(w.sum() + w_rest, 1.0, rtol=1e-12)
+    live = w > 0  # the padding's Gaussians weigh exactly 0
+    w, m, t = w[live], m[live], t[live]
     grid = thr + 5e-4 * np.arange(-246000, 234001)  # -119.3 .. 120.7 deg/s, thr a node
     h = (w[:, None] * sp_norm.pdf(grid[None], m[:, None], t[:, None])).sum(0)
     h_thr = float(h[grid == thr][0])
@@ -230,7 +232,7 @@ def test_probability_is_the_posterior_of_its_own_prior():
     # its first and second derivatives in thr (written by hand) against central differences
     v = jnp.asarray(v_all)
     f = lambda t: upper_branch_probability(prior, v, t, np.log(rho), logit_q)[0, v_rec.size :]  # noqa: E731
-    g, h = jax.jacfwd(f), jax.jacfwd(jax.jacrev(f))
+    f, g, h = jax.jit(f), jax.jit(jax.jacfwd(f)), jax.jit(jax.jacfwd(jax.jacrev(f)))  # each compiled once, run thrice
     eps = 1e-5
     t0 = jnp.asarray(thr)
     np.testing.assert_allclose(np.asarray(g(t0)), (np.asarray(f(t0 + eps)) - np.asarray(f(t0 - eps))) / (2 * eps), atol=1e-8)

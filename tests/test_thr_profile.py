@@ -57,13 +57,21 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
     res = F.fit(exp, velocity="dynamic", quiet=True)
     template, fixed, data, prior = captured["args"]
     xf_hat = np.asarray(captured["r"].x)
+    nll_hat = np.asarray(captured["r"].f)
     thr_hat = float(res.params.f_velocity.thr_deg_per_s)
     thr_true = float(truth.f_velocity.thr_deg_per_s)
     lo, hi = res.thr_interval_deg_per_s
     assert lo <= thr_true < hi
 
     at = thr_hat + 0.3
-    xf, nll, _ = eiv.eiv_profile(jnp.asarray(xf_hat), jnp.asarray([[at]]), template, fixed, data, prior, eiv.PROFILE_ITERS)
+    R = len(eiv._PROFILE_FRACTIONS)  # the interval's own shape: one compiled program
+    one_point = np.full((1, 2, R), np.nan)
+    one_point[0, 1, 0] = at  # a side of one point, started from the maximum: the other side not evaluated
+    xf, nll, _ = eiv.eiv_profile_outward(
+        jnp.asarray(xf_hat), nll_hat, one_point, template, fixed, data, prior, eiv.SETTLE_ITERS, eiv.DECREMENT_TOL
+    )
+    assert np.all(np.isinf(np.asarray(nll)[0, 0])) and np.all(np.isinf(np.asarray(nll)[0, 1, 1:]))
+    xf, nll = xf[:, 1], nll[:, 1]
 
     def nll_of(xr):  # the batch of one experiment, as the fit holds it
         return jax.vmap(eiv._fixed_thr_nll)(xr[None], jnp.asarray([at]), template, fixed, data, prior)[0]
@@ -74,8 +82,8 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
     # a maximum over the other parameters by the exact second-order conditions (jax.hessian,
     # not the outer-product curvature the profile's Newton steps use): positive-definite
     # curvature, and a Newton decrement of at most a few thousandths of a nat
-    g = np.asarray(jax.grad(nll_of)(xr))
-    H = np.asarray(jax.hessian(nll_of)(xr))
+    g = np.asarray(jax.jit(jax.grad(nll_of))(xr))
+    H = np.asarray(jax.jit(jax.hessian(nll_of))(xr))
     live = np.diag(H) > 0  # the recruitment's raw vector has one coordinate the curve does not depend on
     assert np.all(g[~live] == 0)
     g, H = g[live], H[np.ix_(live, live)]
@@ -84,18 +92,18 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
     w = np.linalg.eigvalsh(H / np.outer(d, d))
     assert abs(w[0]) < 1e-10 and np.all(w[1:] > 0)
     assert 0.5 * (g / d) @ np.linalg.pinv(H / np.outer(d, d), rcond=1e-10, hermitian=True) @ (g / d) <= 5e-3
-    # and the profile lies below the quadratic model's ridge start it began from
-    ridge_start = eiv._without_thr(jnp.asarray(xf_hat[0]))
-    assert float(nll[0, 0]) <= float(nll_of(ridge_start)) + 1e-9
+    # and the profile lies below the start it began from: the maximum's other parameters, thr moved
+    start = eiv._without_thr(jnp.asarray(xf_hat[0]))
+    assert float(nll[0, 0]) <= float(nll_of(start)) + 1e-9
     # and the standard error reported for thr is at least the interval's width / 3.92
     assert res.standard_errors["thr_deg_per_s"] >= (hi - lo) / 3.92 - 1e-12
 
-    # the interval's profile, by continuation outward from the maximum, reaches the same
-    # maxima as a point started on the ridge, and stops a side after its first point past the level
-    nll_hat = np.asarray(captured["r"].f)
-    steps = thr_hat + 0.1 * np.arange(1, 6)[None, None, :] * np.asarray([-1.0, 1.0])[None, :, None]
-    out, _ = eiv.eiv_profile_outward(
-        jnp.asarray(xf_hat), jnp.asarray(nll_hat), jnp.asarray(steps), template, fixed, data, prior, eiv.PROFILE_ITERS
+    # the interval's profile, by continuation outward from the maximum (the interval's own
+    # tolerance), reaches the same maxima as the point started from the maximum, and stops a
+    # side after its first point past the level
+    steps = thr_hat + 0.1 * np.arange(1, R + 1)[None, None, :] * np.asarray([-1.0, 1.0])[None, :, None]
+    _, out, _ = eiv.eiv_profile_outward(
+        jnp.asarray(xf_hat), nll_hat, steps, template, fixed, data, prior, eiv.PROFILE_ITERS, eiv.PROFILE_DECREMENT_TOL
     )
     out = np.asarray(out)[0]
     lr = 2.0 * (out - nll_hat[0])
@@ -104,8 +112,8 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
         last = past[0] if past.size else s_lr.size - 1
         assert np.all(np.isfinite(s_lr[: last + 1])) and np.all(np.isinf(s_lr[last + 1 :]))
         assert np.all(s_lr[: last + 1] >= -1e-6)  # none above the maximum
-    if np.isfinite(out[1, 2]):  # thr_hat + 0.3, the point above
-        assert out[1, 2] == pytest.approx(float(nll[0, 0]), abs=2e-3)
+    if np.isfinite(out[1, 2]):  # thr_hat + 0.3, the point above: within the looser tolerance of its maximum
+        assert out[1, 2] == pytest.approx(float(nll[0, 0]), abs=eiv.PROFILE_DECREMENT_TOL + 2e-3)
     # and the maximum itself took tens of Newton steps at most (the outer product alone crept for hundreds)
     assert int(captured["r"].n_iter[0]) <= 15
 
@@ -151,3 +159,28 @@ def test_a_maximum_the_exact_check_rejects_is_polished_by_exact_steps(monkeypatc
     assert len(polished) == 1 and len(calls) == 2  # one fit: rejected once, polished, checked again
     assert res.converged and calls[1] <= eiv.DECREMENT_TOL
     assert bool(polished[0].converged[0])
+
+
+def test_a_maximum_on_a_wall_is_settled_there_with_thr_held(monkeypatch):
+    """Truth 4 (thr 6.3 deg/s) with noise seed 4 has its maximum on the 6 deg/s
+    ramp's exact velocity, where the likelihood jumps: the fit holds thr
+    there and maximises over the rest (`settle_on_walls`, one point of the
+    profile's program), and the exact check, thr held, accepts that point."""
+    truth = truth_family(5, 0)[4]
+    exp = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=4)
+    calls = []
+    real = F.exact_decrement
+
+    def spy(g, H, held=()):
+        calls.append((held, real(g, H, held), real(g, H)))
+        return calls[-1][1]
+
+    monkeypatch.setattr(F, "exact_decrement", spy)
+    res = F.fit(exp, velocity="dynamic", quiet=True)
+    assert "on the wall thr = 6 deg/s" in res.message and res.converged, res.message
+    assert float(res.params.f_velocity.thr_deg_per_s) == pytest.approx(6.0, abs=eiv.WALL_TOL)
+    ((held, dec_held, dec_all),) = calls
+    assert held == (-eiv.N_NUISANCE - 1,) and dec_held <= eiv.DECREMENT_TOL
+    assert dec_all > dec_held  # thr itself is not at a stationary point: the wall stops it
+    lo, hi = res.thr_interval_deg_per_s
+    assert lo == pytest.approx(6.0, abs=1e-3) and lo <= float(truth.f_velocity.thr_deg_per_s) < hi

@@ -126,84 +126,39 @@ def _fixed_thr_nll(xr, thr, template, fixed, data, prior):
     return -jnp.sum(_fixed_thr_contributions(xr, thr, template, fixed, data, prior)) + _eiv_penalty(xr)
 
 
-def _ridge_direction(model, xf_hat, template, fixed, data, prior):
-    """``d = -H_oo^{-1} H_o,thr`` of `model`'s curvature at ``xf_hat``: how
-    every other parameter moves with thr along the quadratic model's profile."""
-    i = xf_hat.shape[0] - N_NUISANCE - 1
-    _, _, H = model(xf_hat, template, fixed, data, prior)
-    H_oo = _without_thr(_without_thr(H).T)
-    h = _without_thr(H[:, i])
-    scale = jnp.sqrt(jnp.maximum(jnp.diag(H_oo), 1e-300))
-    # scaled to unit diagonal: C_p and h2 differ by six orders of magnitude
-    return -jnp.linalg.lstsq(H_oo / jnp.outer(scale, scale), h / scale)[0] / scale
-
-
-@eqx.filter_jit
-def eiv_profile(xf_hat, thr_grid, template, fixed, data, prior, max_iter: int):
-    """The profile negative log-likelihood of thr: at every ``thr_grid[e, k]``
-    the likelihood maximised over every other parameter (nuisance included)
-    with thr held, for every experiment e (the leading axis of every
-    argument), all points as one vmapped program.
-
-    Each point starts on the ridge of the outer-product model at the maximum
-    ``xf_hat[e]`` (``x + (thr - thr_hat)*d``, ``d = -H_oo^{-1} H_o,thr``), so
-    a few damped Newton steps reach it; every step only lowers the value, so
-    the profile is never above the linear ridge the start lies on.
-
-    **Returns:** ``(xf, nll, converged)``: the maximising flat vectors
-    `(E, K, P)` (thr included) and the values and flags, `(E, K)`.
-    """
-    model = _curvature(_eiv_contributions)
-    fixed_model = _curvature(_fixed_thr_contributions)
-
-    def one(xf_hat, grid, template, fixed, data, prior):
-        i = xf_hat.shape[0] - N_NUISANCE - 1
-        d = _ridge_direction(model, xf_hat, template, fixed, data, prior)
-        xr_hat = _without_thr(xf_hat)
-
-        def at(thr):
-            xr0 = xr_hat + (thr - xf_hat[i]) * d
-            r = newton.damped_newton(
-                fixed_model,
-                _fixed_thr_nll,
-                xr0,
-                thr,
-                template,
-                fixed,
-                data,
-                prior,
-                max_iter=max_iter,
-                gtol=1e-9,
-                decrement_tol=DECREMENT_TOL,
-                indefinite=False,
-            )
-            return _with_thr(r.x, thr), r.f, r.converged
-
-        return jax.vmap(at)(grid)
-
-    return jax.vmap(one)(xf_hat, thr_grid, template, fixed, data, prior)
-
-
-@eqx.filter_jit
-def eiv_profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior, max_iter: int):
+def eiv_profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior, max_iter: int, decrement_tol: float):
     """The profile negative log-likelihood of thr along each side of the
     maximum, by continuation: ``thr_steps[e, s]`` `(R,)` are thr values moving
-    away from ``thr_hat[e]`` (side s = 0 down, 1 up); each point starts from
-    the maximum of the point before it, moved along the ridge direction
-    ``d = -H_oo^{-1} H_o,thr`` of the curvature at ``xf_hat[e]``, so a few
-    Newton steps reach it. A side stops after its first point whose
-    likelihood ratio ``2*(nll - nll_hat[e])`` exceeds the 95 % level (the
-    interval's crossing is bracketed; later points are ``inf``, unevaluated).
-    The sides run one after another (`lax.map`), so a stopped side or a
-    point reached in two steps costs nothing more.
+    away from ``thr_hat[e]`` (side s = 0 down, 1 up), at each of which every
+    other parameter (nuisance included) is re-maximised with thr held,
+    by damped Newton on the outer-product curvature (`_curvature`) until
+    its decrement is below `decrement_tol` (at most `max_iter` steps).
 
-    **Returns:** ``(nll, converged)``, each `(E, 2, R)`.
+    The first point of a side starts from the other parameters' values at
+    the maximum ``xf_hat[e]``, each later one from the secant through the
+    two maxima before it, so a few Newton steps reach it (a start on the
+    curvature's ridge saved no step and cost a second curvature program,
+    5 s of compilation). A side stops after its first point whose
+    likelihood ratio ``2*(nll - nll_hat[e])`` exceeds the 95 % level (the
+    interval's crossing is bracketed), or at a NaN step; the points after
+    are ``inf``, unevaluated. The sides run one after another (`lax.map`),
+    so a stopped side costs nothing. `max_iter` and `decrement_tol` are
+    values, not compile-time constants: one program serves the interval's
+    profile and the wall's maximum (`settle_on_walls`).
+
+    **Returns:** ``(xf, nll, converged)``: the maximising flat vectors
+    `(E, 2, R, P)` (thr included) and the values and flags, `(E, 2, R)`.
     """
-    model = _curvature(_eiv_contributions)
+    # values of one dtype, never weakly typed: every call shares one compiled program
+    nll_hat, thr_steps = (jnp.asarray(z, dtype=xf_hat.dtype) for z in (nll_hat, thr_steps))
+    limits = jnp.asarray(max_iter, jnp.int32), jnp.asarray(decrement_tol, xf_hat.dtype)
+    return _profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior, *limits)
+
+
+@eqx.filter_jit
+def _profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior, max_iter, decrement_tol):
     fixed_model = _curvature(_fixed_thr_contributions)
     E, S, R = thr_steps.shape
-
-    d = jax.vmap(lambda *a: _ridge_direction(model, *a))(xf_hat, template, fixed, data, prior)
 
     def side(lane):
         e, steps = lane // S, thr_steps.reshape(E * S, R)[lane]
@@ -211,27 +166,34 @@ def eiv_profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior
         i = xf_hat.shape[1] - N_NUISANCE - 1
 
         def point(carry, thr):
-            xr, thr_prev, done = carry
+            xr, thr_prev, slope, done = carry
+            done = done | jnp.isnan(thr)
+            thr = jnp.where(done, thr_prev, thr)
             r = newton.damped_newton(
                 fixed_model,
                 _fixed_thr_nll,
-                xr + (thr - thr_prev) * d[e],
+                xr + (thr - thr_prev) * slope,
                 thr,
                 *args,
                 max_iter=jnp.where(done, 0, max_iter),
                 gtol=1e-9,
-                decrement_tol=DECREMENT_TOL,
+                decrement_tol=decrement_tol,
                 indefinite=False,
             )
             ok = jnp.isfinite(r.f)
-            carry = (jnp.where(ok, r.x, xr), jnp.where(ok, thr, thr_prev), done | ~ok | (2.0 * (r.f - nll_hat[e]) > _CHI2_95))
-            return carry, (r.f, r.converged & ~done)
+            # the secant through the last two maxima predicts the next one
+            moved = ok & (thr != thr_prev)
+            slope = jnp.where(moved, (r.x - xr) / jnp.where(moved, thr - thr_prev, 1.0), slope)
+            stop = done | ~ok | (2.0 * (r.f - nll_hat[e]) > _CHI2_95)
+            carry = (jnp.where(ok, r.x, xr), jnp.where(ok, thr, thr_prev), slope, stop)
+            return carry, (_with_thr(r.x, thr), r.f, r.converged & ~done)
 
-        start = (_without_thr(xf_hat[e]), xf_hat[e, i], jnp.asarray(False))
+        xr_hat = _without_thr(xf_hat[e])
+        start = (xr_hat, xf_hat[e, i], jnp.zeros_like(xr_hat), jnp.asarray(False))
         return jax.lax.scan(point, start, steps)[1]
 
-    nll, ok = jax.lax.map(side, jnp.arange(E * S))
-    return nll.reshape(E, S, R), ok.reshape(E, S, R)
+    xf, nll, ok = jax.lax.map(side, jnp.arange(E * S))
+    return xf.reshape(E, S, R, -1), nll.reshape(E, S, R), ok.reshape(E, S, R)
 
 
 def _eiv_nll_natural(theta, params, layout, data, prior):
@@ -326,6 +288,7 @@ def thr_profile_intervals(theta, H, i_thr, se_thr, gaps, params, layout, data, p
 
 WALL_TOL = 1e-6  # deg/s: thr this close to an imposed trial's exact velocity sits on that wall
 PROFILE_ITERS = 20
+PROFILE_DECREMENT_TOL = 1e-2  # nats: a profile point's value within ~0.01 of its maximum, 0.02 of 3.84 in the ratio
 SETTLE_ITERS = 60  # one point per experiment, from the last Newton point: may take longer than a profile point
 
 
@@ -333,20 +296,25 @@ def settle_on_walls(r: newton.NewtonResult, walls, template, fixed, data, prior)
     """Experiments whose errors-in-variables maximum did not converge because
     thr ran into a wall (within `WALL_TOL` of one of ``walls[e]``, the exact
     velocities of imposed trials, where the likelihood jumps): the maximum
-    over every other parameter with thr held there (`eiv_profile`), which is
-    the likelihood's maximum on its side of the wall when that converges.
-    Other experiments are returned as they are. `r` has a leading axis E."""
+    over every other parameter with thr held there (the first point of
+    `eiv_profile_outward`, to `DECREMENT_TOL`), which is the likelihood's
+    maximum on its side of the wall when that converges. Other experiments
+    are returned as they are. `r` has a leading axis E."""
     thr = np.asarray(r.x)[:, -N_NUISANCE - 1]
     on_wall = [
         (not bool(r.converged[e])) and w.size > 0 and float(np.min(np.abs(w - thr[e]))) <= WALL_TOL for e, w in enumerate(walls)
     ]
     if not any(on_wall):
         return r
-    xf, f, ok = eiv_profile(r.x, jnp.asarray(thr)[:, None], template, fixed, data, prior, SETTLE_ITERS)
-    use = jnp.asarray(on_wall) & ok[:, 0]
+    steps = np.full((thr.size, 2, len(_PROFILE_FRACTIONS)), np.nan)
+    steps[:, 0, 0] = thr  # one point, thr where it is: the other side and points are NaN, not evaluated
+    xf, f, ok = eiv_profile_outward(
+        r.x, np.full(thr.shape, np.inf), steps, template, fixed, data, prior, SETTLE_ITERS, DECREMENT_TOL
+    )
+    use = jnp.asarray(on_wall) & ok[:, 0, 0]
     return newton.NewtonResult(
-        jnp.where(use[:, None], xf[:, 0], r.x),
-        jnp.where(use, f[:, 0], r.f),
+        jnp.where(use[:, None], xf[:, 0, 0], r.x),
+        jnp.where(use, f[:, 0, 0], r.f),
         r.gnorm,
         r.n_iter,
         r.converged | use,
@@ -403,7 +371,9 @@ def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior,
         up, down = max(hi - t, m, 1e-3), max(t - lo, m, 1e-3)
         steps.append([np.maximum(t - down * fr, 0.0), t + up * fr])
     steps = np.asarray(steps)
-    nll, _ = eiv_profile_outward(xf_hat, jnp.asarray(nll_hat), jnp.asarray(steps), template, fixed, data, prior, PROFILE_ITERS)
+    _, nll, _ = eiv_profile_outward(
+        xf_hat, jnp.asarray(nll_hat), jnp.asarray(steps), template, fixed, data, prior, PROFILE_ITERS, PROFILE_DECREMENT_TOL
+    )
     nll = np.asarray(nll)
     out = []
     for e in range(len(ridge)):

@@ -105,6 +105,7 @@ _EM_ITERATIONS = 500
 _PILE_STARTS = 6  # EM starts of the pile's location, from max(2 sigma_v, 0.5) to 20 deg/s
 _WEIGHT_FLOOR = 1e-6  # of every continuum weight: log h(thr) stays finite
 _LOG_TINY = 1e-150  # probabilities are floored here before the log: 1/p^2 of the second derivative stays finite
+_MIN_GRID = 4096  # Gaussians the continuum is padded to at least (2,048 deg/s at the finest spacing)
 
 
 def _safe_log(p: Array) -> Array:
@@ -212,9 +213,10 @@ def velocity_prior(v_rec: np.ndarray, sigma_v: np.ndarray, mask: np.ndarray) -> 
         w, w_rest = np.ones(means.size), 1.0
     w = np.maximum(w, _WEIGHT_FLOOR * max(float(w.sum()), 1e-300))
     total = w.sum() + w_rest
-    # the grid padded (weight 0) to a power of two: experiments of one design, whose recorded
-    # ranges differ a little, then share one shape and one compiled fit
-    log_w = np.full(1 << int(np.ceil(np.log2(max(w.size, 64)))), _NEG)
+    # the grid padded (weight 0) to one size, a power of two beyond it: experiments whose
+    # recorded ranges differ (another muscle, another seed) share one shape and one compiled
+    # fit; a sample's window reads `_WINDOW` of them whatever the size
+    log_w = np.full(1 << int(np.ceil(np.log2(max(w.size, _MIN_GRID)))), _NEG)
     log_w[: w.size] = np.log(w / total)
     return VelocityPrior(
         jnp.asarray(np.maximum(sigma_v, 0.0)),
