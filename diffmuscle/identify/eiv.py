@@ -20,6 +20,7 @@ from .parameterisation import leaf, set_natural
 from .threshold import params_at
 
 DECREMENT_TOL = 1e-3  # nats the exact quadratic model may still promise at convergence: within ~0.05 SE of the maximum
+_GTOL = 1e-9  # relative gradient max-norm that also stops the likelihood's Newton loops (the decrement usually stops them first)
 EXACT_ITERS = 6  # exact-Hessian steps at most where the exact check rejects a maximum
 N_NUISANCE = 3  # log sigma_M, log rho, logit q after thr in the likelihood's vector
 LOG_RHO_PRIOR = (0.0, 4.0)  # the atom at thr relative to the continuum: weak, N(0, 4^2) on log rho
@@ -99,7 +100,7 @@ def _maximise(model, xf0, template, fixed, data, prior, max_iter, indefinite=Fal
             data,
             prior,
             max_iter=max_iter,
-            gtol=1e-9,
+            gtol=_GTOL,
             decrement_tol=DECREMENT_TOL,
             indefinite=indefinite,
         )
@@ -176,7 +177,7 @@ def _profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior, m
                 thr,
                 *args,
                 max_iter=jnp.where(done, 0, max_iter),
-                gtol=1e-9,
+                gtol=_GTOL,
                 decrement_tol=decrement_tol,
                 indefinite=False,
             )

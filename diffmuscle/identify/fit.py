@@ -723,8 +723,10 @@ class _Estimate:
     values ``[thr, log sigma_M, log rho, logit q]``, its maximum as the flat
     vector `xf` with its negative log-likelihood `nll`, whether that
     maximum lies on a wall (`on_wall`: thr at an imposed trial's exact
-    velocity), and the exact Hessian in natural units there with its Newton
-    decrement (`hessian`, `decrement`)."""
+    velocity), the parameters there (`params`) with their natural vector
+    and the nuisance values after it (`theta`, the Hessian's coordinates),
+    and the exact Hessian in natural units there with its Newton decrement
+    (`hessian`, `decrement`)."""
 
     x: np.ndarray
     thr: float
@@ -737,6 +739,8 @@ class _Estimate:
     xf: np.ndarray | None = None
     nll: float = math.nan
     on_wall: bool = False
+    params: MuscleParams | None = None
+    theta: np.ndarray | None = None
     hessian: np.ndarray | None = None
     decrement: float = math.nan
 
@@ -822,13 +826,15 @@ def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior) -> Non
         est[e].nuisance = [float(thr_e), float(log_sM), float(log_rho), float(logit_q)]
         est[e].xf, est[e].nll = r.x[j], float(r.f[j])
         est[e].on_wall = bool(r.converged[j]) and not bool(was_converged[j])
-    params = [_params_at(jnp.asarray(est[e].x), batch.templates[e], batch.fixeds[e], jnp.asarray(est[e].thr)) for e in sel]
-    layout = natural_layout(params[0], free_set)
-    theta = np.stack(
-        [np.concatenate([np.asarray(_natural_vector(p, layout)), est[e].nuisance]) for p, e in zip(params, sel, strict=True)]
-    )
+    layout = None
+    for e in sel:
+        est[e].params = _params_at(jnp.asarray(est[e].x), batch.templates[e], batch.fixeds[e], jnp.asarray(est[e].thr))
+        if layout is None:  # one layout: the experiments of a batch share their free parameters' shapes
+            layout = natural_layout(est[e].params, free_set)
+        est[e].theta = np.concatenate([np.asarray(_natural_vector(est[e].params, layout)), est[e].nuisance])
     _, _, data = batch.rows(sel)
-    g, H = (np.asarray(z) for z in eiv_gradient_hessian(jnp.asarray(theta), _stack(params), tuple(layout), data, prior))
+    theta, params = np.stack([est[e].theta for e in sel]), _stack([est[e].params for e in sel])
+    g, H = (np.asarray(z) for z in eiv_gradient_hessian(jnp.asarray(theta), params, tuple(layout), data, prior))
     for j, e in enumerate(sel):
         est[e].hessian = H[j]
         est[e].decrement = exact_decrement(g[j], H[j], held=(-N_NUISANCE - 1,) if est[e].on_wall else ())
@@ -842,7 +848,7 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
     maxima (`_take_eiv`): ``{e: [se, corr, labels, covariance, interval]}``."""
     layout = natural_layout(params[sel[0]], free_set)
     labels = natural_labels(layout) + ["thr_deg_per_s"]
-    theta = np.stack([np.concatenate([np.asarray(_natural_vector(params[e], layout)), est[e].nuisance]) for e in sel])
+    theta = np.stack([est[e].theta for e in sel])
     p_sel = _stack([params[e] for e in sel])
     template, fixed, data = batch.rows(sel)
     H = np.stack([est[e].hessian for e in sel])
@@ -928,7 +934,12 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
     prior = _eiv_priors(batch, sel) if sel else None
     if sel:
         _eiv_stage(batch, est, sel, prior, free_set, progress)
-    params = [_params_at(jnp.asarray(est[e].x), batch.templates[e], batch.fixeds[e], jnp.asarray(est[e].thr)) for e in range(E)]
+    params = [
+        est[e].params
+        if est[e].params is not None
+        else _params_at(jnp.asarray(est[e].x), batch.templates[e], batch.fixeds[e], jnp.asarray(est[e].thr))
+        for e in range(E)
+    ]
     f_final: list[float] = [math.nan] * E
     for e in sel:
         f_final[e] = _finite_loss(float(loss_exact(params[e], batch.datas[e])))
