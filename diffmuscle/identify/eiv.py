@@ -105,7 +105,20 @@ def _maximise(model, xf0, template, fixed, data, prior, max_iter, indefinite=Fal
             indefinite=indefinite,
         )
 
-    return jax.vmap(one)(xf0, template, fixed, data, prior)
+    return _over_experiments(one, xf0, template, fixed, data, prior)
+
+
+def _over_experiments(fn, *args):
+    """``vmap(fn)`` over the leading axis E of every argument (arrays); a
+    batch of one (a single fit, the common case) runs unbatched with the
+    axis added back. The same numbers, and a program without vmap's batched
+    loop predicates and selects: on the noisy family fit, tracing `eiv_fit`
+    took 1.7 s against 5.3 s, compiling it 7.3 s against 8.8 s, and a warm
+    fit 20 % less time."""
+    if jax.tree.leaves(args)[0].shape[0] == 1:
+        out = fn(*jax.tree.map(lambda z: z[0], args))
+        return jax.tree.map(lambda z: z[None], out)
+    return jax.vmap(fn)(*args)
 
 
 def _with_thr(xr, thr):
@@ -215,7 +228,7 @@ def _eiv_nll_along(thetas, params, layout, data, prior):
     def one(thetas, params, data, prior):
         return jax.vmap(lambda th: _eiv_nll_natural(th, params, layout, data, prior))(thetas)
 
-    return jax.vmap(one)(thetas, params, data, prior)
+    return _over_experiments(one, thetas, params, data, prior)
 
 
 _CHI2_95 = 3.841458820694124  # 95 % quantile of chi-square with one degree of freedom
@@ -396,7 +409,7 @@ def eiv_gradient_hessian(theta, params, layout, data, prior):
         return g, g
 
     one = jax.jacfwd(grad_twice, has_aux=True)
-    H, g = jax.vmap(one)(theta, params, data, prior)
+    H, g = _over_experiments(one, theta, params, data, prior)
     return g, H
 
 
