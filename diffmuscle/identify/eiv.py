@@ -320,8 +320,11 @@ def settle_on_walls(r: newton.NewtonResult, walls, template, fixed, data, prior)
     ]
     if not any(on_wall):
         return r
+    # the interval's shape (R = len(_PROFILE_FRACTIONS)), so the interval's compiled program
+    # serves: one point, thr where it is; the other points are NaN, not evaluated, and an
+    # infinite nll_hat never stops a side at the level
     steps = np.full((thr.size, 2, len(_PROFILE_FRACTIONS)), np.nan)
-    steps[:, 0, 0] = thr  # one point, thr where it is: the other side and points are NaN, not evaluated
+    steps[:, 0, 0] = thr
     xf, f, ok = eiv_profile_outward(
         r.x, np.full(thr.shape, np.inf), steps, template, fixed, data, prior, SETTLE_ITERS, DECREMENT_TOL
     )
@@ -385,9 +388,7 @@ def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior,
         up, down = max(hi - t, m, 1e-3), max(t - lo, m, 1e-3)
         steps.append([np.maximum(t - down * fr, 0.0), t + up * fr])
     steps = np.asarray(steps)
-    _, nll, _ = eiv_profile_outward(
-        xf_hat, jnp.asarray(nll_hat), jnp.asarray(steps), template, fixed, data, prior, PROFILE_ITERS, PROFILE_DECREMENT_TOL
-    )
+    _, nll, _ = eiv_profile_outward(xf_hat, nll_hat, steps, template, fixed, data, prior, PROFILE_ITERS, PROFILE_DECREMENT_TOL)
     nll = np.asarray(nll)
     out = []
     for e in range(len(ridge)):
