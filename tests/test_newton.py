@@ -25,6 +25,33 @@ def test_linear_least_squares_is_lstsq():
     assert bool(out.converged)
 
 
+def test_held_coordinates_stay_and_the_rest_is_the_reduced_least_squares():
+    rng = np.random.default_rng(1)
+    A = jnp.asarray(rng.normal(size=(40, 5)) * np.array([1, 3, 0.5, 10, 1]))
+    b = jnp.asarray(rng.normal(size=40))
+
+    def res(x):
+        return A @ x - b
+
+    model = newton.least_squares_model(res)
+    x0 = jnp.asarray([0.3, -0.2, 0.7, 1e-2, 0.1])
+
+    def solve(x0, held):  # the mask is a value: one program for every mask
+        return newton.damped_newton(model, lambda x: 0.5 * jnp.sum(res(x) ** 2), x0, max_iter=50, held=held)
+
+    run = jax.jit(solve)
+    for held in ([False, False, True, False, False], [True, False, False, False, True], [False] * 5):
+        h = np.asarray(held)
+        out = run(x0, jnp.asarray(h))
+        # with x[h] fixed, the rest solves the least squares of b - A[:, h] x0[h] on A[:, ~h]
+        An, Ah = np.asarray(A)[:, ~h], np.asarray(A)[:, h]
+        want = np.linalg.lstsq(An, np.asarray(b) - Ah @ np.asarray(x0)[h], rcond=None)[0]
+        np.testing.assert_allclose(np.asarray(out.x)[~h], want, rtol=1e-7)
+        assert np.array_equal(np.asarray(out.x)[h], np.asarray(x0)[h])  # exactly where they were
+        assert bool(out.converged)
+    assert run._cache_size() == 1
+
+
 def test_rosenbrock_from_many_starts_vmapped():
     def f(x):
         return (1 - x[0]) ** 2 + 100 * (x[1] - x[0] ** 2) ** 2

@@ -73,10 +73,16 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
     assert np.all(np.isinf(np.asarray(nll)[0, 0])) and np.all(np.isinf(np.asarray(nll)[0, 1, 1:]))
     xf, nll = xf[:, 1], nll[:, 1]
 
-    def nll_of(xr):  # the batch of one experiment, as the fit holds it
-        return jax.vmap(eiv._fixed_thr_nll)(xr[None], jnp.asarray([at]), template, fixed, data, prior)[0]
+    k = xf_hat.shape[1] - eiv.N_NUISANCE - 1  # thr's index in the flat vector
 
-    xr = eiv._without_thr(xf[0, 0])
+    def without_thr(xf):
+        return jnp.concatenate([xf[:k], xf[k + 1 :]])
+
+    def nll_of(xr):  # thr held at `at`; the batch of one experiment, as the fit holds it
+        xf = jnp.concatenate([xr[:k], jnp.asarray([at], xr.dtype), xr[k:]])
+        return jax.vmap(eiv._eiv_nll)(xf[None], template, fixed, data, prior)[0]
+
+    xr = without_thr(xf[0, 0])
     assert float(xf[0, 0, -eiv.N_NUISANCE - 1]) == at  # thr held
     assert float(nll_of(xr)) == pytest.approx(float(nll[0, 0]), rel=1e-12)
     # a maximum over the other parameters by the exact second-order conditions (jax.hessian,
@@ -93,7 +99,7 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
     assert abs(w[0]) < 1e-10 and np.all(w[1:] > 0)
     assert 0.5 * (g / d) @ np.linalg.pinv(H / np.outer(d, d), rcond=1e-10, hermitian=True) @ (g / d) <= 5e-3
     # and the profile lies below the start it began from: the maximum's other parameters, thr moved
-    start = eiv._without_thr(jnp.asarray(xf_hat[0]))
+    start = without_thr(jnp.asarray(xf_hat[0]))
     assert float(nll[0, 0]) <= float(nll_of(start)) + 1e-9
     # and the standard error reported for thr is at least the interval's width / 3.92
     assert res.standard_errors["thr_deg_per_s"] >= (hi - lo) / 3.92 - 1e-12

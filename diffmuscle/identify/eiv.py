@@ -62,19 +62,25 @@ def _curvature(contributions_fn):
     return newton.outer_product_model(contributions_fn, lambda x, *_: _eiv_penalty(x), exact=_ATOM)
 
 
-@eqx.filter_jit
-def eiv_fit(xf0, template, fixed, data, prior, max_iter: int):
+def eiv_fit(xf0, template, fixed, data, prior, max_iter: int) -> newton.NewtonResult:
     """Maximum likelihood from ``xf0[e]`` (flat ``[x, thr, log sigma_M, log
     rho, logit q]``) for every experiment e (the leading axis of every
-    argument), as one vmapped program: damped Newton with the outer-product
-    curvature and the exact diagonal for the atom (`_curvature`), until its
-    decrement is below `DECREMENT_TOL`, at most `max_iter` steps. The fit
-    then checks the maximum with the exact Hessian (`eiv_gradient_hessian`,
-    `exact_decrement`), which the standard errors need anyway, and polishes
-    it by exact steps (`eiv_polish`) only where that check fails.
+    argument): damped Newton with the outer-product curvature and the exact
+    diagonal for the atom (`_curvature`), until its decrement is below
+    `DECREMENT_TOL`, at most `max_iter` steps. It runs in the program of
+    thr's profile (`eiv_profile_outward`), as that program's single point
+    with thr free: one compilation serves the maximum, the wall's maximum
+    and the interval (5-7 s of compilation and 2 s of tracing less on a
+    first fit than a program of its own). The fit then checks the maximum
+    with the exact Hessian (`eiv_gradient_hessian`, `exact_decrement`),
+    which the standard errors need anyway, and polishes it by exact steps
+    (`eiv_polish`) only where that check fails.
 
     **Returns:** a `newton.NewtonResult` with a leading axis E."""
-    return _maximise(_curvature(_eiv_contributions), xf0, template, fixed, data, prior, max_iter)
+    xf0 = jnp.asarray(xf0)
+    steps, nll_hat = _one_point(xf0[:, _I_THR]), np.full(xf0.shape[0], np.inf)
+    r = _newton_path(xf0, nll_hat, steps, False, template, fixed, data, prior, max_iter, DECREMENT_TOL)
+    return jax.tree.map(lambda z: z[:, 0, 0], r)
 
 
 @eqx.filter_jit
@@ -121,23 +127,17 @@ def _over_experiments(fn, *args):
     return jax.vmap(fn)(*args)
 
 
-def _with_thr(xr, thr):
-    """The flat vector ``[x, thr, nuisance]`` from ``xr = [x, nuisance]`` and a fixed `thr`."""
-    k = xr.shape[0] - N_NUISANCE
-    return jnp.concatenate([xr[:k], jnp.reshape(thr, (1,)).astype(xr.dtype), xr[k:]])
+_I_THR = -N_NUISANCE - 1  # thr's index in the flat vector ``[x, thr, nuisance]``
 
 
-def _without_thr(xf):
-    k = xf.shape[0] - N_NUISANCE - 1
-    return jnp.concatenate([xf[:k], xf[k + 1 :]])
-
-
-def _fixed_thr_contributions(xr, thr, template, fixed, data, prior):
-    return _eiv_contributions(_with_thr(xr, thr), template, fixed, data, prior)
-
-
-def _fixed_thr_nll(xr, thr, template, fixed, data, prior):
-    return -jnp.sum(_fixed_thr_contributions(xr, thr, template, fixed, data, prior)) + _eiv_penalty(xr)
+def _one_point(thr):
+    """Steps `(E, 2, R)` of a single point per experiment, at `thr` `(E,)`:
+    the program of the interval's shape (R = len(`_PROFILE_FRACTIONS`)),
+    its other points NaN (not evaluated)."""
+    thr = np.asarray(thr, dtype=float)
+    steps = np.full((thr.size, 2, len(_PROFILE_FRACTIONS)), np.nan)
+    steps[:, 0, 0] = thr
+    return steps
 
 
 def eiv_profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior, max_iter: int, decrement_tol: float):
@@ -158,56 +158,67 @@ def eiv_profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior
     are ``inf``, unevaluated. The sides run one after another (`lax.map`),
     so a stopped side costs nothing. `max_iter` and `decrement_tol` are
     values, not compile-time constants: one program serves the interval's
-    profile and the wall's maximum (`settle_on_walls`).
+    profile, the wall's maximum (`settle_on_walls`) and, with thr free, the
+    maximum itself (`eiv_fit`).
 
     **Returns:** ``(xf, nll, converged)``: the maximising flat vectors
     `(E, 2, R, P)` (thr included) and the values and flags, `(E, 2, R)`.
     """
+    r = _newton_path(xf_hat, nll_hat, thr_steps, True, template, fixed, data, prior, max_iter, decrement_tol)
+    return r.x, r.f, r.converged
+
+
+def _newton_path(xf_start, nll_hat, thr_steps, hold_thr, template, fixed, data, prior, max_iter, decrement_tol):
     # values of one dtype, never weakly typed: every call shares one compiled program
-    nll_hat, thr_steps = (jnp.asarray(z, dtype=xf_hat.dtype) for z in (nll_hat, thr_steps))
-    limits = jnp.asarray(max_iter, jnp.int32), jnp.asarray(decrement_tol, xf_hat.dtype)
-    return _profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior, *limits)
+    xf_start = jnp.asarray(xf_start)
+    dtype = xf_start.dtype
+    nll_hat, thr_steps = (jnp.asarray(z, dtype=dtype) for z in (nll_hat, thr_steps))
+    values = jnp.asarray(hold_thr, bool), jnp.asarray(max_iter, jnp.int32), jnp.asarray(decrement_tol, dtype)
+    return _newton_path_jit(xf_start, nll_hat, thr_steps, template, fixed, data, prior, *values)
 
 
 @eqx.filter_jit
-def _profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior, max_iter, decrement_tol):
-    fixed_model = _curvature(_fixed_thr_contributions)
+def _newton_path_jit(xf_start, nll_hat, thr_steps, template, fixed, data, prior, hold_thr, max_iter, decrement_tol):
+    """`eiv_profile_outward`'s continuation, with thr held (`hold_thr`) or
+    free: a `newton.NewtonResult` per point, leading axes `(E, 2, R)`."""
+    model = _curvature(_eiv_contributions)
     E, S, R = thr_steps.shape
+    P = xf_start.shape[1]
+    i = P + _I_THR
+    held = hold_thr & (jnp.arange(P) == i)
 
     def side(lane):
         e, steps = lane // S, thr_steps.reshape(E * S, R)[lane]
         args = jax.tree.map(lambda z: z[e], (template, fixed, data, prior))
-        i = xf_hat.shape[1] - N_NUISANCE - 1
 
         def point(carry, thr):
-            xr, thr_prev, slope, done = carry
+            x, thr_prev, slope, done = carry
             done = done | jnp.isnan(thr)
             thr = jnp.where(done, thr_prev, thr)
             r = newton.damped_newton(
-                fixed_model,
-                _fixed_thr_nll,
-                xr + (thr - thr_prev) * slope,
-                thr,
+                model,
+                _eiv_nll,
+                (x + (thr - thr_prev) * slope).at[i].set(thr),
                 *args,
                 max_iter=jnp.where(done, 0, max_iter),
                 gtol=_GTOL,
                 decrement_tol=decrement_tol,
                 indefinite=False,
+                held=held,
             )
             ok = jnp.isfinite(r.f)
             # the secant through the last two maxima predicts the next one
             moved = ok & (thr != thr_prev)
-            slope = jnp.where(moved, (r.x - xr) / jnp.where(moved, thr - thr_prev, 1.0), slope)
+            slope = jnp.where(moved, (r.x - x) / jnp.where(moved, thr - thr_prev, 1.0), slope)
             stop = done | ~ok | (2.0 * (r.f - nll_hat[e]) > _CHI2_95)
-            carry = (jnp.where(ok, r.x, xr), jnp.where(ok, thr, thr_prev), slope, stop)
-            return carry, (_with_thr(r.x, thr), r.f, r.converged & ~done)
+            carry = (jnp.where(ok, r.x, x), jnp.where(ok, thr, thr_prev), slope, stop)
+            return carry, newton.NewtonResult(r.x, r.f, r.gnorm, r.n_iter, r.converged & ~done)
 
-        xr_hat = _without_thr(xf_hat[e])
-        start = (xr_hat, xf_hat[e, i], jnp.zeros_like(xr_hat), jnp.asarray(False))
+        start = (xf_start[e], xf_start[e, i], jnp.zeros_like(xf_start[e]), jnp.asarray(False))
         return jax.lax.scan(point, start, steps)[1]
 
-    xf, nll, ok = jax.lax.map(side, jnp.arange(E * S))
-    return xf.reshape(E, S, R, -1), nll.reshape(E, S, R), ok.reshape(E, S, R)
+    r = jax.lax.map(side, jnp.arange(E * S))
+    return jax.tree.map(lambda z: z.reshape(E, S, R, *z.shape[2:]), r)
 
 
 def _eiv_nll_natural(theta, params, layout, data, prior):
@@ -320,13 +331,10 @@ def settle_on_walls(r: newton.NewtonResult, walls, template, fixed, data, prior)
     ]
     if not any(on_wall):
         return r
-    # the interval's shape (R = len(_PROFILE_FRACTIONS)), so the interval's compiled program
-    # serves: one point, thr where it is; the other points are NaN, not evaluated, and an
-    # infinite nll_hat never stops a side at the level
-    steps = np.full((thr.size, 2, len(_PROFILE_FRACTIONS)), np.nan)
-    steps[:, 0, 0] = thr
+    # one point, thr where it is, in the interval's program; an infinite nll_hat never stops
+    # a side at the level
     xf, f, ok = eiv_profile_outward(
-        r.x, np.full(thr.shape, np.inf), steps, template, fixed, data, prior, SETTLE_ITERS, DECREMENT_TOL
+        r.x, np.full(thr.shape, np.inf), _one_point(thr), template, fixed, data, prior, SETTLE_ITERS, DECREMENT_TOL
     )
     use = jnp.asarray(on_wall) & ok[:, 0, 0]
     return newton.NewtonResult(

@@ -131,6 +131,7 @@ def damped_newton(
     max_tries: int = 30,
     decrement_tol: float | None = None,
     indefinite: bool = False,
+    held: Array | None = None,
 ) -> NewtonResult:
     """Minimise `value_fn` from `x0` with damped Newton steps on `model`.
 
@@ -158,6 +159,13 @@ def damped_newton(
       downhill, so saddle points repel instead of attracting), and the loop
       converges only where the Hessian is positive definite: a small
       gradient at a saddle is not a minimum.
+    - `held`: optionally a boolean mask `(P,)` (a traced value is allowed) of
+      coordinates that stay at their values in `x0`: their gradient entries
+      are zeroed and their rows and columns of the curvature replaced by
+      the identity's, so every step, the convergence tests and the
+      decrement are those of the free coordinates alone. One program then
+      serves a free and a held coordinate (the profile of thr and the
+      maximum it starts from).
 
     **Returns:** a [`NewtonResult`][]. Traceable: jit or vmap it from outside.
     """
@@ -175,6 +183,9 @@ def damped_newton(
     def body(c):
         x, _, _, lam, it, _ = c
         f, g, H = model(x, *args)
+        if held is not None:
+            g = jnp.where(held, 0.0, g)
+            H = jnp.where(held[:, None] | held[None, :], 0.0, H) + jnp.diag(held.astype(dtype))
         d = _marquardt(H)
         L = jnp.linalg.cholesky(H + 1e-12 * jnp.diag(d))
         pd = jnp.all(jnp.isfinite(L))
