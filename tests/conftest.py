@@ -25,9 +25,10 @@ from diffmuscle.protocols import identification_experiment  # noqa: E402
 _CACHE_MIN_COMPILE_S = 0.3  # programs compiling at least this long are shared through the session cache
 
 
-# modules whose tests fit noisy experiments of one shape: on one worker, the second module's
-# fits reuse the first's traced and compiled programs (some 45 s of compilation each)
-_SHARED_GROUPS = {"test_identify_family": "noisy_fits", "test_thr_profile": "noisy_fits"}
+# modules whose tests fit noisy experiments of one shape (Methods B's 34 trials): on one worker,
+# a later module's fits reuse the first's traced and compiled programs (some 30-60 s of
+# compilation each; on two workers at once, neither finds the other's in the session cache)
+_SHARED_GROUPS = {"test_identify_family": "noisy_fits", "test_thr_profile": "noisy_fits", "test_readme": "noisy_fits"}
 
 
 def pytest_collection_modifyitems(session, config, items):
