@@ -25,8 +25,9 @@ def _leaf_paths(tree):
     return [(jax.tree_util.keystr(path), leaf) for path, leaf in leaves]
 
 
-def _check_grad_fd(loss, params, rel_step=1e-6, rtol=2e-5):
-    grads = jax.grad(loss)(params)
+def _check_grad_fd(loss, params, rel_step=1e-6, rtol=2e-5, grads=None):
+    # one compiled gradient (eager, every primitive of the loss compiles on its own)
+    grads = jax.jit(jax.grad(loss))(params) if grads is None else grads
     flat, unravel = jax.flatten_util.ravel_pytree(params)
     gflat, _ = jax.flatten_util.ravel_pytree(grads)
     names = []
@@ -105,10 +106,11 @@ def test_grad_of_load_trial_loss_matches_finite_differences_and_the_stored_traje
         out = simulate_load(*both, u, plant)
         return jnp.sum((out.angle_deg - angle) ** 2 + (out.torque_Nm - torque) ** 2)
 
-    np.testing.assert_allclose(loss((p, load)), loss_from_trajectory((p, load)), rtol=1e-13)
-    g, g_traj = (jax.flatten_util.ravel_pytree(jax.grad(f)((p, load)))[0] for f in (loss, loss_from_trajectory))
+    np.testing.assert_allclose(jax.jit(loss)((p, load)), jax.jit(loss_from_trajectory)((p, load)), rtol=1e-13)
+    grads = jax.jit(jax.grad(loss))((p, load))
+    g, g_traj = (jax.flatten_util.ravel_pytree(z)[0] for z in (grads, jax.jit(jax.grad(loss_from_trajectory))((p, load))))
     np.testing.assert_allclose(g, g_traj, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(g_traj))))
-    assert _check_grad_fd(loss, (p, load)) >= 10  # muscle and load parameters; u is given
+    assert _check_grad_fd(loss, (p, load), grads=grads) >= 10  # muscle and load parameters; u is given
 
 
 def _stored_per_sample(jaxpr, n_samples):
