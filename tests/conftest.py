@@ -22,7 +22,7 @@ from helpers import make_params  # noqa: E402
 
 from diffmuscle.protocols import identification_experiment  # noqa: E402
 
-_CACHE_MIN_COMPILE_S = 0.3  # programs compiling at least this long are shared through the session cache
+_CACHE_MIN_COMPILE_S = 0.0  # every program is shared through the session cache: the workers, kernels and subprocesses compile many of the same small ones
 
 
 # modules whose tests fit noisy experiments of one shape (Methods B's 34 trials): on one worker,
