@@ -22,7 +22,9 @@ from helpers import make_params  # noqa: E402
 
 from diffmuscle.protocols import identification_experiment  # noqa: E402
 
-_CACHE_MIN_COMPILE_S = 0.0  # every program is shared through the session cache: the workers, kernels and subprocesses compile many of the same small ones
+# every program is shared through the session cache (as in the command's own): the workers,
+# the notebooks' kernels and subprocesses compile many of the same small ones
+_CACHE_MIN_COMPILE_S = 0.0
 
 
 # modules whose tests fit noisy experiments of one shape (Methods B's 34 trials): on one worker,
