@@ -3,12 +3,20 @@ shape mistake fails loudly instead of broadcasting. The `diffmuscle` command's
 compilation cache goes to one temporary folder per test run, never the
 user's cache folder (`_session_compilation_cache`); with pytest-xdist
 (``-n 2``) the workers share it, and each test module (each notebook) runs
-on one worker, so its module-scoped fixtures are built once."""
+on one worker, so its module-scoped fixtures are built once. XLA's CPU
+backend compiles with its older fusion emitters here
+(`diffmuscle._xla_flags`): the suite is mostly compilation."""
 
 import os
 
 import jax
 
+from diffmuscle._xla_flags import prefer_fast_compilation
+
+# before any computation: the suite compiles far more than it runs (about half its time is
+# XLA compilation), and the older CPU emitters compile it in some 60 % of the time; the
+# notebooks' kernels and the commands the tests start inherit the setting
+prefer_fast_compilation()
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
