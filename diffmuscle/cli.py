@@ -35,6 +35,8 @@ import traceback
 import warnings
 from pathlib import Path
 
+from ._xla_flags import prefer_fast_compilation
+
 # Subcommand modules, in the order `diffmuscle --help` lists them.
 COMMANDS = ["reproduce", "simulate", "synth", "design", "import", "fit", "control", "study", "bench"]
 # A command whose module is not named after it (`import` is a Python keyword).
@@ -51,6 +53,10 @@ NO_CACHE_ENV = "DIFFMUSCLE_NO_CACHE"  # set (not 0): as --no-cache, for good
 # default (1 s) would keep almost nothing: a command compiles dozens of small
 # programs of 10-200 ms each, and together they are its start-up time.
 CACHE_MIN_COMPILE_TIME_S = 0.0
+# Commands that compile far more than they run: XLA's older CPU fusion emitters
+# compile their programs in about 60 % of the time (`_xla_flags`); the others
+# (simulations, studies, benchmarks) keep XLA's default, which runs faster.
+COMPILE_BOUND_COMMANDS = ("fit", "reproduce")
 
 
 def package_version() -> str:
@@ -214,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in COMPILE_BOUND_COMMANDS:
+        prefer_fast_compilation()
 
     import jax
 

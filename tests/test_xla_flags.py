@@ -47,3 +47,17 @@ def test_a_fresh_process_runs_with_the_flag_and_computes():
     assert out[0] == str(_xla_flags._jaxlib_release() in _xla_flags._MEASURED_ON)
     assert (FAST_COMPILE_FLAG in out) == (out[0] == "True")
     assert float(out[-1]) == 14.0
+
+
+def test_only_the_compile_bound_commands_ask_for_the_flag(monkeypatch, tmp_path, capsys):
+    from diffmuscle import cli
+
+    asked = []
+    monkeypatch.setattr(cli, "prefer_fast_compilation", lambda: asked.append(True) or True)
+    missing = tmp_path / "no-such-experiment"
+    assert cli.main(["fit", str(missing), "--out", str(tmp_path / "fit")]) == 2
+    assert asked == [True]
+    p = tmp_path / "no-such-params.json"
+    assert cli.main(["simulate", "--params", str(p), "--experiment", str(missing), "--out", str(tmp_path / "sim")]) == 2
+    assert asked == [True]  # a simulation keeps XLA's default emitters, which run faster
+    assert "no-such" in capsys.readouterr().err
