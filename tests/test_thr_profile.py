@@ -1,6 +1,6 @@
 """The thr interval from the exact profile likelihood: the interval rule
 against closed forms, and the profile's inner maximisation checked by the
-exact second-order conditions (jax.hessian of the same negative
+exact second-order conditions (the exact Hessian of the same negative
 log-likelihood, not the outer-product curvature its Newton steps use)."""
 
 from __future__ import annotations
@@ -53,6 +53,13 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
         return r
 
     monkeypatch.setattr(F, "eiv_fit", spy)
+    exact = F.eiv_gradient_hessian
+
+    def spy_exact(theta, params, layout, data, prior):
+        captured.update(hessian_args=(np.asarray(theta), params, layout))
+        return exact(theta, params, layout, data, prior)
+
+    monkeypatch.setattr(F, "eiv_gradient_hessian", spy_exact)
     exp = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=2)
     res = F.fit(exp, velocity="dynamic", quiet=True)
     template, fixed, data, prior = captured["args"]
@@ -78,6 +85,7 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
     def without_thr(xf):
         return jnp.concatenate([xf[:k], xf[k + 1 :]])
 
+    @jax.jit
     def nll_of(xr):  # thr held at `at`; the batch of one experiment, as the fit holds it
         xf = jnp.concatenate([xr[:k], jnp.asarray([at], xr.dtype), xr[k:]])
         return jax.vmap(eiv._eiv_nll)(xf[None], template, fixed, data, prior)[0]
@@ -85,19 +93,21 @@ def test_profile_point_is_the_maximum_over_the_other_parameters(monkeypatch):
     xr = without_thr(xf[0, 0])
     assert float(xf[0, 0, -eiv.N_NUISANCE - 1]) == at  # thr held
     assert float(nll_of(xr)) == pytest.approx(float(nll[0, 0]), rel=1e-12)
-    # a maximum over the other parameters by the exact second-order conditions (jax.hessian,
-    # not the outer-product curvature the profile's Newton steps use): positive-definite
-    # curvature, and a Newton decrement of at most a few thousandths of a nat
-    g = np.asarray(jax.jit(jax.grad(nll_of))(xr))
-    H = np.asarray(jax.jit(jax.hessian(nll_of))(xr))
-    live = np.diag(H) > 0  # the recruitment's raw vector has one coordinate the curve does not depend on
-    assert np.all(g[~live] == 0)
-    g, H = g[live], H[np.ix_(live, live)]
+    # a maximum over the other parameters by the exact second-order conditions (the exact
+    # Hessian, forward over reverse, in natural units: the program the fit's standard errors
+    # compiled, not the outer-product curvature the profile's Newton steps use): positive-
+    # definite curvature, and a Newton decrement of at most a few thousandths of a nat
+    theta_hat, params_hat, layout = captured["hessian_args"]
+    p_at = F._params_at(jnp.asarray(xf[0, 0, :k]), *jax.tree.map(lambda z: z[0], (template, fixed)), jnp.asarray(at))
+    theta = np.concatenate([np.asarray(F._natural_vector(p_at, list(layout))), np.asarray(xf[0, 0, k:])])
+    assert theta.shape == theta_hat.shape[1:]
+    g, H = eiv.eiv_gradient_hessian(jnp.asarray(theta[None]), jax.tree.map(lambda z: z[None], p_at), layout, data, prior)
+    keep = np.arange(theta.size) != theta.size - eiv.N_NUISANCE - 1  # thr held
+    g, H = np.asarray(g)[0, keep], np.asarray(H)[0][np.ix_(keep, keep)]
     d = np.sqrt(np.diag(H))
-    # and its softmax is unchanged by a common shift: one null direction, the rest positive
     w = np.linalg.eigvalsh(H / np.outer(d, d))
-    assert abs(w[0]) < 1e-10 and np.all(w[1:] > 0)
-    assert 0.5 * (g / d) @ np.linalg.pinv(H / np.outer(d, d), rcond=1e-10, hermitian=True) @ (g / d) <= 5e-3
+    assert np.all(w > 0)
+    assert 0.5 * (g / d) @ np.linalg.solve(H / np.outer(d, d), g / d) <= 5e-3
     # and the profile lies below the start it began from: the maximum's other parameters, thr moved
     start = without_thr(jnp.asarray(xf_hat[0]))
     assert float(nll[0, 0]) <= float(nll_of(start)) + 1e-9
