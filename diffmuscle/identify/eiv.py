@@ -83,35 +83,62 @@ def eiv_fit(xf0, template, fixed, data, prior, max_iter: int) -> newton.NewtonRe
     return jax.tree.map(lambda z: z[:, 0, 0], r)
 
 
-@eqx.filter_jit
-def eiv_polish(xf0, template, fixed, data, prior):
-    """Exact-Hessian damped Newton steps (forward over reverse, about five
-    times an `eiv_fit` step; saddle-free where indefinite) from ``xf0[e]``,
-    at most `EXACT_ITERS`: for the fits whose maximum the exact check
-    rejected. Same arguments and result as [`eiv_fit`][]."""
-    return _maximise(newton.hessian_model(_eiv_nll), xf0, template, fixed, data, prior, EXACT_ITERS, indefinite=True)
+_THR_PROFILE_POINTS = 41  # points of thr's ridge line, and dampings of a polish step: one program evaluates both
+_POLISH_DAMPING = np.geomspace(1e-9, 1e3, _THR_PROFILE_POINTS)  # the ladder each exact step tries at once
 
 
-def _maximise(model, xf0, template, fixed, data, prior, max_iter, indefinite=False):
-    """Damped Newton on `model` from every ``xf0[e]``, vmapped over
-    experiments (saddle-free if the curvature may be `indefinite`)."""
+def eiv_polish(theta, params, layout, data, prior, nll) -> tuple[np.ndarray, ...]:
+    """Exact-Hessian damped Newton steps (saddle-free where the Hessian is
+    indefinite) from ``theta[e]`` (natural units, ``nll[e]`` its negative
+    log-likelihood), at most `EXACT_ITERS`: for the fits whose maximum the
+    exact check rejected. Each step takes the exact gradient and Hessian
+    (`eiv_gradient_hessian`) and the likelihood at the damped steps of a
+    whole ladder of dampings at once (`_eiv_nll_along`, as many rows as
+    thr's ridge line), and keeps the best of them if it lowers the value.
+    Both programs are the ones the fit compiles anyway for its standard
+    errors and thr's interval, so a polish compiles nothing (a program of
+    its own took 11.7 s to compile the first time a fit needed one).
 
-    def one(xf0, template, fixed, data, prior):
-        return newton.damped_newton(
-            model,
-            _eiv_nll,
-            xf0,
-            template,
-            fixed,
-            data,
-            prior,
-            max_iter=max_iter,
-            gtol=_GTOL,
-            decrement_tol=DECREMENT_TOL,
-            indefinite=indefinite,
-        )
-
-    return _over_experiments(one, xf0, template, fixed, data, prior)
+    **Returns:** ``(theta, nll, gnorm, n_iter, converged)``, leading axis
+    E: gnorm the exact gradient's max-norm (natural units) and converged
+    whether the exact Hessian is positive definite and the decrement at most
+    `DECREMENT_TOL`, both at the returned point."""
+    theta, f = np.array(theta, dtype=float), np.array(nll, dtype=float)
+    E = theta.shape[0]
+    converged, done, n_iter, gnorm = np.zeros(E, bool), np.zeros(E, bool), np.zeros(E, int), np.zeros(E)
+    for _ in range(EXACT_ITERS + 1):
+        g, H = (np.asarray(z) for z in eiv_gradient_hessian(jnp.asarray(theta), params, layout, data, prior))
+        gnorm = np.where(done, gnorm, np.max(np.abs(g), axis=1))
+        rows = np.repeat(theta[:, None, :], _POLISH_DAMPING.size, axis=1)
+        for e in range(E):
+            if done[e]:
+                continue
+            if exact_decrement(g[e], H[e]) <= DECREMENT_TOL:
+                converged[e] = done[e] = True
+                continue
+            if n_iter[e] == EXACT_ITERS:
+                done[e] = True
+                continue
+            He = np.asarray(H[e])
+            if not np.linalg.eigvalsh(He)[0] > 0:  # saddle-free: downhill along a negative curvature
+                He = np.asarray(newton._absolute(jnp.asarray(He)))
+            D = np.diag(np.asarray(newton._marquardt(jnp.asarray(He))))
+            for k, lam in enumerate(_POLISH_DAMPING):
+                with np.errstate(all="ignore"):
+                    step = -np.linalg.solve(He + lam * D, g[e])
+                rows[e, k] = theta[e] + np.where(np.isfinite(step), step, 0.0)
+        if done.all():
+            break
+        values = np.asarray(_eiv_nll_along(jnp.asarray(rows), params, layout, data, prior))
+        for e in np.flatnonzero(~done):
+            v = np.where(np.isfinite(values[e]), values[e], np.inf)
+            k = int(np.argmin(v))
+            if v[k] < f[e]:
+                theta[e], f[e] = rows[e, k], v[k]
+                n_iter[e] += 1
+            else:  # no damping lowers the value: at the rounding floor, or stuck
+                done[e] = True
+    return theta, f, gnorm, n_iter, converged
 
 
 def _over_experiments(fn, *args):
@@ -243,7 +270,6 @@ def _eiv_nll_along(thetas, params, layout, data, prior):
 
 
 _CHI2_95 = 3.841458820694124  # 95 % quantile of chi-square with one degree of freedom
-_THR_PROFILE_POINTS = 41
 
 
 def _profile_line(theta, H, i_thr, se_thr, gap):

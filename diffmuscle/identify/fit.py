@@ -127,6 +127,7 @@ from .eiv import (
 )
 from .lbfgs import fit_start
 from .likelihood import pad_priors, velocity_prior
+from .newton import NewtonResult
 from .objective import loss, n_valid_residuals, residuals, teacher_torque
 from .parameterisation import (
     APPLIES,
@@ -808,10 +809,26 @@ def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, free_set, progre
     # the exact check: a positive-definite Hessian and a decrement below the tolerance
     failed = [j for j, e in enumerate(sel) if not est[e].on_wall and not est[e].decrement <= DECREMENT_TOL]
     if failed:
-        rows_f = batch.rows([sel[j] for j in failed])
-        p = jax.tree.map(np.asarray, eiv_polish(jnp.asarray(r.x[failed]), *rows_f, _take(prior, failed)))
-        _take_eiv(batch, est, [sel[j] for j in failed], p, p.converged, free_set, _take(prior, failed))
+        sub, prior_f = [sel[j] for j in failed], _take(prior, failed)
+        p = _polish(batch, est, sub, prior_f, free_set)
+        _take_eiv(batch, est, sub, p, p.converged, free_set, prior_f)
     progress("errors in variables", max(est[e].iterations for e in sel), float(r.f[0]), float(r.gnorm[0]))
+
+
+def _polish(batch: _Batch, est, sel, prior, free_set) -> NewtonResult:
+    """`eiv_polish` from the maxima of `sel` in natural units, as a
+    `NewtonResult` in the flat raw vector ``[x, thr, nuisance]`` again."""
+    layout = tuple(natural_layout(est[sel[0]].params, free_set))
+    params = _stack([est[e].params for e in sel])
+    _, _, data = batch.rows(sel)
+    theta0 = np.stack([est[e].theta for e in sel])
+    theta, f, gnorm, n_iter, converged = eiv_polish(theta0, params, layout, data, prior, np.array([est[e].nll for e in sel]))
+    xf = []
+    for j, e in enumerate(sel):
+        raw = to_raw_jit(set_natural(est[e].params, list(layout), jnp.asarray(theta[j][: -N_NUISANCE - 1])))
+        spec = filter_spec(raw, free_set - {"thr_deg_per_s"})
+        xf.append(np.concatenate([np.asarray(flatten(eqx.partition(raw, spec)[0])), theta[j][-N_NUISANCE - 1 :]]))
+    return NewtonResult(np.stack(xf), f, gnorm, n_iter, converged)
 
 
 def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior) -> None:
