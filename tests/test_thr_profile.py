@@ -174,7 +174,7 @@ def test_a_maximum_the_exact_check_rejects_is_polished_by_exact_steps(monkeypatc
     res = F.fit(exp, velocity="dynamic", quiet=True)
     assert len(polished) == 1 and len(calls) == 2  # one fit: rejected once, polished, checked again
     assert res.converged and calls[1] <= eiv.DECREMENT_TOL
-    theta, nll, gnorm, n_iter, converged = polished[0]
+    theta, nll, g, H, n_iter, converged = polished[0]
     assert bool(converged[0]) and int(n_iter[0]) <= eiv.EXACT_ITERS
     # the fit's result is the polished point, back from natural units through the raw vector
     assert float(res.params.f_velocity.thr_deg_per_s) == pytest.approx(float(theta[0, -eiv.N_NUISANCE - 1]), abs=1e-12)

@@ -87,10 +87,11 @@ _THR_PROFILE_POINTS = 41  # points of thr's ridge line, and dampings of a polish
 _POLISH_DAMPING = np.geomspace(1e-9, 1e3, _THR_PROFILE_POINTS)  # the ladder each exact step tries at once
 
 
-def eiv_polish(theta, params, layout, data, prior, nll) -> tuple[np.ndarray, ...]:
+def eiv_polish(theta, params, layout, data, prior, nll, g, H) -> tuple[np.ndarray, ...]:
     """Exact-Hessian damped Newton steps (saddle-free where the Hessian is
-    indefinite) from ``theta[e]`` (natural units, ``nll[e]`` its negative
-    log-likelihood), at most `EXACT_ITERS`: for the fits whose maximum the
+    indefinite) from ``theta[e]`` (natural units; ``nll[e]``, ``g[e]`` and
+    ``H[e]`` its negative log-likelihood, exact gradient and Hessian), at
+    most `EXACT_ITERS`: for the fits whose maximum the
     exact check rejected. Each step takes the exact gradient and Hessian
     (`eiv_gradient_hessian`) and the likelihood at the damped steps of a
     whole ladder of dampings at once (`_eiv_nll_along`, as many rows as
@@ -99,16 +100,17 @@ def eiv_polish(theta, params, layout, data, prior, nll) -> tuple[np.ndarray, ...
     errors and thr's interval, so a polish compiles nothing (a program of
     its own took 11.7 s to compile the first time a fit needed one).
 
-    **Returns:** ``(theta, nll, gnorm, n_iter, converged)``, leading axis
-    E: gnorm the exact gradient's max-norm (natural units) and converged
-    whether the exact Hessian is positive definite and the decrement at most
-    `DECREMENT_TOL`, both at the returned point."""
+    **Returns:** ``(theta, nll, g, H, n_iter, converged)``, leading axis
+    E, at the returned points; converged: the exact Hessian positive
+    definite and the decrement at most `DECREMENT_TOL`."""
     theta, f = np.array(theta, dtype=float), np.array(nll, dtype=float)
+    g, H = np.array(g, dtype=float), np.array(H, dtype=float)
     E = theta.shape[0]
-    converged, done, n_iter, gnorm = np.zeros(E, bool), np.zeros(E, bool), np.zeros(E, int), np.zeros(E)
-    for _ in range(EXACT_ITERS + 1):
-        g, H = (np.asarray(z) for z in eiv_gradient_hessian(jnp.asarray(theta), params, layout, data, prior))
-        gnorm = np.where(done, gnorm, np.max(np.abs(g), axis=1))
+    converged, done, n_iter = np.zeros(E, bool), np.zeros(E, bool), np.zeros(E, int)
+    for it in range(EXACT_ITERS + 1):
+        if it > 0:  # the exact gradient and Hessian where a step moved (all rows: one program)
+            g_new, H_new = (np.asarray(z) for z in eiv_gradient_hessian(jnp.asarray(theta), params, layout, data, prior))
+            g, H = np.where(done[:, None], g, g_new), np.where(done[:, None, None], H, H_new)
         rows = np.repeat(theta[:, None, :], _POLISH_DAMPING.size, axis=1)
         for e in range(E):
             if done[e]:
@@ -138,7 +140,7 @@ def eiv_polish(theta, params, layout, data, prior, nll) -> tuple[np.ndarray, ...
                 n_iter[e] += 1
             else:  # no damping lowers the value: at the rounding floor, or stuck
                 done[e] = True
-    return theta, f, gnorm, n_iter, converged
+    return theta, f, g, H, n_iter, converged
 
 
 def _over_experiments(fn, *args):

@@ -726,8 +726,8 @@ class _Estimate:
     maximum lies on a wall (`on_wall`: thr at an imposed trial's exact
     velocity), the parameters there (`params`) with their natural vector
     and the nuisance values after it (`theta`, the Hessian's coordinates),
-    and the exact Hessian in natural units there with its Newton decrement
-    (`hessian`, `decrement`)."""
+    and the exact gradient and Hessian in natural units there with its
+    Newton decrement (`gradient`, `hessian`, `decrement`)."""
 
     x: np.ndarray
     thr: float
@@ -742,6 +742,7 @@ class _Estimate:
     on_wall: bool = False
     params: MuscleParams | None = None
     theta: np.ndarray | None = None
+    gradient: np.ndarray | None = None
     hessian: np.ndarray | None = None
     decrement: float = math.nan
 
@@ -810,31 +811,36 @@ def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, free_set, progre
     failed = [j for j, e in enumerate(sel) if not est[e].on_wall and not est[e].decrement <= DECREMENT_TOL]
     if failed:
         sub, prior_f = [sel[j] for j in failed], _take(prior, failed)
-        p = _polish(batch, est, sub, prior_f, free_set)
-        _take_eiv(batch, est, sub, p, p.converged, free_set, prior_f)
+        p, exact = _polish(batch, est, sub, prior_f, free_set)
+        _take_eiv(batch, est, sub, p, p.converged, free_set, prior_f, exact)
     progress("errors in variables", max(est[e].iterations for e in sel), float(r.f[0]), float(r.gnorm[0]))
 
 
-def _polish(batch: _Batch, est, sel, prior, free_set) -> NewtonResult:
-    """`eiv_polish` from the maxima of `sel` in natural units, as a
-    `NewtonResult` in the flat raw vector ``[x, thr, nuisance]`` again."""
+def _polish(batch: _Batch, est, sel, prior, free_set) -> tuple[NewtonResult, tuple]:
+    """`eiv_polish` from the maxima of `sel` in natural units (and their
+    exact gradients and Hessians, from `_take_eiv`), as a `NewtonResult` in
+    the flat raw vector ``[x, thr, nuisance]`` again, with the exact
+    ``(g, H)`` at its points."""
     layout = tuple(natural_layout(est[sel[0]].params, free_set))
     params = _stack([est[e].params for e in sel])
     _, _, data = batch.rows(sel)
     theta0 = np.stack([est[e].theta for e in sel])
-    theta, f, gnorm, n_iter, converged = eiv_polish(theta0, params, layout, data, prior, np.array([est[e].nll for e in sel]))
+    nll = np.array([est[e].nll for e in sel])
+    g0, H0 = np.stack([est[e].gradient for e in sel]), np.stack([est[e].hessian for e in sel])
+    theta, f, g, H, n_iter, converged = eiv_polish(theta0, params, layout, data, prior, nll, g0, H0)
     xf = []
     for j, e in enumerate(sel):
         raw = to_raw_jit(set_natural(est[e].params, list(layout), jnp.asarray(theta[j][: -N_NUISANCE - 1])))
         spec = filter_spec(raw, free_set - {"thr_deg_per_s"})
         xf.append(np.concatenate([np.asarray(flatten(eqx.partition(raw, spec)[0])), theta[j][-N_NUISANCE - 1 :]]))
-    return NewtonResult(np.stack(xf), f, gnorm, n_iter, converged)
+    return NewtonResult(np.stack(xf), f, np.max(np.abs(g), axis=1), n_iter, converged), (g, H)
 
 
-def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior) -> None:
+def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior, exact=None) -> None:
     """Record the errors-in-variables results `r` (leading axis over `sel`)
     in `est`, with the exact gradient and Hessian in natural units at each
-    and the exact Newton decrement (thr held on a wall)."""
+    (`exact` where the caller has them already) and the exact Newton
+    decrement (thr held on a wall)."""
     for j, e in enumerate(sel):
         x_e, thr_e, log_sM, log_rho, logit_q = eiv_split(r.x[j])
         est[e].x, est[e].thr = x_e, float(thr_e)
@@ -851,9 +857,11 @@ def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior) -> Non
         est[e].theta = np.concatenate([np.asarray(_natural_vector(est[e].params, layout)), est[e].nuisance])
     _, _, data = batch.rows(sel)
     theta, params = np.stack([est[e].theta for e in sel]), _stack([est[e].params for e in sel])
-    g, H = (np.asarray(z) for z in eiv_gradient_hessian(jnp.asarray(theta), params, tuple(layout), data, prior))
+    if exact is None:
+        exact = eiv_gradient_hessian(jnp.asarray(theta), params, tuple(layout), data, prior)
+    g, H = (np.asarray(z) for z in exact)
     for j, e in enumerate(sel):
-        est[e].hessian = H[j]
+        est[e].gradient, est[e].hessian = g[j], H[j]
         est[e].decrement = exact_decrement(g[j], H[j], held=(-N_NUISANCE - 1,) if est[e].on_wall else ())
         # converged is the exact check's verdict: a positive-definite Hessian, a small decrement
         est[e].converged = bool(r.converged[j]) if est[e].on_wall else est[e].decrement <= DECREMENT_TOL
