@@ -12,6 +12,7 @@ from scipy.stats import norm as sp_norm
 
 from diffmuscle.identify.fit import teacher_torque
 from diffmuscle.identify.likelihood import (
+    branch_log_contributions,
     branch_log_likelihood,
     continuum_grid,
     deconvolve,
@@ -101,6 +102,51 @@ def test_exact_velocities_give_teacher_forcing_gaussian():
     prior = velocity_prior(v, np.zeros((B, n)), mask)
     got = branch_log_likelihood(params, *(jnp.asarray(x) for x in (angle, torque, u, mask)), prior, jnp.asarray(sM))
     np.testing.assert_allclose(float(got), want, rtol=1e-12)
+
+
+def test_only_the_noisy_trials_run_the_recursion():
+    """Trials of exact velocities mixed with noisy ones of other lengths: the
+    likelihood that runs the recursion over the noisy block only (their
+    first samples, teacher forcing's Gaussian elsewhere) equals the one that
+    runs it over every trial and sample, sample by sample and in its
+    gradient; a prior whose mask misses a noisy trial's torque gives NaN."""
+    params = _truth(0.002)
+    rng = np.random.default_rng(8)
+    B, n = 5, 30
+    angle = 95 + np.cumsum(rng.normal(0.6, 0.5, (B, n)), axis=1)  # velocities around thr = 6.3
+    u = rng.uniform(0.2, 1, (B, n))
+    torque = rng.normal(0.1, 0.05, (B, n))
+    mask = np.ones((B, n))
+    mask[1, 18:] = mask[3, 24:] = mask[4, 11:] = 0.0  # noisy trials of 18, 24 and 11 samples
+    mask[3, 7] = 0.0
+    sv = np.zeros((B, n))
+    sv[[1, 3, 4], 1:] = 0.9
+    v = np.concatenate([np.zeros((B, 1)), np.diff(angle, axis=1)], axis=1) / 0.1
+    prior = velocity_prior(v, sv, mask)
+    assert prior.noisy_trials == (1, 3, 4) and prior.noisy_length == 24
+    fields = ("sigma_v_deg_per_s", "grid_start_deg_per_s", "spacing_deg_per_s", "log_weight", "log_rest")
+    whole = type(prior)(*(getattr(prior, f) for f in fields))  # no block: every trial, every sample
+    assert whole.noisy_trials is None
+    args = [jnp.asarray(x) for x in (angle, torque, u, mask)]
+
+    def contributions(prior, thr, sM):
+        p = eqx.tree_at(lambda q: q.f_velocity.thr_deg_per_s, params, thr)
+        return branch_log_contributions(p, *args, prior, sM, jnp.log(0.7), 0.4)
+
+    x = (jnp.asarray(6.3), jnp.asarray(0.03))
+    got, want = contributions(prior, *x), contributions(whole, *x)
+    assert np.all(np.isfinite(np.asarray(got)))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12, atol=1e-12)
+    total = lambda prior: jax.grad(lambda t, s: jnp.sum(contributions(prior, t, s)), argnums=(0, 1))(*x)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(total(prior)), np.asarray(total(whole)), rtol=1e-11)
+    # thr moves the noisy trials' likelihood (the block is not scored as exact)
+    assert float(np.asarray(total(whole))[0]) != 0.0
+    # a torque past the block, which the prior's mask did not have
+    narrow = mask.copy()
+    narrow[3, 20:] = 0.0
+    short = velocity_prior(v, sv, narrow)
+    assert short.noisy_length == 20
+    assert np.all(np.isnan(np.asarray(contributions(short, *x))))
 
 
 def test_deconvolved_prior_against_the_exact_posterior_and_continuous_in_thr():

@@ -125,6 +125,11 @@ class VelocityPrior(eqx.Module):
       have means ``start + j*spacing`` and sd `spacing`, j = 0 .. J-1.
     - `log_weight`: `(J,)`, their log masses (padded ones -1e30).
     - `log_rest`: the log mass of the atom at exactly 0.
+    - `noisy_trials` (static): the trials with a noisy velocity, and
+      `noisy_length` (static) the samples of theirs that carry a torque (one
+      past the last); `None` for both: every trial and sample. Only these
+      trials need the branch-summed recursion; the others' clocks are known
+      and their likelihood is teacher forcing's (`branch_log_contributions`).
 
     The masses (continuum and rest) sum to 1; the atom at thr is the likelihood's.
     """
@@ -134,6 +139,8 @@ class VelocityPrior(eqx.Module):
     spacing_deg_per_s: Array
     log_weight: Array
     log_rest: Array
+    noisy_trials: tuple[int, ...] | None = eqx.field(static=True, default=None)
+    noisy_length: int | None = eqx.field(static=True, default=None)
 
 
 def continuum_grid(v_min: float, v_max: float, spacing: float) -> np.ndarray:
@@ -197,13 +204,19 @@ def deconvolve(v: np.ndarray, s: np.ndarray, means: np.ndarray, n_iter: int = _E
 def velocity_prior(v_rec: np.ndarray, sigma_v: np.ndarray, mask: np.ndarray) -> VelocityPrior:
     """The [`VelocityPrior`][] of recorded velocities `v_rec` `(B, N)` (deg/s)
     with noise sd `sigma_v` `(B, N)` (0 marks an exact velocity); `mask`
-    `(B, N)` selects the samples whose velocity enters the deconvolution
-    (`deconvolve`, on the grid of `continuum_grid` with spacing
-    ``max(sigma_v, 0.5)``). The pile EM finds is left out (the likelihood
-    puts its own atom at thr), the rest renormalised. Without noisy samples
-    the weights are uniform (no probability uses them)."""
+    `(B, N)`, the fit's (1 where a torque enters), selects the samples whose
+    velocity enters the deconvolution (`deconvolve`, on the grid of
+    `continuum_grid` with spacing ``max(sigma_v, 0.5)``) and bounds the
+    samples the branch-summed recursion runs over (`noisy_length`; a torque
+    the likelihood meets past it, where this mask had none, makes its value
+    NaN, never a silently different one). The pile EM finds is left out (the
+    likelihood puts its own atom at thr), the rest renormalised. Without
+    noisy samples the weights are uniform (no probability uses them)."""
     v_rec, sigma_v, mask = (np.asarray(x, float) for x in (v_rec, sigma_v, mask))
     noisy = (sigma_v > 0) & (mask > 0)
+    rows = np.flatnonzero((sigma_v > 0).any(axis=1))
+    carries = np.flatnonzero((mask[rows] > 0).any(axis=0)) if rows.size else np.zeros(0, int)
+    length = int(carries[-1]) + 1 if carries.size else 1
     if noisy.any():
         v, s = v_rec[noisy], sigma_v[noisy]
         means = continuum_grid(float(v.min()), float(v.max()), max(float(s.max()), _MIN_SPACING))
@@ -224,18 +237,27 @@ def velocity_prior(v_rec: np.ndarray, sigma_v: np.ndarray, mask: np.ndarray) -> 
         jnp.asarray(means[1] - means[0]),
         jnp.asarray(log_w),
         jnp.asarray(np.log(max(w_rest / total, 1e-300))),
+        tuple(int(b) for b in rows),
+        length,
     )
 
 
 def pad_priors(priors: list[VelocityPrior]) -> list[VelocityPrior]:
     """The same priors with their continua padded (log weight -1e30) to one
-    number of Gaussians, so the priors of several experiments stack into one batch."""
+    number of Gaussians, and one block of noisy trials (the union of theirs,
+    the longest length: the recursion is exact for an exact velocity too), so
+    the priors of several experiments stack into one batch."""
     m = max(p.log_weight.shape[0] for p in priors)
+    if any(p.noisy_trials is None for p in priors):
+        rows, length = None, None
+    else:
+        rows = tuple(sorted(set().union(*(p.noisy_trials for p in priors))))
+        length = max(p.noisy_length for p in priors)
 
     def pad(p: VelocityPrior) -> VelocityPrior:
         k = m - p.log_weight.shape[0]
         log_w = jnp.pad(p.log_weight, (0, k), constant_values=_NEG)
-        return VelocityPrior(p.sigma_v_deg_per_s, p.grid_start_deg_per_s, p.spacing_deg_per_s, log_w, p.log_rest)
+        return VelocityPrior(p.sigma_v_deg_per_s, p.grid_start_deg_per_s, p.spacing_deg_per_s, log_w, p.log_rest, rows, length)
 
     return [pad(p) for p in priors]
 
@@ -362,25 +384,60 @@ def branch_log_contributions(
     - `log_rho`, `logit_q`: the atom at thr (see `upper_branch_probability`).
 
     **Returns:** `c` of shape `(B, N)` (0 at masked samples); its sum is the log-likelihood.
+
+    Only the trials with a noisy velocity (``prior.noisy_trials``, their
+    first ``prior.noisy_length`` samples) run the recursion: in the others
+    every velocity is exact, the clock is known, and the likelihood is
+    teacher forcing's Gaussian around the model's own torque
+    (`simulate.simulate_imposed`), which the recursion would give to 1e-150
+    at ``O(N^2)`` the cost. In Methods B's experiment that is 12 of 34
+    trials and 76 of 100 samples: a fifth of the recursion's work.
     """
     fvel = params.f_velocity
     if not isinstance(fvel, Dynamic):
         raise ValueError(f"branch_log_contributions needs the dynamic velocity factor, not {type(fvel).__name__}")
-    T = params.T_sp_s
     B, N = angle_deg.shape
-    # activation (2) and velocity (4) from the model's own imposed step (its branch is summed out below)
+    # activation (2), velocity (4) and the teacher-forced torque from the model's own imposed
+    # step; the branch of the noisy trials is summed out below
     out = jax.vmap(lambda angle, u_trial: simulate_imposed(params, angle, u_trial))(angle_deg, u)
-    v = out.velocity_deg_per_s
-    gain = out.activation * params.f_angle(angle_deg)
-    passive = params.passive(angle_deg)
-    up = fvel.above(v)
-    p_up = upper_branch_probability(prior, v, fvel.thr_deg_per_s, log_rho, logit_q)
-    log_up, log_down = _safe_log(p_up), _safe_log(1.0 - p_up)
-    # factor of each clock state: 0 = above thr now, c = 1..N-1 samples since, inf (never)
-    clock_s = jnp.arange(1, N, dtype=angle_deg.dtype) * T
-    below = fvel.recovery(jnp.exp(-clock_s / fvel.tau_s))
     inv_sd = 1.0 / sigma_M_Nm
     log_norm = -jnp.log(sigma_M_Nm) - 0.5 * jnp.log(2.0 * jnp.pi)
+    c = mask * (log_norm - 0.5 * jnp.square((torque_Nm - out.torque_Nm) * inv_sd))
+    rows, length = prior.noisy_trials, prior.noisy_length
+    if rows is None:
+        rows, length = tuple(range(B)), N
+    if not rows:
+        return c
+    whole = len(rows) == B and length == N
+
+    def block(z):
+        return z if whole else z[np.asarray(rows), :length]
+
+    v = block(out.velocity_deg_per_s)
+    angle_b = block(angle_deg)
+    gain = block(out.activation) * params.f_angle(angle_b)
+    passive = params.passive(angle_b)
+    prior_b = eqx.tree_at(lambda p: p.sigma_v_deg_per_s, prior, block(prior.sigma_v_deg_per_s))
+    p_up = upper_branch_probability(prior_b, v, fvel.thr_deg_per_s, log_rho, logit_q)
+    fup, torque_b, mask_b = fvel.above(v), block(torque_Nm), block(mask)
+    c_b = _branch_recursion(fvel, params.T_sp_s, gain, passive, fup, torque_b, mask_b, p_up, inv_sd, log_norm)
+    if whole:
+        return c_b
+    c = c.at[np.asarray(rows), :length].set(c_b)
+    # a torque past the block in a noisy trial (a prior built with another mask) would be
+    # scored with a known clock: NaN instead of a silently different likelihood
+    past = jnp.any(mask[np.asarray(rows), length:] > 0)
+    return jnp.where(past, jnp.nan, c)
+
+
+def _branch_recursion(fvel, T, gain, passive, fup, torque_Nm, mask, p_up, inv_sd, log_norm) -> Array:
+    """The forward recursion over the clock of trials `(B, N)` (module
+    docstring): ``c[b, k] = log p(M_k | M_0..M_{k-1})``, `(B, N)`."""
+    B, N = gain.shape
+    log_up, log_down = _safe_log(p_up), _safe_log(1.0 - p_up)
+    # factor of each clock state: 0 = above thr now, c = 1..N-1 samples since, inf (never)
+    clock_s = jnp.arange(1, N, dtype=gain.dtype) * T
+    below = fvel.recovery(jnp.exp(-clock_s / fvel.tau_s))
 
     def body(la, x):
         g, p, fup, M, m, lu, ld = x
@@ -394,7 +451,7 @@ def branch_log_contributions(
         c = top + jnp.log(jnp.sum(jnp.exp(joint - top[:, None]), axis=1))
         return joint - c[:, None], c
 
-    la0 = jnp.full((B, N + 1), _NEG, angle_deg.dtype).at[:, N].set(0.0)
-    xs = (gain.T, passive.T, up.T, torque_Nm.T, mask.T, log_up.T, log_down.T)
+    la0 = jnp.full((B, N + 1), _NEG, gain.dtype).at[:, N].set(0.0)
+    xs = (gain.T, passive.T, fup.T, torque_Nm.T, mask.T, log_up.T, log_down.T)
     _, c = jax.lax.scan(body, la0, xs)
     return c.T
