@@ -16,12 +16,14 @@ from diffmuscle.identify.likelihood import (
     branch_log_likelihood,
     continuum_grid,
     deconvolve,
+    known_clock_factor,
     log_continuum_density,
     upper_branch_probability,
     velocity_prior,
 )
 from diffmuscle.io import shipped_params
 from diffmuscle.params import Dynamic
+from diffmuscle.simulate import simulate_imposed
 
 
 def _truth(h2):
@@ -102,6 +104,21 @@ def test_exact_velocities_give_teacher_forcing_gaussian():
     prior = velocity_prior(v, np.zeros((B, n)), mask)
     got = branch_log_likelihood(params, *(jnp.asarray(x) for x in (angle, torque, u, mask)), prior, jnp.asarray(sM))
     np.testing.assert_allclose(float(got), want, rtol=1e-12)
+
+
+@pytest.mark.parametrize("h2", [0.003, -0.001])
+def test_known_clock_factor_is_the_models_own_step(h2):
+    """The closed-form clock of exact velocities against the factor the
+    model's imposed step carries sample by sample (`simulate_imposed`)."""
+    params = _truth(h2)
+    rng = np.random.default_rng(6)
+    angle = 95 + np.cumsum(rng.normal(0.4, 0.6, (4, 50)), axis=1)  # crossings of thr = 6.3 both ways
+    angle[2] = 95.0 - 0.05 * np.arange(50)  # never above: the recovered factor 1
+    u = rng.uniform(0.2, 1.0, (4, 50))
+    out = jax.vmap(lambda a, b: simulate_imposed(params, a, b))(jnp.asarray(angle), jnp.asarray(u))
+    got = known_clock_factor(params.f_velocity, out.velocity_deg_per_s, params.T_sp_s)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(out.fv), rtol=1e-13, atol=1e-15)
+    assert np.all(np.asarray(got)[2] == 1.0) and np.any(np.asarray(out.velocity_deg_per_s) > 6.3)
 
 
 def test_only_the_noisy_trials_run_the_recursion():

@@ -95,6 +95,7 @@ __all__ = [
     "upper_branch_probability",
     "branch_log_contributions",
     "branch_log_likelihood",
+    "known_clock_factor",
 ]
 
 _NEG = -1e30  # log of an impossible state: finite, so no inf - inf in the recursion
@@ -388,8 +389,8 @@ def branch_log_contributions(
     Only the trials with a noisy velocity (``prior.noisy_trials``, their
     first ``prior.noisy_length`` samples) run the recursion: in the others
     every velocity is exact, the clock is known, and the likelihood is
-    teacher forcing's Gaussian around the model's own torque
-    (`simulate.simulate_imposed`), which the recursion would give to 1e-150
+    teacher forcing's Gaussian around the model's torque with the clock
+    known (`known_clock_factor`), which the recursion would give to 1e-150
     at ``O(N^2)`` the cost. In Methods B's experiment that is 12 of 34
     trials and 76 of 100 samples: a fifth of the recursion's work.
     """
@@ -397,26 +398,27 @@ def branch_log_contributions(
     if not isinstance(fvel, Dynamic):
         raise ValueError(f"branch_log_contributions needs the dynamic velocity factor, not {type(fvel).__name__}")
     B, N = angle_deg.shape
-    # activation (2), velocity (4) and the teacher-forced torque from the model's own imposed
-    # step; the branch of the noisy trials is summed out below
+    # activation (2) and velocity (4) from the model's own imposed step (only these: its
+    # factor and torque would be traced and compiled for nothing); the branch is summed out below
     out = jax.vmap(lambda angle, u_trial: simulate_imposed(params, angle, u_trial))(angle_deg, u)
     inv_sd = 1.0 / sigma_M_Nm
     log_norm = -jnp.log(sigma_M_Nm) - 0.5 * jnp.log(2.0 * jnp.pi)
-    c = mask * (log_norm - 0.5 * jnp.square((torque_Nm - out.torque_Nm) * inv_sd))
     rows, length = prior.noisy_trials, prior.noisy_length
     if rows is None:
         rows, length = tuple(range(B)), N
-    if not rows:
-        return c
+    gain = out.activation * params.f_angle(angle_deg)
+    passive = params.passive(angle_deg)
     whole = len(rows) == B and length == N
+    if not whole:
+        known = gain * known_clock_factor(fvel, out.velocity_deg_per_s, params.T_sp_s) + passive
+        c = mask * (log_norm - 0.5 * jnp.square((torque_Nm - known) * inv_sd))
+        if not rows:
+            return c
 
     def block(z):
         return z if whole else z[np.asarray(rows), :length]
 
-    v = block(out.velocity_deg_per_s)
-    angle_b = block(angle_deg)
-    gain = block(out.activation) * params.f_angle(angle_b)
-    passive = params.passive(angle_b)
+    v, gain, passive = block(out.velocity_deg_per_s), block(gain), block(passive)
     prior_b = eqx.tree_at(lambda p: p.sigma_v_deg_per_s, prior, block(prior.sigma_v_deg_per_s))
     p_up = upper_branch_probability(prior_b, v, fvel.thr_deg_per_s, log_rho, logit_q)
     fup, torque_b, mask_b = fvel.above(v), block(torque_Nm), block(mask)
@@ -428,6 +430,19 @@ def branch_log_contributions(
     # scored with a known clock: NaN instead of a silently different likelihood
     past = jnp.any(mask[np.asarray(rows), length:] > 0)
     return jnp.where(past, jnp.nan, c)
+
+
+def known_clock_factor(fvel: Dynamic, v: Array, T_sp_s) -> Array:
+    """The dynamic factor (19) of trials whose velocities `v` `(B, N)` are
+    known exactly, in closed form: the clock is the samples since the last
+    ``v > thr`` (a running maximum, no scan), ``E = exp(-s/tau)``, 0 before
+    the first, as the factor's own step carries it. The branch recursion's
+    states use the same expressions (`branch_log_contributions`)."""
+    up = v > fvel.thr_deg_per_s
+    k = jax.lax.broadcasted_iota(jnp.int32, v.shape, v.ndim - 1)
+    last = jax.lax.cummax(jnp.where(up, k, -1), axis=v.ndim - 1)
+    E = jnp.where(last >= 0, jnp.exp(-(k - last) * T_sp_s / fvel.tau_s), 0.0)
+    return jnp.where(up, fvel.above(v), fvel.recovery(E))
 
 
 def _branch_recursion(fvel, T, gain, passive, fup, torque_Nm, mask, p_up, inv_sd, log_norm) -> Array:
