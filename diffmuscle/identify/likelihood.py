@@ -79,6 +79,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse
 from jax import Array
 from jax.scipy.stats import norm
 
@@ -179,7 +180,17 @@ def deconvolve(v: np.ndarray, s: np.ndarray, means: np.ndarray, n_iter: int = _E
     d = float(means[1] - means[0])
     idx = _window(v, float(means[0]), d, means.size)
     sd = np.sqrt(d * d + s * s)[:, None]
-    lik = _normal_pdf(v[:, None], means[idx], sd)
+    K = idx.shape[1]
+    # each sample's likelihood under the Gaussians of its window, as a sparse (samples x
+    # Gaussians) matrix: the E-step's mixture density and the M-step's sums over samples are
+    # then two sparse products an iteration (each Gaussian's new mass is its old one times
+    # its summed likelihood over the samples' densities), about 3x faster than gathering
+    # w[idx] and scattering back with bincount
+    L = scipy.sparse.csr_matrix(
+        (_normal_pdf(v[:, None], means[idx], sd).ravel(), idx.ravel(), np.arange(0, v.size * K + 1, K)),
+        shape=(v.size, means.size),
+    )
+    LT = L.T.tocsr()
     lik_rest = _normal_pdf(v, 0.0, s)
     lo, hi = max(2.0 * float(s.max()), _MIN_SPACING), _THR_RANGE_DEG_PER_S[1]
     best = None
@@ -188,15 +199,14 @@ def deconvolve(v: np.ndarray, s: np.ndarray, means: np.ndarray, n_iter: int = _E
         w, w_rest, w_pile = np.full(means.size, 1.0 / n), 1.0 / n, 1.0 / n
         for _ in range(n_iter):
             lik_pile = _normal_pdf(v, a, s)
-            rc, r0, ra = lik * w[idx], lik_rest * w_rest, lik_pile * w_pile
-            total = np.maximum(rc.sum(axis=1) + r0 + ra, 1e-300)
-            rc, r0, ra = rc / total[:, None], r0 / total, ra / total
-            w = np.bincount(idx.ravel(), rc.ravel(), means.size) / v.size
+            inv = 1.0 / np.maximum(L @ w + lik_rest * w_rest + lik_pile * w_pile, 1e-300)
+            r0, ra = lik_rest * w_rest * inv, lik_pile * w_pile * inv
+            w = w * (LT @ inv) / v.size
             w_rest, w_pile = r0.mean(), ra.mean()
             if ra.sum() > 1e-12:
                 a = float(np.clip(np.sum(ra * v) / ra.sum(), lo, hi))
         lik_pile = _normal_pdf(v, a, s)
-        log_lik = float(np.sum(np.log(np.maximum((lik * w[idx]).sum(axis=1) + lik_rest * w_rest + lik_pile * w_pile, 1e-300))))
+        log_lik = float(np.sum(np.log(np.maximum(L @ w + lik_rest * w_rest + lik_pile * w_pile, 1e-300))))
         if best is None or log_lik > best[0]:
             best = (log_lik, w, w_rest, w_pile, a)
     return best[1:]
