@@ -79,7 +79,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.sparse
 from jax import Array
 from jax.scipy.stats import norm
 
@@ -177,6 +176,8 @@ def deconvolve(v: np.ndarray, s: np.ndarray, means: np.ndarray, n_iter: int = _E
     the masses (from uniform ones, stopped after `n_iter` iterations) and
     the pile's location (the best of `_PILE_STARTS` starts).
     **Returns:** ``(w, w_rest, w_pile, pile_deg_per_s)``, the masses summing to 1."""
+    import scipy.sparse  # here, not at import: 0.2-0.3 s that only a noisy fit needs
+
     d = float(means[1] - means[0])
     idx = _window(v, float(means[0]), d, means.size)
     sd = np.sqrt(d * d + s * s)[:, None]
