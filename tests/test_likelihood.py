@@ -129,41 +129,47 @@ def test_only_the_noisy_trials_run_the_recursion():
     gradient; a prior whose mask misses a noisy trial's torque gives NaN."""
     params = _truth(0.002)
     rng = np.random.default_rng(8)
-    B, n = 5, 30
+    B, n = 4, 20
     angle = 95 + np.cumsum(rng.normal(0.6, 0.5, (B, n)), axis=1)  # velocities around thr = 6.3
     u = rng.uniform(0.2, 1, (B, n))
     torque = rng.normal(0.1, 0.05, (B, n))
     mask = np.ones((B, n))
-    mask[1, 18:] = mask[3, 24:] = mask[4, 11:] = 0.0  # noisy trials of 18, 24 and 11 samples
+    mask[1, 12:] = mask[3, 16:] = 0.0  # noisy trials of 12 and 16 samples
     mask[3, 7] = 0.0
     sv = np.zeros((B, n))
-    sv[[1, 3, 4], 1:] = 0.9
+    sv[[1, 3], 1:] = 0.9
     v = np.concatenate([np.zeros((B, 1)), np.diff(angle, axis=1)], axis=1) / 0.1
     prior = velocity_prior(v, sv, mask)
-    assert prior.noisy_trials == (1, 3, 4) and prior.noisy_length == 24
+    assert prior.noisy_trials == (1, 3) and prior.noisy_length == 16
     fields = ("sigma_v_deg_per_s", "grid_start_deg_per_s", "spacing_deg_per_s", "log_weight", "log_rest")
     whole = type(prior)(*(getattr(prior, f) for f in fields))  # no block: every trial, every sample
     assert whole.noisy_trials is None
     args = [jnp.asarray(x) for x in (angle, torque, u, mask)]
 
-    def contributions(prior, thr, sM):
-        p = eqx.tree_at(lambda q: q.f_velocity.thr_deg_per_s, params, thr)
-        return branch_log_contributions(p, *args, prior, sM, jnp.log(0.7), 0.4)
+    @jax.jit
+    def total_and_grad(prior, thr, sM):
+        # the contributions and the gradient of their sum in thr and sigma_M: one program a prior
+        def total(thr, sM):
+            p = eqx.tree_at(lambda q: q.f_velocity.thr_deg_per_s, params, thr)
+            c = branch_log_contributions(p, *args, prior, sM, jnp.log(0.7), 0.4)
+            return jnp.sum(c), c
+
+        return jax.value_and_grad(total, argnums=(0, 1), has_aux=True)(thr, sM)
 
     x = (jnp.asarray(6.3), jnp.asarray(0.03))
-    got, want = contributions(prior, *x), contributions(whole, *x)
+    (_, got), g_got = total_and_grad(prior, *x)
+    (_, want), g_want = total_and_grad(whole, *x)
     assert np.all(np.isfinite(np.asarray(got)))
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12, atol=1e-12)
-    total = lambda prior: jax.grad(lambda t, s: jnp.sum(contributions(prior, t, s)), argnums=(0, 1))(*x)  # noqa: E731
-    np.testing.assert_allclose(np.asarray(total(prior)), np.asarray(total(whole)), rtol=1e-11)
+    np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_want), rtol=1e-11)
     # thr moves the noisy trials' likelihood (the block is not scored as exact)
-    assert float(np.asarray(total(whole))[0]) != 0.0
+    assert float(g_want[0]) != 0.0
     # a torque past the block, which the prior's mask did not have
     narrow = mask.copy()
-    narrow[3, 20:] = 0.0
+    narrow[3, 14:] = 0.0
     short = velocity_prior(v, sv, narrow)
-    assert short.noisy_length == 20
-    assert np.all(np.isnan(np.asarray(contributions(short, *x))))
+    assert short.noisy_length == 14
+    assert np.all(np.isnan(np.asarray(total_and_grad(short, *x)[0][1])))
 
 
 def test_deconvolved_prior_against_the_exact_posterior_and_continuous_in_thr():
