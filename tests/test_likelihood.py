@@ -184,6 +184,7 @@ def test_deconvolved_prior_against_the_exact_posterior_and_continuous_in_thr():
     v_all = np.concatenate([v_rec, probe])[None]
     mask = np.concatenate([np.ones(v_rec.size), np.zeros(probe.size)])[None]
     prior = velocity_prior(v_all, np.full(v_all.shape, sd), mask)
+    ubp = jax.jit(upper_branch_probability)  # one program for every call below (eager, each op compiles)
     # no rest in these data (the atom takes a little of the density's edge at 0), and the
     # continuum's density follows the true one near thr
     assert float(jnp.exp(prior.log_rest)) < 0.03
@@ -197,16 +198,16 @@ def test_deconvolved_prior_against_the_exact_posterior_and_continuous_in_thr():
         return w[grid > thr].sum() / w.sum()
 
     want = np.array([exact_posterior(x) for x in probe])
-    got = np.asarray(upper_branch_probability(prior, jnp.asarray(v_all), thr))[0, v_rec.size :]
+    got = np.asarray(ubp(prior, jnp.asarray(v_all), thr, -jnp.inf, 0.0))[0, v_rec.size :]
     flat = sp_norm.cdf((probe - thr) / sd)
     assert np.max(np.abs(got - want)) < 0.02, np.c_[probe, got, want, flat]
     assert np.max(np.abs(flat - want)) > 0.04
     # an atom at thr, all of it below (q -> 0), pulls P(above) down near thr and nowhere up
-    at_thr = np.asarray(upper_branch_probability(prior, jnp.asarray(v_all), thr, jnp.log(2.0), -30.0))[0, v_rec.size :]
+    at_thr = np.asarray(ubp(prior, jnp.asarray(v_all), thr, jnp.log(2.0), -30.0))[0, v_rec.size :]
     assert np.all(at_thr <= got + 1e-12) and np.any(at_thr < got - 0.05)
     # smooth in thr: the derivative against central differences
     v = jnp.asarray(v_all)
-    f = lambda t: upper_branch_probability(prior, v, t, jnp.log(0.5), 0.3)[0]  # noqa: E731
+    f = jax.jit(lambda t: upper_branch_probability(prior, v, t, jnp.log(0.5), 0.3)[0])
     t0, h = 7.37, 1e-6
     fd = (np.asarray(f(t0 + h)) - np.asarray(f(t0 - h))) / (2 * h)
     np.testing.assert_allclose(np.asarray(jax.jacfwd(f)(jnp.asarray(t0))), fd, atol=1e-6)
@@ -214,7 +215,7 @@ def test_deconvolved_prior_against_the_exact_posterior_and_continuous_in_thr():
     assert np.all((p_all >= 0) & (p_all <= 1))
     # exact velocities switch at the model's own v > thr
     exact = velocity_prior(v_all, np.zeros(v_all.shape), mask)
-    np.testing.assert_array_equal(np.asarray(upper_branch_probability(exact, v, 5.0)), (v_all > 5.0).astype(float))
+    np.testing.assert_array_equal(np.asarray(ubp(exact, v, 5.0, -jnp.inf, 0.0)), (v_all > 5.0).astype(float))
 
 
 def _rest_slide_sample(rng, n, sd):
@@ -282,7 +283,11 @@ def test_probability_is_the_posterior_of_its_own_prior():
     live = w > 0  # the padding's Gaussians weigh exactly 0
     w, m, t = w[live], m[live], t[live]
     grid = thr + 5e-4 * np.arange(-246000, 234001)  # -119.3 .. 120.7 deg/s, thr a node
-    h = (w[:, None] * sp_norm.pdf(grid[None], m[:, None], t[:, None])).sum(0)
+    h = np.zeros(grid.size)
+    for wj, mj, tj in zip(w, m, t, strict=True):
+        # each Gaussian over its own +-15 sd (beyond, it weighs < 1e-49 of its peak)
+        lo, hi = np.searchsorted(grid, [mj - 15 * tj, mj + 15 * tj])
+        h[lo:hi] += wj * sp_norm.pdf(grid[lo:hi], mj, tj)
     h_thr = float(h[grid == thr][0])
     np.testing.assert_allclose(float(jnp.exp(log_continuum_density(prior, thr))), h_thr, rtol=1e-6)
     atom = rho * h_thr * sd
@@ -296,13 +301,12 @@ def test_probability_is_the_posterior_of_its_own_prior():
 
     want = np.array([posterior_above(x) for x in probe])
     logit_q = np.log(q / (1 - q))
-    got = np.asarray(upper_branch_probability(prior, jnp.asarray(v_all), thr, np.log(rho), logit_q))[0, v_rec.size :]
-    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-12)
-    # its first and second derivatives in thr (written by hand) against central differences
     v = jnp.asarray(v_all)
     f = lambda t: upper_branch_probability(prior, v, t, np.log(rho), logit_q)[0, v_rec.size :]  # noqa: E731
-    f, g, h = jax.jit(f), jax.jit(jax.jacfwd(f)), jax.jit(jax.jacfwd(jax.jacrev(f)))  # each compiled once, run thrice
-    eps = 1e-5
+    f, g, h = jax.jit(f), jax.jit(jax.jacfwd(f)), jax.jit(jax.jacfwd(jax.jacrev(f)))  # each compiled once
     t0 = jnp.asarray(thr)
+    np.testing.assert_allclose(np.asarray(f(t0)), want, rtol=1e-6, atol=1e-12)
+    # its first and second derivatives in thr (written by hand) against central differences
+    eps = 1e-5
     np.testing.assert_allclose(np.asarray(g(t0)), (np.asarray(f(t0 + eps)) - np.asarray(f(t0 - eps))) / (2 * eps), atol=1e-8)
     np.testing.assert_allclose(np.asarray(h(t0)), (np.asarray(g(t0 + eps)) - np.asarray(g(t0 - eps))) / (2 * eps), atol=1e-7)
