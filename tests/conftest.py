@@ -41,15 +41,28 @@ _CACHE_MIN_COMPILE_S = 0.0
 _SHARED_GROUPS = {"test_identify_family": "noisy_fits", "test_thr_profile": "noisy_fits", "test_readme": "noisy_fits"}
 
 
+# the notebooks' runs, longest first (measured 2026-12-24: 58, 52, 34, 20 and 12 s): the
+# last to start are short, so the two workers finish together
+_NOTEBOOK_RUNS = ("03_controllers", "02_identify", "05_design", "04_study", "01_model_tour")
+
+
+def _run_order(item) -> tuple:
+    if item.path.name != "test_notebooks.py":
+        return (0, 0)
+    name = (item.callspec.params.get("name", "") if hasattr(item, "callspec") else "").removesuffix(".ipynb")
+    return (1, _NOTEBOOK_RUNS.index(name) if name in _NOTEBOOK_RUNS else -1)
+
+
 def pytest_collection_modifyitems(session, config, items):
-    """The notebooks last: their kernels then read back from the session's
-    compilation cache the programs the tests before them compiled (notebook
-    03 runs the same quick reproduce as `test_reproduce`). For pytest-xdist's
+    """The notebooks last (`_run_order`, the longest first): their kernels
+    then read back from the session's compilation cache the programs the
+    tests before them compiled (notebook 03 runs the same quick reproduce as
+    `test_reproduce`). For pytest-xdist's
     ``--dist loadgroup`` every test is in the group of its module (a module's
     fixtures are built once, on one worker; `_SHARED_GROUPS` joins modules
     that compile the same programs), but each notebook is a group of its
     own, so that two workers can run two notebooks at once."""
-    items.sort(key=lambda item: item.path.name == "test_notebooks.py")
+    items.sort(key=_run_order)
     for item in items:
         group = _SHARED_GROUPS.get(item.path.stem, item.path.stem)
         params = item.callspec.params if hasattr(item, "callspec") else {}
