@@ -426,8 +426,10 @@ def branch_log_contributions(
         if not rows:
             return c
 
+    idx = np.asarray(rows)
+
     def block(z):
-        return z if whole else z[np.asarray(rows), :length]
+        return z if whole else z[idx, :length]
 
     v, gain, passive = block(out.velocity_deg_per_s), block(gain), block(passive)
     prior_b = eqx.tree_at(lambda p: p.sigma_v_deg_per_s, prior, block(prior.sigma_v_deg_per_s))
@@ -436,11 +438,10 @@ def branch_log_contributions(
     c_b = _branch_recursion(fvel, params.T_sp_s, gain, passive, fup, torque_b, mask_b, p_up, inv_sd, log_norm)
     if whole:
         return c_b
-    c = c.at[np.asarray(rows), :length].set(c_b)
     # a torque past the block in a noisy trial (a prior built with another mask) would be
     # scored with a known clock: NaN instead of a silently different likelihood
-    past = jnp.any(mask[np.asarray(rows), length:] > 0)
-    return jnp.where(past, jnp.nan, c)
+    past = jnp.any(mask[idx, length:] > 0)
+    return jnp.where(past, jnp.nan, c.at[idx, :length].set(c_b))
 
 
 def known_clock_factor(fvel: Dynamic, v: Array, T_sp_s) -> Array:
