@@ -4,6 +4,8 @@ and the fit's Jacobians against finite differences."""
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -76,6 +78,94 @@ def test_angle_noise_estimate():
     est = U.estimate_angle_noise_deg(clean + sd * rng.standard_normal((B, N)), np.ones((B, N)))
     assert abs(est - sd) < 0.1 * sd
     assert U.estimate_angle_noise_deg(clean, np.ones((B, N))) == 0.0
+
+
+def _burst_trials(rng, B, N, k0, sd):
+    """B trials resting at a trial's own angle (with a slow drift) until
+    sample `k0`, then moving far more than the noise; their stimulus."""
+    t = np.arange(N, dtype=float)
+    rest = rng.uniform(80.0, 100.0, (B, 1)) + 1e-3 * rng.standard_normal((B, 1)) * t
+    move = np.where(t >= k0, 5.0 * np.sin(0.7 * (t - k0)) * np.exp(-(t - k0) / 30.0) + 0.3 * (t - k0), 0.0)
+    stim = np.where(t >= k0, 150.0, 0.0) * np.ones((B, 1))
+    return rest + move + sd * rng.standard_normal((B, N)), stim
+
+
+def test_angle_noise_from_the_baselines_is_unbiased():
+    # the pooled variance about a line per baseline is unbiased for sigma^2 whatever the motion after it
+    rng = np.random.default_rng(7)
+    sd, B, N, k0 = 0.02, 12, 70, 10
+    var = []
+    for _ in range(300):
+        angle, stim = _burst_trials(rng, B, N, k0, sd)
+        var.append(U.estimate_angle_noise_deg(angle, np.ones((B, N)), stim) ** 2)
+    # 300 draws of a chi^2 with 12 x 8 = 96 dof: the mean within 3 of its sds (sd/mean = sqrt(2/96/300))
+    assert abs(np.mean(var) / sd**2 - 1.0) < 3 * math.sqrt(2 / 96 / 300)
+    # the second differences see the motion: biased up on the same trials
+    angle, stim = _burst_trials(rng, B, N, k0, sd)
+    assert U.estimate_angle_noise_deg(angle, np.ones((B, N))) > 1.3 * sd
+
+
+def test_angle_noise_baselines_closed_form_and_fallbacks():
+    rng = np.random.default_rng(8)
+    B, N, k0 = 4, 30, 8
+    angle, stim = _burst_trials(rng, B, N, k0, 0.05)
+    mask = np.ones((B, N))
+    # closed form: the residual sum of squares of a line through each baseline, over sum(n - 2)
+    ss = 0.0
+    for a in angle:
+        t = np.arange(k0, dtype=float)
+        coef = np.polyfit(t, a[:k0], 1)
+        ss += np.sum((a[:k0] - np.polyval(coef, t)) ** 2)
+    expected = math.sqrt(ss / (B * (k0 - 2)))
+    assert abs(U.estimate_angle_noise_deg(angle, mask, stim) - expected) < 1e-12 * expected
+    # a line added to every baseline changes nothing
+    drift = 0.01 * np.arange(N)[None] * rng.standard_normal((B, 1)) + 3.0
+    assert abs(U.estimate_angle_noise_deg(angle + drift, mask, stim) - expected) < 1e-9 * expected
+    # padding (mask 0) and NaN angles are left out of a baseline, not counted as samples
+    masked, m2 = angle.copy(), mask.copy()
+    m2[0, :3] = 0.0
+    masked[1, 2] = np.nan
+    got = U.estimate_angle_noise_deg(masked, m2, stim)
+    assert np.isfinite(got) and abs(got - expected) < 0.3 * expected
+    # stimulated from the first sample: no baseline, the second differences' estimate
+    stim0 = np.full((B, N), 150.0)
+    assert U.estimate_angle_noise_deg(angle, mask, stim0) == U.estimate_angle_noise_deg(angle, mask)
+    # too few baseline samples (4 trials x (3 - 2) dof < 20): the same fallback
+    stim3 = np.where(np.arange(N) >= 3, 150.0, 0.0) * np.ones((B, 1))
+    assert U.estimate_angle_noise_deg(angle, mask, stim3) == U.estimate_angle_noise_deg(angle, mask)
+    # a trial never stimulated is no baseline (a passive swing would read as noise)
+    swing = np.concatenate([angle, 10.0 * np.sin(0.3 * np.arange(N))[None]])
+    stim_swing = np.concatenate([stim, np.zeros((1, N))])
+    assert abs(U.estimate_angle_noise_deg(swing, np.ones((B + 1, N)), stim_swing) - expected) < 1e-12 * expected
+
+
+def test_angle_noise_on_family_experiments():
+    # Methods B's load trials of random muscles: the baselines hold the truth, the second differences overestimate it
+    import warnings
+
+    import jax
+
+    from diffmuscle.identify.data import pack_experiment
+    from diffmuscle.protocols import identification_experiment
+    from diffmuscle.truths import truth_family
+
+    jax.config.update("jax_enable_x64", True)
+    base, quart = [], []
+    for i, truth in enumerate(truth_family(3, seed=21)):
+        for seed, sd in ((3 * i, 0.02), (3 * i + 1, 0.05), (3 * i + 2, 0.1)):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                ex = identification_experiment(truth, noise_angle_deg=sd, noise_torque_frac=0.01, seed=seed)
+            d = pack_experiment(ex)
+            load = np.array([t.protocol == "load" for t in ex.trials])
+            angle, mask, stim = (np.asarray(x)[load] for x in (d.angle_deg, d.mask, d.stim))
+            base.append(U.estimate_angle_noise_deg(angle, mask, stim) / sd)
+            quart.append(U.estimate_angle_noise_deg(angle, mask) / sd)
+    base, quart = np.array(base), np.array(quart)
+    # 12 baselines of 10 samples: 108 dof, sd of the ratio about 0.07
+    assert np.all(np.abs(base - 1.0) < 0.25), base
+    assert abs(base.mean() - 1.0) < 3 * 0.07 / math.sqrt(base.size), base.mean()
+    assert quart.mean() > 1.1, quart.mean()
 
 
 def test_fit_jacobians_against_finite_differences():

@@ -582,9 +582,12 @@ def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_
             # measured angles (load trials) and motor-set ones (isometric, imposed) separately
             angle = np.asarray(data.angle_deg)
             sigma = np.zeros(is_load.shape)
-            for group in (is_load, ~is_load):
+            stim = np.asarray(data.stim)
+            for group, baseline in ((is_load, True), (~is_load, False)):
                 if group.any():
-                    sigma[group] = uncertainty.estimate_angle_noise_deg(angle[group], mask[group])
+                    sigma[group] = uncertainty.estimate_angle_noise_deg(
+                        angle[group], mask[group], stim[group] if baseline else None
+                    )
         else:
             sigma = np.full(is_load.shape, float(angle_noise_deg))
         cov = uncertainty.gauss_newton_covariance(
@@ -637,7 +640,9 @@ def _angle_noise(experiment, data, measured, angle_noise_deg) -> float:
         return float(angle_noise_deg)
     if not measured.any():
         return 0.0
-    return uncertainty.estimate_angle_noise_deg(np.asarray(data.angle_deg)[measured], np.asarray(data.mask)[measured])
+    return uncertainty.estimate_angle_noise_deg(
+        np.asarray(data.angle_deg)[measured], np.asarray(data.mask)[measured], np.asarray(data.stim)[measured]
+    )
 
 
 def _thr_warnings(v_rec, thr, search: ThrSearch, sigma_angle) -> list[str]:

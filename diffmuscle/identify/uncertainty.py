@@ -34,6 +34,7 @@ degrades at 0.1-0.2 deg (see the README's figures).
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -171,21 +172,68 @@ def correlation_warnings(corr: np.ndarray, labels, threshold: float = CORRELATIO
     return out
 
 
-def estimate_angle_noise_deg(angle_deg: np.ndarray, mask: np.ndarray) -> float:
+BASELINE_MIN_DOF = 20  # residual degrees of freedom the resting baselines need before they alone set the noise (sd within ~16 %)
+
+
+def estimate_angle_noise_deg(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarray | None = None) -> float:
     """Angle noise sd (deg) from recorded angles, robust to the motion.
 
-    The second difference of white noise of sd ``sigma`` is Gaussian with sd
-    ``sqrt(6)*sigma``; motion adds to it but rests, holds and plateaus (most
-    samples of the paper's protocols) do not. The lower quartile of
-    ``|d2 phi|`` is therefore dominated by noise:
-    ``sigma = Q25(|d2 phi|)/(0.3186*sqrt(6))`` (0.3186 is the lower quartile
-    of ``|N(0, 1)|``). Motion still biases it up a little: conservative.
+    **From the resting baselines** (where `stim` is given): a trial rests
+    until its stimulation starts (MODEL.md: every trial starts at rest, and
+    the muscle is silent until its first pulse), so the angles before its
+    first nonzero `stim` are the noise alone about a constant. Each trial's
+    baseline (at least 3 samples) is fitted by a straight line, which a
+    slow drift of a real rig's baseline does not bias, and
+    ``sigma^2 = sum(residual^2) / sum(n_i - 2)``: unbiased, within about
+    7 % (one sd) with the 10-sample baselines of 12 load trials. Used where
+    the baselines give at least `BASELINE_MIN_DOF` degrees of freedom.
 
-    **Arguments:** `angle_deg`, `mask` of shape `(B, N)` (the trials to pool).
+    **Otherwise from the second differences.** The second difference of
+    white noise of sd ``sigma`` is Gaussian with sd ``sqrt(6)*sigma``;
+    motion adds to it but rests, holds and plateaus do not, so the lower
+    quartile of ``|d2 phi|`` is dominated by noise:
+    ``sigma = Q25(|d2 phi|)/(0.3186*sqrt(6))`` (0.3186 is the lower quartile
+    of ``|N(0, 1)|``). Motion biases it up (conservative): on load trials
+    of the truth family 1.2-1.5 times the truth at 0.02 deg, 1.05-1.4 at
+    0.1 deg, against 1.0 for the baselines (README, "Angle noise").
+
+    **Arguments:** `angle_deg`, `mask` of shape `(B, N)` (the trials to pool;
+    mask 0 marks padding); `stim` of shape `(B, N)`, the pulse width or u
+    (only whether it is nonzero matters), or None. Give `stim` for load
+    trials only: a motor moves imposed trials before any stimulation, and a
+    trial that is never stimulated has no baseline.
     **Returns:** the sd in deg (0 with fewer than 10 usable samples).
     """
+    angle_deg, mask = np.asarray(angle_deg, float), np.asarray(mask)
+    if stim is not None:
+        sigma = _baseline_noise_deg(angle_deg, mask, np.asarray(stim, float))
+        if sigma is not None:
+            return sigma
     valid = (mask[:, 2:] > 0) & (mask[:, 1:-1] > 0) & (mask[:, :-2] > 0)
     d2 = np.abs(np.diff(angle_deg, n=2, axis=1)[valid])
+    d2 = d2[np.isfinite(d2)]
     if d2.size < 10:
         return 0.0
     return float(np.quantile(d2, 0.25) / (0.3186 * np.sqrt(6.0)))
+
+
+def _baseline_noise_deg(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarray) -> float | None:
+    """The pooled sd of the resting baselines about a line per trial, or
+    None where they give fewer than `BASELINE_MIN_DOF` degrees of freedom."""
+    ss, dof = 0.0, 0
+    for a, m, s in zip(angle_deg, mask, stim, strict=True):
+        started = np.flatnonzero(np.abs(np.nan_to_num(s, nan=1.0)) > 0)  # an unreadable stimulus counts as started
+        if not started.size:
+            continue  # never stimulated (a passive trial, perhaps released away from rest): no baseline
+        k0 = int(started[0])
+        ok = (m[:k0] > 0) & np.isfinite(a[:k0])
+        seg, t = a[:k0][ok], np.flatnonzero(ok).astype(float)
+        if seg.size < 3:
+            continue
+        design = np.stack([np.ones_like(t), t - t.mean()], axis=1)
+        resid = seg - design @ np.linalg.lstsq(design, seg, rcond=None)[0]
+        ss += float(resid @ resid)
+        dof += seg.size - 2
+    if dof < BASELINE_MIN_DOF:
+        return None
+    return math.sqrt(ss / dof)
