@@ -196,6 +196,24 @@ def test_fit_block_round_trip(fitted, tmp_path):
     params, fit_back = read_param_file(path)
     assert fit_back == json.loads(json.dumps(block))
     np.testing.assert_allclose(float(params.a), float(fitted.params.a), rtol=1e-15)
+    # noise-free load trials rest exactly until their first pulse: the baselines say 0
+    assert block["angle_noise_deg"] < 1e-12 and block["angle_noise_source"] == "resting baselines"
+
+
+def test_the_angle_noise_a_fit_assumes_and_where_it_came_from(experiment, data, truth):
+    import dataclasses
+
+    measured = F._measured_trials(experiment, data)
+    assert measured.sum() == 12
+    assert F._angle_noise(experiment, data, measured, 0.03) == (0.03, "given")
+    recorded = dataclasses.replace(experiment, angle_noise_deg=0.05)
+    assert F._angle_noise(recorded, data, measured, None) == (0.05, "experiment")
+    assert F._angle_noise(recorded, data, measured, 0.03) == (0.03, "given")  # the argument wins
+    assert F._angle_noise(experiment, data, np.zeros_like(measured), None) is None  # no load trials
+    for seed in (1, 2):
+        noisy = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=seed)
+        sd, source = F._angle_noise(noisy, F.pack_experiment(noisy), measured, None)
+        assert source == "resting baselines" and abs(sd / 0.02 - 1.0) < 0.25, sd
 
 
 def test_output_error_recovers_a_subset(truth):

@@ -230,6 +230,12 @@ class FitResult:
       divergence).
     - `message`: one line on how the fit ended.
     - `covariance`: the full [`uncertainty.Covariance`][], or None.
+    - `angle_noise_deg`: the sd of the load trials' angle noise (deg) the
+      error bars assume, and `angle_noise_source` where it came from
+      (``"given"``: the `angle_noise_deg` argument; ``"experiment"``: the
+      experiment's own field; ``"resting baselines"`` or ``"second
+      differences"``: estimated, `uncertainty.estimate_angle_noise`); None
+      without load trials or for output error.
     """
 
     params: MuscleParams
@@ -245,6 +251,8 @@ class FitResult:
     message: str
     method: str = "teacher"
     covariance: uncertainty.Covariance | None = None
+    angle_noise_deg: float | None = None
+    angle_noise_source: str | None = None
 
     def fit_block(self) -> dict:
         """docs/model.md's ``"fit"`` object (JSON-ready: no NaN, no inf)."""
@@ -264,6 +272,9 @@ class FitResult:
             "converged": bool(self.converged),
             "standard_errors": se,
         }
+        if self.angle_noise_deg is not None:
+            block["angle_noise_deg"] = num(self.angle_noise_deg)
+            block["angle_noise_source"] = self.angle_noise_source
         if self.thr_interval_deg_per_s is not None:
             lo, hi = self.thr_interval_deg_per_s
             block["thr_interval_deg_per_s"] = [num(lo), num(hi)]
@@ -455,6 +466,8 @@ def fit(
     else:
         noise = _recorded_noise(experiment, angle_noise_deg)
         se, corr, labels, cov = _standard_errors(params, data, load_data, free_set, experiment, noise, warnings_out)
+    # the load trials' noise the error bars assume (as `_standard_errors` takes it); output error uses none
+    used = None if load_data is not None else _angle_noise(experiment, data, _measured_trials(experiment, data), angle_noise_deg)
     return FitResult(
         params=params,
         loss=f_final,
@@ -469,6 +482,8 @@ def fit(
         message=message,
         method=method,
         covariance=cov,
+        angle_noise_deg=None if used is None else used.sd_deg,
+        angle_noise_source=None if used is None else used.source,
     )
 
 
@@ -635,12 +650,17 @@ def _recorded_noise(experiment, angle_noise_deg) -> float | None:
     return angle_noise_deg if angle_noise_deg is not None else experiment.angle_noise_deg
 
 
-def _angle_noise(experiment, data, measured, angle_noise_deg) -> float:
-    if angle_noise_deg is not None:
-        return float(angle_noise_deg)
+def _angle_noise(experiment, data, measured, angle_noise_deg) -> uncertainty.AngleNoise | None:
+    """The load trials' angle noise: the `angle_noise_deg` argument, else the
+    experiment's own field, else estimated from their angles; None without
+    load trials."""
     if not measured.any():
-        return 0.0
-    return uncertainty.estimate_angle_noise_deg(
+        return None
+    if angle_noise_deg is not None:
+        return uncertainty.AngleNoise(float(angle_noise_deg), "given")
+    if experiment.angle_noise_deg is not None:
+        return uncertainty.AngleNoise(float(experiment.angle_noise_deg), "experiment")
+    return uncertainty.estimate_angle_noise(
         np.asarray(data.angle_deg)[measured], np.asarray(data.mask)[measured], np.asarray(data.stim)[measured]
     )
 
@@ -682,6 +702,7 @@ class _Batch:
     measured: list
     given: list
     sigma: list
+    noise: list
     templates: tuple
     fixeds: tuple
     template: MuscleParams
@@ -695,7 +716,8 @@ class _Batch:
         datas = pad_fit_data(datas)
         measured = [_measured_trials(ex, d) for ex, d in zip(experiments, datas, strict=True)]
         given = [_recorded_noise(ex, angle_noise_deg) for ex in experiments]
-        sigma = [_angle_noise(ex, d, m, g) for ex, d, m, g in zip(experiments, datas, measured, given, strict=True)]
+        noise = [_angle_noise(ex, d, m, angle_noise_deg) for ex, d, m in zip(experiments, datas, measured, strict=True)]
+        sigma = [0.0 if n is None else n.sd_deg for n in noise]
         raws = [strong(to_raw_jit(init)) for init in inits]
         spec = filter_spec(raws[0], free_set - {"thr_deg_per_s"})
         templates, fixeds = zip(*(eqx.partition(r, spec) for r in raws), strict=True)
@@ -708,6 +730,7 @@ class _Batch:
             measured=measured,
             given=given,
             sigma=sigma,
+            noise=noise,
             templates=templates,
             fixeds=fixeds,
             template=_stack(templates),
@@ -994,6 +1017,8 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
             message=messages[e],
             method="teacher",
             covariance=errors[e][3],
+            angle_noise_deg=None if batch.noise[e] is None else batch.noise[e].sd_deg,
+            angle_noise_source=None if batch.noise[e] is None else batch.noise[e].source,
         )
         for e in range(E)
     ]

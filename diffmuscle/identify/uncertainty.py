@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -43,6 +44,8 @@ __all__ = [
     "gauss_newton_covariance",
     "correlation",
     "correlation_warnings",
+    "AngleNoise",
+    "estimate_angle_noise",
     "estimate_angle_noise_deg",
     "transpose_bidiagonal",
 ]
@@ -175,7 +178,20 @@ def correlation_warnings(corr: np.ndarray, labels, threshold: float = CORRELATIO
 BASELINE_MIN_DOF = 20  # residual degrees of freedom the resting baselines need before they alone set the noise (sd within ~16 %)
 
 
+class AngleNoise(NamedTuple):
+    """An estimate of the angle noise: its sd (deg) and where it came from,
+    ``"resting baselines"`` or ``"second differences"``."""
+
+    sd_deg: float
+    source: str
+
+
 def estimate_angle_noise_deg(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarray | None = None) -> float:
+    """The sd (deg) of [`estimate_angle_noise`][]."""
+    return estimate_angle_noise(angle_deg, mask, stim).sd_deg
+
+
+def estimate_angle_noise(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarray | None = None) -> AngleNoise:
     """Angle noise sd (deg) from recorded angles, robust to the motion.
 
     **From the resting baselines** (where `stim` is given): a trial rests
@@ -202,19 +218,20 @@ def estimate_angle_noise_deg(angle_deg: np.ndarray, mask: np.ndarray, stim: np.n
     (only whether it is nonzero matters), or None. Give `stim` for load
     trials only: a motor moves imposed trials before any stimulation, and a
     trial that is never stimulated has no baseline.
-    **Returns:** the sd in deg (0 with fewer than 10 usable samples).
+    **Returns:** an [`AngleNoise`][]: the sd in deg (0 with fewer than 10
+    usable samples) and which of the two gave it.
     """
     angle_deg, mask = np.asarray(angle_deg, float), np.asarray(mask)
     if stim is not None:
         sigma = _baseline_noise_deg(angle_deg, mask, np.asarray(stim, float))
         if sigma is not None:
-            return sigma
+            return AngleNoise(sigma, "resting baselines")
     valid = (mask[:, 2:] > 0) & (mask[:, 1:-1] > 0) & (mask[:, :-2] > 0)
     d2 = np.abs(np.diff(angle_deg, n=2, axis=1)[valid])
     d2 = d2[np.isfinite(d2)]
     if d2.size < 10:
-        return 0.0
-    return float(np.quantile(d2, 0.25) / (0.3186 * np.sqrt(6.0)))
+        return AngleNoise(0.0, "second differences")
+    return AngleNoise(float(np.quantile(d2, 0.25) / (0.3186 * np.sqrt(6.0))), "second differences")
 
 
 def _baseline_noise_deg(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarray) -> float | None:
