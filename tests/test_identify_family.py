@@ -32,15 +32,22 @@ def _fit(experiment):
     return F.fit(experiment, velocity="dynamic", quiet=True)
 
 
-def _check_calibration(table, min_coverage, max_abs_mean_z, min_interval):
+def _check_calibration(table, min_coverage, max_abs_mean_z, min_interval, per_scalar=False, all_se=True):
+    """The scalars' pooled coverage of 2 SE (or, `per_scalar`, every
+    scalar's own, as issue 11's goal states it), their mean z and thr's
+    interval coverage."""
     summary = table.summary()
     z = np.concatenate([table.z[table.parameter == name] for name in SCALARS])
     z = z[np.isfinite(z)]
     coverage = float(np.mean(np.abs(z) <= 2.0))
     means = {name: summary[name]["mean_z"] for name in SCALARS}
     thr_hits = table.in_interval[table.parameter == "thr_deg_per_s"]
-    assert z.size == len(SCALARS) * len(thr_hits), "every scalar needs a standard error"
+    if all_se:
+        assert z.size == len(SCALARS) * len(thr_hits), "every scalar needs a standard error"
     assert coverage >= min_coverage, (coverage, means)
+    if per_scalar:
+        covs = {name: summary[name]["coverage_2se"] for name in SCALARS}
+        assert all(c >= min_coverage for c in covs.values()), covs
     assert all(abs(m) <= max_abs_mean_z for m in means.values()), means
     assert np.mean(thr_hits) >= min_interval, thr_hits
 
@@ -85,8 +92,10 @@ def test_second_noisy_fit_of_same_shaped_data_compiles_nothing(monkeypatch, nois
 @pytest.mark.slow
 @pytest.mark.parametrize("noise_angle_deg,min_coverage", [(0.02, 0.90), (0.1, 0.85)])
 def test_calibration_sweep(noise_angle_deg, min_coverage):
+    # issue 11's goal: every scalar's mean z within +-0.5 and its own coverage of 2 SE at least 90 % (85 % at 0.1
+    # deg); maxima on an imposed trial's wall give thr alone a standard error, so not every fit has all seven
     table = calibration(truth_family(5, 0), range(20), noise_angle_deg=noise_angle_deg, noise_torque_frac=0.01)
-    _check_calibration(table, min_coverage=min_coverage, max_abs_mean_z=0.5, min_interval=0.9)
+    _check_calibration(table, min_coverage=min_coverage, max_abs_mean_z=0.5, min_interval=0.9, per_scalar=True, all_se=False)
 
 
 @pytest.mark.slow

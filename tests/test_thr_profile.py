@@ -204,3 +204,31 @@ def test_a_maximum_on_a_wall_is_settled_there_with_thr_held(monkeypatch):
     assert dec_all > dec_held  # thr itself is not at a stationary point: the wall stops it
     lo, hi = res.thr_interval_deg_per_s
     assert lo == pytest.approx(6.0, abs=1e-3) and lo <= float(truth.f_velocity.thr_deg_per_s) < hi
+    # every parameter keeps an error bar on the wall, thr's the interval's width / 3.92
+    flat = [v for val in res.standard_errors.values() for v in (val if isinstance(val, list) else [val])]
+    assert all(v is not None and math.isfinite(v) for v in flat), res.standard_errors
+    assert res.standard_errors["thr_deg_per_s"] >= (hi - lo) / 3.92 - 1e-12
+    assert not any("not identifiable" in w for w in res.warnings), res.warnings
+
+
+def test_covariance_given_thr_sd_is_the_inverse_hessian_and_the_total_variance():
+    rng = np.random.default_rng(3)
+    p, t = 6, 4
+    A = rng.standard_normal((p, p))
+    H = A @ A.T + 0.5 * np.diag(rng.uniform(0.1, 3.0, p)) * np.logspace(-2, 3, p)  # badly scaled, positive definite
+    Hinv = np.linalg.inv(H)
+    C = eiv.covariance_given_thr_sd(H, t, math.sqrt(Hinv[t, t]))
+    np.testing.assert_allclose(C, Hinv, rtol=1e-9, atol=1e-12 * np.abs(Hinv).max())
+    # the curvature along thr need not be positive (a wall): thr's variance is the one given, the rest's
+    # the law of total variance by hand for a 2 x 2
+    H2 = np.array([[4.0, 1.5], [1.5, -2.0]])
+    C2 = eiv.covariance_given_thr_sd(H2, 1, 0.3)
+    s = -1.5 / 4.0
+    np.testing.assert_allclose(C2, [[1 / 4.0 + 0.09 * s**2, 0.09 * s], [0.09 * s, 0.09]], rtol=1e-13)
+    # and by sampling: thr ~ N(0, 0.3^2), the rest N(s thr, 1/4) given thr
+    thr = 0.3 * rng.standard_normal(400_000)
+    x = s * thr + 0.5 * rng.standard_normal(thr.size)
+    np.testing.assert_allclose(np.cov(np.stack([x, thr])), C2, atol=3e-3)
+    # a direction the rest cannot fix without thr still has no error bar
+    H3 = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    assert np.isnan(eiv.covariance_given_thr_sd(H3, 2, 0.1)[:2, :2]).all()

@@ -505,3 +505,35 @@ def inverse_curvature(H: np.ndarray) -> np.ndarray:
         C[touched, :] = np.nan
         C[:, touched] = np.nan
     return C / np.outer(d, d)
+
+
+def covariance_given_thr_sd(H: np.ndarray, i_thr: int, thr_sd: float) -> np.ndarray:
+    """The covariance of a maximum with thr's standard error set to `thr_sd`
+    and every other parameter's from the curvature with thr held, plus how
+    far its conditional maximum moves with thr: the law of total variance,
+    ``C_rr = H_rr^-1 + thr_sd^2 s s^T``, ``C_rt = thr_sd^2 s`` with
+    ``s = -H_rr^-1 H_rt`` (r: every index but `i_thr`).
+
+    For a positive-definite `H` and ``thr_sd^2 = (H^-1)_tt`` this is ``H^-1``
+    itself (the Gaussian's conditional decomposition). It also holds where
+    the full `H` says nothing about thr, or says too little: a maximum on a
+    wall (thr at an imposed trial's exact velocity, where the likelihood
+    jumps and the curvature along thr means nothing) and a profile flatter
+    than the curvature (the interval's width / 3.92 is thr's error bar); the
+    other parameters then carry thr's uncertainty through `s` instead of
+    losing their error bars or keeping the curvature's.
+
+    **Arguments:** `H` of shape `(p, p)` in natural units; `i_thr`; `thr_sd`.
+    **Returns:** shape `(p, p)`, NaN where `H_rr` has a non-positive direction
+    (`inverse_curvature`).
+    """
+    p = H.shape[0]
+    keep = np.array([k for k in range(p) if k != i_thr])
+    C_rr = inverse_curvature(H[np.ix_(keep, keep)])
+    s = -C_rr @ H[keep, i_thr]
+    var = float(thr_sd) ** 2
+    C = np.empty((p, p))
+    C[np.ix_(keep, keep)] = C_rr + var * np.outer(s, s)
+    C[keep, i_thr] = C[i_thr, keep] = var * s
+    C[i_thr, i_thr] = var
+    return C

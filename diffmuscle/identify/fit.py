@@ -113,6 +113,7 @@ from .eiv import (
     DECREMENT_TOL,
     LOG_RHO_PRIOR,
     N_NUISANCE,
+    covariance_given_thr_sd,
     eiv_fit,
     eiv_gradient_hessian,
     eiv_polish,
@@ -905,9 +906,30 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
     p_sel = _stack([params[e] for e in sel])
     template, fixed, data = batch.rows(sel)
     H = np.stack([est[e].hessian for e in sel])
-    errors, sds, gaps = {}, [], []
+    i_thr = len(labels) - 1
+    # thr's standard error from the curvature, where it has one, for its interval's ridge
+    sds = [float(np.sqrt(inverse_curvature(H[j])[i_thr, i_thr])) for j in range(len(sel))]
+    gaps = [velocity_gap(batch.v_recs[e], est[e].thr) for e in sel]
+    ridge = thr_profile_intervals(theta, H, i_thr, sds, gaps, p_sel, tuple(layout), data, prior)
+    intervals = thr_intervals(
+        ridge,
+        [est[e].thr for e in sel],
+        [est[e].nll for e in sel],
+        jnp.asarray(np.stack([est[e].xf for e in sel])),
+        template,
+        fixed,
+        data,
+        prior,
+        [velocity_noise_sd(batch.sigma[e], batch.T_sp_s) for e in sel],
+    )
+    errors = {}
     for j, e in enumerate(sel):
-        cov = inverse_curvature(H[j])[:-N_NUISANCE, :-N_NUISANCE]
+        lo, hi = intervals[j]
+        # where the profile is flatter than the curvature says (a maximum against an imposed
+        # trial's exact velocity), the interval's width is the honest error bar, and the other
+        # parameters carry it through their dependence on thr
+        thr_sd = float(np.nanmax([sds[j], (hi - lo) / (2.0 * _Z_95)]))
+        cov = covariance_given_thr_sd(H[j], i_thr, thr_sd)[:-N_NUISANCE, :-N_NUISANCE]
         sd = np.sqrt(np.clip(np.diag(cov), 0, None))
         ok = np.isfinite(sd) & (np.diag(cov) > 0)
         for lab, good in zip(labels, ok, strict=True):
@@ -920,27 +942,7 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
         se["thr_deg_per_s"] = float(sd[-1])
         sM2 = (math.exp(est[e].nuisance[1]) / float(batch.datas[e].torque_scale_Nm)) ** 2
         cov_obj = uncertainty.Covariance(tuple(labels), cov, ok, sM2, np.where(batch.measured[e], batch.sigma[e], 0.0))
-        errors[e] = [se, corr, labels, cov_obj]
-        sds.append(float(sd[-1]))
-        gaps.append(velocity_gap(batch.v_recs[e], est[e].thr))
-    ridge = thr_profile_intervals(theta, H, len(labels) - 1, sds, gaps, p_sel, tuple(layout), data, prior)
-    intervals = thr_intervals(
-        ridge,
-        [est[e].thr for e in sel],
-        [est[e].nll for e in sel],
-        jnp.asarray(np.stack([est[e].xf for e in sel])),
-        template,
-        fixed,
-        data,
-        prior,
-        [velocity_noise_sd(batch.sigma[e], batch.T_sp_s) for e in sel],
-    )
-    for j, e in enumerate(sel):
-        lo, hi = intervals[j]
-        # where the profile is flatter than the curvature says (a maximum against an imposed
-        # trial's exact velocity), the interval's width is the honest error bar
-        errors[e][0]["thr_deg_per_s"] = float(np.nanmax([errors[e][0]["thr_deg_per_s"], (hi - lo) / (2.0 * _Z_95)]))
-        errors[e].append(intervals[j])
+        errors[e] = [se, corr, labels, cov_obj, intervals[j]]
     return errors
 
 
