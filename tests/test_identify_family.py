@@ -141,7 +141,8 @@ def test_fit_many_is_the_fits_one_by_one(noisy_fit):
         assert many.standard_errors.keys() == one.standard_errors.keys()
         for k in ("a", "h1", "tau_s", "thr_deg_per_s"):
             if one.standard_errors.get(k) is not None:
-                np.testing.assert_allclose(many.standard_errors[k], one.standard_errors[k], rtol=1e-5)
+                # the noise-free fit's error bars are rounding (~1e-14): compared to an absolute 1e-12
+                np.testing.assert_allclose(many.standard_errors[k], one.standard_errors[k], rtol=1e-5, atol=1e-12)
         np.testing.assert_allclose(many.thr_interval_deg_per_s, one.thr_interval_deg_per_s, rtol=1e-6)
     assert "thr_deg_per_s" in together[0].standard_errors and "thr_deg_per_s" not in together[1].standard_errors
 

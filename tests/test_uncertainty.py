@@ -133,6 +133,9 @@ def test_angle_noise_baselines_closed_form_and_fallbacks():
     # too few baseline samples (4 trials x (3 - 2) dof < 20): the same fallback
     stim3 = np.where(np.arange(N) >= 3, 150.0, 0.0) * np.ones((B, 1))
     assert U.estimate_angle_noise_deg(angle, mask, stim3) == U.estimate_angle_noise_deg(angle, mask)
+    # noise-free baselines at rest (any angle, any motion after them) give exactly 0, not rounding
+    rest = np.repeat(np.where(np.arange(N) < k0, 87.123456789, 87.1 + 0.37 * np.arange(N)), B).reshape(N, B).T
+    assert U.estimate_angle_noise(rest, mask, stim) == (0.0, "resting baselines")
     # a trial never stimulated is no baseline (a passive swing would read as noise)
     swing = np.concatenate([angle, 10.0 * np.sin(0.3 * np.arange(N))[None]])
     stim_swing = np.concatenate([stim, np.zeros((1, N))])

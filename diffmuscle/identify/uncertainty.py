@@ -247,8 +247,10 @@ def _baseline_noise_deg(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarra
         seg, t = a[:k0][ok], np.flatnonzero(ok).astype(float)
         if seg.size < 3:
             continue
-        design = np.stack([np.ones_like(t), t - t.mean()], axis=1)
-        resid = seg - design @ np.linalg.lstsq(design, seg, rcond=None)[0]
+        # about the first sample and the mean time, so that a baseline at rest without noise (a
+        # synthetic one) has residuals of exactly 0, not of rounding
+        y, t = seg - seg[0], t - t.mean()
+        resid = y - y.mean() - t * ((t @ y) / (t @ t))
         ss += float(resid @ resid)
         dof += seg.size - 2
     if dof < BASELINE_MIN_DOF:
