@@ -234,15 +234,22 @@ def simulate_trial(params: MuscleParams, trial: Trial, plant: AbstractPlant | No
     the trial's name in front, so that a user of many trials knows which."""
     if trial.protocol != "load":
         return _simulate_imposed_trial(params, trial)
-    u = trial.recruitment(params)
     chosen = plant if plant is not None else trial_plant(trial)
+    # on the continuous plant (the costly one to trace), run at the bucket's length like the imposed
+    # trials, so that load trials of different lengths share one program: the scan is causal, the
+    # samples kept do not see the padding, and its warning depends on the parameters alone (the
+    # discrete plant's looks at the whole trajectory, so it runs at the trial's own length)
+    n = trial.n_samples
+    m = padded_length(n) if isinstance(chosen, ContinuousPlant) else n
+    stim = {"u": _pad_last(trial.u, m)} if trial.u is not None else {"pulse_width_us": _pad_last(trial.pulse_width_us, m)}
+    u = trial.replace(t_s=_pad_last(trial.t_s, m), **stim).recruitment(params)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         out = simulate_load(params, trial.load, u, chosen)
     for w in caught:
         warnings.warn(f"trial {trial.name!r}: {w.message}", w.category, stacklevel=2)
-    angle = np.asarray(out.angle_deg, dtype=float)
-    return trial.replace(angle_deg=angle, torque_Nm=np.asarray(out.torque_Nm, dtype=float))
+    angle = np.asarray(out.angle_deg, dtype=float)[:n]
+    return trial.replace(angle_deg=angle, torque_Nm=np.asarray(out.torque_Nm, dtype=float)[:n])
 
 
 def simulate_experiment(params: MuscleParams, experiment: Experiment, plant: AbstractPlant | None = None) -> Experiment:

@@ -368,3 +368,35 @@ def test_atomic_outputs_get_the_usual_permissions(tmp_path):
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "p.json").stat().st_mode) == 0o644
     assert stat.S_IMODE((tmp_path / "exp").stat().st_mode) == 0o755
+
+
+def test_continuous_load_trials_run_at_their_bucket_length_with_the_same_samples():
+    # simulate_trial pads a continuous-plant load trial to its bucket (one program for every length);
+    # the scan is causal, so the samples kept are simulate_load's at the trial's own length, to the bit
+    import jax
+
+    from diffmuscle.experiment import padded_length, simulate_trial, trial_plant
+    from diffmuscle.simulate import simulate_load
+
+    jax.config.update("jax_enable_x64", True)
+    params = make_params()
+    for n, stim in ((75, "pulse_width_us"), (70, "u"), (128, "pulse_width_us"), (3, "u")):
+        t = np.arange(n) * 0.1
+        on = np.where((np.arange(n) >= 2) & (np.arange(n) < n - 1 + (n % 2)), 1.0, 0.0)  # odd n: still on at the end
+        kw = {"pulse_width_us": 180.0 * on} if stim == "pulse_width_us" else {"u": 0.7 * on}
+        trial = Trial(
+            "b",
+            "load",
+            "b.csv",
+            t,
+            np.zeros(n),
+            np.zeros(n),
+            load=NaturalLoad(150.0, 1.0, 2.0, 85.0),
+            plant=ContinuousPlant(10),
+            **kw,
+        )
+        got = simulate_trial(params, trial)
+        want = simulate_load(params, trial.load, trial.recruitment(params), trial_plant(trial))
+        assert padded_length(n) >= n and got.angle_deg.shape == (n,) and got.torque_Nm.shape == (n,)
+        np.testing.assert_array_equal(got.angle_deg, np.asarray(want.angle_deg))
+        np.testing.assert_array_equal(got.torque_Nm, np.asarray(want.torque_Nm))
