@@ -202,7 +202,11 @@ def estimate_angle_noise(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarr
     slow drift of a real rig's baseline does not bias, and
     ``sigma^2 = sum(residual^2) / sum(n_i - 2)``: unbiased, within about
     7 % (one sd) with the 10-sample baselines of 12 load trials. Used where
-    the baselines give at least `BASELINE_MIN_DOF` degrees of freedom.
+    the baselines give at least `BASELINE_MIN_DOF` degrees of freedom. A
+    coarsely quantised recording (an encoder whose step is well above its
+    noise) reads a resting baseline as one constant step, so 0 here, though
+    the moving angles carry a rounding error of sd ``step/sqrt(12)``: give
+    that noise level to the fit (`angle_noise_deg`, ``--angle-noise-deg``).
 
     **Otherwise from the second differences.** The second difference of
     white noise of sd ``sigma`` is Gaussian with sd ``sqrt(6)*sigma``;
