@@ -151,3 +151,69 @@ def jax_leaves(params):
     import jax
 
     return [np.asarray(x) for x in jax.tree.leaves(params)]
+
+
+def test_a_runaway_likelihood_search_falls_back_to_least_squares(monkeypatch):
+    """An errors-in-variables search that ends at a non-finite point (a
+    parameter, the likelihood or the loss) gives that experiment its
+    least-squares estimate back, not converged, with a warning; the others
+    keep theirs and their priors' rows."""
+    import math
+    import types
+
+    import jax.numpy as jnp
+
+    def estimate(xf, nll, thr):
+        return F._Estimate(
+            x=np.array([0.1, 0.2]),
+            thr=thr,
+            iterations=5,
+            converged=True,
+            gnorm=1e-9,
+            f_ls=1.0,
+            eiv=True,
+            xf=xf,
+            nll=nll,
+            params=thr,
+        )
+
+    finite, nan = np.array([0.1, 0.2, 7.0]), np.array([np.nan, 0.2, 92.0])
+    est = [estimate(finite, -10.0, 7.0), estimate(nan, -12.0, 92.0), estimate(finite, np.inf, 7.5)]
+    est.append(estimate(finite, -9.0, 60.0))
+    least_squares = {e: estimate(None, math.nan, 6.0 + e) for e in range(4)}
+    for e in least_squares:
+        least_squares[e].eiv = True
+    # the loss at the fourth maximum is not finite
+    monkeypatch.setattr(F, "loss_exact", lambda params, data: math.inf if params == 60.0 else 1.0)
+    batch = types.SimpleNamespace(datas=[None] * 4)
+    prior = {"w": jnp.arange(4.0)[:, None] * jnp.ones((4, 3))}
+    warnings_out = [[] for _ in range(4)]
+    sel, kept_prior = F._keep_finite_maxima(batch, est, [0, 1, 2, 3], prior, least_squares, warnings_out)
+    assert sel == [0]
+    np.testing.assert_array_equal(kept_prior["w"], np.zeros((1, 3)))
+    assert est[0].xf is finite and est[0].converged and warnings_out[0] == []
+    for e in (1, 2, 3):
+        assert est[e].thr == 6.0 + e and not est[e].eiv and not est[e].converged
+        assert "maximum was not found" in est[e].message and "least-squares estimate" in F._message(est[e])
+        assert len(warnings_out[e]) == 1 and "ran away" in warnings_out[e][0]
+
+
+@pytest.mark.slow
+def test_load_trials_only_with_angle_noise_never_crash():
+    # an experiment of Methods B's load trials alone, where the likelihood's search ran away (seed 1) and the
+    # fit raised: every fit returns finite parameters, the runaway one not converged with its warning
+    import dataclasses
+    import warnings
+
+    from diffmuscle.simulate import StabilityWarning
+
+    truth = truth_family(5, 0)[0]  # h2 < 0: the synthesis warns of negative damping
+    for seed in (1, 2):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", StabilityWarning)
+            ex = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=seed)
+        ex = dataclasses.replace(ex, trials=tuple(t for t in ex.trials if t.protocol == "load"))
+        res = _fit(ex)
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in jax_leaves(res.params))
+        if not res.converged:
+            assert any("maximum was not found" in w for w in res.warnings), res.warnings

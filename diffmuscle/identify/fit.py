@@ -756,7 +756,8 @@ class _Estimate:
     velocity), the parameters there (`params`) with their natural vector
     and the nuisance values after it (`theta`, the Hessian's coordinates),
     and the exact gradient and Hessian in natural units there with its
-    Newton decrement (`gradient`, `hessian`, `decrement`)."""
+    Newton decrement (`gradient`, `hessian`, `decrement`); `message`, where
+    set, is the fit's message instead of the one its state gives."""
 
     x: np.ndarray
     thr: float
@@ -774,6 +775,7 @@ class _Estimate:
     gradient: np.ndarray | None = None
     hessian: np.ndarray | None = None
     decrement: float = math.nan
+    message: str | None = None
 
 
 def _search_thr(batch: _Batch, progress, n_starts, seed) -> list[ThrSearch]:
@@ -963,6 +965,8 @@ def _least_squares_errors(batch: _Batch, e, params, thr, free_set, warnings_out)
 
 
 def _message(est: _Estimate) -> str:
+    if est.message is not None:
+        return est.message
     if not est.converged:
         return f"not converged: gradient max-norm {est.gnorm:.2e} after {est.iterations} iterations"
     if est.on_wall:
@@ -973,6 +977,35 @@ def _message(est: _Estimate) -> str:
     if est.eiv:
         return f"converged: errors-in-variables likelihood (Newton decrement below {DECREMENT_TOL:g} nats)"
     return f"converged: least squares, gradient max-norm {est.gnorm:.2e}"
+
+
+def _keep_finite_maxima(batch: _Batch, est, sel, prior, least_squares, warnings_out):
+    """The experiments of `sel` whose errors-in-variables search ended at a
+    finite point, and their priors. The others (the search ran away: a
+    non-finite parameter, likelihood or loss, seen on experiments with load
+    trials only) get their least-squares estimate back, reported as not
+    converged with a warning, never a NaN or an exception."""
+    kept = []
+    for j, e in enumerate(sel):
+        x = est[e]
+        finite = x.xf is not None and bool(np.all(np.isfinite(x.xf))) and math.isfinite(x.nll)
+        if finite:
+            finite = math.isfinite(float(loss_exact(x.params, batch.datas[e])))
+        if finite:
+            kept.append(j)
+            continue
+        thr = x.thr
+        est[e] = dataclasses.replace(
+            least_squares[e],
+            eiv=False,
+            converged=False,
+            message="not converged: the errors-in-variables likelihood's maximum was not found; least-squares estimate",
+        )
+        warnings_out[e].append(
+            f"the errors-in-variables likelihood's maximum was not found (its search ran away, thr {thr:.4g} deg/s); "
+            "the least-squares estimate is reported, and its error bars ignore the angle noise's effect on the branches"
+        )
+    return [sel[j] for j in kept], (_take(prior, kept) if kept else None)
 
 
 def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, progress, n_starts, seed) -> list[FitResult]:
@@ -988,7 +1021,9 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
     sel = [e for e in range(E) if est[e].eiv]
     prior = _eiv_priors(batch, sel) if sel else None
     if sel:
+        least_squares = {e: dataclasses.replace(est[e]) for e in sel}
         _eiv_stage(batch, est, sel, prior, free_set, progress)
+        sel, prior = _keep_finite_maxima(batch, est, sel, prior, least_squares, warnings_out)
     params = [
         est[e].params
         if est[e].params is not None
