@@ -931,7 +931,10 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
         # trial's exact velocity), the interval's width is the honest error bar, and the other
         # parameters carry it through their dependence on thr
         thr_sd = float(np.nanmax([sds[j], (hi - lo) / (2.0 * _Z_95)]))
-        cov = covariance_given_thr_sd(H[j], i_thr, thr_sd)[:-N_NUISANCE, :-N_NUISANCE]
+        if math.isfinite(thr_sd):
+            cov = covariance_given_thr_sd(H[j], i_thr, thr_sd)[:-N_NUISANCE, :-N_NUISANCE]
+        else:  # an unbounded interval: s is local, so the curvature's error bars, and thr's infinite (below)
+            cov = inverse_curvature(H[j])[:-N_NUISANCE, :-N_NUISANCE]
         sd = np.sqrt(np.clip(np.diag(cov), 0, None))
         ok = np.isfinite(sd) & (np.diag(cov) > 0)
         for lab, good in zip(labels, ok, strict=True):
@@ -941,7 +944,7 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
         corr = uncertainty.correlation(cov)
         warnings_out[e].extend(uncertainty.correlation_warnings(corr, labels))
         se = se_dict(layout, sd[:-1])
-        se["thr_deg_per_s"] = float(sd[-1])
+        se["thr_deg_per_s"] = float(sd[-1]) if math.isfinite(thr_sd) else thr_sd
         sM2 = (math.exp(est[e].nuisance[1]) / float(batch.datas[e].torque_scale_Nm)) ** 2
         cov_obj = uncertainty.Covariance(tuple(labels), cov, ok, sM2, np.where(batch.measured[e], batch.sigma[e], 0.0))
         errors[e] = [se, corr, labels, cov_obj, intervals[j]]
