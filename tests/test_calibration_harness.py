@@ -235,6 +235,13 @@ def test_cli_calibration_json(monkeypatch, capsys):
     assert out["calibration"][0]["fits"]["fits"] == 6 and out["calibration"][1]["noise_torque_frac"] == 0.01
     assert main(["bench", "fit", "--calibration", "--n-truths", "1", "--n-seeds", "1"]) == 0
     assert "pooled: all" in capsys.readouterr().out
+    # a repeat on fresh noise: seeds 20 and 21
+    assert main(["bench", "fit", "--calibration", "--n-truths", "1", "--n-seeds", "2", "--first-seed", "20", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert sorted({r["seed"] for r in out["calibration"][0]["records"]}) == [20, 21]
+    for bad in (["--first-seed", "-1"], ["--n-seeds", "0"], ["--n-truths", "0"]):
+        assert main(["bench", "fit", "--calibration", *bad]) == 2
+    assert "--first-seed >= 0" in capsys.readouterr().err
 
 
 @pytest.mark.slow

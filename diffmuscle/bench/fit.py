@@ -67,6 +67,13 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument("--n-truths", type=int, default=5, help="family truths for --calibration/--recovery (default 5)")
     parser.add_argument("--n-seeds", type=int, default=4, help="noise seeds per truth for --calibration (default 4)")
+    parser.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="first noise seed for --calibration: seeds FIRST .. FIRST+N_SEEDS-1, so that sweeps can be repeated on "
+        "fresh noise (default 0)",
+    )
     parser.add_argument("--family-seed", type=int, default=0, help="seed of the truth family (default 0)")
     parser.add_argument("--corners", action="store_true", help="start the family with its corner truths (truths.CORNERS)")
     parser.add_argument(
@@ -229,6 +236,12 @@ def compare_classical_gradient(truth, seeds, noise_angle_deg=0.02, noise_torque_
 
 def run_family(args) -> dict:
     """``--calibration`` and/or ``--recovery``: the figures as a dict."""
+    from ..errors import InputError
+
+    if args.n_truths < 1 or args.n_seeds < 1 or args.first_seed < 0:
+        raise InputError(
+            f"--n-truths and --n-seeds must be >= 1 and --first-seed >= 0, got {args.n_truths}, {args.n_seeds}, {args.first_seed}"
+        )
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -249,8 +262,12 @@ def run_family(args) -> dict:
         torque = 0.01 if args.noise_torque_frac is None else args.noise_torque_frac
         figures["calibration"] = []
         for sd in angles:
-            say(f"calibration at angle sd {sd:g} deg, torque sd {100 * torque:g} %: {args.n_truths} x {args.n_seeds} fits")
-            table = calibration(family, range(args.n_seeds), noise_angle_deg=sd, noise_torque_frac=torque, progress=say)
+            seeds = range(args.first_seed, args.first_seed + args.n_seeds)
+            say(
+                f"calibration at angle sd {sd:g} deg, torque sd {100 * torque:g} %: {args.n_truths} x {args.n_seeds} fits "
+                f"(noise seeds {seeds.start}-{seeds.stop - 1})"
+            )
+            table = calibration(family, seeds, noise_angle_deg=sd, noise_torque_frac=torque, progress=say)
             figures["calibration"].append(table.to_dict())
             if not args.json:
                 print(table.format())
