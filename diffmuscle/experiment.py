@@ -212,16 +212,21 @@ def pad_last(x, n: int | None = None) -> np.ndarray:
     return _pad_last(x, padded_length(x.shape[0]) if n is None else n)
 
 
-def _simulate_imposed_trial(params: MuscleParams, trial: Trial) -> Trial:
-    n = trial.n_samples
-    m = padded_length(n)
-    padded = trial.replace(
+def _padded_trial(trial: Trial, m: int) -> Trial:
+    """The trial with every column run on to `m` samples by its last value
+    (`padded_length`: one program for trials of different lengths)."""
+    return trial.replace(
         t_s=_pad_last(trial.t_s, m),
         angle_deg=_pad_last(trial.angle_deg, m),
         torque_Nm=_pad_last(trial.torque_Nm, m),
         pulse_width_us=None if trial.pulse_width_us is None else _pad_last(trial.pulse_width_us, m),
         u=None if trial.u is None else _pad_last(trial.u, m),
     )
+
+
+def _simulate_imposed_trial(params: MuscleParams, trial: Trial) -> Trial:
+    n = trial.n_samples
+    padded = _padded_trial(trial, padded_length(n))
     out = simulate_imposed(params, jnp.asarray(padded.angle_deg), padded.recruitment(params))
     return trial.replace(torque_Nm=np.asarray(out.torque_Nm, dtype=float)[:n])
 
@@ -241,8 +246,7 @@ def simulate_trial(params: MuscleParams, trial: Trial, plant: AbstractPlant | No
     # discrete plant's looks at the whole trajectory, so it runs at the trial's own length)
     n = trial.n_samples
     m = padded_length(n) if isinstance(chosen, ContinuousPlant) else n
-    stim = {"u": _pad_last(trial.u, m)} if trial.u is not None else {"pulse_width_us": _pad_last(trial.pulse_width_us, m)}
-    u = trial.replace(t_s=_pad_last(trial.t_s, m), **stim).recruitment(params)
+    u = _padded_trial(trial, m).recruitment(params)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         out = simulate_load(params, trial.load, u, chosen)

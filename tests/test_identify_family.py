@@ -188,7 +188,7 @@ def test_a_runaway_likelihood_search_falls_back_to_least_squares(monkeypatch):
     batch = types.SimpleNamespace(datas=[None] * 4)
     prior = {"w": jnp.arange(4.0)[:, None] * jnp.ones((4, 3))}
     warnings_out = [[] for _ in range(4)]
-    sel, kept_prior = F._keep_finite_maxima(batch, est, [0, 1, 2, 3], prior, least_squares, warnings_out)
+    sel, kept_prior, _ = F._keep_finite_maxima(batch, est, [0, 1, 2, 3], prior, least_squares, warnings_out)
     assert sel == [0]
     np.testing.assert_array_equal(kept_prior["w"], np.zeros((1, 3)))
     assert est[0].xf is finite and est[0].converged and warnings_out[0] == []

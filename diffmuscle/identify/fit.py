@@ -461,14 +461,16 @@ def fit(
 
     thr_interval = None  # thr is free only in the dynamic teacher fit, returned above
 
+    # the load trials' noise the error bars assume; output error uses none
+    used = None if load_data is not None else _angle_noise(experiment, data, _measured_trials(experiment, data), angle_noise_deg)
     if how == "diverged" or not math.isfinite(f_final):
         # no error bars around a start the fit could not leave
         se, corr, labels, cov = {}, np.zeros((0, 0)), [], None
     else:
         noise = _recorded_noise(experiment, angle_noise_deg)
-        se, corr, labels, cov = _standard_errors(params, data, load_data, free_set, experiment, noise, warnings_out)
-    # the load trials' noise the error bars assume (as `_standard_errors` takes it); output error uses none
-    used = None if load_data is not None else _angle_noise(experiment, data, _measured_trials(experiment, data), angle_noise_deg)
+        se, corr, labels, cov = _standard_errors(
+            params, data, load_data, free_set, experiment, noise, warnings_out, load_noise=used
+        )
     return FitResult(
         params=params,
         loss=f_final,
@@ -579,10 +581,13 @@ def _finite_loss(f: float) -> float:
     return f
 
 
-def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_deg, warnings_out, jac=None):
+def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_deg, warnings_out, jac=None, load_noise=None):
     """Gauss-Newton standard errors, correlations and covariance of a
     least-squares fit; `jac` the ``(r, J, d0, d1)`` of [`_jacobians`][] if
-    already computed."""
+    already computed. `angle_noise_deg` (given or recorded) is every
+    trial's angle noise; without it the load trials take `load_noise`
+    (`_angle_noise`, the caller's) and the motor-set ones an estimate of
+    their own."""
     layout = natural_layout(params, free_set)
     labels = natural_labels(layout)
     if not layout:
@@ -596,14 +601,11 @@ def _standard_errors(params, data, load_data, free_set, experiment, angle_noise_
         is_load = np.array([t.protocol == "load" for t in _teacher_trials(experiment, load_data)])
         if angle_noise_deg is None:
             # measured angles (load trials) and motor-set ones (isometric, imposed) separately
-            angle = np.asarray(data.angle_deg)
             sigma = np.zeros(is_load.shape)
-            stim = np.asarray(data.stim)
-            for group, baseline in ((is_load, True), (~is_load, False)):
-                if group.any():
-                    sigma[group] = uncertainty.estimate_angle_noise_deg(
-                        angle[group], mask[group], stim[group] if baseline else None
-                    )
+            if is_load.any() and load_noise is not None:
+                sigma[is_load] = load_noise.sd_deg
+            if (~is_load).any():
+                sigma[~is_load] = uncertainty.estimate_angle_noise_deg(np.asarray(data.angle_deg)[~is_load], mask[~is_load])
         else:
             sigma = np.full(is_load.shape, float(angle_noise_deg))
         cov = uncertainty.gauss_newton_covariance(
@@ -692,7 +694,7 @@ class _Batch:
     """Experiments of one layout, packed for the dynamic teacher fit: the
     data padded to one length (`datas`, and `data` stacked), the recorded
     velocities, which trials have measured angles, the angle noise (given,
-    and the value used), and the free values' templates (one per experiment,
+    and the `uncertainty.AngleNoise` used, `sigma` its sd), and the free values' templates (one per experiment,
     and stacked) with thr left out (it is searched)."""
 
     experiments: list
@@ -702,7 +704,6 @@ class _Batch:
     v_recs: list
     measured: list
     given: list
-    sigma: list
     noise: list
     templates: tuple
     fixeds: tuple
@@ -718,7 +719,6 @@ class _Batch:
         measured = [_measured_trials(ex, d) for ex, d in zip(experiments, datas, strict=True)]
         given = [_recorded_noise(ex, angle_noise_deg) for ex in experiments]
         noise = [_angle_noise(ex, d, m, angle_noise_deg) for ex, d, m in zip(experiments, datas, measured, strict=True)]
-        sigma = [0.0 if n is None else n.sd_deg for n in noise]
         raws = [strong(to_raw_jit(init)) for init in inits]
         spec = filter_spec(raws[0], free_set - {"thr_deg_per_s"})
         templates, fixeds = zip(*(eqx.partition(r, spec) for r in raws), strict=True)
@@ -730,7 +730,6 @@ class _Batch:
             v_recs=[recorded_velocities(d, T_sp) for d in datas],
             measured=measured,
             given=given,
-            sigma=sigma,
             noise=noise,
             templates=templates,
             fixeds=fixeds,
@@ -739,6 +738,11 @@ class _Batch:
             x0=np.stack([np.asarray(flatten(t)) for t in templates]),
             n_valid=[float(d.n_valid) for d in datas],
         )
+
+    @property
+    def sigma(self) -> list[float]:
+        """The load trials' angle noise sd (deg) per experiment, 0 without load trials."""
+        return [0.0 if n is None else n.sd_deg for n in self.noise]
 
     def rows(self, sel):
         """(template, fixed, data) of the experiments `sel`, stacked."""
@@ -961,7 +965,7 @@ def _least_squares_errors(batch: _Batch, e, params, thr, free_set, warnings_out)
     f = _finite_loss(float(loss_exact(params, data)) if jac is None else jac[0])
     jac = None if jac is None else jac[1:]
     se, corr, labels, cov = _standard_errors(
-        params, data, None, free_set, batch.experiments[e], batch.given[e], warnings_out, jac=jac
+        params, data, None, free_set, batch.experiments[e], batch.given[e], warnings_out, jac=jac, load_noise=batch.noise[e]
     )
     gap = velocity_gap(batch.v_recs[e], thr)
     return f, [se, corr, labels, cov, gap if math.isfinite(gap[0]) else (0.0, gap[1])]
@@ -984,16 +988,17 @@ def _message(est: _Estimate) -> str:
 
 def _keep_finite_maxima(batch: _Batch, est, sel, prior, least_squares, warnings_out):
     """The experiments of `sel` whose errors-in-variables search ended at a
-    finite point, and their priors. The others (the search ran away: a
+    finite point, their priors and their losses (`loss_exact`). The others (the search ran away: a
     non-finite parameter, likelihood or loss, seen on experiments with load
     trials only) get their least-squares estimate back, reported as not
     converged with a warning, never a NaN or an exception."""
-    kept = []
+    kept, losses = [], {}
     for j, e in enumerate(sel):
         x = est[e]
         finite = x.xf is not None and bool(np.all(np.isfinite(x.xf))) and math.isfinite(x.nll)
         if finite:
-            finite = math.isfinite(float(loss_exact(x.params, batch.datas[e])))
+            losses[e] = float(loss_exact(x.params, batch.datas[e]))
+            finite = math.isfinite(losses[e])
         if finite:
             kept.append(j)
             continue
@@ -1008,7 +1013,7 @@ def _keep_finite_maxima(batch: _Batch, est, sel, prior, least_squares, warnings_
             f"the errors-in-variables likelihood's maximum was not found (its search ran away, thr {thr:.4g} deg/s); "
             "the least-squares estimate is reported, and its error bars ignore the angle noise's effect on the branches"
         )
-    return [sel[j] for j in kept], (_take(prior, kept) if kept else None)
+    return [sel[j] for j in kept], (_take(prior, kept) if kept else None), {sel[j]: losses[sel[j]] for j in kept}
 
 
 def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, progress, n_starts, seed) -> list[FitResult]:
@@ -1023,19 +1028,18 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
     est = _least_squares_estimates(batch, found)
     sel = [e for e in range(E) if est[e].eiv]
     prior = _eiv_priors(batch, sel) if sel else None
+    losses: dict[int, float] = {}
     if sel:
         least_squares = {e: dataclasses.replace(est[e]) for e in sel}
         _eiv_stage(batch, est, sel, prior, free_set, progress)
-        sel, prior = _keep_finite_maxima(batch, est, sel, prior, least_squares, warnings_out)
+        sel, prior, losses = _keep_finite_maxima(batch, est, sel, prior, least_squares, warnings_out)
     params = [
         est[e].params
         if est[e].params is not None
         else _params_at(jnp.asarray(est[e].x), batch.templates[e], batch.fixeds[e], jnp.asarray(est[e].thr))
         for e in range(E)
     ]
-    f_final: list[float] = [math.nan] * E
-    for e in sel:
-        f_final[e] = _finite_loss(float(loss_exact(params[e], batch.datas[e])))
+    f_final: list[float] = [losses.get(e, math.nan) for e in range(E)]
     errors = _eiv_errors(batch, est, params, sel, prior, free_set, warnings_out) if sel else {}
     for e in range(E):
         if e not in errors:
