@@ -31,6 +31,7 @@ __all__ = [
     "DiscreteState",
     "LoadState",
     "SAVED_IN_REVERSE",
+    "velocity_deg_per_s",
     "muscle_torque",
     "squared_error",
     "init_imposed",
@@ -82,6 +83,19 @@ class LoadState(NamedTuple):
 SAVED_IN_REVERSE = ("f_angle", "fv", "torque")
 
 
+def velocity_deg_per_s(angle_deg, prev_angle_deg, T_sp_s):
+    """Eq. (4): the difference quotient ``(phi_k - phi_{k-1})/T_sp`` in deg/s,
+    for JAX or NumPy arrays of any shapes that broadcast.
+
+    The one velocity conversion of the package: the model's step, the fit's
+    recorded velocities and thr's candidate gaps all use it, so they agree
+    to the last bit (a sample sliding at ``v = thr`` has a quotient within
+    a few ulp of thr, and which side of thr it lands on decides its branch).
+    It multiplies by ``1/T_sp`` (one rounding of the reciprocal, then of the
+    product), as the compiled step always has."""
+    return (angle_deg - prev_angle_deg) * (1.0 / T_sp_s)
+
+
 def muscle_torque(params: MuscleParams, activation: Array, angle_deg: Array, fv: Array) -> Array:
     """Eqs. (1), (5), (6): ``A*f_angle(phi)*fv + M_p0 - phi/C_p`` in N*m."""
     f_angle = checkpoint_name(params.f_angle(angle_deg), "f_angle")
@@ -117,7 +131,7 @@ def init_load(params: MuscleParams, load: DiscreteLoad) -> LoadState:
 def step_imposed(params: MuscleParams, state: DiscreteState, u_prev: Array, angle_deg: Array) -> tuple[DiscreteState, Sample]:
     """Steps 2-6 for sample k with the angle ``phi_k`` given; ``u_prev = u_{k-1}``."""
     A = params.activation_step(state.A1, state.A2, u_prev)
-    v = (angle_deg - state.phi1_deg) * (1.0 / params.T_sp_s)  # a loop-invariant reciprocal, as in Passive
+    v = velocity_deg_per_s(angle_deg, state.phi1_deg, params.T_sp_s)  # a loop-invariant reciprocal, as in Passive
     fv, s = params.f_velocity(v, state.fv_state1, params.T_sp_s)
     M = muscle_torque(params, A, angle_deg, fv)
     new = DiscreteState(A, state.A1, angle_deg, s)

@@ -14,6 +14,7 @@ from jax import Array
 from ..errors import InputError
 from ..experiment import Experiment
 from ..load import AbstractSecondOrderLoad, SecondOrderLoad
+from ..model import velocity_deg_per_s
 from ..plant import ContinuousPlant
 
 MIN_SAMPLES = 3  # a trial needs two velocities (4) and a torque to say anything
@@ -225,7 +226,8 @@ def trial_velocities(data: FitData, T_sp_s: float) -> np.ndarray:
     """The velocities (4) ``(phi_k - phi_{k-1})/T_sp`` (deg/s) of every
     sample, ``v_0 = 0`` (docs/model.md's initial state), shape `(B, N)`."""
     angle = np.asarray(data.angle_deg)
-    return np.concatenate([np.zeros_like(angle[:, :1]), np.diff(angle, axis=1)], axis=1) / float(T_sp_s)
+    # the model's own quotient (eq. (4)), so that a candidate gap splits the samples as the model's step does
+    return np.concatenate([np.zeros_like(angle[:, :1]), velocity_deg_per_s(angle[:, 1:], angle[:, :-1], float(T_sp_s))], axis=1)
 
 
 def recorded_velocities(data: FitData, T_sp_s: float) -> np.ndarray:

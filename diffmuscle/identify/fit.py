@@ -32,11 +32,13 @@ through its `smooth` surrogate at the anneal's temperature.
 makes the exact least-squares loss piecewise constant in ``thr``: it changes
 only when ``thr`` crosses a recorded velocity. The fit searches it
 globally: every gap between distinct recorded velocities is a candidate. A
-coarse pass fits the other parameters by Levenberg-Marquardt at 32
-candidates spread geometrically over the recorded velocities (twice, the
-second from the best point of the first), a fine pass at every gap around
-the two best, and the four best gaps are polished to convergence; every
-pass is one vmapped program (`newton.damped_newton`).
+first pass fits the other parameters by Levenberg-Marquardt at 8 candidates
+from the start, a coarse pass at 32 spread geometrically over the recorded
+velocities from the first pass's best point, a fine pass at every gap
+around the two best, and the four best gaps are polished to convergence;
+last, the gaps inside a cluster of velocities equal up to rounding at the
+winner (a stretch sliding at thr) are tried. Every pass is one compiled
+program (`newton.damped_newton`; `threshold.global_thr`).
 
 **Angle noise: errors in variables.** Recorded angles are measurements:
 their noise makes the velocities (4) noisy, and near ``thr`` a sample takes

@@ -24,9 +24,11 @@ _PROFILE_COARSE = 32  # candidate gaps in the coarse pass (at quantiles of the r
 _LANES = 32  # lanes of the one compiled profile program (a pass takes as many blocks as it needs)
 _PROFILE_FINE_MAX = 96  # gaps in the fine pass, around the two best coarse candidates
 _THR_MIN_DEG_PER_S = 0.5  # lowest coarse candidate (a lower gap is still reachable in the fine pass)
-_PROFILE_ITERS = 8  # Levenberg-Marquardt steps per candidate
+_PROFILE_ITERS = 5  # Levenberg-Marquardt steps per candidate
 POLISH_ITERS = 200
 _POLISH_LANES = 4  # best gaps polished to convergence: neighbouring gaps can tie to a few digits
+_CLUSTER_REL = 1e-9  # recorded velocities this close (relative) are one physical velocity up to rounding
+_FIRST_PASS = 8  # coarse candidates of the first pass (from the start), spread over the coarse ones
 
 
 def params_at(x, template, fixed, thr):
@@ -68,14 +70,60 @@ def _profile_thr(x0s, thrs, max_iters, template, fixed, data):
     return jax.vmap(lanes)(x0s, thrs, max_iters, template, fixed, data)
 
 
-def _thr_candidates(velocities: np.ndarray) -> np.ndarray:
-    """Midpoints of every gap between distinct positive recorded velocities
-    (and one beyond the largest), sorted: each stands for its whole gap."""
-    v = np.unique(np.round(velocities[velocities > 0], 12))
+def _midpoints(lo, hi):
+    """A threshold inside each gap ``[lo, hi)`` (arrays): its midpoint, or
+    `lo` itself where the midpoint rounds to `hi` (two adjacent floats), so
+    that ``lo <= thr < hi``: the model's ``v > thr`` splits the samples at the gap."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    mid = 0.5 * (lo + hi)
+    return np.where((mid >= lo) & (mid < hi), mid, lo)
+
+
+def _clusters(velocities: np.ndarray) -> list[np.ndarray]:
+    """The distinct positive recorded velocities, sorted, in clusters of
+    values within `_CLUSTER_REL` (relative) of their neighbour: the samples
+    of one physical velocity whose quotients differ by rounding (a stretch
+    sliding at ``v = thr``, a ramp). Between clusters lie the gaps the
+    search compares; inside one lie the micro-gaps of `_micro_candidates`."""
+    v = np.unique(velocities[velocities > 0])
     if v.size == 0:
+        return []
+    cut = np.flatnonzero(np.diff(v) > _CLUSTER_REL * np.maximum(1.0, v[1:])) + 1
+    return np.split(v, cut)
+
+
+def _thr_candidates(velocities: np.ndarray) -> np.ndarray:
+    """Midpoints of every gap between clusters of positive recorded
+    velocities (`_clusters`; one below the lowest, one beyond the largest),
+    and of the gaps at a quarter, half and three quarters of each cluster of
+    several values (a stretch sliding at thr splits there, by rounding, into
+    samples on either branch; `_micro_candidates` refines the split), sorted:
+    each stands for its whole gap."""
+    c = _clusters(velocities)
+    if not c:
         return np.array([1.0])
-    mids = 0.5 * (v[1:] + v[:-1])
-    return np.concatenate([[0.5 * v[0]], mids, [v[-1] + max(1.0, 0.05 * v[-1])]])
+    lo = np.array([x[0] for x in c])
+    hi = np.array([x[-1] for x in c])
+    mids = [_midpoints(hi[:-1], lo[1:])]
+    for x in c:
+        if x.size > 1:
+            inner = _midpoints(x[:-1], x[1:])
+            mids.append(inner[np.unique(np.round(np.array([0.25, 0.5, 0.75]) * (inner.size - 1)).astype(int))])
+    return np.sort(np.concatenate([[0.5 * lo[0]], *mids, [hi[-1] + max(1.0, 0.05 * hi[-1])]]))
+
+
+def _micro_candidates(velocities: np.ndarray, thr: float) -> np.ndarray:
+    """Midpoints of every gap inside the clusters (`_clusters`) that hold
+    `thr` or border its gap: where a cluster's samples lie on both sides of
+    the true thr (a stretch sliding at ``v = thr``, its quotients scattered
+    around thr by a few ulp), only one of those gaps holds the truth, and
+    noise-free data say which (the others give some samples the other
+    branch). Empty when no such cluster has several values."""
+    v = velocities[velocities > 0]
+    lo = v[v <= thr].max(initial=-np.inf)
+    hi = v[v > thr].min(initial=np.inf)
+    out = [_midpoints(x[:-1], x[1:]) for x in _clusters(velocities) if x.size > 1 and x[0] <= hi and x[-1] >= lo]
+    return np.concatenate(out) if out else np.zeros(0)
 
 
 def _coarse_indices(cand: np.ndarray) -> np.ndarray:
@@ -161,14 +209,18 @@ def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearc
     `(E, P)`, `template`, `fixed`, `data`; `velocities` a list of E arrays of
     recorded velocities) are searched together, each pass one program.
 
-    1. Coarse: `_PROFILE_COARSE` candidates spread geometrically over the
-       recorded velocities, from `x0`.
-    2. Coarse again, warm: every candidate from the best point of pass 1, so
-       the profile compares thresholds, not how far each start had to go.
+    1. Start: `_FIRST_PASS` of the coarse candidates (below), spread over
+       them, from `x0`; the best gives the warm point.
+    2. Coarse: `_PROFILE_COARSE` candidates spread geometrically over the
+       recorded velocities, every one from the warm point, so the profile
+       compares thresholds, not how far each start had to go.
     3. Fine: every gap between the coarse neighbours of the two best coarse
        candidates (at most `_PROFILE_FINE_MAX`, the nearest first).
     4. Polish: the `_POLISH_LANES` best gaps to convergence; the lowest wins
        (near-ties between neighbouring gaps are decided only there).
+    5. Micro-gaps: where the winner's gap is bordered by a cluster of
+       velocities equal up to rounding (`_micro_candidates`), every gap
+       inside it, then the best of them polished; one wins if it fits better.
     """
     x0 = np.asarray(x0)
     E, P = x0.shape
@@ -179,44 +231,78 @@ def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearc
     def profile(thrs, starts, max_iter):
         return _profile_lanes(thrs, starts, P, template, fixed, data, max_iter)
 
-    r1 = profile(coarse, [[x0[e]] * idx[e].size for e in range(E)], _PROFILE_ITERS)
+    # the start only has to find the basin of a good thr: a few candidates, spread over the coarse ones
+    first = [c[np.unique(np.linspace(0, c.size - 1, min(_FIRST_PASS, c.size)).round().astype(int))] for c in coarse]
+    r1 = profile(first, [[x0[e]] * first[e].size for e in range(E)], _PROFILE_ITERS)
     warm = [r1[e].x[int(np.argmin(r1[e].f))] for e in range(E)]
     r2 = profile(coarse, [[warm[e]] * idx[e].size for e in range(E)], _PROFILE_ITERS)
     progress("thr profile (coarse)", 2 * _PROFILE_ITERS, float(min(np.min(r.f) for r in r2)), float("nan"))
     fine = [_fine_indices(idx[e], r2[e].f, cand[e].size) for e in range(E)]
     best_x = [r2[e].x[int(np.argmin(r2[e].f))] for e in range(E)]
     r3 = profile([cand[e][fine[e]] for e in range(E)], [[best_x[e]] * len(fine[e]) for e in range(E)], _PROFILE_ITERS)
-    all_idx = [list(idx[e]) + fine[e] for e in range(E)]
+    prof_thr = [np.concatenate([coarse[e], cand[e][fine[e]]]) for e in range(E)]
     all_f = [np.concatenate([r2[e].f, r3[e].f]) for e in range(E)]
     all_x = [np.concatenate([r2[e].x, r3[e].x]) for e in range(E)]
-    progress("thr profile (fine)", max(len(i) for i in all_idx), float(min(np.min(f) for f in all_f)), float("nan"))
-    lanes = [[all_idx[e][j] for j in np.argsort(all_f[e])[:_POLISH_LANES]] for e in range(E)]
-    mids = [[gap_midpoint(velocities[e], float(cand[e][i])) for i in lanes[e]] for e in range(E)]
-    starts = [[all_x[e][all_idx[e].index(i)] for i in lanes[e]] for e in range(E)]
-    polished = profile(mids, starts, POLISH_ITERS)
+    progress("thr profile (fine)", max(t.size for t in prof_thr), float(min(np.min(f) for f in all_f)), float("nan"))
+    won, n_iter = _polish(profile, velocities, prof_thr, all_f, all_x)
+    n_iter = [2 * _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + n_iter[e] for e in range(E)]
+    micro = [_micro_candidates(velocities[e], won[e][0]) for e in range(E)]
+    if any(m.size for m in micro):
+        r4 = profile(micro, [[won[e][1].x] * micro[e].size for e in range(E)], _PROFILE_ITERS)
+        m_f = [r4[e].f for e in range(E)]
+        m_won, m_iter = _polish(profile, velocities, micro, m_f, [r4[e].x for e in range(E)])
+        for e in range(E):
+            if micro[e].size:
+                n_iter[e] += _PROFILE_ITERS + m_iter[e]
+                prof_thr[e] = np.concatenate([prof_thr[e], micro[e]])
+                all_f[e] = np.concatenate([all_f[e], m_f[e]])
+                if m_won[e][1].f < won[e][1].f:
+                    won[e] = m_won[e]
     out = []
     for e in range(E):
-        r = polished[e]
-        b = int(np.argmin(r.f))
-        for j, i in enumerate(lanes[e]):
-            all_f[e][all_idx[e].index(i)] = r.f[j]
-        n_iter = 2 * _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + int(np.max(r.n_iter))
+        thr, r = won[e]
+        order = np.argsort(prof_thr[e], kind="stable")
         out.append(
             ThrSearch(
-                thr=float(mids[e][b]),
-                x=r.x[b],
-                f=float(r.f[b]),
-                converged=bool(r.converged[b]),
-                gnorm=float(r.gnorm[b]),
-                n_iter=n_iter,
-                profile=(cand[e][np.asarray(all_idx[e])], all_f[e]),
+                thr=thr,
+                x=r.x,
+                f=float(r.f),
+                converged=bool(r.converged),
+                gnorm=float(r.gnorm),
+                n_iter=int(n_iter[e]),
+                profile=(prof_thr[e][order], all_f[e][order]),
             )
         )
     return out
+
+
+def _polish(profile, velocities, thrs, fs, xs):
+    """The `_POLISH_LANES` best of the candidates ``thrs[e]`` (values
+    ``fs[e]``, points ``xs[e]``) run to convergence from their points at
+    their gaps' midpoints; their values in ``fs[e]`` are replaced (in place)
+    by the polished ones. **Returns:** per experiment ``(thr, result)`` of
+    the lowest, and the polish's iterations."""
+    E = len(thrs)
+    lanes = [list(np.argsort(fs[e])[:_POLISH_LANES]) for e in range(E)]
+    mids = [[gap_midpoint(velocities[e], float(thrs[e][i])) for i in lanes[e]] for e in range(E)]
+    polished = profile(mids, [[xs[e][i] for i in lanes[e]] for e in range(E)], POLISH_ITERS)
+    won, iters = [], []
+    for e in range(E):
+        r = polished[e]
+        if not lanes[e]:  # no candidates here (a micro-gap pass of another experiment)
+            won.append((math.nan, None))
+            iters.append(0)
+            continue
+        for j, i in enumerate(lanes[e]):
+            fs[e][i] = r.f[j]
+        b = int(np.argmin(r.f))
+        won.append((float(mids[e][b]), jax.tree.map(lambda a, b=b: a[b], r)))
+        iters.append(int(np.max(r.n_iter)))
+    return won, iters
 
 
 def gap_midpoint(velocities: np.ndarray, thr: float) -> float:
     """The midpoint of the gap between recorded velocities that holds `thr`
     (`thr` itself if it lies above them all)."""
     lo, hi = velocity_gap(velocities, thr)
-    return 0.5 * (lo + hi) if (hi is not None and math.isfinite(lo)) else thr
+    return float(_midpoints(lo, hi)) if (hi is not None and math.isfinite(lo)) else thr
