@@ -192,25 +192,27 @@ def deconvolve(v: np.ndarray, s: np.ndarray, means: np.ndarray, n_iter: int = _E
         shape=(v.size, means.size),
     )
     LT = L.T.tocsr()
-    lik_rest = _normal_pdf(v, 0.0, s)
+    lik_rest = _normal_pdf(v, 0.0, s)[:, None]
     lo, hi = max(2.0 * float(s.max()), _MIN_SPACING), _THR_RANGE_DEG_PER_S[1]
-    best = None
-    for a in np.linspace(lo, max(20.0, lo), _PILE_STARTS):
-        n = means.size + 2
-        w, w_rest, w_pile = np.full(means.size, 1.0 / n), 1.0 / n, 1.0 / n
-        for _ in range(n_iter):
-            lik_pile = _normal_pdf(v, a, s)
-            inv = 1.0 / np.maximum(L @ w + lik_rest * w_rest + lik_pile * w_pile, 1e-300)
-            r0, ra = lik_rest * w_rest * inv, lik_pile * w_pile * inv
-            w = w * (LT @ inv) / v.size
-            w_rest, w_pile = r0.mean(), ra.mean()
-            if ra.sum() > 1e-12:
-                a = float(np.clip(np.sum(ra * v) / ra.sum(), lo, hi))
-        lik_pile = _normal_pdf(v, a, s)
-        log_lik = float(np.sum(np.log(np.maximum(L @ w + lik_rest * w_rest + lik_pile * w_pile, 1e-300))))
-        if best is None or log_lik > best[0]:
-            best = (log_lik, w, w_rest, w_pile, a)
-    return best[1:]
+    # the starts of the pile's location run side by side, one column each: the same
+    # iterations, a sixth of the NumPy calls (a sparse product takes all columns at once)
+    a = np.linspace(lo, max(20.0, lo), _PILE_STARTS)
+    n = means.size + 2
+    w, w_rest, w_pile = np.full((means.size, a.size), 1.0 / n), np.full(a.size, 1.0 / n), np.full(a.size, 1.0 / n)
+    vc, sc = v[:, None], s[:, None]
+    for _ in range(n_iter):
+        lik_pile = _normal_pdf(vc, a, sc)
+        inv = 1.0 / np.maximum(L @ w + lik_rest * w_rest + lik_pile * w_pile, 1e-300)
+        r0, ra = lik_rest * w_rest * inv, lik_pile * w_pile * inv
+        w = w * (LT @ inv) / v.size
+        w_rest, w_pile = r0.mean(axis=0), ra.mean(axis=0)
+        mass = ra.sum(axis=0)
+        moved = mass > 1e-12
+        a = np.where(moved, np.clip(np.sum(ra * vc, axis=0) / np.where(moved, mass, 1.0), lo, hi), a)
+    lik_pile = _normal_pdf(vc, a, sc)
+    log_lik = np.sum(np.log(np.maximum(L @ w + lik_rest * w_rest + lik_pile * w_pile, 1e-300)), axis=0)
+    b = int(np.argmax(log_lik))  # the first of equal maxima, as the starts' order
+    return w[:, b], float(w_rest[b]), float(w_pile[b]), float(a[b])
 
 
 def velocity_prior(v_rec: np.ndarray, sigma_v: np.ndarray, mask: np.ndarray) -> VelocityPrior:
