@@ -181,13 +181,17 @@ def test_a_maximum_the_exact_check_rejects_is_polished_by_exact_steps(monkeypatc
     assert float(res.params.f_velocity.h1) == pytest.approx(float(theta[0, res.correlation_labels.index("h1")]), rel=1e-12)
 
 
+WALL_SEED = 3  # truth 4 at 0.1 deg: its maximum on the 6 deg/s wall
+
+
 def test_a_maximum_on_a_wall_is_settled_there_with_thr_held(monkeypatch):
-    """Truth 4 (thr 6.3 deg/s) with noise seed 4 has its maximum on the 6 deg/s
-    ramp's exact velocity, where the likelihood jumps: the fit holds thr
-    there and maximises over the rest (`settle_on_walls`, one point of the
-    profile's program), and the exact check, thr held, accepts that point."""
+    """Truth 4 (thr 6.3 deg/s) at angle sd 0.1 deg, noise seed 3, has its
+    maximum on the 6 deg/s ramp's exact velocity, where the likelihood
+    jumps: the fit holds thr there and maximises over the rest
+    (`settle_on_walls`, one point of the profile's program), and the exact
+    check, thr held, accepts that point."""
     truth = truth_family(5, 0)[4]
-    exp = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=4)
+    exp = identification_experiment(truth, noise_angle_deg=0.1, noise_torque_frac=0.01, seed=WALL_SEED)
     calls = []
     real = F.exact_decrement
 
@@ -199,7 +203,8 @@ def test_a_maximum_on_a_wall_is_settled_there_with_thr_held(monkeypatch):
     res = F.fit(exp, velocity="dynamic", quiet=True)
     assert "on the wall thr = 6 deg/s" in res.message and res.converged, res.message
     assert float(res.params.f_velocity.thr_deg_per_s) == pytest.approx(6.0, abs=eiv.WALL_TOL)
-    ((held, dec_held, dec_all),) = calls
+    assert not any("local one" in w for w in res.warnings), res.warnings  # the profile finds nothing better
+    held, dec_held, dec_all = calls[-1]
     assert held == (-eiv.N_NUISANCE - 1,) and dec_held <= eiv.DECREMENT_TOL
     assert dec_all > dec_held  # thr itself is not at a stationary point: the wall stops it
     lo, hi = res.thr_interval_deg_per_s
@@ -232,3 +237,75 @@ def test_covariance_given_thr_sd_is_the_inverse_hessian_and_the_total_variance()
     # a direction the rest cannot fix without thr still has no error bar
     H3 = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     assert np.isnan(eiv.covariance_given_thr_sd(H3, 2, 0.1)[:2, :2]).all()
+
+
+def _scalars(res):
+    fv = res.params.f_velocity
+    return {"tau_s": fv.tau_s, "h1": fv.h1, "h2_s_per_deg": fv.h2_s_per_deg, "thr_deg_per_s": fv.thr_deg_per_s, "a": res.params.a}
+
+
+def test_outer_product_steps_cut_short_are_finished_by_exact_steps(monkeypatch):
+    """Two outer-product steps instead of `_OUTER_ITERS`: the exact steps of
+    the polish finish the search at the same maximum (within 0.05 SE,
+    the decrement tolerance's reach), converged by the exact check."""
+    truth = truth_family(5, 0)[4]
+    exp = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=2)
+    full = F.fit(exp, velocity="dynamic", quiet=True)
+    active = []
+    real_polish = F.eiv_polish
+
+    def spy(*args):
+        active.append(np.asarray(args[-1]).copy())
+        return real_polish(*args)
+
+    monkeypatch.setattr(F, "_OUTER_ITERS", 2)
+    monkeypatch.setattr(F, "eiv_polish", spy)
+    short = F.fit(exp, velocity="dynamic", quiet=True)
+    assert short.converged and full.converged, (short.message, full.message)
+    assert len(active) >= 1 and active[0].tolist() == [True]
+    for name, value in _scalars(full).items():
+        se = full.standard_errors[name]
+        assert abs(float(_scalars(short)[name]) - float(value)) <= 0.05 * se, name
+
+
+def test_a_wall_maximum_is_still_found_after_a_short_first_round(monkeypatch):
+    """Truth 4 at 0.1 deg, noise seed 3 (its maximum on the 6 deg/s wall, above) with
+    two outer-product steps first: the exact steps cannot settle a maximum
+    where the likelihood jumps, so the outer-product steps go on and the
+    fit ends on the wall as with the full budget."""
+    truth = truth_family(5, 0)[4]
+    exp = identification_experiment(truth, noise_angle_deg=0.1, noise_torque_frac=0.01, seed=WALL_SEED)
+    monkeypatch.setattr(F, "_OUTER_ITERS", 2)
+    res = F.fit(exp, velocity="dynamic", quiet=True)
+    assert "on the wall thr = 6 deg/s" in res.message and res.converged, res.message
+    assert float(res.params.f_velocity.thr_deg_per_s) == pytest.approx(6.0, abs=eiv.WALL_TOL)
+
+
+def test_a_local_maximum_on_a_wall_gives_way_to_the_profiles_better_point(monkeypatch):
+    """Truth 4 at 0.02 deg, noise seed 4: the search from the least-squares
+    estimate runs into the 6 deg/s wall and settles there, but thr's
+    profile finds a point 0.9 nats better inside (6.2 deg/s). The fit
+    starts again from it, says so, and ends at that interior maximum,
+    its interval holding the truth (6.31)."""
+    truth = truth_family(5, 0)[4]
+    exp = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=4)
+    seen = []
+    real = F._eiv_stage
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("starts"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(F, "_eiv_stage", spy)
+    res = F.fit(exp, velocity="dynamic", quiet=True)
+    assert len(seen) == 2 and seen[0] is None and list(seen[1]) == [0]
+    note = [w for w in res.warnings if "local one" in w]
+    assert len(note) == 1 and "thr 6 deg/s" in note[0], res.warnings
+    gain = float(note[0].split("ended ")[1].split(" nats")[0])
+    assert gain > eiv.BETTER_NATS
+    assert res.converged and "wall" not in res.message, res.message
+    thr = float(res.params.f_velocity.thr_deg_per_s)
+    lo, hi = res.thr_interval_deg_per_s
+    assert 6.1 < thr < 6.3 and lo < float(truth.f_velocity.thr_deg_per_s) < hi
+    # no warning twice: the error bars of the second pass replace the first's
+    assert len(set(res.warnings)) == len(res.warnings), res.warnings

@@ -87,7 +87,7 @@ _THR_PROFILE_POINTS = 41  # points of thr's ridge line, and dampings of a polish
 _POLISH_DAMPING = np.geomspace(1e-9, 1e3, _THR_PROFILE_POINTS)  # the ladder each exact step tries at once
 
 
-def eiv_polish(theta, params, layout, data, prior, nll, g, H) -> tuple[np.ndarray, ...]:
+def eiv_polish(theta, params, layout, data, prior, nll, g, H, active=None) -> tuple[np.ndarray, ...]:
     """Exact-Hessian damped Newton steps (saddle-free where the Hessian is
     indefinite) from ``theta[e]`` (natural units; ``nll[e]``, ``g[e]`` and
     ``H[e]`` its negative log-likelihood, exact gradient and Hessian), at
@@ -99,6 +99,8 @@ def eiv_polish(theta, params, layout, data, prior, nll, g, H) -> tuple[np.ndarra
     Both programs are the ones the fit compiles anyway for its standard
     errors and thr's interval, so a polish compiles nothing (a program of
     its own took 11.7 s to compile the first time a fit needed one).
+    `active` (`(E,)` bools, default all) marks the rows to polish; the
+    others are returned as given (not converged), so a batch keeps its size.
 
     **Returns:** ``(theta, nll, g, H, n_iter, converged)``, leading axis
     E, at the returned points; converged: the exact Hessian positive
@@ -107,6 +109,8 @@ def eiv_polish(theta, params, layout, data, prior, nll, g, H) -> tuple[np.ndarra
     g, H = np.array(g, dtype=float), np.array(H, dtype=float)
     E = theta.shape[0]
     converged, done, n_iter = np.zeros(E, bool), np.zeros(E, bool), np.zeros(E, int)
+    if active is not None:  # rows left as they are (a batch keeps its size, so its programs serve)
+        done = ~np.asarray(active, bool)
     for it in range(EXACT_ITERS + 1):
         if it > 0:  # the exact gradient and Hessian where a step moved (all rows: one program)
             g_new, H_new = (np.asarray(z) for z in eiv_gradient_hessian(jnp.asarray(theta), params, layout, data, prior))
@@ -341,6 +345,7 @@ def thr_profile_intervals(theta, H, i_thr, se_thr, gaps, params, layout, data, p
 
 WALL_TOL = 1e-6  # deg/s: thr this close to an imposed trial's exact velocity sits on that wall
 PROFILE_ITERS = 20
+BETTER_NATS = 0.05  # a profile point this far below the maximum's value shows a better maximum (points are within 1e-2)
 PROFILE_DECREMENT_TOL = 1e-2  # nats: a profile point's value within ~0.01 of its maximum, 0.02 of 3.84 in the ratio
 SETTLE_ITERS = 60  # one point per experiment, from the last Newton point: may take longer than a profile point
 
@@ -402,7 +407,7 @@ def _profile_interval(thr_grid, nll, nll_hat, thr_hat, ridge) -> tuple[float, fl
     return max(0.0, float(lo)), float(hi)
 
 
-def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior, min_half) -> list[tuple[float, float]]:
+def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior, min_half) -> tuple[list, list]:
     """95 % intervals for thr from the exact profile likelihood
     (`eiv_profile_outward`: every other parameter re-maximised at each
     point, outward from the maximum until the level is crossed), for every
@@ -417,6 +422,13 @@ def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior,
     log-likelihood at the maximum ``xf_hat[e]``; `min_half[e]` (deg/s) a
     floor on the half-width the points span (the velocity noise's sd: a
     maximum on a wall has no useful curvature).
+
+    **Returns:** ``(intervals, best)``: per experiment the interval ``(lo,
+    hi)``, and the profile's lowest point ``(nll, xf)`` where its value is
+    below ``nll_hat[e]`` by more than `BETTER_NATS` (else None): then the
+    maximum was a local one (seen on a wall, where the likelihood jumps and
+    the search stopped short of a better maximum inside), and the fit starts
+    again from there.
     """
     fr = np.asarray(_PROFILE_FRACTIONS)
     steps = []
@@ -424,14 +436,17 @@ def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior,
         up, down = max(hi - t, m, 1e-3), max(t - lo, m, 1e-3)
         steps.append([np.maximum(t - down * fr, 0.0), t + up * fr])
     steps = np.asarray(steps)
-    _, nll, _ = eiv_profile_outward(xf_hat, nll_hat, steps, template, fixed, data, prior, PROFILE_ITERS, PROFILE_DECREMENT_TOL)
-    nll = np.asarray(nll)
-    out = []
+    xf, nll, _ = eiv_profile_outward(xf_hat, nll_hat, steps, template, fixed, data, prior, PROFILE_ITERS, PROFILE_DECREMENT_TOL)
+    xf, nll = np.asarray(xf), np.asarray(nll)
+    out, best = [], []
     for e in range(len(ridge)):
         g = np.concatenate([steps[e].ravel(), [thr_hat[e]]])
         f = np.concatenate([nll[e].ravel(), [nll_hat[e]]])
         out.append(_profile_interval(g, f, nll_hat[e], thr_hat[e], ridge[e]))
-    return out
+        fe = np.where(np.isfinite(nll[e]), nll[e], np.inf)
+        k = np.unravel_index(int(np.argmin(fe)), fe.shape)
+        best.append((float(fe[k]), xf[e][k]) if fe[k] < nll_hat[e] - BETTER_NATS else None)
+    return out, best
 
 
 @eqx.filter_jit

@@ -828,43 +828,72 @@ def _eiv_priors(batch: _Batch, sel):
     return _stack(pad_priors(priors))
 
 
-def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, free_set, progress) -> None:
+_OUTER_ITERS = 12  # outer-product Newton steps before a maximum not yet found is handed to exact steps
+
+
+def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, free_set, progress, starts=None) -> None:
     """Maximum likelihood of the errors-in-variables model for the
     experiments `sel`, from their least-squares estimates (sigma_M from the
     residuals, the atom's nuisance values at their priors), checked by the
     exact Hessian and polished by exact steps where the check fails; updates
-    `est` (the estimate, and the exact gradient and Hessian at it)."""
+    `est` (the estimate, and the exact gradient and Hessian at it).
+
+    The outer-product steps get `_OUTER_ITERS` first: most maxima converge
+    in 6-12, but where the likelihood is flat along thr and the atom's size
+    (h2 near 0) they zigzag along that ridge for 50-100 (0.6-1.4 s), which
+    the exact steps of the polish settle in 1-3. Only a maximum that the
+    exact steps cannot settle either (one pressed against a wall, where the
+    likelihood jumps and no gradient vanishes) goes on by outer-product
+    steps, as far as `POLISH_ITERS` in all, and is settled on its wall.
+
+    `starts` (``{e: xf}``): start only these experiments again, from these
+    flat vectors; the others of `sel` run from their maxima (the batch
+    keeps its size, so its programs serve) and keep their estimates."""
     xf0 = []
     for e in sel:
+        if starts is not None:
+            xf0.append(starts[e] if e in starts else est[e].xf)
+            continue
         sM0 = math.sqrt(max(2.0 * est[e].f_ls / batch.n_valid[e], 1e-16)) * float(batch.datas[e].torque_scale_Nm)
         xf0.append(np.concatenate([est[e].x, [est[e].thr, math.log(sM0), LOG_RHO_PRIOR[0], 0.0]]))
+    xf0 = np.stack(xf0)
     rows = batch.rows(sel)
-    r = eiv_fit(jnp.asarray(np.stack(xf0)), *rows, prior, POLISH_ITERS)
-    was_converged = np.asarray(r.converged)
     walls = [_exact_velocities(batch.datas[e], batch.measured[e], batch.T_sp_s) for e in sel]
-    r = jax.tree.map(np.asarray, settle_on_walls(r, walls, *rows, prior))
-    _take_eiv(batch, est, sel, r, was_converged, free_set, prior)
-    # the exact check: a positive-definite Hessian and a decrement below the tolerance
-    failed = [j for j, e in enumerate(sel) if not est[e].on_wall and not est[e].decrement <= DECREMENT_TOL]
-    if failed:
-        sub, prior_f = [sel[j] for j in failed], _take(prior, failed)
-        p, exact = _polish(batch, est, sub, prior_f, free_set)
-        _take_eiv(batch, est, sub, p, p.converged, free_set, prior_f, exact)
-    progress("errors in variables", max(est[e].iterations for e in sel), float(r.f[0]), float(r.gnorm[0]))
+    # every round runs the whole batch (one size, one compiled program), recording the rows to do
+    todo = np.array([starts is None or e in starts for e in sel])
+    for budget in (_OUTER_ITERS, POLISH_ITERS - _OUTER_ITERS):
+        r = eiv_fit(jnp.asarray(xf0), *rows, prior, budget)
+        was_converged = np.asarray(r.converged)
+        r = jax.tree.map(np.asarray, settle_on_walls(r, walls, *rows, prior))
+        if budget == _OUTER_ITERS:
+            shown = float(r.f[0]), float(r.gnorm[0])
+        _take_eiv(batch, est, sel, r, was_converged, free_set, prior, write=todo)
+        # the exact check: a positive-definite Hessian and a decrement below the tolerance
+        failed = todo & np.array([not est[e].on_wall and not est[e].decrement <= DECREMENT_TOL for e in sel])
+        if failed.any():
+            p, exact = _polish(batch, est, sel, prior, free_set, failed)
+            _take_eiv(batch, est, sel, p, p.converged, free_set, prior, exact, write=failed)
+        # what neither settled goes on by outer-product steps from where the exact steps left it
+        todo = todo & np.array([not est[e].converged for e in sel])
+        if not todo.any():
+            break
+        xf0 = np.stack([est[e].xf for e in sel])
+    progress("errors in variables", max(est[e].iterations for e in sel), *shown)
 
 
-def _polish(batch: _Batch, est, sel, prior, free_set) -> tuple[NewtonResult, tuple]:
+def _polish(batch: _Batch, est, sel, prior, free_set, active) -> tuple[NewtonResult, tuple]:
     """`eiv_polish` from the maxima of `sel` in natural units (and their
-    exact gradients and Hessians, from `_take_eiv`), as a `NewtonResult` in
-    the flat raw vector ``[x, thr, nuisance]`` again, with the exact
-    ``(g, H)`` at its points."""
+    exact gradients and Hessians, from `_take_eiv`) of the rows `active`
+    (the others come back as they are), as a `NewtonResult` in the flat raw
+    vector ``[x, thr, nuisance]`` again, with the exact ``(g, H)`` at its
+    points."""
     layout = tuple(natural_layout(est[sel[0]].params, free_set))
     params = _stack([est[e].params for e in sel])
     _, _, data = batch.rows(sel)
     theta0 = np.stack([est[e].theta for e in sel])
     nll = np.array([est[e].nll for e in sel])
     g0, H0 = np.stack([est[e].gradient for e in sel]), np.stack([est[e].hessian for e in sel])
-    theta, f, g, H, n_iter, converged = eiv_polish(theta0, params, layout, data, prior, nll, g0, H0)
+    theta, f, g, H, n_iter, converged = eiv_polish(theta0, params, layout, data, prior, nll, g0, H0, active)
     xf = []
     for j, e in enumerate(sel):
         raw = to_raw_jit(set_natural(est[e].params, list(layout), jnp.asarray(theta[j][: -N_NUISANCE - 1])))
@@ -873,12 +902,18 @@ def _polish(batch: _Batch, est, sel, prior, free_set) -> tuple[NewtonResult, tup
     return NewtonResult(np.stack(xf), f, np.max(np.abs(g), axis=1), n_iter, converged), (g, H)
 
 
-def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior, exact=None) -> None:
+def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior, exact=None, write=None) -> None:
     """Record the errors-in-variables results `r` (leading axis over `sel`)
     in `est`, with the exact gradient and Hessian in natural units at each
     (`exact` where the caller has them already) and the exact Newton
-    decrement (thr held on a wall)."""
+    decrement (thr held on a wall). `write` (`(len(sel),)` bools, default
+    all) picks the rows recorded; the others keep their estimates, and the
+    exact programs still run over every row of `sel` (one batch size, one
+    compiled program)."""
+    write = np.ones(len(sel), bool) if write is None else np.asarray(write, bool)
     for j, e in enumerate(sel):
+        if not write[j]:
+            continue
         x_e, thr_e, log_sM, log_rho, logit_q = eiv_split(r.x[j])
         est[e].x, est[e].thr = x_e, float(thr_e)
         est[e].iterations += int(r.n_iter[j])
@@ -898,6 +933,8 @@ def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior, exact=
         exact = eiv_gradient_hessian(jnp.asarray(theta), params, tuple(layout), data, prior)
     g, H = (np.asarray(z) for z in exact)
     for j, e in enumerate(sel):
+        if not write[j]:
+            continue
         est[e].gradient, est[e].hessian = g[j], H[j]
         est[e].decrement = exact_decrement(g[j], H[j], held=(-N_NUISANCE - 1,) if est[e].on_wall else ())
         # converged is the exact check's verdict: a positive-definite Hessian, a small decrement
@@ -907,7 +944,9 @@ def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior, exact=
 def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) -> dict:
     """Standard errors, correlations, covariance and the thr interval of the
     experiments `sel` from the exact Hessian of the likelihood at their
-    maxima (`_take_eiv`): ``{e: [se, corr, labels, covariance, interval]}``."""
+    maxima (`_take_eiv`): ``{e: [se, corr, labels, covariance, interval]}``,
+    and ``{e: xf}`` for the experiments whose thr profile found a point
+    better than their maximum (`eiv.thr_intervals`), its flat vector."""
     layout = natural_layout(params[sel[0]], free_set)
     labels = natural_labels(layout) + ["thr_deg_per_s"]
     theta = np.stack([est[e].theta for e in sel])
@@ -919,7 +958,7 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
     sds = [float(np.sqrt(inverse_curvature(H[j])[i_thr, i_thr])) for j in range(len(sel))]
     gaps = [velocity_gap(batch.v_recs[e], est[e].thr) for e in sel]
     ridge = thr_profile_intervals(theta, H, i_thr, sds, gaps, p_sel, tuple(layout), data, prior)
-    intervals = thr_intervals(
+    intervals, best = thr_intervals(
         ridge,
         [est[e].thr for e in sel],
         [est[e].nll for e in sel],
@@ -954,7 +993,7 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
         sM2 = (math.exp(est[e].nuisance[1]) / float(batch.datas[e].torque_scale_Nm)) ** 2
         cov_obj = uncertainty.Covariance(tuple(labels), cov, ok, sM2, np.where(batch.measured[e], batch.sigma[e], 0.0))
         errors[e] = [se, corr, labels, cov_obj, intervals[j]]
-    return errors
+    return errors, {e: best[j][1] for j, e in enumerate(sel) if best[j] is not None}
 
 
 def _least_squares_errors(batch: _Batch, e, params, thr, free_set, warnings_out):
@@ -1042,7 +1081,25 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
         for e in range(E)
     ]
     f_final: list[float] = [losses.get(e, math.nan) for e in range(E)]
-    errors = _eiv_errors(batch, est, params, sel, prior, free_set, warnings_out) if sel else {}
+    kept_warnings = [list(w) for w in warnings_out]
+    errors, better = _eiv_errors(batch, est, params, sel, prior, free_set, warnings_out) if sel else ({}, {})
+    if better:
+        # thr's profile beat the maximum (it stopped at a local one): once more from the profile's best point,
+        # kept where it ends higher
+        before = {e: dataclasses.replace(est[e]) for e in better}
+        _eiv_stage(batch, est, sel, prior, free_set, progress, starts=better)
+        warnings_out[:] = kept_warnings  # the error bars' warnings come again from the second pass
+        for e in better:
+            if not est[e].nll < before[e].nll:
+                est[e] = before[e]
+            else:
+                params[e] = est[e].params
+                f_final[e] = float(loss_exact(est[e].params, batch.datas[e]))
+                warnings_out[e].append(
+                    f"the likelihood's first maximum (thr {before[e].thr:.4g} deg/s) was a local one: thr's profile found "
+                    f"a better point, and the search from there ended {before[e].nll - est[e].nll:.3g} nats higher"
+                )
+        errors, _ = _eiv_errors(batch, est, params, sel, prior, free_set, warnings_out)
     for e in range(E):
         if e not in errors:
             f_final[e], errors[e] = _least_squares_errors(batch, e, params[e], est[e].thr, free_set, warnings_out[e])
