@@ -49,24 +49,25 @@ def _eiv_nll(xf, template, fixed, data, prior):
     return -jnp.sum(_eiv_contributions(xf, template, fixed, data, prior)) + _eiv_penalty(xf)
 
 
-_ATOM = (-2, -1)  # log rho, logit q: the last two entries of the flat vector, with thr or without
-
-
 def _curvature(contributions_fn):
-    """The outer-product model of a likelihood vector, with the exact
-    curvature on the diagonal for the atom's log rho and logit q where it is
-    larger (`newton.outer_product_model`): the data say little about them,
-    the outer product underestimates their curvature 2-7 fold, and the steps
-    would oscillate and creep along log rho for hundreds of iterations.
-    Positive semi-definite."""
-    return newton.outer_product_model(contributions_fn, lambda x, *_: _eiv_penalty(x), exact=_ATOM)
+    """The outer-product (BHHH) model of a likelihood vector plus the
+    penalty's Hessian (`newton.outer_product_model`). Positive semi-definite.
+    The outer product underestimates the curvature of the atom's weakly
+    informed log rho and logit q 2-7 fold, so where the likelihood is flat
+    along them the steps zigzag; the fit gives these steps `fit._OUTER_ITERS`
+    and lets exact-Hessian steps finish. Exact rows for the two (forward
+    over forward through the recursion) had been the remedy before; they
+    cost 3.7 s of the first fit's compilation (9.4 s against 5.7 s for this
+    program) for no gain once the exact steps finish (estimates within 0.07
+    SE and error bars within 5 % on 36 family fits, 2026-12-24)."""
+    return newton.outer_product_model(contributions_fn, lambda x, *_: _eiv_penalty(x))
 
 
 def eiv_fit(xf0, template, fixed, data, prior, max_iter: int) -> newton.NewtonResult:
     """Maximum likelihood from ``xf0[e]`` (flat ``[x, thr, log sigma_M, log
     rho, logit q]``) for every experiment e (the leading axis of every
-    argument): damped Newton with the outer-product curvature and the exact
-    diagonal for the atom (`_curvature`), until its decrement is below
+    argument): damped Newton with the outer-product curvature
+    (`_curvature`), until its decrement is below
     `DECREMENT_TOL`, at most `max_iter` steps. It runs in the program of
     thr's profile (`eiv_profile_outward`), as that program's single point
     with thr free: one compilation serves the maximum, the wall's maximum

@@ -50,10 +50,11 @@ When the load trials' angle noise (estimated from the angles, or
 probability of the upper branch from an empirical-Bayes prior of the true
 velocities. That likelihood is smooth in ``thr``; its maximum gives every
 parameter, thr included, and its exact Hessian the standard errors. The
-maximum is found from the least-squares fit by damped Newton steps with
-the outer-product curvature (exact rows for the atom's two weakly informed
-parameters, along which the outer product alone crept for hundreds of
-steps), then exact-Hessian steps, which verify it: ``converged`` only where
+maximum is found from the least-squares fit by at most `_OUTER_ITERS`
+damped Newton steps with the outer-product curvature (along the atom's
+two weakly informed parameters it underestimates the curvature and would
+creep for hundreds of steps), then exact-Hessian steps, which verify it
+and finish the search (`_eiv_stage`): ``converged`` only where
 the exact Newton decrement is below 1e-3 nats at a positive-definite
 Hessian (saddle-free steps elsewhere, `newton.damped_newton`).
 ``thr_interval_deg_per_s`` is then a 95 % interval from the exact profile

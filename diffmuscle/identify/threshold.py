@@ -3,7 +3,15 @@
 The exact teacher loss is piecewise constant in thr (it changes only when
 thr crosses a recorded velocity), so thr is searched over the gaps between
 recorded velocities: a profile with every other free parameter re-fitted by
-Levenberg-Marquardt for each candidate, the candidates vmapped."""
+Levenberg-Marquardt for each candidate, the candidates vmapped.
+
+Recorded velocities are the model's own quotients (`model.velocity_deg_per_s`),
+so a candidate splits the samples exactly as the model's ``v > thr`` does.
+Values equal up to rounding form a cluster (`_clusters`): the samples of a
+stretch that slid at ``v = thr`` have quotients a few ulp either side of
+thr, and which side each lands on decided its branch in the data. The
+passes compare the gaps between clusters (and a split of each cluster); the
+last one tries every gap inside the cluster at the winner."""
 
 from __future__ import annotations
 
