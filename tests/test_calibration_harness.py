@@ -255,3 +255,37 @@ def test_real_fit_smoke():
     assert s["pooled: all"]["n"] + s["pooled: all"]["n_no_se"] == 18
     rec = recovery(fam)
     assert len(rec.records) == 1 and rec.records[0].error is None
+
+
+def test_cli_bench_fit_reports_the_share_of_family_truths_recovered(monkeypatch, capsys):
+    """`bench fit` reports the noise-free recovery share beside its timings
+    (issue 11, item 6); the fits here are stubs (the timings are not under
+    test), the recovery check is the real one."""
+    import diffmuscle.bench.fit as B
+    from diffmuscle.identify import fit as F
+
+    monkeypatch.setattr(
+        F, "fit", lambda exp, init, quiet=True: types.SimpleNamespace(params=init, evaluations=1, iterations=1, converged=True)
+    )
+    real = B.recovery
+
+    def exact(experiment, truth):
+        return types.SimpleNamespace(params=truth, standard_errors={}, converged=True)
+
+    def h2_off(experiment, truth):  # 1.5e-5 s/deg off: outside the 1e-5 tolerance
+        p = eqx.tree_at(lambda q: q.f_velocity.h2_s_per_deg, truth, truth.f_velocity.h2_s_per_deg + 1.5e-5)
+        return types.SimpleNamespace(params=p, standard_errors={}, converged=True)
+
+    argv = ["bench", "fit", "--skip-noisy", "--skip-scipy", "--n-truths", "1"]
+    for fit_fn, share in ((exact, 1.0), (h2_off, 0.0)):
+        monkeypatch.setattr(B, "recovery", lambda truths, fit_fn=fit_fn, **k: real(truths, fit_fn=fit_fn, **k))
+        assert main([*argv, "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["family_recovery"]["share_recovered"] == share and out["family_recovery"]["n_truths"] == 1
+        assert out["goals"]["family_all_recovered"] is (share == 1.0)
+    assert main(argv) == 0
+    assert "0 of 1 noise-free family truths recovered" in capsys.readouterr().out
+    assert main([*argv, "--skip-recovery", "--json"]) == 0
+    assert "family_recovery" not in json.loads(capsys.readouterr().out)
+    assert main(["bench", "fit", "--skip-noisy", "--skip-scipy", "--n-truths", "0"]) == 2
+    assert "--n-truths must be >= 1" in capsys.readouterr().err

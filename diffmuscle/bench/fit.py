@@ -13,7 +13,9 @@ parameter whose truth is 0 is compared with 1e-3 of its unit). Then two
 noisy experiments of the same truth (angle sd 0.02 deg, torque sd 1 %), each
 fitted by the errors-in-variables estimator from a perturbed start: the
 first includes compiling its programs, the second is timed warm
-(``--skip-noisy`` leaves them out). The goals: the first noise-free fit
+(``--skip-noisy`` leaves them out), and the share of `--n-truths` family
+truths recovered noise-free (`recovery`; ``--skip-recovery`` leaves it
+out). The goals: the first noise-free fit
 under 10 s including compilation, the second under 0.36 s (what scipy needs
 when handed thr), the second noisy fit under 2 s.
 
@@ -51,6 +53,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--skip-scipy", action="store_true", help="time only the gradient fit")
     parser.add_argument("--skip-noisy", action="store_true", help="skip the two noisy (errors-in-variables) fits")
     parser.add_argument(
+        "--skip-recovery",
+        action="store_true",
+        help="skip the noise-free recovery of --n-truths family truths (the share recovered, reported by default)",
+    )
+    parser.add_argument(
         "--compare-seeds",
         type=int,
         default=0,
@@ -65,7 +72,12 @@ def add_arguments(parser) -> None:
     parser.add_argument(
         "--recovery", action="store_true", help="noise-free recovery over family truths (all within 1 %%, thr in its gap)"
     )
-    parser.add_argument("--n-truths", type=int, default=5, help="family truths for --calibration/--recovery (default 5)")
+    parser.add_argument(
+        "--n-truths",
+        type=int,
+        default=5,
+        help="family truths for --calibration, --recovery and the default run's recovery (default 5)",
+    )
     parser.add_argument("--n-seeds", type=int, default=4, help="noise seeds per truth for --calibration (default 4)")
     parser.add_argument(
         "--first-seed",
@@ -402,6 +414,24 @@ def run(args) -> dict:
                 "errors_in_variables": "errors-in-variables" in res.message,
             }
 
+    if not args.skip_recovery:
+        # the share of family truths recovered noise-free (issue 11's item 2), as `--recovery` measures it
+        from ..truths import truth_family
+
+        if args.n_truths < 1:
+            from ..errors import InputError
+
+            raise InputError(f"--n-truths must be >= 1, got {args.n_truths}")
+        say(f"noise-free recovery of {args.n_truths} family truths (seed {args.family_seed})")
+        rec = recovery(truth_family(args.n_truths, args.family_seed, corners=args.corners), progress=say)
+        figures["family_recovery"] = {
+            "family_seed": args.family_seed,
+            "n_truths": args.n_truths,
+            "corners": bool(args.corners),
+            "share_recovered": rec.share_recovered,
+            "records": rec.to_dict()["records"],
+        }
+
     if not args.skip_scipy:
         from scipy.optimize import least_squares
 
@@ -422,6 +452,8 @@ def run(args) -> dict:
         "first_under_10_s_at_1pct": bool(g1["wall_s"] < 10 and g1["worst_relative_error"] < 0.01 and g1["thr_in_true_gap"]),
         "second_under_0.36_s": bool(g2["wall_s"] < 0.36),
     }
+    if "family_recovery" in figures:
+        figures["goals"]["family_all_recovered"] = bool(figures["family_recovery"]["share_recovered"] == 1.0)
     if "noisy_second" in figures:
         n2 = figures["noisy_second"]
         figures["goals"]["noisy_under_2_s"] = bool(n2["wall_s"] < 2.0 and n2["errors_in_variables"])
@@ -440,6 +472,10 @@ def run(args) -> dict:
                 f = figures[key]
                 how = "errors in variables" if f["errors_in_variables"] else "least squares"
                 print(f"{key:<22s} wall {f['wall_s']:7.2f} s  iterations {f['iterations']:5d}  {how}, converged {f['converged']}")
+        if "family_recovery" in figures:
+            fr = figures["family_recovery"]
+            n_ok = sum(r["recovered"] for r in fr["records"])
+            print(f"family_recovery  {n_ok} of {fr['n_truths']} noise-free family truths recovered (seed {fr['family_seed']})")
         goals = ", ".join(f"{k} {v}" for k, v in figures["goals"].items())
         print(f"goals: {goals} (load average {figures['load_average'][0]:.1f})")
         if "scipy_least_squares" in figures:
