@@ -283,9 +283,13 @@ def test_cli_bench_fit_reports_the_share_of_family_truths_recovered(monkeypatch,
         out = json.loads(capsys.readouterr().out)
         assert out["family_recovery"]["share_recovered"] == share and out["family_recovery"]["n_truths"] == 1
         assert out["goals"]["family_all_recovered"] is (share == 1.0)
+        runs = out["gradient_second"]["wall_s_runs"]
+        assert len(runs) == 3 and out["gradient_second"]["wall_s"] == sorted(runs)[1]  # the median of --repeats 3
     assert main(argv) == 0
     assert "0 of 1 noise-free family truths recovered" in capsys.readouterr().out
     assert main([*argv, "--skip-recovery", "--json"]) == 0
     assert "family_recovery" not in json.loads(capsys.readouterr().out)
     assert main(["bench", "fit", "--skip-noisy", "--skip-scipy", "--n-truths", "0"]) == 2
     assert "--n-truths must be >= 1" in capsys.readouterr().err
+    assert main(["bench", "fit", "--skip-noisy", "--skip-scipy", "--repeats", "0"]) == 2
+    assert "--repeats must be >= 1" in capsys.readouterr().err

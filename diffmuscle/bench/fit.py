@@ -12,7 +12,8 @@ relative parameter error (thr excluded, reported as in/out of its gap; a
 parameter whose truth is 0 is compared with 1e-3 of its unit). Then two
 noisy experiments of the same truth (angle sd 0.02 deg, torque sd 1 %), each
 fitted by the errors-in-variables estimator from a perturbed start: the
-first includes compiling its programs, the second is timed warm
+first includes compiling its programs, the second is timed warm (the
+median of ``--repeats`` runs, default 3)
 (``--skip-noisy`` leaves them out), and the share of `--n-truths` family
 truths recovered noise-free (`recovery`; ``--skip-recovery`` leaves it
 out). The goals: the first noise-free fit
@@ -52,6 +53,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the start's perturbation and the noise")
     parser.add_argument("--skip-scipy", action="store_true", help="time only the gradient fit")
     parser.add_argument("--skip-noisy", action="store_true", help="skip the two noisy (errors-in-variables) fits")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="time each second fit (noise-free and noisy) this many times and report the median (default 3)",
+    )
     parser.add_argument(
         "--skip-recovery",
         action="store_true",
@@ -391,24 +398,38 @@ def run(args) -> dict:
         "samples": int(np.asarray(data.mask).sum()),
         "true_thr_gap_deg_per_s": [true_gap[0], true_gap[1]],
     }
-    for key, init, what in (
-        ("gradient_first", start, "first (includes compilation)"),
-        ("gradient_second", start2, "second (same-shaped data, another start)"),
+    if args.repeats < 1:
+        from ..errors import InputError
+
+        raise InputError(f"--repeats must be >= 1, got {args.repeats}")
+
+    def timed(fit_once, n):
+        # the median of n runs of the same fit (the same work: the spread is the machine's)
+        walls, res = [], None
+        for _ in range(n):
+            t0 = time.perf_counter()
+            res = fit_once()
+            walls.append(time.perf_counter() - t0)
+        return res, float(np.median(walls)), walls
+
+    for key, init, what, n in (
+        ("gradient_first", start, "first (includes compilation)", 1),
+        ("gradient_second", start2, "second (same-shaped data, another start)", args.repeats),
     ):
         say(f"gradient fit, {what}")
-        t0 = time.perf_counter()
-        res = F.fit(exp, init, quiet=True)
-        wall = time.perf_counter() - t0
-        figures[key] = summarise(res.params, wall, res.evaluations, {"iterations": res.iterations, "converged": res.converged})
+        res, wall, walls = timed(lambda init=init: F.fit(exp, init, quiet=True), n)
+        extra = {"iterations": res.iterations, "converged": res.converged, "wall_s_runs": walls}
+        figures[key] = summarise(res.params, wall, res.evaluations, extra)
     if not args.skip_noisy:
         # errors in variables: two noisy experiments of the same truth, the second timed (the first compiles)
-        for key, k, what in (("noisy_first", 1, "first (includes compilation)"), ("noisy_second", 2, "second")):
+        noisy_runs = (("noisy_first", 1, "first (includes compilation)", 1), ("noisy_second", 2, "second", args.repeats))
+        for key, k, what, n in noisy_runs:
             noisy = identification_experiment(truth, noise_angle_deg=_NOISY_ANGLE_DEG, noise_torque_frac=0.01, seed=args.seed + k)
             say(f"noisy gradient fit (angle sd {_NOISY_ANGLE_DEG} deg, torque sd 1 %), {what}")
-            t0 = time.perf_counter()
-            res = F.fit(noisy, perturbed_start(truth, args.seed + k), quiet=True)
+            res, wall, walls = timed(lambda noisy=noisy, k=k: F.fit(noisy, perturbed_start(truth, args.seed + k), quiet=True), n)
             figures[key] = {
-                "wall_s": time.perf_counter() - t0,
+                "wall_s": wall,
+                "wall_s_runs": walls,
                 "iterations": res.iterations,
                 "converged": res.converged,
                 "errors_in_variables": "errors-in-variables" in res.message,
@@ -462,8 +483,10 @@ def run(args) -> dict:
         for key in ("gradient_first", "gradient_second", "scipy_least_squares"):
             if key in figures:
                 f = figures[key]
+                runs = f.get("wall_s_runs", [])
+                spread = f" (median of {len(runs)}: {min(runs):.2f}-{max(runs):.2f})" if len(runs) > 1 else ""
                 print(
-                    f"{key:<22s} wall {f['wall_s']:7.2f} s  evaluations {f['function_evaluations']:6d}  "
+                    f"{key:<22s} wall {f['wall_s']:7.2f} s{spread}  evaluations {f['function_evaluations']:6d}  "
                     f"worst rel. error {f['worst_relative_error']:.2e} ({f['worst_parameter']})  thr {f['thr_deg_per_s']:.4g} "
                     f"{'in' if f['thr_in_true_gap'] else 'NOT in'} its gap"
                 )
@@ -471,7 +494,10 @@ def run(args) -> dict:
             if key in figures:
                 f = figures[key]
                 how = "errors in variables" if f["errors_in_variables"] else "least squares"
-                print(f"{key:<22s} wall {f['wall_s']:7.2f} s  iterations {f['iterations']:5d}  {how}, converged {f['converged']}")
+                runs = f.get("wall_s_runs", [])
+                spread = f" (median of {len(runs)}: {min(runs):.2f}-{max(runs):.2f})" if len(runs) > 1 else ""
+                print(f"{key:<22s} wall {f['wall_s']:7.2f} s{spread}  iterations {f['iterations']:5d}  {how}, ", end="")
+                print(f"converged {f['converged']}")
         if "family_recovery" in figures:
             fr = figures["family_recovery"]
             n_ok = sum(r["recovered"] for r in fr["records"])
