@@ -32,7 +32,8 @@ _PROFILE_COARSE = 32  # candidate gaps in the coarse pass (at quantiles of the r
 _LANES = 32  # lanes of the one compiled profile program (a pass takes as many blocks as it needs)
 _PROFILE_FINE_MAX = 96  # gaps in the fine pass, around the two best coarse candidates
 _THR_MIN_DEG_PER_S = 0.5  # lowest coarse candidate (a lower gap is still reachable in the fine pass)
-_PROFILE_ITERS = 5  # Levenberg-Marquardt steps per candidate
+_PROFILE_ITERS = 3  # Levenberg-Marquardt steps per candidate of the coarse and fine passes (from a warm point: ranks only)
+_START_ITERS = 5  # steps per candidate of the first pass (from the start) and of the micro-gaps
 POLISH_ITERS = 200
 _POLISH_LANES = 4  # best gaps polished to convergence: neighbouring gaps can tie to a few digits
 _CLUSTER_REL = 1e-9  # recorded velocities this close (relative) are one physical velocity up to rounding
@@ -241,10 +242,10 @@ def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearc
 
     # the start only has to find the basin of a good thr: a few candidates, spread over the coarse ones
     first = [c[np.unique(np.linspace(0, c.size - 1, min(_FIRST_PASS, c.size)).round().astype(int))] for c in coarse]
-    r1 = profile(first, [[x0[e]] * first[e].size for e in range(E)], _PROFILE_ITERS)
+    r1 = profile(first, [[x0[e]] * first[e].size for e in range(E)], _START_ITERS)
     warm = [r1[e].x[int(np.argmin(r1[e].f))] for e in range(E)]
     r2 = profile(coarse, [[warm[e]] * idx[e].size for e in range(E)], _PROFILE_ITERS)
-    progress("thr profile (coarse)", 2 * _PROFILE_ITERS, float(min(np.min(r.f) for r in r2)), float("nan"))
+    progress("thr profile (coarse)", _START_ITERS + _PROFILE_ITERS, float(min(np.min(r.f) for r in r2)), float("nan"))
     fine = [_fine_indices(idx[e], r2[e].f, cand[e].size) for e in range(E)]
     best_x = [r2[e].x[int(np.argmin(r2[e].f))] for e in range(E)]
     r3 = profile([cand[e][fine[e]] for e in range(E)], [[best_x[e]] * len(fine[e]) for e in range(E)], _PROFILE_ITERS)
@@ -253,15 +254,15 @@ def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearc
     all_x = [np.concatenate([r2[e].x, r3[e].x]) for e in range(E)]
     progress("thr profile (fine)", max(t.size for t in prof_thr), float(min(np.min(f) for f in all_f)), float("nan"))
     won, n_iter = _polish(profile, velocities, prof_thr, all_f, all_x)
-    n_iter = [2 * _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + n_iter[e] for e in range(E)]
+    n_iter = [_START_ITERS + _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + n_iter[e] for e in range(E)]
     micro = [_micro_candidates(velocities[e], won[e][0]) for e in range(E)]
     if any(m.size for m in micro):
-        r4 = profile(micro, [[won[e][1].x] * micro[e].size for e in range(E)], _PROFILE_ITERS)
+        r4 = profile(micro, [[won[e][1].x] * micro[e].size for e in range(E)], _START_ITERS)
         m_f = [r4[e].f for e in range(E)]
         m_won, m_iter = _polish(profile, velocities, micro, m_f, [r4[e].x for e in range(E)])
         for e in range(E):
             if micro[e].size:
-                n_iter[e] += _PROFILE_ITERS + m_iter[e]
+                n_iter[e] += _START_ITERS + m_iter[e]
                 prof_thr[e] = np.concatenate([prof_thr[e], micro[e]])
                 all_f[e] = np.concatenate([all_f[e], m_f[e]])
                 if m_won[e][1].f < won[e][1].f:
