@@ -354,6 +354,12 @@ def run(args) -> dict:
         return figures
     if args.calibration or args.recovery:
         return run_family(args)
+    # before any work: a bad count is refused at once, not after a minute of fits
+    from ..errors import InputError
+
+    for name, value in (("--repeats", args.repeats), ("--n-truths", args.n_truths)):
+        if value < 1:
+            raise InputError(f"{name} must be >= 1, got {value}")
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -398,10 +404,6 @@ def run(args) -> dict:
         "samples": int(np.asarray(data.mask).sum()),
         "true_thr_gap_deg_per_s": [true_gap[0], true_gap[1]],
     }
-    if args.repeats < 1:
-        from ..errors import InputError
-
-        raise InputError(f"--repeats must be >= 1, got {args.repeats}")
 
     def timed(fit_once, n):
         # the median of n runs of the same fit (the same work: the spread is the machine's)
@@ -439,10 +441,6 @@ def run(args) -> dict:
         # the share of family truths recovered noise-free (issue 11's item 2), as `--recovery` measures it
         from ..truths import truth_family
 
-        if args.n_truths < 1:
-            from ..errors import InputError
-
-            raise InputError(f"--n-truths must be >= 1, got {args.n_truths}")
         say(f"noise-free recovery of {args.n_truths} family truths (seed {args.family_seed})")
         rec = recovery(truth_family(args.n_truths, args.family_seed, corners=args.corners), progress=say)
         figures["family_recovery"] = {

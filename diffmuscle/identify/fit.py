@@ -942,7 +942,7 @@ def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior, exact=
         est[e].converged = bool(r.converged[j]) if est[e].on_wall else est[e].decrement <= DECREMENT_TOL
 
 
-def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) -> dict:
+def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) -> tuple[dict, dict]:
     """Standard errors, correlations, covariance and the thr interval of the
     experiments `sel` from the exact Hessian of the likelihood at their
     maxima (`_take_eiv`): ``{e: [se, corr, labels, covariance, interval]}``,

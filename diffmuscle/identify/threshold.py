@@ -253,13 +253,13 @@ def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearc
     all_f = [np.concatenate([r2[e].f, r3[e].f]) for e in range(E)]
     all_x = [np.concatenate([r2[e].x, r3[e].x]) for e in range(E)]
     progress("thr profile (fine)", max(t.size for t in prof_thr), float(min(np.min(f) for f in all_f)), float("nan"))
-    won, n_iter = _polish(profile, velocities, prof_thr, all_f, all_x)
+    won, n_iter = _polish_best(profile, velocities, prof_thr, all_f, all_x)
     n_iter = [_START_ITERS + _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + n_iter[e] for e in range(E)]
     micro = [_micro_candidates(velocities[e], won[e][0]) for e in range(E)]
     if any(m.size for m in micro):
         r4 = profile(micro, [[won[e][1].x] * micro[e].size for e in range(E)], _START_ITERS)
         m_f = [r4[e].f for e in range(E)]
-        m_won, m_iter = _polish(profile, velocities, micro, m_f, [r4[e].x for e in range(E)])
+        m_won, m_iter = _polish_best(profile, velocities, micro, m_f, [r4[e].x for e in range(E)])
         for e in range(E):
             if micro[e].size:
                 n_iter[e] += _START_ITERS + m_iter[e]
@@ -285,7 +285,7 @@ def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearc
     return out
 
 
-def _polish(profile, velocities, thrs, fs, xs):
+def _polish_best(profile, velocities, thrs, fs, xs):
     """The `_POLISH_LANES` best of the candidates ``thrs[e]`` (values
     ``fs[e]``, points ``xs[e]``) run to convergence from their points at
     their gaps' midpoints; their values in ``fs[e]`` are replaced (in place)
