@@ -190,7 +190,10 @@ class TrialSpec:
 
     `kind` is one of ``"isometric_train"``, ``"passive_sinusoid"``,
     ``"isokinetic_ramp"``, ``"loaded_burst"`` (a constant train against a
-    load; submaximal with a smaller pulse width)."""
+    load; submaximal with a smaller pulse width), ``"imposed_sequence"`` (a
+    sequence shaped by [`design_sequences`][diffmuscle.design_sequences];
+    its settings are the per-sample ``angle_deg`` and ``pulse_width_us``
+    lists)."""
 
     kind: str
     name: str
@@ -200,7 +203,7 @@ class TrialSpec:
         return {"kind": self.kind, "name": self.name, "settings": dict(self.settings)}
 
 
-_KINDS = ("isometric_train", "passive_sinusoid", "isokinetic_ramp", "loaded_burst")
+_KINDS = ("isometric_train", "passive_sinusoid", "isokinetic_ramp", "loaded_burst", "imposed_sequence")
 
 
 def _lin(lo: float, hi: float, n: int) -> np.ndarray:
@@ -743,6 +746,15 @@ class DesignResult:
       unidentified).
     - `sigma_M_Nm`: the torque noise sd used per guess; `history`: the relaxed
       criterion per step.
+    - `refinement`: the growth of the library by shaped sequences
+      ([`design_sequences.grow_library`][diffmuscle.design_sequences.grow_library]'s
+      report: ``rounds``, ``added``, ``gain_ratio``, ``converged``), and
+      ``relaxed_library`` / ``relaxed``, the relaxed criterion before and
+      after it; for R also ``relaxed_max_se_ratio`` (the relaxed design's
+      worst predicted SE ratio to Methods B) and
+      ``budget_for_ratio_1_samples`` (the budget at which the relaxed
+      design reaches ratio 1: the information scales with the budget).
+      Empty without refinement rounds.
     """
 
     specs: tuple[TrialSpec, ...]
@@ -759,6 +771,7 @@ class DesignResult:
     se_ratio: dict
     sigma_M_Nm: tuple[float, ...]
     history: np.ndarray
+    refinement: dict = dataclasses.field(default_factory=dict)
 
     @property
     def unidentified(self) -> tuple[str, ...]:
@@ -789,6 +802,7 @@ class DesignResult:
             },
             "se_ratio_to_methods_b": clean(self.se_ratio),
             "sigma_M_Nm": list(self.sigma_M_Nm),
+            "refinement": {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in self.refinement.items()},
             "not_designed_for": ["thr_deg_per_s"],
         }
 
@@ -810,6 +824,7 @@ def design_protocol(
     max_pulse_width_gap_us: float | None = None,
     units: str | None = None,
     steps: int = 1500,
+    refine_rounds: int = 3,
     progress: Callable[[str], None] | None = None,
 ) -> DesignResult:
     """Choose a protocol within `limits` and `budget_samples` that maximises the
@@ -845,6 +860,11 @@ def design_protocol(
       standard errors to Methods B's; D does not depend on units; R is
       defined in these units only, and they are its default).
     - `steps`: Adam steps of the relaxation.
+    - `refine_rounds`: rounds of library growth by shaped imposed sequences
+      ([`design_sequences.grow_library`][diffmuscle.design_sequences.grow_library]:
+      the candidates with the largest gain per sample at the relaxed optimum,
+      their angle and pulse width at every sample shaped by gradient within
+      the rig's limits, added while they beat the design); 0 keeps the grid.
 
     **Returns:** a [`DesignResult`][].
 
@@ -920,12 +940,35 @@ def design_protocol(
 
     w, hist = relaxed_design(infos, scales, n_samples, budget_samples, kind=kind, steps=steps)
     say(f"relaxed criterion {hist[0]:.4g} -> {hist[-1]:.4g} ({kind})")
+    refinement: dict = {}
+    if refine_rounds > 0:
+        from . import design_sequences
+
+        relaxed_library = float(_criterion_of_reps(jnp.asarray(w), infos, scales, kind))
+        seed_trials = [t for t, k in zip(trials_per_guess[0], keep, strict=True) if k]
+        specs, infos, n_samples, w, refinement = design_sequences.grow_library(
+            guesses, specs, seed_trials, infos, n_samples, w, scales, sig, limits, float(budget_samples), free=free,
+            kind=kind, rounds=refine_rounds, steps=steps, progress=say,
+        )  # fmt: skip
+        refinement["relaxed_library"] = relaxed_library
+        refinement["relaxed"] = float(_criterion_of_reps(jnp.asarray(w), infos, scales, kind))
+        if kind == "R":
+            lr = np.asarray(log_variance_ratios(jnp.asarray(np.einsum("c,gcpq->gpq", w, infos)), jnp.asarray(scales)))
+            refinement["relaxed_max_se_ratio"] = float(np.exp(0.5 * np.max(lr)))
+            refinement["budget_for_ratio_1_samples"] = float(budget_samples * np.exp(np.max(lr)))
+        say(
+            f"library grown by {refinement['added']} shaped sequence(s) in {refinement['rounds']} round(s): relaxed "
+            f"criterion {relaxed_library:.4g} -> {refinement['relaxed']:.4g}"
+        )
     is_load = np.array([s.kind == "loaded_burst" for s in specs])
     gap = (30.0 if len(guesses) > 1 else math.inf) if max_pulse_width_gap_us is None else float(max_pulse_width_gap_us)
     cover = None
     if math.isfinite(gap):
         pw_top = float(limits.pulse_width_us[1])
-        pw = np.array([float(s.settings.get("pulse_width_us", np.nan)) for s in specs])
+        # a shaped sequence has no single pulse width: it does not count as covering a gap
+        pw = np.array(
+            [np.nan if s.kind == "imposed_sequence" else float(s.settings.get("pulse_width_us", np.nan)) for s in specs]
+        )
         is_sub = np.array([s.kind in ("isometric_train", "loaded_burst") for s in specs]) & (pw < pw_top)
         cover = (np.where(is_sub, pw, np.nan), float(limits.pulse_width_us[0]), pw_top, gap)
     reps = round_design(
@@ -963,6 +1006,7 @@ def design_protocol(
         se_ratio=dict(zip(labels, map(float, worst_ratio), strict=True)),
         sigma_M_Nm=tuple(float(s) for s in sig),
         history=hist,
+        refinement=refinement,
     )
 
 
@@ -1003,6 +1047,10 @@ def specs_from_dict(summary: dict, source: str = "design.json") -> list[tuple[Tr
         if not isinstance(settings, dict) or not set(settings) <= allowed:
             extra = sorted(set(settings) - allowed) if isinstance(settings, dict) else ["(not an object)"]
             raise ValueError(f"{where}.settings: unknown setting(s) {extra} for {kind}; allowed: {sorted(allowed)}")
+        if kind == "imposed_sequence":
+            _check_sequence(settings, where)
+            out.append((TrialSpec(kind, name, dict(settings)), reps))
+            continue
         for key, value in settings.items():
             if key == "load_spec":
                 if not (isinstance(value, dict) and set(value) == set(_LOAD_KEYS) and all(_finite(value[k]) for k in _LOAD_KEYS)):
@@ -1013,6 +1061,31 @@ def specs_from_dict(summary: dict, source: str = "design.json") -> list[tuple[Tr
                 raise ValueError(f"{where}.settings.{key}: must be a finite number, got {str(value)[:40]!r}")
         out.append((TrialSpec(kind, name, dict(settings)), reps))
     return out
+
+
+_MAX_SEQUENCE = 100_000
+
+
+def _check_sequence(settings: dict, where: str) -> None:
+    """An imposed sequence's settings: angle_deg and pulse_width_us, lists of
+    one length (3 to 100,000) of finite numbers, pulse widths >= 0."""
+    if set(settings) != {"angle_deg", "pulse_width_us"}:
+        raise ValueError(f"{where}.settings: an imposed_sequence needs exactly angle_deg and pulse_width_us lists")
+    n = None
+    for key in ("angle_deg", "pulse_width_us"):
+        x = settings[key]
+        if not isinstance(x, list) or not 3 <= len(x) <= _MAX_SEQUENCE:
+            raise ValueError(f"{where}.settings.{key}: expected a list of 3 to {_MAX_SEQUENCE} numbers")
+        bad = next((i for i, v in enumerate(x) if not _finite(v)), None)
+        if bad is not None:
+            raise ValueError(f"{where}.settings.{key}[{bad}]: must be a finite number, got {str(x[bad])[:40]!r}")
+        if key == "pulse_width_us":
+            neg = next((i for i, v in enumerate(x) if v < 0), None)
+            if neg is not None:
+                raise ValueError(f"{where}.settings.{key}[{neg}]: a pulse width must be >= 0, got {x[neg]}")
+        if n is not None and len(x) != n:
+            raise ValueError(f"{where}.settings: angle_deg and pulse_width_us differ in length ({n} and {len(x)})")
+        n = len(x)
 
 
 def design_experiment(

@@ -12,6 +12,8 @@ as pulse widths (0 us = no stimulation, below any threshold). Protocols:
   velocity ramp and an isometric hold, still maximally stimulated (f_velocity, tau).
 - [`loaded_burst`][]: maximal burst against a load (f_velocity and a, eq. 18).
 - [`loaded_train`][]: constant submaximal train against a load (f_angle, eq. 17).
+- [`imposed_sequence`][]: any imposed angle and pulse-width sequence (a
+  designed trial, `design_sequences`).
 
 [`identification_experiment`][] assembles the full set with optional noise.
 
@@ -57,6 +59,7 @@ __all__ = [
     "isokinetic_ramp",
     "loaded_burst",
     "loaded_train",
+    "imposed_sequence",
     "add_noise",
     "max_isometric_torque_Nm",
     "identification_experiment",
@@ -358,6 +361,39 @@ def loaded_train(
     pw = _stimulus(T, pw_level, rest_before_s, duration_s, rest_after_s)
     name = name or f"load_train_u{int(round(100 * u_level)):03d}_{_load_name(load_spec)}"
     return _loaded(truth, load_spec, pw, n_sub, torque_source, name)
+
+
+def imposed_sequence(
+    truth: MuscleParams,
+    angle_deg: Sequence[float],
+    pulse_width_us: Sequence[float],
+    *,
+    name: str = "sequence",
+) -> Trial:
+    """An imposed trial with a given angle and pulse-width sequence, one value
+    per sample (deg, us; 0 us = no stimulation): what a motor and a
+    stimulator can play, such as a trial shaped by
+    [`design_sequences.refine_sequences`][diffmuscle.design_sequences.refine_sequences].
+
+    **Returns:** an imposed [`Trial`][] of ``len(angle_deg)`` samples, its
+    torque the model's (`simulate_imposed`) from rest.
+
+    **Raises:** `ValueError` for sequences of different lengths, shorter than
+    3 samples, not finite, or with negative pulse widths.
+    """
+    angle = np.asarray(angle_deg, dtype=float)
+    pw = np.asarray(pulse_width_us, dtype=float)
+    if angle.ndim != 1 or pw.shape != angle.shape or angle.size < 3:
+        raise ValueError(
+            f"trial {name!r}: angle_deg and pulse_width_us must be 1-d sequences of one length >= 3, "
+            f"got shapes {angle.shape} and {pw.shape}"
+        )
+    if not (np.all(np.isfinite(angle)) and np.all(np.isfinite(pw))):
+        raise ValueError(f"trial {name!r}: angle_deg and pulse_width_us must be finite")
+    if np.any(pw < 0):
+        raise ValueError(f"trial {name!r}: pulse widths must be >= 0 us")
+    T = _T(truth)
+    return _trial(name, "imposed", T, angle, _imposed_torque(truth, angle, pw), pw)
 
 
 # --------------------------------------------------------------------------- noise and the full set

@@ -185,12 +185,12 @@ def test_exchanges_and_coverage_in_rounding():
 
 @pytest.fixture(scope="module")
 def small_design(truth):
-    return design.design_protocol([truth], 600, limits=SMALL, steps=300)
+    return design.design_protocol([truth], 600, limits=SMALL, steps=300, refine_rounds=0)
 
 
 @pytest.fixture(scope="module")
 def small_design_R(truth):
-    return design.design_protocol([truth], 600, limits=SMALL, steps=300, kind="R")
+    return design.design_protocol([truth], 600, limits=SMALL, steps=300, kind="R", refine_rounds=1)
 
 
 def test_minimax_design_ratios_against_methods_b(truth, small_design, small_design_R):
@@ -205,10 +205,10 @@ def test_minimax_design_ratios_against_methods_b(truth, small_design, small_desi
     se_b = design.predicted_standard_errors(design.trial_information(truth, mb.trials, design.DESIGN_NAMES, sigma).sum(axis=0))
     np.testing.assert_allclose([r.se_ratio[k] for k in r.labels], se / se_b, rtol=1e-6)
     np.testing.assert_allclose(r.criterion["max_se_ratio"], np.max(se / se_b), rtol=1e-6)
-    # the rounded criterion is the smooth maximum of the log variance ratios (sharpness 100)
-    assert (
-        np.log(np.max(se / se_b) ** 2) <= -r.criterion["rounded"] <= np.log(np.max(se / se_b) ** 2) + np.log(se.size) / 100 + 1e-6
-    )
+    # the rounded criterion is the smooth maximum of the log variance ratios (sharpness 100), to
+    # the criterion's ridge (1e-10 on the scaled information) and the eigensolver's rounding
+    worst = np.log(np.max(se / se_b) ** 2)
+    assert worst - 1e-6 <= -r.criterion["rounded"] <= worst + np.log(se.size) / 100 + 1e-6
     # at the same budget R's worst ratio is no worse than the D design's
     assert r.criterion["max_se_ratio"] <= max(small_design.se_ratio.values()) + 1e-9
 
@@ -237,7 +237,8 @@ def test_design_improves_respects_budget_and_bounds(truth, which, request):
         assert lo - 1e-9 <= t.angle_deg.min() and t.angle_deg.max() <= hi + 1e-9, t.name
         if t.protocol == "imposed" and np.any(t.pulse_width_us > 0):
             speed = np.abs(np.diff(t.angle_deg)) / 0.1
-            assert np.all(speed[speed > 1e-9] >= SMALL.ramp_speed_deg_per_s[0] - 1e-9), t.name
+            if t.name.startswith("ramp_"):  # the ramps' speeds are on the grid; shaped sequences may move slower
+                assert np.all(speed[speed > 1e-9] >= SMALL.ramp_speed_deg_per_s[0] - 1e-9), t.name
             assert np.all(speed <= SMALL.ramp_speed_deg_per_s[1] + 1e-9), t.name
     for s in r.specs:
         if s.kind == "loaded_burst":
@@ -249,6 +250,22 @@ def test_design_improves_respects_budget_and_bounds(truth, which, request):
     sigma = 0.01 * protocols.max_isometric_torque_Nm(truth)
     se = design.predicted_standard_errors(design.trial_information(truth, exp.trials, design.DESIGN_NAMES, sigma).sum(axis=0))
     np.testing.assert_allclose(se, [r.predicted_se[k] for k in r.labels], rtol=1e-8)
+
+
+def test_grown_design_round_trips_through_design_json(truth, small_design_R):
+    r = small_design_R  # grown by one round of shaped sequences
+    ref = r.refinement
+    assert ref["rounds"] >= 1 and ref["added"] >= 1
+    assert any(s.kind == "imposed_sequence" for s in r.specs)
+    # the grown library's relaxed optimum is at least the grid's (Adam's tolerance)
+    assert ref["relaxed"] >= ref["relaxed_library"] - 1e-3
+    assert ref["relaxed_max_se_ratio"] == pytest.approx(np.exp(-ref["relaxed"] / 2), rel=0.05)
+    assert ref["budget_for_ratio_1_samples"] == pytest.approx(600 * ref["relaxed_max_se_ratio"] ** 2, rel=1e-9)
+    d = json.loads(json.dumps(r.to_dict()))
+    pairs = design.specs_from_dict(d)
+    assert [s.to_dict() for s, _ in pairs] == [s.to_dict() for s in r.specs]
+    exp = design.design_experiment(d, truth)
+    assert sum(t.n_samples for t in exp.trials) == r.n_samples
 
 
 def test_rounding_keeps_whole_repetitions_and_fills_the_budget(truth, small_design):
@@ -282,6 +299,7 @@ def test_cli_writes_an_experiment_and_keeps_foreign_paths(tmp_path, capsys):
     assert _run(["design", "--budget-samples", "0", "--out", str(tmp_path / "a")]) == 2
     assert _run(["design", "--budget-samples", "500", "--free", "thr_deg_per_s", "--out", str(tmp_path / "a")]) == 2
     assert _run(["design", "--budget-samples", "500", "--angle-deg", "130,80", "--out", str(tmp_path / "a")]) == 2
+    assert _run(["design", "--budget-samples", "500", "--refine-rounds", "-1", "--out", str(tmp_path / "a")]) == 2
     assert _run(["design", "--budget-samples", "500", "--guess", str(tmp_path / "none.json"), "--out", str(tmp_path / "a")]) == 2
     foreign = tmp_path / "foreign"
     foreign.mkdir()
@@ -290,10 +308,10 @@ def test_cli_writes_an_experiment_and_keeps_foreign_paths(tmp_path, capsys):
     assert (foreign / "keep.txt").read_text() == "mine" and sorted(p.name for p in foreign.iterdir()) == ["keep.txt"]
     assert not (tmp_path / "a").exists()
     err = capsys.readouterr().err
-    assert "Traceback" not in err and err.count("error:") == 5
+    assert "Traceback" not in err and err.count("error:") == 6
 
     out = tmp_path / "d"
-    args = ["design", "--budget-samples", "600", "--steps", "200", "--quiet", "--out", str(out)]
+    args = ["design", "--budget-samples", "600", "--steps", "200", "--refine-rounds", "1", "--quiet", "--out", str(out)]
     # a narrow rig: few candidates, so the design takes seconds
     args += ["--angle-deg", "85,115", "--ramp-speed-deg-per-s", "10,10", "--C-deg-per-Nm", "200,200", "--zeta", "1,1"]
     args += ["--f-n-hz", "2,2"]
@@ -339,7 +357,10 @@ def test_family_design_is_well_conditioned_on_held_out_draws():
         n_load_levels=1, durations_s=(1.0,),
     )  # fmt: skip
     reference = io.shipped_params()
-    r = design.design_protocol(truths.truth_family(2, seed=3), 700, kind="R", limits=rig, reference=reference, steps=200)
+    # the grid's coverage of the knots is what is checked here: no shaped sequences
+    r = design.design_protocol(
+        truths.truth_family(2, seed=3), 700, kind="R", limits=rig, reference=reference, steps=200, refine_rounds=0
+    )
     assert r.n_samples <= 700
     pw = sorted({s.settings["pulse_width_us"] for s in r.specs if s.settings.get("pulse_width_us", 230.0) < 230.0})
     assert np.max(np.diff([40.0, *pw, 230.0])) <= 30.0

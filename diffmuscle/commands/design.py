@@ -16,7 +16,8 @@ def register(sub) -> None:
         help="design an identification protocol by its predicted Fisher information, within a sample budget",
         description=(
             "Choose trials (isometric trains, bursts, isokinetic ramps, loaded bursts and trains, the passive sinusoid) "
-            "on a grid of the rig's settings, and how often to run each, so as to maximise log det (D), minimise the "
+            "on a grid of the rig's settings, grown by imposed sequences shaped by gradient, and how often to run each, "
+            "so as to maximise log det (D), minimise the "
             "trace of the inverse (A) of the predicted information J^T J / sigma^2 of the fit's residuals, or minimise "
             "the largest ratio of a predicted variance to Methods B's at its full length (R), for one parameter guess "
             "or over truth-family draws (R: the worst draw counts). A family design keeps its submaximal trains' "
@@ -50,6 +51,13 @@ def register(sub) -> None:
     p.add_argument("--zeta", help="LO,HI load damping ratios (default 1,2)")
     p.add_argument("--f-n-hz", help="LO,HI load natural frequencies (default 1,4)")
     p.add_argument("--steps", type=int, default=1500, help="gradient steps of the relaxed design (default 1500)")
+    p.add_argument(
+        "--refine-rounds",
+        type=int,
+        default=3,
+        help="rounds of shaped imposed sequences: the best candidates' angle and pulse width at every sample tuned by "
+        "gradient within the rig's limits, added while they beat the design (default 3; 0: the grid only)",
+    )
     p.add_argument(
         "--out",
         required=True,
@@ -93,6 +101,8 @@ def run(args) -> int:
         raise InputError(f"--family-seed must be an integer >= 0, got {args.family_seed}")
     if not 1 <= args.steps <= 100000:
         raise InputError(f"--steps must be from 1 to 100000, got {args.steps}")
+    if not 0 <= args.refine_rounds <= 50:
+        raise InputError(f"--refine-rounds must be from 0 to 50, got {args.refine_rounds}")
     free = design.DESIGN_NAMES
     if args.free is not None:
         free = tuple(s.strip() for s in args.free.split(",") if s.strip())
@@ -145,6 +155,7 @@ def run(args) -> int:
             reference=reference,
             noise_torque_frac=args.noise_torque_frac,
             steps=args.steps,
+            refine_rounds=args.refine_rounds,
             progress=progress,
         )
     except ValueError as e:
