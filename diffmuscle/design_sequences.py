@@ -33,8 +33,8 @@ The last round's best ``g / kappa`` is reported: close to 1 says that no
 seed's neighbourhood improves the design, a local certificate (the
 search over sequences is not concave). Load trials are not shaped: a
 load trial's teacher-forced information depends only on its recorded angles
-and pulse widths, which an imposed sequence within the rig's angle range can
-play, so within that range the sequences cover them.
+and pulse widths, which an imposed sequence can play wherever the load
+trial stays within the rig's angle range and speed limit.
 
 Cost: one batched ascent (all seeds padded to one length, one compilation)
 and one relaxation per round.
@@ -128,7 +128,8 @@ def _inputs(z, on, valid, box: _Box):
     sequence never leaves the rig's limits). Padded samples repeat the last."""
     pw = on * (box.pw_lo + (box.pw_hi - box.pw_lo) * jax.nn.sigmoid(z[0]))
     first = box.ang_lo + (box.ang_hi - box.ang_lo) * jax.nn.sigmoid(z[1][:, 0])
-    steps = box.step_deg * jnp.tanh(z[1][:, 1:]) * valid[:, 1:]
+    # just inside the speed limit, so that settings rounded to 1e-6 deg keep it too
+    steps = box.step_deg * (1.0 - 1e-6) * jnp.tanh(z[1][:, 1:]) * valid[:, 1:]
 
     def body(prev, d):
         nxt = jnp.clip(prev + d, box.ang_lo, box.ang_hi)
@@ -256,6 +257,21 @@ def _seed_inputs(spec: design.TrialSpec, trial) -> tuple[np.ndarray, np.ndarray]
     return np.asarray(trial.pulse_width_us, float), np.asarray(trial.angle_deg, float)
 
 
+def _sequence_infos(guesses, sequences, free, sigmas) -> np.ndarray:
+    """`(G, S, p, p)`: each guess's information of ``(pulse_width_us, angle_deg)`` sequences."""
+    return np.stack(
+        [
+            design.trial_information(
+                guess,
+                [protocols.imposed_sequence(guess, ang, pw, name=f"seq_{j}") for j, (pw, ang) in enumerate(sequences)],
+                free,
+                sigma,
+            )  # fmt: skip
+            for guess, sigma in zip(guesses, sigmas, strict=True)
+        ]
+    )
+
+
 def grow_library(
     guesses: Sequence[MuscleParams],
     specs: list[design.TrialSpec],
@@ -310,13 +326,7 @@ def grow_library(
             sharpness=sharpness, kappa=abs(kappa) or 1.0, steps=ascent_steps,
         )  # fmt: skip
         # the information of each shaped sequence, exactly as a designed trial will carry it
-        new_trials = [
-            [protocols.imposed_sequence(guess, ang, pw, name=f"seq_{j}") for j, (pw, ang) in enumerate(shaped)]
-            for guess in guesses
-        ]
-        new_infos = np.stack(
-            [design.trial_information(guess, ts, free, s) for guess, ts, s in zip(guesses, new_trials, sigmas, strict=True)]
-        )
+        new_infos = _sequence_infos(guesses, shaped, free, sigmas)
         n_new = np.array([pw.size for pw, _ in shaped], float)
         g_new = gain_per_sample(info_design, new_infos, n_new, scales, kind, sharpness)
         gain_ratio = float(np.max(g_new) / kappa) if kappa > 0 else math.nan
@@ -327,26 +337,14 @@ def grow_library(
             break
         for j in better:
             pw, ang = shaped[j]
-            name = f"seq_r{r}_{added + 1}_{pw.size}s"
+            name = f"seq_r{r}_{added + 1}_n{pw.size}"
             settings = {"angle_deg": [round(float(x), 6) for x in ang], "pulse_width_us": [round(float(x), 3) for x in pw]}
             specs.append(design.TrialSpec("imposed_sequence", name, settings))
             seeds_all.append((np.asarray(settings["pulse_width_us"]), np.asarray(settings["angle_deg"])))
             added += 1
         # the rounded settings are what a rig plays: the information of those
-        rounded = [
-            [
-                protocols.imposed_sequence(guess, s.settings["angle_deg"], s.settings["pulse_width_us"], name=s.name)
-                for s in specs[-better.size :]
-            ]
-            for guess in guesses
-        ]
-        infos = np.concatenate(
-            [
-                infos,
-                np.stack([design.trial_information(gs, ts, free, s) for gs, ts, s in zip(guesses, rounded, sigmas, strict=True)]),
-            ],
-            axis=1,
-        )
+        played = [(np.asarray(s.settings["pulse_width_us"]), np.asarray(s.settings["angle_deg"])) for s in specs[-better.size :]]
+        infos = np.concatenate([infos, _sequence_infos(guesses, played, free, sigmas)], axis=1)
         n_samples = np.concatenate([n_samples, n_new[better]])
         share = np.concatenate([w * n_samples[: w.size], np.full(better.size, 0.02 * budget_samples)])
         w, _ = design.relaxed_design(infos, scales, n_samples, budget_samples, kind=kind, start=share / share.sum(), steps=steps)

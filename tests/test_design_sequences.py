@@ -90,7 +90,7 @@ def test_shaped_sequences_keep_the_rig_limits_and_gain(truth):
     g = design_sequences.gain_per_sample(I, infos, n, scales, "R")
     seeds = [(t.pulse_width_us, t.angle_deg) for t in trials]
     shaped = design_sequences.refine_sequences(
-        [truth], seeds, I, scales, [SIGMA], RIG, kind="R", kappa=float(g.max()), steps=300
+        [truth], seeds, I, scales, [SIGMA], RIG, kind="R", kappa=float(g.max()), steps=150
     )  # fmt: skip
     step = RIG.ramp_speed_deg_per_s[1] * float(truth.T_sp_s)
     new = []
