@@ -138,7 +138,8 @@ class RigLimits:
     - `pulse_width_us`: stimulation pulse widths; the largest is the maximal
       stimulation of bursts and ramps (it must saturate the muscle).
     - `angle_deg`: imposed angles (isometric trials, ramps, the sinusoid).
-    - `ramp_speed_deg_per_s`: isokinetic ramp speeds (both directions).
+    - `ramp_speed_deg_per_s`: isokinetic ramp speeds (both directions); the
+      upper end is also the motor's speed limit for shaped sequences.
     - `C_deg_per_Nm`, `zeta`, `f_n_hz`: the loads' compliance, damping ratio
       and natural frequency.
     - `load_angle_deg`: the angles a load trial may reach (predicted under
