@@ -82,6 +82,7 @@ import optax
 
 from . import protocols
 from .experiment import Experiment, Trial
+from .identify.data import MIN_SAMPLES
 from .identify.fit import pack_experiment, residuals
 from .params import Dynamic, MuscleParams
 from .simulate import StabilityWarning
@@ -803,7 +804,7 @@ class DesignResult:
             },
             "se_ratio_to_methods_b": clean(self.se_ratio),
             "sigma_M_Nm": list(self.sigma_M_Nm),
-            "refinement": {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in self.refinement.items()},
+            "refinement": clean(self.refinement),
             "not_designed_for": ["thr_deg_per_s"],
         }
 
@@ -1069,14 +1070,14 @@ _MAX_SEQUENCE = 100_000
 
 def _check_sequence(settings: dict, where: str) -> None:
     """An imposed sequence's settings: angle_deg and pulse_width_us, lists of
-    one length (3 to 100,000) of finite numbers, pulse widths >= 0."""
+    one length (`MIN_SAMPLES`, 3, to 100,000) of finite numbers, pulse widths >= 0."""
     if set(settings) != {"angle_deg", "pulse_width_us"}:
         raise ValueError(f"{where}.settings: an imposed_sequence needs exactly angle_deg and pulse_width_us lists")
     n = None
     for key in ("angle_deg", "pulse_width_us"):
         x = settings[key]
-        if not isinstance(x, list) or not 3 <= len(x) <= _MAX_SEQUENCE:
-            raise ValueError(f"{where}.settings.{key}: expected a list of 3 to {_MAX_SEQUENCE} numbers")
+        if not isinstance(x, list) or not MIN_SAMPLES <= len(x) <= _MAX_SEQUENCE:
+            raise ValueError(f"{where}.settings.{key}: expected a list of {MIN_SAMPLES} to {_MAX_SEQUENCE} numbers")
         bad = next((i for i, v in enumerate(x) if not _finite(v)), None)
         if bad is not None:
             raise ValueError(f"{where}.settings.{key}[{bad}]: must be a finite number, got {str(x[bad])[:40]!r}")

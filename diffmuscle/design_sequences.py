@@ -315,7 +315,7 @@ def grow_library(
     seeds_all = [_seed_inputs(s, t) for s, t in zip(specs, seed_trials, strict=True)]
     infos, n_samples, w = np.asarray(infos), np.asarray(n_samples, float), np.asarray(w, float)
     added, gain_ratio, converged, r = 0, math.nan, False, 0
-    sharpness = float(design.sharpness_schedule(steps)[-1]) if kind == "R" else 100.0
+    sharpness = float(design.sharpness_schedule(steps)[-1])  # R's at the relaxation's end; D and A ignore it
     for r in range(1, int(rounds) + 1):
         info_design = np.einsum("c,gcpq->gpq", w, infos)
         g = gain_per_sample(info_design, infos, n_samples, scales, kind, sharpness)
@@ -325,7 +325,8 @@ def grow_library(
             guesses, [seeds_all[i] for i in order], info_design, scales, sigmas, limits, free=free, kind=kind,
             sharpness=sharpness, kappa=abs(kappa) or 1.0, steps=ascent_steps,
         )  # fmt: skip
-        # the information of each shaped sequence, exactly as a designed trial will carry it
+        # rounded as design.json stores them (what a rig plays), and their information once, as so played
+        shaped = [(np.round(pw, 3), np.round(ang, 6)) for pw, ang in shaped]
         new_infos = _sequence_infos(guesses, shaped, free, sigmas)
         n_new = np.array([pw.size for pw, _ in shaped], float)
         g_new = gain_per_sample(info_design, new_infos, n_new, scales, kind, sharpness)
@@ -337,14 +338,11 @@ def grow_library(
             break
         for j in better:
             pw, ang = shaped[j]
-            name = f"seq_r{r}_{added + 1}_n{pw.size}"
-            settings = {"angle_deg": [round(float(x), 6) for x in ang], "pulse_width_us": [round(float(x), 3) for x in pw]}
-            specs.append(design.TrialSpec("imposed_sequence", name, settings))
-            seeds_all.append((np.asarray(settings["pulse_width_us"]), np.asarray(settings["angle_deg"])))
             added += 1
-        # the rounded settings are what a rig plays: the information of those
-        played = [(np.asarray(s.settings["pulse_width_us"]), np.asarray(s.settings["angle_deg"])) for s in specs[-better.size :]]
-        infos = np.concatenate([infos, _sequence_infos(guesses, played, free, sigmas)], axis=1)
+            settings = {"angle_deg": ang.tolist(), "pulse_width_us": pw.tolist()}
+            specs.append(design.TrialSpec("imposed_sequence", f"seq_r{r}_{added}_n{pw.size}", settings))
+            seeds_all.append((pw, ang))
+        infos = np.concatenate([infos, new_infos[:, better]], axis=1)
         n_samples = np.concatenate([n_samples, n_new[better]])
         share = np.concatenate([w * n_samples[: w.size], np.full(better.size, 0.02 * budget_samples)])
         w, _ = design.relaxed_design(infos, scales, n_samples, budget_samples, kind=kind, start=share / share.sum(), steps=steps)
