@@ -4,6 +4,7 @@ limits kept exactly, the library's growth, and sequences in design.json."""
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -82,18 +83,29 @@ def test_imposed_sequence_is_the_model_along_its_inputs(truth):
         protocols.imposed_sequence(truth, ang, -pw)
 
 
-def test_shaped_sequences_keep_the_rig_limits_and_gain(truth):
-    trials, infos, n = _library(truth)
-    scales = design.predicted_standard_errors(infos[0].sum(axis=0))[None]
+def _other_muscle(truth):
+    # a second guess: slower recovery, a weaker and shifted angle curve, the passive line stiffer
+    p = eqx.tree_at(lambda q: q.f_velocity.tau_s, truth, 1.3 * truth.f_velocity.tau_s)
+    p = eqx.tree_at(lambda q: q.f_angle.torque_Nm, p, 0.8 * jnp.roll(truth.f_angle.torque_Nm, 1))
+    return eqx.tree_at(lambda q: q.passive.C_p_deg_per_Nm, p, 0.7 * truth.passive.C_p_deg_per_Nm)
+
+
+@pytest.mark.parametrize("n_guesses", [1, 2])
+def test_shaped_sequences_keep_the_rig_limits_and_gain(truth, n_guesses):
+    # with two guesses (a family design) every guess's information is taken over one stacked batch
+    guesses = [truth, _other_muscle(truth)][:n_guesses]
+    libs = [_library(g) for g in guesses]
+    trials, n = libs[0][0], libs[0][2]
+    infos = np.concatenate([lib[1] for lib in libs])
+    scales = np.stack([design.predicted_standard_errors(i.sum(axis=0)) for i in infos])
     w, _ = design.relaxed_design(infos, scales, n, 800.0, kind="R", steps=600)
     I = np.einsum("c,gcpq->gpq", w, infos)
     g = design_sequences.gain_per_sample(I, infos, n, scales, "R")
     seeds = [(t.pulse_width_us, t.angle_deg) for t in trials]
     shaped = design_sequences.refine_sequences(
-        [truth], seeds, I, scales, [SIGMA], RIG, kind="R", kappa=float(g.max()), steps=150
+        guesses, seeds, I, scales, [SIGMA] * n_guesses, RIG, kind="R", kappa=float(g.max()), steps=150
     )  # fmt: skip
     step = RIG.ramp_speed_deg_per_s[1] * float(truth.T_sp_s)
-    new = []
     for (pw0, _), (pw, ang) in zip(seeds, shaped, strict=True):
         assert pw.shape == pw0.shape == ang.shape
         np.testing.assert_array_equal(pw == 0, pw0 == 0)  # the on/off timing is the seed's
@@ -101,10 +113,25 @@ def test_shaped_sequences_keep_the_rig_limits_and_gain(truth):
         assert np.all((on >= 50.0 - 1e-9) & (on <= 200.0 + 1e-9))
         assert ang.min() >= 80.0 - 1e-9 and ang.max() <= 130.0 + 1e-9
         assert np.max(np.abs(np.diff(ang))) <= step + 1e-9
-        new.append(protocols.imposed_sequence(truth, ang, pw))
-    g_new = design_sequences.gain_per_sample(
-        I, design.trial_information(truth, new, design.DESIGN_NAMES, SIGMA)[None], n, scales, "R"
+    # each guess's information of the shaped sequences, computed trial by trial, one guess at a time
+    new_infos = np.stack(
+        [
+            design.trial_information(
+                gs, [protocols.imposed_sequence(gs, ang, pw) for pw, ang in shaped], design.DESIGN_NAMES, SIGMA
+            )
+            for gs in guesses
+        ]
+    )
+    # ... equal to the batch the ascent differentiates (all guesses stacked, the sequences padded and masked)
+    N = max(pw.size for pw, _ in shaped)
+    pad = [np.pad(x, (0, N - x.size), mode="edge") for pair in shaped for x in pair]
+    valid = np.stack([np.arange(N) < pw.size for pw, _ in shaped]).astype(float)
+    batched = design_sequences._information(
+        design_sequences._stack(guesses), jnp.asarray(np.stack(pad[0::2])), jnp.asarray(np.stack(pad[1::2])),
+        jnp.asarray(valid), design.DESIGN_NAMES, jnp.full(n_guesses, SIGMA),
     )  # fmt: skip
+    np.testing.assert_allclose(np.asarray(batched), new_infos, rtol=1e-9, atol=1e-12 * np.abs(new_infos).max())
+    g_new = design_sequences.gain_per_sample(I, new_infos, n, scales, "R")
     # gradient ascent from each seed: never worse than the seed (up to the tanh edge), better for the best
     assert np.all(g_new >= g - 1e-3 * g.max())
     assert g_new.max() > 1.05 * g.max()
