@@ -392,3 +392,10 @@ def test_bench_pools_each_members_spread():
         assert rows[0][f"{key}_predicted_se"] == pytest.approx(np.sqrt(2.5))
     assert rows[0]["design_over_methods_b"] == pytest.approx(rows[0]["design_sd_error"] / rows[0]["methods_b_sd_error"])
     assert rows[1]["methods_b_sd_error"] == 0.0 and rows[1]["design_over_methods_b"] is None
+    # one value from every seed has sd 0 whatever its error: "no worse" also compares the rms errors
+    err["design"] = [np.column_stack([m[:, 0], np.full(6, 0.5)]) for m in err["design"]]
+    err["methods_b"] = [np.column_stack([m[:, 0], rng.normal(0.0, 0.1, 6)]) for m in err["methods_b"]]
+    rows = _rows(["a", "thr_deg_per_s"], 1, err, pred)
+    assert rows[1]["design_sd_error"] == 0.0 < rows[1]["methods_b_sd_error"]
+    assert rows[1]["design_rms_error"] == pytest.approx(0.5) and not rows[1]["design_no_worse"]
+    assert rows[1]["design_rms_over_methods_b"] == pytest.approx(0.5 / rows[1]["methods_b_rms_error"])

@@ -22,8 +22,10 @@ over predicted (the pooled sd of the errors in units of each member's
 prediction); the design's measured sd over Methods B's, and the same
 predicted. With ``m`` members of ``s`` seeds an sd is uncertain by about
 ``1/sqrt(2*m*(s-1))`` (relative), printed; a ratio of two independent sds by
-sqrt(2) times that. Goals: the design's measured sd no larger than Methods
-B's for every parameter; measured within 20 % of predicted. thr has no
+sqrt(2) times that. Goals: the design's measured sd and root mean square
+error (bias included: thr, found in one velocity gap from every seed, can
+have sd 0 and a large error) no larger than Methods B's for every
+parameter; measured within 20 % of predicted. thr has no
 prediction (the design does not target it).
 """
 
@@ -183,8 +185,9 @@ def _rows(labels, n_predicted, err, pred) -> list[dict]:
     the members (the root mean square of each member's sample sd, ddof 1: the
     members' different truths do not count as spread), the predicted standard
     error (root mean square over the members), their ratio (the pooled sd of
-    the errors divided by each member's own prediction), and the design's
-    measured sd over Methods B's."""
+    the errors divided by each member's own prediction), the root mean square
+    error (bias included), and the design's measured sd and root mean square
+    error over Methods B's; "no worse" is both no larger."""
     rows = []
     for j, lab in enumerate(labels):
         row = {"parameter": lab}
@@ -198,10 +201,12 @@ def _rows(labels, n_predicted, err, pred) -> list[dict]:
                 row[f"{key}_predicted_se"] = float(np.sqrt(np.mean(p**2)))
                 z = e / p[:, None]
                 row[f"{key}_measured_over_predicted"] = float(np.sqrt(np.mean(np.var(z, axis=1, ddof=1))))
-        # thr may be estimated at the same value from every seed (the same velocity gap)
-        b_sd = row["methods_b_sd_error"]
+        # thr may be estimated at the same value from every seed (the same velocity gap): its sd is
+        # then 0 whatever its error, so "no worse" asks for the root mean square error too
+        b_sd, b_rms = row["methods_b_sd_error"], row["methods_b_rms_error"]
         row["design_over_methods_b"] = row["design_sd_error"] / b_sd if b_sd > 0 else None
-        row["design_no_worse"] = row["design_sd_error"] <= row["methods_b_sd_error"]
+        row["design_rms_over_methods_b"] = row["design_rms_error"] / b_rms if b_rms > 0 else None
+        row["design_no_worse"] = row["design_sd_error"] <= b_sd and row["design_rms_error"] <= b_rms
         if j < n_predicted:
             row["predicted_design_over_methods_b"] = row["design_predicted_se"] / row["methods_b_predicted_se"]
         rows.append(row)
@@ -216,7 +221,7 @@ def _print(f: dict, file) -> None:
     )
     print(
         f"{'parameter':<22} {'sd err D':>10} {'pred D':>10} {'D/pred':>7} {'sd err B':>10} {'pred B':>10} {'B/pred':>7} "
-        f"{'D/B':>6} {'pred':>6}  D<=B",
+        f"{'D/B':>6} {'pred':>6} {'rms D/B':>7}  D<=B",
         file=file,
     )
     for r in f["parameters"]:
@@ -224,7 +229,8 @@ def _print(f: dict, file) -> None:
             f"{r['parameter']:<22} {_cell(r, 'design_sd_error', '10.3g')} {_cell(r, 'design_predicted_se', '>10.3g')} "
             f"{_cell(r, 'design_measured_over_predicted', '>7.2f')} {_cell(r, 'methods_b_sd_error', '10.3g')} "
             f"{_cell(r, 'methods_b_predicted_se', '>10.3g')} {_cell(r, 'methods_b_measured_over_predicted', '>7.2f')} "
-            f"{_cell(r, 'design_over_methods_b', '>6.2f')} {_cell(r, 'predicted_design_over_methods_b', '>6.2f')}  "
+            f"{_cell(r, 'design_over_methods_b', '>6.2f')} {_cell(r, 'predicted_design_over_methods_b', '>6.2f')} "
+            f"{_cell(r, 'design_rms_over_methods_b', '>7.2f')}  "
             f"{'yes' if r['design_no_worse'] else 'NO'}",
             file=file,
         )
