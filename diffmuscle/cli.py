@@ -28,9 +28,11 @@ compiles anything in the process (a library user's own settings win: see
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import os
 import sys
+import threading
 import traceback
 import warnings
 from pathlib import Path
@@ -252,5 +254,46 @@ def main(argv: list[str] | None = None) -> int:
             return 2
 
 
+def entry() -> None:
+    """The ``diffmuscle`` program (its console script and ``python -m
+    diffmuscle``): `main`, then a quick exit with its status.
+
+    Python's own exit tears the interpreter down object by object, JAX's
+    compiled programs and CPU backend among them: 0.3 s of a 2.4 s warm
+    ``fit`` (measured 2026-12-24, 2 cores), and as much of every other
+    command. Nothing needs it: a command has closed and renamed what it
+    writes before `main` returns. So the exit does what matters of Python's
+    and skips the rest: it waits for the threads that are not daemons, runs
+    the `atexit` handlers (`jax.distributed`'s shutdown, logging's flush,
+    `weakref.finalize`), flushes the standard streams and leaves by
+    `os._exit`. An exception that is a bug keeps Python's own exit, so its
+    traceback prints as usual. `main` itself returns (tests call it in-process)."""
+    try:
+        status = main()
+    except SystemExit as e:  # argparse: --help, a usage error
+        status = e.code
+    _exit_quickly(status)
+
+
+def _exit_quickly(status) -> None:
+    if status is None:
+        status = 0
+    elif not isinstance(status, int):  # SystemExit("message"): Python prints it and exits 1
+        print(status, file=sys.stderr)
+        status = 1
+    try:
+        for thread in threading.enumerate():
+            if thread is not threading.main_thread() and not thread.daemon:
+                thread.join()
+        atexit._run_exitfuncs()
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):  # a closed pipe (`diffmuscle ... | head`): nothing left to tell
+                pass
+        os._exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -82,6 +82,48 @@ def test_entry_point_imports_no_jax(arg, tmp_path):
     assert sorted(m for m in imported if m.split(".")[0] in HEAVY) == []
 
 
+# --------------------------------------------------------------------------- the quick exit
+
+
+def test_quick_exit_keeps_what_python_s_exit_does(tmp_path):
+    """`cli._exit_quickly` skips the interpreter's teardown but not what a
+    program's output depends on: a thread that is not a daemon finishes, the
+    atexit handlers run (here after it, as Python's own exit orders them),
+    buffered stdout reaches the pipe, and the status is kept; a message
+    status prints and exits 1."""
+    code = textwrap.dedent(
+        """
+        import atexit, sys, threading, time
+        from diffmuscle.cli import _exit_quickly
+        atexit.register(lambda: print("atexit ran", flush=False))
+        threading.Thread(target=lambda: (time.sleep(0.3), print("thread done"))).start()
+        sys.stdout.write("x" * 100000)  # more than a pipe's buffer, left unflushed
+        _exit_quickly(int(sys.argv[1]) if sys.argv[1].isdigit() else sys.argv[1])
+        print("not reached")
+        """
+    )
+    for status, rc in (("3", 3), ("0", 0), ("a message", 1)):
+        proc = subprocess.run([sys.executable, "-c", code, status], env=_env(), capture_output=True, text=True, timeout=60)
+        assert proc.returncode == rc, proc.stderr
+        assert proc.stdout.startswith("x" * 100000)
+        assert proc.stdout[100000:].splitlines() == ["thread done", "atexit ran"]
+        assert proc.stderr == ("a message\n" if rc == 1 else "")
+
+
+def test_the_program_keeps_main_s_status_and_output(tmp_path):
+    """``python -m diffmuscle`` (`cli.entry`): --help prints all of `main`'s
+    help, a usage error exits 2, an input error exits 2 with its one line."""
+    from diffmuscle.cli import build_parser
+
+    proc = _diffmuscle("--help", cwd=tmp_path)
+    assert proc.returncode == 0 and proc.stdout == build_parser().format_help()
+    proc = _diffmuscle("fit", cwd=tmp_path)
+    assert proc.returncode == 2 and "required" in proc.stderr
+    proc = _diffmuscle("fit", str(tmp_path / "none"), "--out", str(tmp_path / "o.json"), cwd=tmp_path)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines()[-1].startswith("diffmuscle fit: error:")
+    assert not (tmp_path / "o.json").exists()
+
+
 # --------------------------------------------------------------------------- the cache folder
 
 
