@@ -225,6 +225,25 @@ def test_cli_quick_is_deterministic(quick, tmp_path, capsys):
     assert not any(p.suffix == ".png" for p in out.iterdir())
 
 
+def test_stage_totals_count_from_the_run_s_start():
+    """`write_outputs`' figures stage reports the run's total, not its own
+    (it printed "figures: 1.9 s (total 1.9 s)" after an 18 s run)."""
+    import re
+    import time
+
+    from diffmuscle.reproduce.pipeline import Stages
+
+    said = []
+    Stages(said.append, t0=time.perf_counter() - 100.0).run("figures", lambda: None)
+    assert said[0] == "figures ..."
+    dt, total = (float(x) for x in re.fullmatch(r"figures: ([0-9.]+) s \(total ([0-9.]+) s\)", said[-1]).groups())
+    assert 100.0 <= total <= 100.0 + dt + 1.0
+    said.clear()
+    Stages(said.append).run("figures", lambda: None)
+    dt, total = (float(x) for x in re.fullmatch(r"figures: ([0-9.]+) s \(total ([0-9.]+) s\)", said[-1]).groups())
+    assert total <= dt + 1.0
+
+
 def test_config_errors():
     with pytest.raises(InputError, match="n_perturbations"):
         ReproduceConfig(n_perturbations=0)

@@ -195,10 +195,14 @@ def make_figures(result) -> dict:
     return figs
 
 
-def write_outputs(result, out: str | Path, figures: bool = True, progress=None, formats: tuple[str, ...] = ("png",)) -> Path:
+def write_outputs(
+    result, out: str | Path, figures: bool = True, progress=None, formats: tuple[str, ...] = ("png",), started: float | None = None
+) -> Path:
     """Write everything into the folder `out` atomically, with the manifest
     of ``diffmuscle reproduce`` (a failure leaves no folder, or the previous
     one untouched); the figures in `formats` (`outputs.FIGURE_FORMATS`).
+    `progress` reports the figures as a stage, its total counted from
+    `started` (a `time.perf_counter` value: the run's start; default now).
     An existing `out` is replaced: check it first with
     `diffmuscle.outputs.claim_output`. **Returns:** the folder."""
     from .. import plots  # matplotlib: only when figures are made
@@ -216,5 +220,5 @@ def write_outputs(result, out: str | Path, figures: bool = True, progress=None, 
             tmp / "fit_two_line.json", result.identification.two_line.params, fit=result.identification.two_line.fit_block()
         )
         if figures:
-            Stages(progress).run("figures", lambda: plots.save_figures(make_figures(result), tmp, formats, dpi=100))
+            Stages(progress, t0=started).run("figures", lambda: plots.save_figures(make_figures(result), tmp, formats, dpi=100))
     return out

@@ -100,13 +100,14 @@ class Stages:
     """Runs the stages of a reproduce run and reports them through `progress`:
     a line at the start and end of each (stage name, seconds), and while a
     stage runs, one every `heartbeat_s` seconds (a compilation or a fit
-    gives no other sign of life)."""
+    gives no other sign of life). The totals count from `t0` (a
+    `time.perf_counter` value; default now)."""
 
-    def __init__(self, progress: Progress | None, heartbeat_s: float = 2.0):
+    def __init__(self, progress: Progress | None, heartbeat_s: float = 2.0, t0: float | None = None):
         self.say = progress or (lambda msg: None)
         self.heartbeat_s = heartbeat_s
         self.timings: dict[str, float] = {}
-        self.t0 = time.perf_counter()
+        self.t0 = time.perf_counter() if t0 is None else t0
 
     def run(self, name: str, fn, *args, **kwargs):
         """``fn(*args, **kwargs)``, its arrays ready, timed as stage `name`."""
