@@ -66,7 +66,9 @@ def run(args) -> int:
     say(f"{'quick' if args.quick else 'full'} run, seed {args.seed}, output {out}")
     result = run_reproduce(cfg, progress=say)
     print(format_table(result))
-    write_outputs(result, target.path, figures=not args.no_figures, progress=say, formats=figure_formats(args.formats), started=t0)
+    write_outputs(
+        result, target.path, figures=not args.no_figures, progress=say, formats=figure_formats(args.formats), started=t0
+    )
     say(
         f"wrote {out}/ (results.json, results.csv, table.txt, parameter files{', figures' if not args.no_figures else ''}) "
         f"in {time.perf_counter() - t0:.1f} s"

@@ -196,7 +196,12 @@ def make_figures(result) -> dict:
 
 
 def write_outputs(
-    result, out: str | Path, figures: bool = True, progress=None, formats: tuple[str, ...] = ("png",), started: float | None = None
+    result,
+    out: str | Path,
+    figures: bool = True,
+    progress=None,
+    formats: tuple[str, ...] = ("png",),
+    started: float | None = None,
 ) -> Path:
     """Write everything into the folder `out` atomically, with the manifest
     of ``diffmuscle reproduce`` (a failure leaves no folder, or the previous
