@@ -22,7 +22,10 @@ on Linux), in a subfolder per kind of CPU (`host_tag`). ``diffmuscle
 that cannot be created or written is a one-line warning, never an error. The
 cache is switched on here, not on library import, and only before JAX
 compiles anything in the process (a library user's own settings win: see
-`enable_compilation_cache`).
+`enable_compilation_cache`). Beside it, in ``exported/``, the program
+keeps its largest programs exported (`diffmuscle._exported`), so that a
+later call neither traces nor lowers them again (`entry` only: `main`
+called in-process does not).
 """
 
 from __future__ import annotations
@@ -50,6 +53,10 @@ CLEAN_ERRORS = (ValueError, RuntimeError, OSError, ArithmeticError, MemoryError,
 _MAX_MESSAGE = 1000  # characters of an error's one line (XLA messages run to pages)
 
 CACHE_ENV = "DIFFMUSCLE_CACHE_DIR"
+# Set by `entry`: this process is the program itself, so `main` may keep exported programs
+# (`_exported`) beside the compilation cache. A caller of `main` in its own process (the
+# tests) keeps its programs in memory and is not switched over to them half-way.
+_IN_PROGRAM = False
 NO_CACHE_ENV = "DIFFMUSCLE_NO_CACHE"  # set (not 0): as --no-cache, for good
 # Compilations of at least this many seconds are written to the cache. JAX's
 # default (1 s) would keep almost nothing: a command compiles dozens of small
@@ -230,7 +237,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_cache or _no_cache_env():
         jax.config.update("jax_enable_compilation_cache", False)
     else:
-        enable_compilation_cache()
+        cache = enable_compilation_cache()
+        if cache is not None and _IN_PROGRAM:
+            from . import _exported
+
+            _exported.enable(cache / "exported")
     jax.config.update("jax_enable_x64", True)
     from .io import InputError
 
@@ -268,6 +279,8 @@ def entry() -> None:
     `weakref.finalize`), flushes the standard streams and leaves by
     `os._exit`. An exception that is a bug keeps Python's own exit, so its
     traceback prints as usual. `main` itself returns (tests call it in-process)."""
+    global _IN_PROGRAM
+    _IN_PROGRAM = True
     try:
         status = main()
     except SystemExit as e:  # argparse: --help, a usage error

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .. import _exported
 from . import newton
 from .data import FitData
 from .likelihood import branch_log_contributions
@@ -211,7 +212,7 @@ def _newton_path(xf_start, nll_hat, thr_steps, hold_thr, template, fixed, data, 
     return _newton_path_jit(xf_start, nll_hat, thr_steps, template, fixed, data, prior, *values)
 
 
-@eqx.filter_jit
+@_exported.program(lambda leaves, args: newton.NewtonResult(*leaves))
 def _newton_path_jit(xf_start, nll_hat, thr_steps, template, fixed, data, prior, hold_thr, max_iter, decrement_tol):
     """`eiv_profile_outward`'s continuation, with thr held (`hold_thr`) or
     free: a `newton.NewtonResult` per point, leading axes `(E, 2, R)`."""
@@ -264,7 +265,7 @@ def _eiv_nll_natural(theta, params, layout, data, prior):
     return -jnp.sum(c) + _eiv_penalty(theta)
 
 
-@eqx.filter_jit
+@_exported.program(lambda leaves, args: leaves[0])
 def _eiv_nll_along(thetas, params, layout, data, prior):
     """The negative log-likelihood at each row of ``thetas[e]`` `(E, K, P)`
     (natural units) of every experiment e, vmapped: `(E, K)`."""
@@ -450,7 +451,7 @@ def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior,
     return out, best
 
 
-@eqx.filter_jit
+@_exported.program(lambda leaves, args: tuple(leaves))
 def eiv_gradient_hessian(theta, params, layout, data, prior):
     """The gradient and exact Hessian of the negative log-likelihood in
     natural units at ``theta[e]`` for every experiment e (leading axes):

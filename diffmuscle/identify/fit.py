@@ -95,6 +95,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .. import _exported
 from .._dtypes import strong
 from ..errors import InputError
 from ..experiment import Experiment
@@ -181,7 +182,7 @@ def loss_exact(params: MuscleParams, data: FitData, load_data: LoadData | None =
     return loss(as_float64(params), data, 0.0, load_data)
 
 
-@eqx.filter_jit
+@_exported.program(lambda leaves, args: tuple(leaves))
 def _jacobians(params, data, load_data, theta, layout):
     """Residuals, their Jacobian in natural units and the two diagonals of
     ``dr/dphi`` (teacher trials), all at the exact model, from one forward

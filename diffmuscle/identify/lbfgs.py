@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import optax
 import optax.tree_utils as otu
 
+from .. import _exported
 from .._dtypes import strong
 from .objective import loss
 from .parameterisation import from_raw
@@ -22,7 +23,8 @@ _ANNEAL_MAX_ITER = 200
 
 @functools.lru_cache(maxsize=8)
 def _lbfgs(memory_size: int = 20) -> optax.GradientTransformationExtraArgs:
-    # Cached so the same object (a static argument of the jitted run) is reused: no recompile.
+    # Cached: the run's program is chosen by memory_size (static), and one optimizer per size serves
+    # the states `opt.init` makes outside it and the steps inside.
     return optax.lbfgs(memory_size=memory_size, linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
 
 
@@ -30,14 +32,23 @@ def _value_fn(free, *, fixed, data, temp, load_data):
     return loss(from_raw(eqx.combine(free, fixed)), data, temp, load_data)
 
 
-@eqx.filter_jit
-def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, ftol, optimizer):
-    """Up to `max_steps` L-BFGS steps in one compiled `while_loop`.
+def _carry(leaves, args):
+    """`_lbfgs_run`'s output from its leaves: the loop's carry, ``(free,
+    opt_state)`` of the arguments' trees and five scalars."""
+    free, opt_state = args[0], args[1]
+    return jax.tree.unflatten(jax.tree.structure((free, opt_state, 0, 0, 0, 0, 0)), leaves)
+
+
+@_exported.program(_carry)
+def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, ftol, memory_size):
+    """Up to `max_steps` L-BFGS steps in one compiled `while_loop`, with
+    `_lbfgs` of `memory_size` (static).
 
     **Returns:** ``(free, opt_state, steps, loss, grad_norm, stalled,
     evaluations)``; evaluations counts the value-and-gradient evaluations
     (one per step plus the line search's trial points).
     """
+    optimizer = _lbfgs(memory_size)
     vag = optax.value_and_grad_from_state(_value_fn)
     kw = dict(fixed=fixed, data=data, temp=temp, load_data=load_data)
 
@@ -73,7 +84,7 @@ def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk,
     while total < max_iter:
         steps = min(chunk, max_iter - total)
         free_new, state, k, f_j, g_j, st_j, n_j = _lbfgs_run(
-            free, state, fixed, data, load_data, temp, jnp.asarray(steps, jnp.int64), gtol_a, ftol_a, opt
+            free, state, fixed, data, load_data, temp, jnp.asarray(steps, jnp.int64), gtol_a, ftol_a, memory_size
         )
         free_new, state = strong(free_new), strong(state)
         total += int(k)

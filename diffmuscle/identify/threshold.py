@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _exported
 from . import newton
 from .data import velocity_gap
 from .objective import residuals
@@ -55,7 +56,7 @@ def _ls_value(x, template, fixed, data, thr):
     return 0.5 * jnp.sum(_ls_residuals(x, template, fixed, data, thr) ** 2)
 
 
-@eqx.filter_jit
+@_exported.program(lambda leaves, args: newton.NewtonResult(*leaves))
 def _profile_thr(x0s, thrs, max_iters, template, fixed, data):
     """Levenberg-Marquardt from each start ``x0s[e, i]`` at the fixed
     threshold ``thrs[e, i]`` for at most ``max_iters[e, i]`` iterations, for

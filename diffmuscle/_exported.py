@@ -1,0 +1,200 @@
+"""Compiled programs that a new process calls without tracing them again.
+
+JAX's persistent compilation cache saves a command's XLA compilation, not
+its tracing and lowering: a warm ``diffmuscle fit`` of a noisy experiment
+still traced and lowered its programs for 5-6 s of its 10-12 s (measured
+2026-12-24, 2 cores), each time. A function decorated with `program` is,
+where `enable` has been called (the command line does, beside the
+compilation cache), exported once per signature (`jax.export`: the lowered
+StableHLO, serialised into a file) and read back by later processes, which
+then only look its compilation up in JAX's cache. Without `enable` (library
+use, the tests) it is `eqx.filter_jit` of the function and nothing else.
+
+A signature is what `eqx.filter_jit` would compile for: the arguments' tree
+(the static fields of modules included), the values of the arguments that
+are not arrays, and each array's shape, dtype and weak type; and with it the
+code (a hash of this package's source), the versions of JAX, jaxlib and
+equinox, the backend and the configuration that changes a trace (x64,
+matmul precision, dtype promotion). A file records its signature and the
+hash of its program, both checked when it is read. A signature that names an object by
+its address (a function, say, held static) is never stored: its program is
+compiled as usual. A file that cannot be read, or whose recorded signature
+is not the call's, is written again; writes go to a temporary file renamed
+into place, and a folder that cannot be written only means nothing is kept.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import re
+import tempfile
+from collections.abc import Callable
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+import equinox as eqx
+import jax
+
+__all__ = ["program", "enable", "disable", "folder"]
+
+_FORMAT = 1
+_FOLDER: Path | None = None
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")  # an object named by its address: not the same in another process
+
+
+def enable(path: str | os.PathLike) -> None:
+    """Keep exported programs in the folder `path` (created when first written)."""
+    global _FOLDER
+    _FOLDER = Path(path)
+
+
+def disable() -> None:
+    """Stop keeping (and reading) exported programs; programs still called stay in memory."""
+    global _FOLDER
+    _FOLDER = None
+
+
+def folder() -> Path | None:
+    """The folder of the exported programs, or None where they are off."""
+    return _FOLDER
+
+
+@functools.cache
+def _code_version() -> str:
+    """A hash of every Python source file of this package and of the versions
+    of what it compiles with: a program exported by other code is never read."""
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    for dist in ("jax", "jaxlib", "equinox"):
+        try:
+            h.update(f"{dist} {version(dist)}".encode())
+        except PackageNotFoundError:
+            h.update(f"{dist} ?".encode())
+    return h.hexdigest()
+
+
+def _describe(tree) -> str:
+    """A tree's structure as text, node types and their static data included."""
+    if tree.num_nodes == 1:
+        return "*" if tree.num_leaves == 1 else "None"
+    node = tree.node_data()
+    head = "" if node is None else f"{node[0].__module__}.{node[0].__qualname__}{node[1]!r}"
+    return head + "(" + ",".join(_describe(child) for child in tree.children()) + ")"
+
+
+class _Program:
+    """See `program`."""
+
+    def __init__(self, fun: Callable, rebuild: Callable):
+        self.fun = fun
+        self.rebuild = rebuild
+        self.jitted = eqx.filter_jit(fun)
+        self.loaded: dict[tuple[Path, str], Callable] = {}  # (folder, key): the calls of this process
+        functools.update_wrapper(self, fun)
+
+    def __call__(self, *args):
+        if _FOLDER is None:
+            return self.jitted(*args)
+        dynamic, static = eqx.partition(args, eqx.is_array)
+        leaves, tree = jax.tree.flatten(dynamic)
+        static_leaves, static_tree = jax.tree.flatten(static)
+        avals = [jax.typeof(x) for x in leaves]
+        signature = json.dumps(
+            [
+                _FORMAT,
+                _code_version(),
+                jax.default_backend(),
+                bool(jax.config.jax_enable_x64),
+                str(jax.config.jax_default_matmul_precision),
+                str(jax.config.jax_numpy_dtype_promotion),
+                f"{self.fun.__module__}.{self.fun.__qualname__}",
+                _describe(tree),
+                _describe(static_tree),
+                [repr(x) for x in static_leaves],
+                [[list(a.shape), str(a.dtype), bool(a.weak_type)] for a in avals],
+            ]
+        )
+        if _ADDRESS.search(signature):
+            return self.jitted(*args)
+        key = hashlib.sha256(signature.encode()).hexdigest()[:40]
+        entry = self.loaded.get((_FOLDER, key))
+        if entry is None:
+            entry = self._load(key, signature) or self._export(key, signature, args, tree, static, avals)
+            self.loaded[(_FOLDER, key)] = entry
+        return self.rebuild(entry(*leaves), args)
+
+    def _path(self, key: str) -> Path:
+        return _FOLDER / f"{self.fun.__name__}-{key}.exported"
+
+    def _load(self, key: str, signature: str):
+        path = self._path(key)
+        try:
+            blob = path.read_bytes()
+            head, _, body = blob.partition(b"\n")
+            meta = json.loads(head)
+            if meta["signature"] != signature or meta["sha256"] != hashlib.sha256(body).hexdigest():
+                return None
+            exported = jax.export.deserialize(bytearray(body))
+        except Exception:  # noqa: BLE001 - absent, cut short, of another format: export again
+            return None
+        return jax.jit(exported.call)
+
+    def _export(self, key: str, signature: str, args, tree, static, avals):
+        seen = {}
+
+        def flat(*leaves):
+            out = self.fun(*eqx.combine(jax.tree.unflatten(tree, leaves), static))
+            out_leaves, seen["tree"] = jax.tree.flatten(out)
+            return out_leaves
+
+        specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in avals]
+        exported = jax.export.export(jax.jit(flat))(*specs)
+        out_tree = seen["tree"]
+        rebuilt = jax.tree.structure(self.rebuild(list(range(out_tree.num_leaves)), args))
+        if rebuilt != out_tree:  # a wrong `rebuild` is a bug: never a wrong tree later
+            raise TypeError(f"{self.fun.__name__}: its `rebuild` makes {rebuilt}, the function returns {out_tree}")
+        self._write(key, signature, exported.serialize())
+        return jax.jit(exported.call)
+
+    def _write(self, key: str, signature: str, body: bytes) -> None:
+        path = self._path(key)
+        body = bytes(body)
+        head = json.dumps({"signature": signature, "sha256": hashlib.sha256(body).hexdigest()}).encode()
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    f.write(head + b"\n" + body)
+                os.replace(tmp, path)
+            except BaseException:
+                os.unlink(tmp)
+                raise
+        except OSError:  # a folder that cannot be written: nothing kept, the program still runs
+            pass
+
+
+def program(rebuild: Callable):
+    """Decorator: the function jitted as `eqx.filter_jit` does, and where
+    `enable` was called exported once per signature and read back by later
+    processes (module docstring).
+
+    ``rebuild(leaves, args)`` makes the function's output from the list of
+    its leaves (a new process has the leaves, not the tree) and the call's
+    arguments: ``lambda leaves, args: tuple(leaves)`` for a tuple of arrays,
+    ``lambda leaves, args: leaves[0]`` for one array, ``lambda leaves, args:
+    NewtonResult(*leaves)`` for a module of array fields, or the tree of an
+    argument for a loop that returns its carry. An export checks that
+    `rebuild` gives the function's own output tree, and raises `TypeError`
+    where it does not."""
+
+    def wrap(fun: Callable) -> _Program:
+        return _Program(fun, rebuild)
+
+    return wrap

@@ -1,0 +1,253 @@
+"""Exported programs (`diffmuscle._exported`): the same numbers as the plain
+jitted function, bit for bit, from the process that exported them and from a
+new one that reads them back without tracing the function; one file per
+signature (a static value, a shape, a dtype, a weak type, the code);
+unreadable or foreign files are exported again; a static value named by its
+address is never stored; off by default; and the command line's own use:
+a second ``fit`` finds every program it exports."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffmuscle import _exported
+
+REPO = Path(__file__).resolve().parents[1]
+
+# A module-level function, so a new process can import it: a module input
+# with a static field, a static value, and a module output. TRACES counts its traces.
+_SOURCE = textwrap.dedent(
+    """
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from diffmuscle import _exported
+
+    TRACES = []
+
+
+    class Box(eqx.Module):
+        w: jax.Array
+        b: jax.Array
+        power: int = eqx.field(static=True)
+
+
+    class Out(eqx.Module):
+        y: jax.Array
+        s: jax.Array
+
+
+    @_exported.program(lambda leaves, args: Out(*leaves))
+    def affine(box, x, scale):
+        TRACES.append(1)
+
+        def body(c, xk):
+            c = c * box.w + xk ** box.power
+            return c, c
+
+        _, ys = jax.lax.scan(body, jnp.zeros_like(x[0]), x)
+        return Out(scale * ys + box.b[None, :], jnp.sum(ys))
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def lib(tmp_path_factory):
+    """`_SOURCE` as an importable module (its folder on sys.path, here and
+    for the subprocesses)."""
+    folder = tmp_path_factory.mktemp("exported_lib")
+    (folder / "exported_example.py").write_text(_SOURCE)
+    sys.path.insert(0, str(folder))
+    try:
+        import exported_example
+
+        yield exported_example, folder
+    finally:
+        sys.path.remove(str(folder))
+        sys.modules.pop("exported_example", None)
+
+
+@pytest.fixture
+def store(tmp_path):
+    _exported.enable(tmp_path / "exported")
+    try:
+        yield tmp_path / "exported"
+    finally:
+        _exported.disable()
+
+
+def _args(power=2, n=7, dtype=np.float64):
+    rng = np.random.default_rng(0)
+    box_w = jnp.asarray(rng.uniform(0.2, 0.9, 3).astype(dtype))
+    box_b = jnp.asarray(rng.normal(size=3).astype(dtype))
+    x = jnp.asarray(rng.normal(size=(n, 3)).astype(dtype))
+    return box_w, box_b, x, power
+
+
+def _plain(mod, w, b, x, power, scale):
+    """The same function under `eqx.filter_jit`, outside `_exported`."""
+    return eqx.filter_jit(mod.affine.__wrapped__)(mod.Box(w, b, power), x, scale)
+
+
+def test_off_by_default_is_filter_jit(lib, tmp_path):
+    mod, _ = lib
+    assert _exported.folder() is None
+    w, b, x, p = _args()
+    out = mod.affine(mod.Box(w, b, p), x, 1.5)
+    ref = _plain(mod, w, b, x, p, 1.5)
+    assert all(
+        np.array_equal(np.asarray(u), np.asarray(v)) for u, v in zip(jax.tree.leaves(out), jax.tree.leaves(ref), strict=True)
+    )
+    assert not list(tmp_path.iterdir())
+
+
+def test_exported_equals_plain_and_a_new_process_does_not_trace(lib, store):
+    mod, folder = lib
+    w, b, x, p = _args()
+    out = mod.affine(mod.Box(w, b, p), x, 1.5)
+    ref = _plain(mod, w, b, x, p, 1.5)
+    assert isinstance(out, mod.Out)
+    for got, want in zip(jax.tree.leaves(out), jax.tree.leaves(ref), strict=True):
+        assert got.dtype == want.dtype and np.array_equal(np.asarray(got), np.asarray(want))
+    files = sorted(store.glob("affine-*.exported"))
+    assert len(files) == 1
+    np.savez(store.parent / "args.npz", w=np.asarray(w), b=np.asarray(b), x=np.asarray(x))
+    code = textwrap.dedent(
+        f"""
+        import json, sys
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import numpy as np
+        from diffmuscle import _exported
+        import exported_example as m
+        _exported.enable({str(store)!r})
+        a = np.load({str(store.parent / "args.npz")!r})
+        out = m.affine(m.Box(jax.numpy.asarray(a["w"]), jax.numpy.asarray(a["b"]), {p}), jax.numpy.asarray(a["x"]), 1.5)
+        got = {{"traces": len(m.TRACES), "type": type(out).__name__}}
+        print(json.dumps({{**got, "y": np.asarray(out.y).tolist(), "s": float(out.s)}}))
+        """
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(folder), str(REPO), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["traces"] == 0 and got["type"] == "Out"
+    assert np.array_equal(np.asarray(got["y"]), np.asarray(ref.y)) and got["s"] == float(ref.s)
+
+
+def test_one_file_per_signature(lib, store):
+    mod, _ = lib
+    w, b, x, p = _args()
+    mod.affine(mod.Box(w, b, p), x, 1.5)
+    mod.affine(mod.Box(w * 0.5, b, p), x + 1.0, 1.5)  # other array values: the same signature
+    assert len(list(store.glob("affine-*"))) == 1
+    mod.affine(mod.Box(w, b, p), x, 2.5)  # a static value
+    mod.affine(mod.Box(w, b, 3), x, 1.5)  # a static field
+    w32, b32, x32, _ = _args(dtype=np.float32)
+    mod.affine(mod.Box(w32, b32, p), x32, 1.5)  # a dtype
+    mod.affine(mod.Box(w, b, p), _args(n=9)[2], 1.5)  # a shape
+    mod.affine(mod.Box(w, b, p), x, jnp.asarray(1.5))  # the scale an array (weakly typed), not a static float
+    mod.affine(mod.Box(w, b, p), x, jnp.asarray(1.5, jnp.float64))  # strongly typed
+    assert len(list(store.glob("affine-*"))) == 7
+
+
+def test_a_foreign_or_broken_file_is_exported_again(lib, store):
+    mod, _ = lib
+    w, b, x, p = _args()
+    ref = _plain(mod, w, b, x, p, 1.5)
+    mod.affine(mod.Box(w, b, p), x, 1.5)
+    (path,) = store.glob("affine-*.exported")
+    head, _, body = path.read_bytes().partition(b"\n")
+    meta = json.loads(head)
+    foreign = json.dumps({**meta, "signature": meta["signature"] + "x"}).encode() + b"\n" + body
+    for broken in (b"not a program", foreign, head + b"\n" + body[:100], head + b"\n" + body[:-1] + b"?"):
+        path.write_bytes(broken)
+        mod.affine.loaded.clear()  # a new process
+        n = len(mod.TRACES)
+        out = mod.affine(mod.Box(w, b, p), x, 1.5)
+        assert len(mod.TRACES) == n + 1  # traced and exported again
+        assert np.array_equal(np.asarray(out.y), np.asarray(ref.y))
+        assert json.loads(path.read_bytes().partition(b"\n")[0])["signature"] == meta["signature"]
+    assert sorted(p.name for p in store.iterdir()) == [path.name]  # no temporary file left
+
+
+def test_a_static_value_named_by_its_address_is_not_stored(lib, store):
+    mod, _ = lib
+
+    @_exported.program(lambda leaves, args: leaves[0])
+    def apply(f, x):
+        return f(x)
+
+    out = apply(jnp.sin, jnp.arange(3.0))
+    assert np.array_equal(np.asarray(out), np.sin(np.arange(3.0)))
+    assert not store.exists() or list(store.iterdir()) == []
+
+
+def test_a_wrong_rebuild_is_an_error(store):
+    @_exported.program(lambda leaves, args: tuple(leaves))
+    def pair(x):
+        return {"a": x, "b": 2 * x}
+
+    with pytest.raises(TypeError, match="rebuild"):
+        pair(jnp.arange(3.0))
+
+
+def test_an_unwritable_folder_keeps_nothing_and_still_runs(lib, tmp_path):
+    mod, _ = lib
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x\n")
+    _exported.enable(blocker / "exported")
+    try:
+        w, b, x, p = _args(n=5)
+        out = mod.affine(mod.Box(w, b, p), x, 0.5)
+        assert np.array_equal(np.asarray(out.y), np.asarray(_plain(mod, w, b, x, p, 0.5).y))
+    finally:
+        _exported.disable()
+
+
+def test_the_code_is_in_the_signature(lib, store, monkeypatch):
+    mod, _ = lib
+    w, b, x, p = _args()
+    mod.affine(mod.Box(w, b, p), x, 1.5)
+    monkeypatch.setattr(_exported, "_code_version", lambda: "other code")
+    mod.affine(mod.Box(w, b, p), x, 1.5)
+    assert len(list(store.glob("affine-*"))) == 2
+
+
+def test_a_second_fit_command_reads_every_program_it_exported(tmp_path):
+    """``python -m diffmuscle fit``: the first run exports the fit's programs
+    (the L-BFGS loop and the Jacobians of ``--free a``), the second reads
+    them (nothing new written) and writes the same file."""
+    from diffmuscle import io
+
+    env = {**os.environ, "DIFFMUSCLE_CACHE_DIR": str(tmp_path / "cache")}
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
+    model = tmp_path / "model.json"
+    io.write_params(model, io.shipped_params())
+
+    def run(*args):
+        proc = subprocess.run([sys.executable, "-m", "diffmuscle", *args], env=env, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        return proc
+
+    run("--no-cache", "synth", "--truth", str(model), "--out", str(tmp_path / "exp"), "--quiet")
+    assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").rglob("*.exported"))
+    run("fit", str(tmp_path / "exp"), "--free", "a", "--quiet", "--out", str(tmp_path / "a.json"))
+    first = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "cache").rglob("*.exported")}
+    assert {name.split("-")[0] for name in first} >= {"_lbfgs_run", "_jacobians"}
+    run("fit", str(tmp_path / "exp"), "--free", "a", "--quiet", "--out", str(tmp_path / "b.json"))
+    second = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "cache").rglob("*.exported")}
+    assert second == first
+    assert (tmp_path / "a.json").read_text() == (tmp_path / "b.json").read_text()
