@@ -58,6 +58,7 @@ CACHE_ENV = "DIFFMUSCLE_CACHE_DIR"
 # tests) keeps its programs in memory and is not switched over to them half-way.
 _IN_PROGRAM = False
 NO_CACHE_ENV = "DIFFMUSCLE_NO_CACHE"  # set (not 0): as --no-cache, for good
+NO_EXPORTED_ENV = "DIFFMUSCLE_NO_EXPORTED"  # set (not 0): the compilation cache without the exported programs
 # Compilations of at least this many seconds are written to the cache. JAX's
 # default (1 s) would keep almost nothing: a command compiles dozens of small
 # programs of 10-200 ms each, and together they are its start-up time.
@@ -176,6 +177,17 @@ def enable_compilation_cache(environ=None) -> Path | None:
     return path
 
 
+def exported_folder(cache: Path | None, environ=None) -> Path | None:
+    """Where the program keeps its exported programs (`diffmuscle._exported`):
+    ``exported/`` in the compilation cache folder `cache`; None where the
+    cache is off, where ``DIFFMUSCLE_NO_EXPORTED`` is set (not 0), or where
+    `main` runs inside another program (not through `entry`)."""
+    environ = os.environ if environ is None else environ
+    if cache is None or not _IN_PROGRAM or environ.get(NO_EXPORTED_ENV, "") not in ("", "0"):
+        return None
+    return Path(cache) / "exported"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="diffmuscle",
@@ -237,11 +249,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_cache or _no_cache_env():
         jax.config.update("jax_enable_compilation_cache", False)
     else:
-        cache = enable_compilation_cache()
-        if cache is not None and _IN_PROGRAM:
+        exported = exported_folder(enable_compilation_cache())
+        if exported is not None:
             from . import _exported
 
-            _exported.enable(cache / "exported")
+            _exported.enable(exported)
     jax.config.update("jax_enable_x64", True)
     from .io import InputError
 

@@ -328,9 +328,6 @@ def test_cli_writes_an_experiment_and_keeps_foreign_paths(tmp_path, capsys):
     exp = io.read_experiment(out / "experiment")
     assert sum(t.n_samples for t in exp.trials) == summary["n_samples"] <= 600
     assert set(summary["predicted_standard_errors"]) == set(summary["methods_b"]["predicted_standard_errors"])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        assert _run(args) == 0  # its own earlier output may be replaced
 
     synth = ["synth", "--truth", "cat_soleus_default", "--design", str(out), "--noise-torque-frac", "0.01", "--quiet"]
     assert _run([*synth, "--out", str(tmp_path / "s")]) == 0
@@ -344,6 +341,11 @@ def test_cli_writes_an_experiment_and_keeps_foreign_paths(tmp_path, capsys):
     capsys.readouterr()
     assert _run(["synth", "--truth", "cat_soleus_default", "--design", str(bad), "--out", str(tmp_path / "s3")]) == 2
     assert "trials[0].kind" in capsys.readouterr().err and not (tmp_path / "s3").exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        # its own earlier output may be replaced (unrefined: the option was checked above with synth, and refining costs seconds)
+        assert _run([*args, "--refine-rounds", "0"]) == 0
+        assert json.loads((out / "design.json").read_text())["n_samples"] <= 600
 
 
 # held-out members with h2 < 0 warn that a light load could run away; their trials stay in range

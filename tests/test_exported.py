@@ -226,28 +226,39 @@ def test_the_code_is_in_the_signature(lib, store, monkeypatch):
     assert len(list(store.glob("affine-*"))) == 2
 
 
-def test_a_second_fit_command_reads_every_program_it_exported(tmp_path):
-    """``python -m diffmuscle fit``: the first run exports the fit's programs
-    (the L-BFGS loop and the Jacobians of ``--free a``), the second reads
-    them (nothing new written) and writes the same file."""
-    from diffmuscle import io
+def test_the_fit_command_exports_its_programs(exp, tmp_path):
+    """``python -m diffmuscle fit`` keeps its programs exported beside the
+    compilation cache (the L-BFGS loop and the Jacobians of ``--free a``), a
+    file per program; `main` called in-process keeps none (the tests' own
+    programs stay in memory). Reading them back in a new process is the
+    library test's above."""
+    from diffmuscle import cli, io
 
-    env = {**os.environ, "DIFFMUSCLE_CACHE_DIR": str(tmp_path / "cache")}
+    cache = tmp_path / "cache"
+    env = {**os.environ, "DIFFMUSCLE_CACHE_DIR": str(cache)}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
-    model = tmp_path / "model.json"
-    io.write_params(model, io.shipped_params())
+    io.write_experiment(tmp_path / "exp", exp)
+    argv = ["fit", str(tmp_path / "exp"), "--free", "a", "--quiet"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "diffmuscle", *argv, "--out", str(tmp_path / "a.json")],
+        env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    names = sorted(p.name.split("-")[0] for p in cache.rglob("*.exported"))
+    assert names == ["_jacobians", "_lbfgs_run"]
+    assert cli.main([*argv, "--out", str(tmp_path / "b.json")]) == 0
+    assert sorted(p.name.split("-")[0] for p in cache.rglob("*.exported")) == names
+    assert _exported.folder() is None
+    a, b = (json.loads((tmp_path / f"{n}.json").read_text()) for n in "ab")
+    assert a["a"] == b["a"] and a["fit"]["loss"] == b["fit"]["loss"]
 
-    def run(*args):
-        proc = subprocess.run([sys.executable, "-m", "diffmuscle", *args], env=env, capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 0, proc.stderr
-        return proc
 
-    run("--no-cache", "synth", "--truth", str(model), "--out", str(tmp_path / "exp"), "--quiet")
-    assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").rglob("*.exported"))
-    run("fit", str(tmp_path / "exp"), "--free", "a", "--quiet", "--out", str(tmp_path / "a.json"))
-    first = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "cache").rglob("*.exported")}
-    assert {name.split("-")[0] for name in first} >= {"_lbfgs_run", "_jacobians"}
-    run("fit", str(tmp_path / "exp"), "--free", "a", "--quiet", "--out", str(tmp_path / "b.json"))
-    second = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "cache").rglob("*.exported")}
-    assert second == first
-    assert (tmp_path / "a.json").read_text() == (tmp_path / "b.json").read_text()
+def test_where_the_program_keeps_them(monkeypatch, tmp_path):
+    from diffmuscle import cli
+
+    assert cli.exported_folder(tmp_path, {}) is None  # `main` in another program (here: pytest)
+    monkeypatch.setattr(cli, "_IN_PROGRAM", True)
+    assert cli.exported_folder(tmp_path, {}) == tmp_path / "exported"
+    assert cli.exported_folder(tmp_path, {"DIFFMUSCLE_NO_EXPORTED": "0"}) == tmp_path / "exported"
+    assert cli.exported_folder(tmp_path, {"DIFFMUSCLE_NO_EXPORTED": "1"}) is None
+    assert cli.exported_folder(None, {}) is None  # the cache off
