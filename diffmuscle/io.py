@@ -377,7 +377,21 @@ def params_from_dict(d: Any, source: str = "<parameters>") -> MuscleParams:
 
 
 def _floats(x) -> list[float]:
-    return [float(v) for v in np.asarray(x).ravel()]
+    """The values of `x` as Python floats, each the shortest decimal that is
+    the same number in `x`'s own precision: a float32 0.1 is written 0.1, not
+    0.10000000149011612, so that a parameter file written in a float32
+    session reads back as the same float32 values, and as the intended ones
+    in float64 (where T_sp 0.10000000149011612 disagreed with every
+    experiment's 0.1)."""
+    a = np.asarray(x)
+    if a.dtype.kind == "f" and a.dtype.itemsize < 8:
+        return [float(np.format_float_positional(v, unique=True, trim="-")) for v in a.ravel()]
+    return [float(v) for v in a.astype(float).ravel()]
+
+
+def _float(x) -> float:
+    (v,) = _floats(x)
+    return v
 
 
 def params_to_dict(params: MuscleParams, fit: dict | None = None) -> dict:
@@ -386,26 +400,26 @@ def params_to_dict(params: MuscleParams, fit: dict | None = None) -> dict:
     if isinstance(fvel, TwoLine):
         fvd = {
             "kind": "two_line",
-            "h1": float(fvel.h1),
-            "h2_s_per_deg": float(fvel.h2_s_per_deg),
-            "h3_s_per_deg": float(fvel.h3_s_per_deg),
+            "h1": _float(fvel.h1),
+            "h2_s_per_deg": _float(fvel.h2_s_per_deg),
+            "h3_s_per_deg": _float(fvel.h3_s_per_deg),
         }
     elif isinstance(fvel, Dynamic):
-        fvd = {"kind": "dynamic", "h1": float(fvel.h1), "h2_s_per_deg": float(fvel.h2_s_per_deg)}
+        fvd = {"kind": "dynamic", "h1": _float(fvel.h1), "h2_s_per_deg": _float(fvel.h2_s_per_deg)}
         if fvel.h3_s_per_deg is not None:
-            fvd["h3_s_per_deg"] = float(fvel.h3_s_per_deg)
-        fvd.update(tau_s=float(fvel.tau_s), thr_deg_per_s=float(fvel.thr_deg_per_s))
+            fvd["h3_s_per_deg"] = _float(fvel.h3_s_per_deg)
+        fvd.update(tau_s=_float(fvel.tau_s), thr_deg_per_s=_float(fvel.thr_deg_per_s))
     elif isinstance(fvel, PiecewiseVelocity):
         fvd = {"kind": "piecewise", "velocity_deg_per_s": _floats(fvel.velocity_deg_per_s), "factor": _floats(fvel.factor)}
     else:
         raise TypeError(f"cannot write velocity factor {type(fvel).__name__}")
     d = {
-        "T_sp_s": float(params.T_sp_s),
-        "a": float(params.a),
+        "T_sp_s": _float(params.T_sp_s),
+        "a": _float(params.a),
         "recruitment": {"pulse_width_us": _floats(params.recruitment.pulse_width_us), "u": _floats(params.recruitment.u)},
         "f_angle": {"angle_deg": _floats(params.f_angle.angle_deg), "torque_Nm": _floats(params.f_angle.torque_Nm)},
         "f_velocity": fvd,
-        "passive": {"M_p0_Nm": float(params.passive.M_p0_Nm), "C_p_deg_per_Nm": float(params.passive.C_p_deg_per_Nm)},
+        "passive": {"M_p0_Nm": _float(params.passive.M_p0_Nm), "C_p_deg_per_Nm": _float(params.passive.C_p_deg_per_Nm)},
     }
     if fit is not None:
         d["fit"] = fit

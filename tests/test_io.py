@@ -31,6 +31,30 @@ def test_shipped_parameter_sets_round_trip(tmp_path):
         assert io.params_to_dict(again) == io.params_to_dict(params)
 
 
+def test_float32_parameters_are_written_as_the_float32_values_they_are(tmp_path):
+    """A parameter set in float32 (a float32 session, or `study --float32`)
+    is written as the shortest decimals of its float32 values: read back in
+    float64 they are the intended numbers (T_sp 0.1, not 0.10000000149011612,
+    which no experiment's 0.1 matches), and in float32 the same bits."""
+    import jax
+    import jax.numpy as jnp
+
+    shipped = io.shipped_params("cat_soleus_default")
+    p32 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), shipped)
+    io.write_params(tmp_path / "p.json", p32)
+    d = json.loads((tmp_path / "p.json").read_text())
+    assert d["T_sp_s"] == 0.1
+    assert d == json.loads((FITS / "cat_soleus_default.json").read_text())  # its decimals are float32's shortest too
+    back = io.read_params(tmp_path / "p.json")
+    for got, want in zip(jax.tree.leaves(back), jax.tree.leaves(p32), strict=True):
+        assert np.array_equal(np.asarray(got, np.float32), np.asarray(want))
+    # a float32 value with no short decimal: its shortest float32 decimal, not float64's expansion
+    odd = eqx.tree_at(lambda q: q.a, p32, jnp.asarray(1.0 / 3.0, jnp.float32))
+    io.write_params(tmp_path / "q.json", odd)
+    a = json.loads((tmp_path / "q.json").read_text())["a"]
+    assert a == 0.33333334 and np.float32(a) == np.float32(1.0 / 3.0)
+
+
 def test_fit_block_is_kept(tmp_path):
     fit = {"loss": 0.5, "iterations": 12, "converged": True, "standard_errors": {"a": 0.01}}
     io.write_params(tmp_path / "f.json", make_params(), fit=fit)
