@@ -103,6 +103,9 @@ class _Program:
             return self.jitted(*args)
         dynamic, static = eqx.partition(args, eqx.is_array)
         leaves, tree = jax.tree.flatten(dynamic)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            # called inside a trace (jit, vmap, grad): that trace's program holds this one
+            return self.jitted(*args)
         static_leaves, static_tree = jax.tree.flatten(static)
         avals = [jax.typeof(x) for x in leaves]
         signature = json.dumps(

@@ -262,3 +262,16 @@ def test_where_the_program_keeps_them(monkeypatch, tmp_path):
     assert cli.exported_folder(tmp_path, {"DIFFMUSCLE_NO_EXPORTED": "0"}) == tmp_path / "exported"
     assert cli.exported_folder(tmp_path, {"DIFFMUSCLE_NO_EXPORTED": "1"}) is None
     assert cli.exported_folder(None, {}) is None  # the cache off
+
+
+def test_inside_a_trace_it_is_the_plain_function(lib, store):
+    """Under vmap (or jit, grad) the program is part of the caller's trace:
+    nothing is exported, and the numbers are the plain function's."""
+    mod, _ = lib
+    w, b, x, p = _args()
+    xs = jnp.stack([x, 2.0 * x])
+    out = jax.vmap(lambda xi: mod.affine(mod.Box(w, b, p), xi, 1.5))(xs)
+    for i in range(2):
+        ref = _plain(mod, w, b, xs[i], p, 1.5)
+        np.testing.assert_allclose(np.asarray(out.y[i]), np.asarray(ref.y), rtol=1e-15, atol=0)
+    assert not store.exists() or list(store.iterdir()) == []
