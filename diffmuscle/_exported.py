@@ -18,7 +18,8 @@ equinox, the backend and the configuration that changes a trace (x64,
 matmul precision, dtype promotion). A file records its signature and the
 hash of its program, both checked when it is read. A signature that names an object by
 its address (a function, say, held static) is never stored: its program is
-compiled as usual. A file that cannot be read, or whose recorded signature
+compiled as usual, and so is a program that `jax.export` refuses (a custom
+call without a stability guarantee, on some platform). A file that cannot be read, or whose recorded signature
 is not the call's, is written again; writes go to a temporary file renamed
 into place, and a folder that cannot be written only means nothing is kept.
 """
@@ -42,6 +43,7 @@ __all__ = ["program", "enable", "disable", "folder"]
 
 _FORMAT = 1
 _FOLDER: Path | None = None
+_PLAIN = object()  # a signature whose program could not be exported: the plain jitted function serves it
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")  # an object named by its address: not the same in another process
 
 
@@ -130,6 +132,8 @@ class _Program:
         if entry is None:
             entry = self._load(key, signature) or self._export(key, signature, args, tree, static, avals)
             self.loaded[(_FOLDER, key)] = entry
+        if entry is _PLAIN:
+            return self.jitted(*args)
         return self.rebuild(entry(*leaves), args)
 
     def _path(self, key: str) -> Path:
@@ -157,12 +161,17 @@ class _Program:
             return out_leaves
 
         specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in avals]
-        exported = jax.export.export(jax.jit(flat))(*specs)
+        try:
+            exported = jax.export.export(jax.jit(flat))(*specs)
+            body = exported.serialize()
+        except Exception:  # noqa: BLE001 - not exportable here (a custom call without a stability guarantee, an error
+            # of the function itself): the plain program runs, and raises the function's own errors
+            return _PLAIN
         out_tree = seen["tree"]
         rebuilt = jax.tree.structure(self.rebuild(list(range(out_tree.num_leaves)), args))
         if rebuilt != out_tree:  # a wrong `rebuild` is a bug: never a wrong tree later
             raise TypeError(f"{self.fun.__name__}: its `rebuild` makes {rebuilt}, the function returns {out_tree}")
-        self._write(key, signature, exported.serialize())
+        self._write(key, signature, body)
         return jax.jit(exported.call)
 
     def _write(self, key: str, signature: str, body: bytes) -> None:

@@ -275,3 +275,21 @@ def test_inside_a_trace_it_is_the_plain_function(lib, store):
         ref = _plain(mod, w, b, xs[i], p, 1.5)
         np.testing.assert_allclose(np.asarray(out.y[i]), np.asarray(ref.y), rtol=1e-15, atol=0)
     assert not store.exists() or list(store.iterdir()) == []
+
+
+def test_a_program_export_refuses_runs_plain(lib, store, monkeypatch):
+    """Where `jax.export` refuses a program (a custom call without a
+    stability guarantee on some platform), it is compiled and run as usual,
+    and an error of the function itself is still the function's own."""
+    mod, _ = lib
+
+    def refuse(*a, **k):
+        raise ValueError("Cannot serialize code with custom calls whose targets have no compatibility guarantees")
+
+    monkeypatch.setattr(jax.export, "export", refuse)
+    w, b, x, p = _args(n=4)
+    out = mod.affine(mod.Box(w, b, p), x, 0.25)
+    assert np.array_equal(np.asarray(out.y), np.asarray(_plain(mod, w, b, x, p, 0.25).y))
+    assert not store.exists() or list(store.iterdir()) == []
+    with pytest.raises(TypeError, match="incompatible shapes"):
+        mod.affine(mod.Box(w, jnp.ones(5), p), x, 0.25)  # b of the wrong length: the function's own error
