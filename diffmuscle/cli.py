@@ -25,7 +25,8 @@ compiles anything in the process (a library user's own settings win: see
 `enable_compilation_cache`). Beside it, in ``exported/``, the program
 keeps its largest programs exported (`diffmuscle._exported`), so that a
 later call neither traces nor lowers them again (`entry` only: `main`
-called in-process does not).
+called in-process does not; ``DIFFMUSCLE_NO_EXPORTED=1`` keeps the cache
+without them).
 """
 
 from __future__ import annotations
