@@ -16,12 +16,16 @@ are not arrays, and each array's shape, dtype and weak type; and with it the
 code (a hash of this package's source), the versions of JAX, jaxlib and
 equinox, the backend and the configuration that changes a trace (x64,
 matmul precision, dtype promotion). A file records its signature and the
-hash of its program, both checked when it is read. A signature that names an object by
-its address (a function, say, held static) is never stored: its program is
-compiled as usual, and so is a program that `jax.export` refuses (a custom
-call without a stability guarantee, on some platform). A file that cannot be read, or whose recorded signature
-is not the call's, is written again; writes go to a temporary file renamed
-into place, and a folder that cannot be written only means nothing is kept.
+hash of its program, both checked when it is read; one that cannot be read,
+or whose signature is not the call's, is written again. Writes go to a
+temporary file renamed into place, and a folder that cannot be written
+only means nothing is kept.
+
+The plain `eqx.filter_jit` serves, and nothing is stored, where a signature
+names an object by its address (a function held static, say: not the same
+object in another process), where `jax.export` refuses the program (a
+custom call without a stability guarantee, on some platform), and inside a
+trace (jit, vmap, grad), whose own program holds the call.
 """
 
 from __future__ import annotations
