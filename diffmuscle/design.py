@@ -955,7 +955,7 @@ def design_protocol(
         refinement["relaxed_library"] = relaxed_library
         refinement["relaxed"] = float(_criterion_of_reps(jnp.asarray(w), infos, scales, kind))
         if kind == "R":
-            lr = np.asarray(log_variance_ratios(jnp.asarray(np.einsum("c,gcpq->gpq", w, infos)), jnp.asarray(scales)))
+            lr = np.asarray(log_variance_ratios(_design_info(jnp.asarray(w), jnp.asarray(infos)), jnp.asarray(scales)))
             refinement["relaxed_max_se_ratio"] = float(np.exp(0.5 * np.max(lr)))
             refinement["budget_for_ratio_1_samples"] = float(budget_samples * np.exp(np.max(lr)))
         say(

@@ -317,7 +317,7 @@ def grow_library(
     added, gain_ratio, converged, r = 0, math.nan, False, 0
     sharpness = float(design.sharpness_schedule(steps)[-1])  # R's at the relaxation's end; D and A ignore it
     for r in range(1, int(rounds) + 1):
-        info_design = np.einsum("c,gcpq->gpq", w, infos)
+        info_design = np.asarray(design._design_info(jnp.asarray(w), jnp.asarray(infos)))
         g = gain_per_sample(info_design, infos, n_samples, scales, kind, sharpness)
         kappa = float(np.max(g))
         order = [i for i in np.argsort(-g) if seeds_all[i] is not None][: int(seeds_per_round)]
