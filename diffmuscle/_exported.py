@@ -36,18 +36,24 @@ trace (jit, vmap, grad), whose own program holds the call.
 
 from __future__ import annotations
 
+import atexit
+import concurrent.futures
 import functools
 import hashlib
 import json
 import os
+import queue
 import re
 import tempfile
+import threading
 from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import equinox as eqx
 import jax
+
+from . import _xla_flags
 
 __all__ = ["program", "enable", "disable", "folder"]
 
@@ -72,6 +78,77 @@ def disable() -> None:
 def folder() -> Path | None:
     """The folder of the exported programs, or None where they are off."""
     return _FOLDER
+
+
+class _Background:
+    """The one thread that compiles ahead (`_Program.ahead`): one program at
+    a time, beside the caller's own work, in the order asked. A daemon, so
+    that it never holds a process open (`cli.entry` waits for the others);
+    at exit (`atexit`) what has not started is dropped and what has is
+    waited for, so that no compilation runs while the interpreter ends."""
+
+    def __init__(self):
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.thread: threading.Thread | None = None
+        self.lock = threading.Lock()
+
+    def submit(self, fn: Callable, *args) -> concurrent.futures.Future:
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        with self.lock:
+            if self.thread is None:
+                self.thread = threading.Thread(target=self._run, name="diffmuscle-ahead", daemon=True)
+                self.thread.start()
+                atexit.register(self.close)
+            self.queue.put((future, fn, args))
+        return future
+
+    def _run(self) -> None:
+        while (item := self.queue.get()) is not None:
+            self._do(item)
+        self.queue.put(None)  # for a `wait` that drains the queue after it
+
+    @staticmethod
+    def _do(item) -> None:
+        future, fn, args = item
+        if future.set_running_or_notify_cancel():
+            try:
+                future.set_result(fn(*args))
+            except BaseException as e:  # noqa: BLE001 - handed to whoever waits
+                future.set_exception(e)
+
+    def wait(self, future: concurrent.futures.Future):
+        """`future`'s result; while the background thread is still busy with
+        it, the caller runs what is queued next instead of idling (the
+        programs asked ahead are asked in the order they are needed)."""
+        while not future.done():
+            try:
+                item = self.queue.get_nowait()
+            except queue.Empty:
+                break
+            if item is None:
+                self.queue.put(None)
+                break
+            self._do(item)
+        return future.result()
+
+    def close(self) -> None:
+        with self.lock:
+            if self.thread is None:
+                return
+            while True:
+                try:
+                    item = self.queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not None:
+                    item[0].cancel()
+            self.queue.put(None)
+            thread, self.thread = self.thread, None
+        thread.join()
+        atexit.unregister(self.close)
+
+
+_BACKGROUND = _Background()
 
 
 @functools.cache
@@ -111,24 +188,58 @@ def _describe(tree) -> str:
 class _Program:
     """See `program`."""
 
-    def __init__(self, fun: Callable, rebuild: Callable):
+    def __init__(self, fun: Callable, rebuild: Callable, brief: bool = False):
         self.fun = fun
         self.rebuild = rebuild
-        self.jitted = eqx.filter_jit(fun)
+        self.compiler_options = _xla_flags.brief_options() if brief else None
+        self.jitted = eqx.filter_jit(fun, compiler_options=self.compiler_options)
         self.loaded: dict[tuple[Path, str], Callable] = {}  # (folder, key): the calls of this process
+        self.pending: dict[str, concurrent.futures.Future] = {}  # `ahead`'s compilations not yet called for
         functools.update_wrapper(self, fun)
 
     def __call__(self, *args):
-        if _FOLDER is None:
-            return self.jitted(*args)
+        if self.pending:  # a compilation started by `ahead` for these arguments: wait for it, never compile twice
+            future = self.pending.pop(self._ahead_key(args), None)
+            if future is not None and not future.cancel():  # one not started yet is compiled here instead
+                _BACKGROUND.wait(future)
+        fn, call_args, exported = self._resolve(args)
+        out = fn(*call_args)
+        return self.rebuild(out, args) if exported else out
+
+    def ahead(self, *args) -> None:
+        """Compile, in a background thread, the program that a call with
+        arguments like `args` runs (the same tree, static values, shapes,
+        dtypes and weak types; the values are not used), and nothing more:
+        the call itself, when it comes, waits for what is left of that
+        compilation instead of starting its own, or compiles in its own
+        thread if the background one has not begun. Errors are left to the
+        call; a call under another JAX configuration (x64, precision, device)
+        compiles its own program."""
+        key = self._ahead_key(args)
+        if key is not None and key not in self.pending:
+            self.pending[key] = _BACKGROUND.submit(self._compile_ahead, key, args)
+
+    def _compile_ahead(self, key: str, args) -> None:
+        try:
+            if self._ahead_key(args) != key:  # this thread's JAX configuration differs from the caller's
+                return
+            fn, call_args, _ = self._resolve(args)
+            fn.lower(*call_args).compile()
+        except Exception:  # noqa: BLE001 - the call raises its own error, in its own thread
+            pass
+
+    def _ahead_key(self, args) -> str | None:
+        """What `ahead` and a call compare: the signature, the folder and the
+        device; None inside a trace (that trace's program holds the call)."""
         dynamic, static = eqx.partition(args, eqx.is_array)
         leaves, tree = jax.tree.flatten(dynamic)
         if any(isinstance(x, jax.core.Tracer) for x in leaves):
-            # called inside a trace (jit, vmap, grad): that trace's program holds this one
-            return self.jitted(*args)
+            return None
+        return json.dumps([str(_FOLDER), str(_device()), self._signature(tree, static, [jax.typeof(x) for x in leaves])])
+
+    def _signature(self, tree, static, avals) -> str:
         static_leaves, static_tree = jax.tree.flatten(static)
-        avals = [jax.typeof(x) for x in leaves]
-        signature = json.dumps(
+        return json.dumps(
             [
                 _FORMAT,
                 _code_version(),
@@ -143,19 +254,33 @@ class _Program:
                 [[list(a.shape), str(a.dtype), bool(a.weak_type)] for a in avals],
             ]
         )
+
+    def _resolve(self, args) -> tuple[Callable, tuple, bool]:
+        """What a call with `args` runs: ``(function, its arguments, exported)``,
+        the exported program (read or exported now) on the arguments' array
+        leaves, or the plain jitted function on `args`."""
+        if _FOLDER is None:
+            return self.jitted, args, False
+        dynamic, static = eqx.partition(args, eqx.is_array)
+        leaves, tree = jax.tree.flatten(dynamic)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            # called inside a trace (jit, vmap, grad): that trace's program holds this one
+            return self.jitted, args, False
+        avals = [jax.typeof(x) for x in leaves]
+        signature = self._signature(tree, static, avals)
         if _ADDRESS.search(signature):
-            return self.jitted(*args)
+            return self.jitted, args, False
         key = hashlib.sha256(signature.encode()).hexdigest()[:40]
         entry = self.loaded.get((_FOLDER, key))
         if entry is None:
             entry = self._load(key, signature) or self._export(key, signature, args, tree, static, avals)
             self.loaded[(_FOLDER, key)] = entry
         if entry is _PLAIN:
-            return self.jitted(*args)
+            return self.jitted, args, False
         # Every argument committed to one device: `jax.jit` of an exported call compiles once per
         # pattern of committed (a program's outputs) and uncommitted arguments, where the plain jitted
         # function compiles once. A fit's loop of calls compiled its program three times (3 s each).
-        return self.rebuild(entry(*jax.device_put(leaves, _device())), args)
+        return entry, tuple(jax.device_put(leaves, _device())), True
 
     def _path(self, key: str) -> Path:
         return _FOLDER / f"{self.fun.__name__}-{key}.exported"
@@ -171,7 +296,7 @@ class _Program:
             exported = jax.export.deserialize(bytearray(body))
         except Exception:  # noqa: BLE001 - absent, cut short, of another format: export again
             return None
-        return jax.jit(exported.call)
+        return jax.jit(exported.call, compiler_options=self.compiler_options)
 
     def _export(self, key: str, signature: str, args, tree, static, avals):
         seen = {}
@@ -193,7 +318,7 @@ class _Program:
         if rebuilt != out_tree:  # a wrong `rebuild` is a bug: never a wrong tree later
             raise TypeError(f"{self.fun.__name__}: its `rebuild` makes {rebuilt}, the function returns {out_tree}")
         self._write(key, signature, body)
-        return jax.jit(exported.call)
+        return jax.jit(exported.call, compiler_options=self.compiler_options)
 
     def _write(self, key: str, signature: str, body: bytes) -> None:
         path = self._path(key)
@@ -213,7 +338,7 @@ class _Program:
             pass
 
 
-def program(rebuild: Callable):
+def program(rebuild: Callable, *, brief: bool = False):
     """Decorator: the function jitted as `eqx.filter_jit` does, and where
     `enable` was called exported once per signature and read back by later
     processes (module docstring).
@@ -225,9 +350,13 @@ def program(rebuild: Callable):
     NewtonResult(*leaves)`` for a module of array fields, or the tree of an
     argument for a loop that returns its carry. An export checks that
     `rebuild` gives the function's own output tree, and raises `TypeError`
-    where it does not."""
+    where it does not.
+
+    `brief`: the program runs far shorter than it compiles (called once or
+    a few times, no long loop), so it is compiled with
+    `_xla_flags.brief_options` (LLVM's lowest level)."""
 
     def wrap(fun: Callable) -> _Program:
-        return _Program(fun, rebuild)
+        return _Program(fun, rebuild, brief)
 
     return wrap

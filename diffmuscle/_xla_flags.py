@@ -19,7 +19,17 @@ alternated pairs) it ran the continuous plant in 1.73-2.07 s against
 XLA's defaults. On a GPU the option is inert: XLA hands its backend options
 to LLVM except those named ``xla_*``, which only the CPU backend reads.
 
-Both options are XLA debug flags: they are set only on the jaxlib releases
+A program that runs for far less time than it compiles (an exact Hessian
+at one point, a few likelihood values, a controller's gains: called once or
+a few times per fit or command) is compiled by LLVM at its lowest level
+(`brief_options`), whatever the command. Measured here (jaxlib 0.10.2,
+2026-12-24, `reproduce --quick`): the errors-in-variables Hessian compiled
+in 0.7 s against 2.2 s and ran in 93 against 56 ms, once per fit. The
+programs that loop (the optimisers, the profiles, the closed loops and
+every simulation) keep XLA's level: at the lowest one a fit's Newton path
+ran 5x slower.
+
+The process-wide options are XLA debug flags: they are set only on the jaxlib releases
 they were measured on (an unknown flag in ``XLA_FLAGS`` aborts the process),
 never over a choice already in ``XLA_FLAGS``, and only before JAX has
 created its CPU backend (XLA reads its flags once)."""
@@ -30,6 +40,7 @@ import os
 
 FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
 FAST_RUN_FLAG = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion"
+BRIEF_OPTIONS = {"xla_backend_optimization_level": 0}  # one program's compile options: LLVM's lowest level
 _MEASURED_ON = ((0, 10),)  # jaxlib (major, minor) releases that know the flags
 
 
@@ -82,3 +93,12 @@ def prefer_fast_execution(environ=None) -> bool:
     docstring), and never where ``XLA_FLAGS`` already passes backend
     options. Returns whether ``XLA_FLAGS`` now asks for it."""
     return _add_flag(FAST_RUN_FLAG, "xla_backend_extra_options", os.environ if environ is None else environ)
+
+
+def brief_options() -> dict | None:
+    """The compile options of a program that runs far shorter than it
+    compiles (module docstring), for ``jax.jit(..., compiler_options=)``:
+    a copy of `BRIEF_OPTIONS` on the jaxlib releases they were measured on,
+    else None (XLA's defaults; an unknown option fails the compilation).
+    Reads package metadata only: it neither imports jax nor starts a backend."""
+    return dict(BRIEF_OPTIONS) if _jaxlib_release() in _MEASURED_ON else None

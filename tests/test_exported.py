@@ -324,3 +324,134 @@ def test_a_loop_of_calls_compiles_its_program_once(lib, store):
     ref = _plain(mod, jnp.abs(y[0]) * 0.1, y[1], y + x, p, first.s * 1e-3)
     assert np.array_equal(np.asarray(again.y), np.asarray(ref.y)) and float(again.s) == float(ref.s)
     assert np.all(np.isfinite(np.asarray(mixed.y)))
+
+
+def _listen(events):
+    """A compile listener recording ``(fun_name, thread name)``; unregister it with its return value."""
+    import threading
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            events.append((kw.get("fun_name"), threading.current_thread().name))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    return listen
+
+
+def _source_program(name, brief=False):
+    """A fresh program (its own jit caches) of `_SOURCE`'s function."""
+    import exported_example as m
+
+    return _exported._Program(m.affine.__wrapped__, lambda leaves, args: m.Out(*leaves), brief=brief)
+
+
+@pytest.mark.parametrize("exported", [False, True])
+def test_a_brief_program_compiles_with_the_brief_options(lib, tmp_path, monkeypatch, exported):
+    """`brief` reaches XLA on both paths: an option XLA does not know fails the
+    compilation, which it can only do if the option was passed."""
+    mod, _ = lib
+    monkeypatch.setattr(_exported._xla_flags, "BRIEF_OPTIONS", {"xla_no_such_option_for_test": 0})
+    if exported:
+        _exported.enable(tmp_path / "exported")
+    try:
+        w, b, x, p = _args(n=5)
+        plain = _source_program("plain")
+        assert np.array_equal(np.asarray(plain(mod.Box(w, b, p), x, 0.5).y), np.asarray(_plain(mod, w, b, x, p, 0.5).y))
+        with pytest.raises(Exception, match="xla_no_such_option_for_test"):
+            _source_program("brief", brief=True)(mod.Box(w, b, p), x, 0.5)
+    finally:
+        _exported.disable()
+
+
+@pytest.mark.parametrize("exported", [False, True])
+def test_ahead_compiles_in_the_background_and_the_call_does_not_again(lib, tmp_path, exported):
+    mod, _ = lib
+    if exported:
+        _exported.enable(tmp_path / "exported")
+    events = []
+    listen = _listen(events)
+    try:
+        prog = _source_program("ahead")
+        w, b, x, p = _args(n=6)
+        prog.ahead(mod.Box(w * 0, b * 0, p), x * 0, 0.75)  # only the shapes count
+        (asked,) = prog.pending.values()
+        asked.result(timeout=60)  # else the call may come first and compile it itself (the next test's case)
+        out = prog(mod.Box(w, b, p), x, 0.75)
+        other = prog(mod.Box(w, b, p), x[:5], 0.75)  # another shape: compiled by its call
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+        _exported.disable()
+    name = "jit(call)" if exported else "jit(affine)"
+    assert [e for e in events if e[0] == name] == [(name, "diffmuscle-ahead"), (name, "MainThread")], events
+    assert not prog.pending
+    assert np.array_equal(np.asarray(out.y), np.asarray(_plain(mod, w, b, x, p, 0.75).y))
+    assert np.array_equal(np.asarray(other.y), np.asarray(_plain(mod, w, b, x[:5], p, 0.75).y))
+
+
+def test_an_ahead_not_started_is_compiled_by_the_call_and_errors_are_the_calls(lib):
+    import threading
+
+    mod, _ = lib
+    events = []
+    gate = threading.Event()
+    blocker = _exported._BACKGROUND.submit(gate.wait, 30.0)  # the background thread busy
+    listen = _listen(events)
+    try:
+        prog = _source_program("queued")
+        w, b, x, p = _args(n=3)
+        prog.ahead(mod.Box(w, b, p), x, 2.0)
+        out = prog(mod.Box(w, b, p), x, 2.0)  # its ahead has not started: cancelled, compiled here
+        prog.ahead(mod.Box(w, jnp.ones(5), p), x, 2.0)  # b of the wrong length
+        with pytest.raises(TypeError, match="incompatible shapes"):
+            prog(mod.Box(w, jnp.ones(5), p), x, 2.0)
+    finally:
+        gate.set()
+        jax.monitoring.unregister_event_duration_listener(listen)
+    blocker.result()
+    assert [e for e in events if e[0] == "jit(affine)"] == [("jit(affine)", "MainThread")], events
+    assert np.array_equal(np.asarray(out.y), np.asarray(_plain(mod, w, b, x, p, 2.0).y))
+
+
+def test_a_caller_waiting_on_the_background_runs_what_is_queued():
+    import threading
+
+    started, released, ran_in = threading.Event(), threading.Event(), []
+
+    def busy_job():
+        started.set()
+        return released.wait(30.0)
+
+    busy = _exported._BACKGROUND.submit(busy_job)
+    assert started.wait(30.0)  # the background thread runs it, and waits
+
+    def queued():
+        ran_in.append(threading.current_thread().name)
+        released.set()
+
+    _exported._BACKGROUND.submit(queued)
+    assert _exported._BACKGROUND.wait(busy) is True  # it ran `queued`, which released `busy`
+    assert ran_in == ["MainThread"]
+
+
+@pytest.mark.parametrize("quick_exit", [False, True])
+def test_a_process_ends_with_an_ahead_never_called_for(lib, quick_exit):
+    """The background thread is a daemon and drops its queue at exit: a
+    process (the command line's quick exit too) ends with status 0 although
+    what it asked ahead was never called for."""
+    _, folder = lib
+    code = textwrap.dedent(
+        f"""
+        import jax, jax.numpy as jnp
+        jax.config.update("jax_enable_x64", True)
+        import exported_example as m
+        from diffmuscle import cli
+        box = m.Box(jnp.ones(3), jnp.zeros(3), 2)
+        for n in range(2, 6):
+            m.affine.ahead(box, jnp.ones((n, 3)), 1.0)
+        if {quick_exit}:
+            cli._exit_quickly(0)
+        """
+    )
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(folder), str(REPO)]))
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr

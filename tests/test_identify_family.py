@@ -315,3 +315,22 @@ def test_feasible_start_moves_only_what_lies_outside(kind):
     ]
     # the rest of the parameter set is untouched
     assert float(moved.passive.C_p_deg_per_Nm) == float(p.passive.C_p_deg_per_Nm)
+
+
+def test_the_eiv_stage_is_compiled_ahead_as_it_is_called(monkeypatch, noisy_fit):
+    """The errors-in-variables programs asked ahead (beside the thr search)
+    are the ones the fit then calls: the same signature, so the call waits
+    for the background compilation instead of compiling again."""
+    from diffmuscle import _exported
+
+    truth, _, _ = noisy_fit  # this shape's programs compiled: the fit below runs warm
+    asked, called = [], []
+    call = _exported._Program.__call__
+    monkeypatch.setattr(_exported._Program, "ahead", lambda self, *args: asked.append((self.__name__, self._ahead_key(args))))
+    monkeypatch.setattr(
+        _exported._Program, "__call__", lambda self, *args: called.append((self.__name__, self._ahead_key(args))) or call(self, *args)
+    )
+    res = _fit(identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=13))
+    assert res.converged
+    assert {name for name, _ in asked} == {"_newton_path_jit", "eiv_gradient_hessian", "_eiv_nll_along"}
+    assert set(asked) <= set(called), [name for name, key in asked if (name, key) not in called]

@@ -102,3 +102,39 @@ def test_main_asks_for_the_commands_flag(monkeypatch, tmp_path, capsys):
     assert cli.main(["study", str(tmp_path / "no-such-config.json"), "--out", str(tmp_path / "st")]) == 2
     assert asked == ["compile", "run"]
     assert "no-such" in capsys.readouterr().err
+
+
+def test_brief_options_only_on_the_measured_jaxlib(monkeypatch):
+    options = _xla_flags.brief_options()
+    assert options == {"xla_backend_optimization_level": 0}
+    options["xla_backend_optimization_level"] = 3  # a copy: a caller cannot change the next program's
+    assert _xla_flags.brief_options() == {"xla_backend_optimization_level": 0}
+    monkeypatch.setattr(_xla_flags, "_jaxlib_release", lambda: (0, 11))
+    assert _xla_flags.brief_options() is None
+
+
+def test_a_brief_program_computes_what_the_plain_one_does():
+    """LLVM's lowest level changes the code, not the arithmetic's meaning:
+    the errors-in-variables Hessian of a noisy fit's start, brief against
+    XLA's default level, agrees to rounding."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from diffmuscle.identify import eiv
+
+    x = jnp.linspace(-2.0, 3.0, 64, dtype=jnp.float64)
+
+    def f(p):
+        def body(c, xk):
+            c = 0.9 * c + jnp.tanh(p[0] * xk + p[1] * c) * p[2]
+            return c, c * c
+
+        return jnp.sum(jax.lax.scan(body, jnp.zeros((), p.dtype), x)[1])
+
+    p = jnp.asarray([0.7, -0.3, 1.2])
+    brief = jax.jit(jax.hessian(f), compiler_options=_xla_flags.brief_options())(p)
+    plain = jax.jit(jax.hessian(f))(p)
+    np.testing.assert_allclose(np.asarray(brief), np.asarray(plain), rtol=1e-12, atol=1e-13)
+    assert eiv.eiv_gradient_hessian.compiler_options == _xla_flags.brief_options()
+    assert eiv._newton_path_jit.compiler_options is None  # a loop: XLA's level

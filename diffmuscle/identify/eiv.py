@@ -212,12 +212,35 @@ def eiv_profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior
 
 
 def _newton_path(xf_start, nll_hat, thr_steps, hold_thr, template, fixed, data, prior, max_iter, decrement_tol):
+    return _newton_path_jit(*_newton_path_args(xf_start, nll_hat, thr_steps, hold_thr, template, fixed, data, prior, max_iter, decrement_tol))
+
+
+def _newton_path_args(xf_start, nll_hat, thr_steps, hold_thr, template, fixed, data, prior, max_iter, decrement_tol):
     # values of one dtype, never weakly typed: every call shares one compiled program
     xf_start = jnp.asarray(xf_start)
     dtype = xf_start.dtype
     nll_hat, thr_steps = (jnp.asarray(z, dtype=dtype) for z in (nll_hat, thr_steps))
     values = jnp.asarray(hold_thr, bool), jnp.asarray(max_iter, jnp.int32), jnp.asarray(decrement_tol, dtype)
-    return _newton_path_jit(xf_start, nll_hat, thr_steps, template, fixed, data, prior, *values)
+    return (xf_start, nll_hat, thr_steps, template, fixed, data, prior, *values)
+
+
+def compile_ahead(xf, theta, params, layout, template, fixed, data, prior) -> None:
+    """Start compiling, in the background (`_exported.program`'s `ahead`),
+    the programs that the errors-in-variables stage of a fit of these
+    experiments calls: the Newton path (`eiv_fit`, `settle_on_walls`,
+    `eiv_profile_outward`), the exact gradient and Hessian and the
+    likelihood along rows (`eiv_polish`, thr's ridge). Only the arguments'
+    trees, shapes and dtypes count: `xf` `(E, P)` flat vectors ``[x, thr,
+    nuisance]`` and `theta` `(E, Q)` natural ones like the fit's, `params`
+    the stacked parameters and `layout` their natural layout (a tuple), and
+    the rows `template`, `fixed`, `data` and `prior` the fit's own."""
+    E = xf.shape[0]
+    _newton_path_jit.ahead(
+        *_newton_path_args(xf, np.zeros(E), _one_point(np.zeros(E)), False, template, fixed, data, prior, 0, DECREMENT_TOL)
+    )
+    theta = jnp.asarray(theta)
+    eiv_gradient_hessian.ahead(theta, params, layout, data, prior)
+    _eiv_nll_along.ahead(jnp.repeat(theta[:, None, :], _THR_PROFILE_POINTS, axis=1), params, layout, data, prior)
 
 
 @_exported.program(lambda leaves, args: newton.NewtonResult(*leaves))
@@ -273,7 +296,7 @@ def _eiv_nll_natural(theta, params, layout, data, prior):
     return -jnp.sum(c) + _eiv_penalty(theta)
 
 
-@_exported.program(lambda leaves, args: leaves[0])
+@_exported.program(lambda leaves, args: leaves[0], brief=True)
 def _eiv_nll_along(thetas, params, layout, data, prior):
     """The negative log-likelihood at each row of ``thetas[e]`` `(E, K, P)`
     (natural units) of every experiment e, vmapped: `(E, K)`."""
@@ -459,7 +482,7 @@ def thr_intervals(ridge, thr_hat, nll_hat, xf_hat, template, fixed, data, prior,
     return out, best
 
 
-@_exported.program(lambda leaves, args: tuple(leaves))
+@_exported.program(lambda leaves, args: tuple(leaves), brief=True)
 def eiv_gradient_hessian(theta, params, layout, data, prior):
     """The gradient and exact Hessian of the negative log-likelihood in
     natural units at ``theta[e]`` for every experiment e (leading axes):

@@ -97,6 +97,7 @@ from jax import Array
 
 from .. import _exported
 from .._dtypes import strong
+from .._xla_flags import brief_options
 from ..errors import InputError
 from ..experiment import Experiment
 from ..params import MuscleParams
@@ -117,6 +118,7 @@ from .eiv import (
     DECREMENT_TOL,
     LOG_RHO_PRIOR,
     N_NUISANCE,
+    compile_ahead,
     covariance_given_thr_sd,
     eiv_fit,
     eiv_gradient_hessian,
@@ -176,14 +178,14 @@ _Z_95 = 1.959963984540054  # the normal's 97.5 % quantile
 _EXACT_RMS = 1e-7  # normalised rms torque residual below this: noise-free data
 
 
-@eqx.filter_jit
+@eqx.filter_jit(compiler_options=brief_options())
 def loss_exact(params: MuscleParams, data: FitData, load_data: LoadData | None = None) -> Array:
     """[`loss`][] of the exact model (no surrogate) in float64, as one compiled
     program: a new parameter set or same-shaped data compiles nothing."""
     return loss(as_float64(params), data, 0.0, load_data)
 
 
-@_exported.program(lambda leaves, args: tuple(leaves))
+@_exported.program(lambda leaves, args: tuple(leaves), brief=True)
 def _jacobians(params, data, load_data, theta, layout):
     """Residuals, their Jacobian in natural units and the two diagonals of
     ``dr/dphi`` (teacher trials), all at the exact model, from one forward
@@ -836,9 +838,24 @@ def _least_squares_estimates(batch: _Batch, found: list[ThrSearch]) -> list[_Est
     out = []
     for e, b in enumerate(found):
         exact = math.sqrt(2.0 * b.f / batch.n_valid[e]) < _EXACT_RMS
-        eiv = batch.sigma[e] > _NOISE_FREE_DEG and bool(batch.measured[e].any()) and not exact
-        out.append(_Estimate(b.x, b.thr, b.n_iter, b.converged, b.gnorm, b.f, eiv))
+        out.append(_Estimate(b.x, b.thr, b.n_iter, b.converged, b.gnorm, b.f, _noisy(batch, e) and not exact))
     return out
+
+
+def _noisy(batch: _Batch, e: int) -> bool:
+    """Whether experiment e has load trials with angle noise (the errors-in-variables stage's)."""
+    return batch.sigma[e] > _NOISE_FREE_DEG and bool(batch.measured[e].any())
+
+
+def _eiv_compile_ahead(batch: _Batch, sel, prior, free_set) -> None:
+    """`eiv.compile_ahead` for the experiments `sel`, with arguments built as
+    `_eiv_stage` and `_take_eiv` build theirs (the start's values)."""
+    params = [_params_at(jnp.asarray(batch.x0[e]), batch.templates[e], batch.fixeds[e], jnp.asarray(0.0)) for e in sel]
+    layout = natural_layout(params[0], free_set)
+    nuisance = np.zeros(N_NUISANCE + 1)
+    xf = np.stack([np.concatenate([batch.x0[e], nuisance]) for e in sel])
+    theta = np.stack([np.concatenate([np.asarray(_natural_vector(p, layout)), nuisance]) for p in params])
+    compile_ahead(xf, theta, _stack(params), tuple(layout), *batch.rows(sel), prior)
 
 
 def _eiv_priors(batch: _Batch, sel):
@@ -1096,11 +1113,16 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
     maximum likelihood; every compiled stage runs over all experiments at once."""
     batch = _Batch.pack(experiments, inits, datas, free_set, angle_noise_deg)
     E = len(experiments)
+    # the errors-in-variables stage's programs compile beside the thr search (on a second core)
+    noisy = [e for e in range(E) if _noisy(batch, e)]
+    noisy_prior = _eiv_priors(batch, noisy) if noisy else None
+    if noisy:
+        _eiv_compile_ahead(batch, noisy, noisy_prior, free_set)
     found = _search_thr(batch, progress, n_starts, seed)
     warnings_out = [_thr_warnings(batch.v_recs[e], found[e].thr, found[e], batch.sigma[e]) for e in range(E)]
     est = _least_squares_estimates(batch, found)
     sel = [e for e in range(E) if est[e].eiv]
-    prior = _eiv_priors(batch, sel) if sel else None
+    prior = noisy_prior if sel == noisy else _eiv_priors(batch, sel) if sel else None
     losses: dict[int, float] = {}
     if sel:
         least_squares = {e: dataclasses.replace(est[e]) for e in sel}

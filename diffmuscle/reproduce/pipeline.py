@@ -41,6 +41,7 @@ import numpy as np
 from ..control import batch_closed_loop, build_controller, compensate, paper_reference, scheduled, tune
 from ..control.closed_loop import ClosedLoopTrial
 from ..control.pid import pid_zeros
+from .._xla_flags import brief_options
 from ..errors import InputError
 from ..experiment import Experiment
 from ..identify.classical import classical_fit
@@ -326,7 +327,7 @@ def model_loads(C, zeta, f_n, phi_nom, transform: str, T_sp_s: float) -> Discret
     )
 
 
-@eqx.filter_jit
+@eqx.filter_jit(compiler_options=brief_options())
 def _max_feedforward(model: MuscleParams, loads: DiscreteLoad, rest_deg, candidates, T_sp_s, N: int):
     """Largest compensator u (preview 0) on the model, shape `(L, E)`."""
 
@@ -354,7 +355,7 @@ def choose_excursions(model: MuscleParams, loads: DiscreteLoad, rest_deg, config
 # --------------------------------------------------------------------------- controllers and closed loops
 
 
-@eqx.filter_jit
+@eqx.filter_jit(compiler_options=brief_options())
 def _tune_per_load(model: MuscleParams, loads: DiscreteLoad):
     """PID gains of the paper's rule for every load: zeros at the model's
     slowest poles, K for 20 % (PID alone) and 10 % (the combined controller's
@@ -369,7 +370,7 @@ def _tune_per_load(model: MuscleParams, loads: DiscreteLoad):
     return jax.vmap(one)(loads)
 
 
-@eqx.filter_jit
+@eqx.filter_jit(compiler_options=brief_options())
 def _build(kind: str, model: MuscleParams, loads: DiscreteLoad, refs, K, z1, z2):
     if kind == "compensator":
         return jax.vmap(lambda ld, r: build_controller(kind, model, ld, r))(loads, refs)
