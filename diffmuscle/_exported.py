@@ -88,24 +88,24 @@ class _Background:
     waited for, so that no compilation runs while the interpreter ends."""
 
     def __init__(self):
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()
-        self.thread: threading.Thread | None = None
         self.lock = threading.Lock()
+        self.thread: threading.Thread | None = None
+        self.queue: queue.SimpleQueue | None = None  # the running thread's
 
     def submit(self, fn: Callable, *args) -> concurrent.futures.Future:
         future: concurrent.futures.Future = concurrent.futures.Future()
         with self.lock:
             if self.thread is None:
-                self.thread = threading.Thread(target=self._run, name="diffmuscle-ahead", daemon=True)
+                self.queue = queue.SimpleQueue()
+                self.thread = threading.Thread(target=self._run, args=(self.queue,), name="diffmuscle-ahead", daemon=True)
                 self.thread.start()
                 atexit.register(self.close)
             self.queue.put((future, fn, args))
         return future
 
-    def _run(self) -> None:
-        while (item := self.queue.get()) is not None:
+    def _run(self, work: queue.SimpleQueue) -> None:
+        while (item := work.get()) is not None:
             self._do(item)
-        self.queue.put(None)  # for a `wait` that drains the queue after it
 
     @staticmethod
     def _do(item) -> None:
@@ -120,30 +120,34 @@ class _Background:
         """`future`'s result; while the background thread is still busy with
         it, the caller runs what is queued next instead of idling (the
         programs asked ahead are asked in the order they are needed)."""
-        while not future.done():
+        work = self.queue
+        while work is not None and not future.done():
             try:
-                item = self.queue.get_nowait()
+                item = work.get_nowait()
             except queue.Empty:
                 break
-            if item is None:
-                self.queue.put(None)
+            if item is None:  # the thread is told to end: leave that to it
+                work.put(None)
                 break
             self._do(item)
         return future.result()
 
     def close(self) -> None:
+        """Drop what has not started, wait for what has, end the thread (a
+        later `submit` starts another)."""
         with self.lock:
             if self.thread is None:
                 return
+            thread, work = self.thread, self.queue
+            self.thread = self.queue = None
             while True:
                 try:
-                    item = self.queue.get_nowait()
+                    item = work.get_nowait()
                 except queue.Empty:
                     break
                 if item is not None:
                     item[0].cancel()
-            self.queue.put(None)
-            thread, self.thread = self.thread, None
+            work.put(None)
         thread.join()
         atexit.unregister(self.close)
 

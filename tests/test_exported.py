@@ -455,3 +455,22 @@ def test_a_process_ends_with_an_ahead_never_called_for(lib, quick_exit):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(folder), str(REPO)]))
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+
+
+def test_the_background_thread_ends_and_a_later_one_starts():
+    """`close` (at exit) drops what has not started and ends the thread; a
+    later `submit` starts a new one that runs its work."""
+    import threading
+
+    background = _exported._Background()
+    started, gate = threading.Event(), threading.Event()
+    running = background.submit(lambda: started.set() or gate.wait(30.0))
+    assert started.wait(30.0)
+    dropped = background.submit(lambda: "never")
+    closer = threading.Thread(target=background.close)
+    closer.start()
+    gate.set()
+    closer.join(30.0)
+    assert not closer.is_alive() and running.result() is True and dropped.cancelled()
+    assert background.submit(lambda: "again").result(timeout=30) == "again"
+    background.close()
