@@ -27,6 +27,14 @@ program's own outputs) and uncommitted ones, where `eqx.filter_jit`
 compiles once, and a fit's loop of calls had compiled its program three
 times in every process.
 
+A program may be asked for ahead (`_Program.ahead`, with arguments like
+the call's): one background thread compiles it while the caller goes on
+(a fit asks for its errors-in-variables programs before its thr search,
+which then compiles and runs on the other core), and the call waits for
+that compilation instead of starting its own. A `brief` program, one that
+runs far shorter than it compiles, is compiled at LLVM's lowest level
+(`_xla_flags.brief_options`).
+
 The plain `eqx.filter_jit` serves, and nothing is stored, where a signature
 names an object by its address (a function held static, say: not the same
 object in another process), where `jax.export` refuses the program (a
