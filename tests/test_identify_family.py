@@ -326,10 +326,13 @@ def test_the_eiv_stage_is_compiled_ahead_as_it_is_called(monkeypatch, noisy_fit)
     truth, _, _ = noisy_fit  # this shape's programs compiled: the fit below runs warm
     asked, called = [], []
     call = _exported._Program.__call__
+
+    def calling(self, *args):
+        called.append((self.__name__, self._ahead_key(args)))
+        return call(self, *args)
+
     monkeypatch.setattr(_exported._Program, "ahead", lambda self, *args: asked.append((self.__name__, self._ahead_key(args))))
-    monkeypatch.setattr(
-        _exported._Program, "__call__", lambda self, *args: called.append((self.__name__, self._ahead_key(args))) or call(self, *args)
-    )
+    monkeypatch.setattr(_exported._Program, "__call__", calling)
     res = _fit(identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=13))
     assert res.converged
     assert {name for name, _ in asked} == {"_newton_path_jit", "eiv_gradient_hessian", "_eiv_nll_along"}

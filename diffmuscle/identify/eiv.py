@@ -211,8 +211,9 @@ def eiv_profile_outward(xf_hat, nll_hat, thr_steps, template, fixed, data, prior
     return r.x, r.f, r.converged
 
 
-def _newton_path(xf_start, nll_hat, thr_steps, hold_thr, template, fixed, data, prior, max_iter, decrement_tol):
-    return _newton_path_jit(*_newton_path_args(xf_start, nll_hat, thr_steps, hold_thr, template, fixed, data, prior, max_iter, decrement_tol))
+def _newton_path(*args):
+    """`_newton_path_jit` on the arguments of `_newton_path_args`."""
+    return _newton_path_jit(*_newton_path_args(*args))
 
 
 def _newton_path_args(xf_start, nll_hat, thr_steps, hold_thr, template, fixed, data, prior, max_iter, decrement_tol):

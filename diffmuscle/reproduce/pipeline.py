@@ -38,10 +38,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla_flags import brief_options
 from ..control import batch_closed_loop, build_controller, compensate, paper_reference, scheduled, tune
 from ..control.closed_loop import ClosedLoopTrial
 from ..control.pid import pid_zeros
-from .._xla_flags import brief_options
 from ..errors import InputError
 from ..experiment import Experiment
 from ..identify.classical import classical_fit
