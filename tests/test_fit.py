@@ -314,3 +314,12 @@ def test_cli_fits_several_folders_into_one_output_folder(experiment, truth, tmp_
     write_experiment(twin, exp)
     assert cli.main(["fit", str(dirs[0]), str(twin), "--out", str(tmp_path / "fits2"), "--quiet"]) == 2
     assert "collide" in capsys.readouterr().err and not (tmp_path / "fits2").exists()
+
+
+def test_take_is_the_rows_and_every_row_in_order_is_the_tree_itself():
+    tree = {"a": jnp.arange(12.0).reshape(3, 4), "b": (jnp.arange(3), jnp.ones((3, 2, 2)))}
+    assert F._take(tree, [0, 1, 2]) is tree  # nothing to index: no program
+    for sel in ([2, 0], [1], [0, 1], [2, 1, 0]):
+        got = F._take(tree, sel)
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(tree), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y)[np.asarray(sel)])

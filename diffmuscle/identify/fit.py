@@ -672,8 +672,14 @@ def _stack(trees):
 
 
 def _take(tree, sel):
-    """Rows `sel` of every leaf of a stacked pytree."""
+    """Rows `sel` of every leaf of a stacked pytree: the tree itself where
+    `sel` is every row in order (a single fit's rows, the common case),
+    which spares an indexing program per leaf shape (some 0.3 s of a first
+    fit's compilation)."""
     idx = np.asarray(sel)
+    leaves = jax.tree.leaves(tree)
+    if leaves and np.array_equal(idx, np.arange(leaves[0].shape[0])):
+        return tree
     return jax.tree.map(lambda x: x[idx], tree)
 
 
