@@ -9,6 +9,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 import optax.tree_utils as otu
 
@@ -26,6 +27,12 @@ def _lbfgs(memory_size: int = 20) -> optax.GradientTransformationExtraArgs:
     # Cached: the run's program is chosen by memory_size (static), and one optimizer per size serves
     # the states `opt.init` makes outside it and the steps inside.
     return optax.lbfgs(memory_size=memory_size, linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
+
+
+@eqx.filter_jit
+def _init_state(free, memory_size: int):
+    # one program: optax's init run eagerly compiled some ten small ones per first fit
+    return strong(_lbfgs(memory_size).init(free))
 
 
 def _value_fn(free, *, fixed, data, temp, load_data):
@@ -76,8 +83,7 @@ def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, f
 
 def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk, memory_size, progress, phase):
     free, fixed = eqx.partition(strong(raw), spec)
-    opt = _lbfgs(memory_size)
-    state = strong(opt.init(free))
+    state = strong(_init_state(free, memory_size))
     total, last_good, f, g, stalled = 0, free, math.inf, math.inf, False
     temp = jnp.asarray(temp, jnp.float64)
     gtol_a, ftol_a = jnp.asarray(gtol, jnp.float64), jnp.asarray(ftol, jnp.float64)
@@ -90,7 +96,7 @@ def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk,
         total += int(k)
         progress.evaluations += int(n_j)
         f, g, stalled = float(f_j), float(g_j), bool(st_j)
-        finite = math.isfinite(f) and all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(free_new))
+        finite = math.isfinite(f) and all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(free_new))
         if not finite:
             return eqx.combine(last_good, fixed), total, f, g, "diverged"
         free = last_good = free_new
