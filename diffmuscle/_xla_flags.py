@@ -36,6 +36,7 @@ created its CPU backend (XLA reads its flags once)."""
 
 from __future__ import annotations
 
+import functools
 import os
 
 FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
@@ -44,6 +45,7 @@ BRIEF_OPTIONS = {"xla_backend_optimization_level": 0}  # one program's compile o
 _MEASURED_ON = ((0, 10),)  # jaxlib (major, minor) releases that know the flags
 
 
+@functools.cache  # package metadata: read once, though every brief program asks at import
 def _jaxlib_release() -> tuple[int, ...]:
     from importlib.metadata import PackageNotFoundError, version
 

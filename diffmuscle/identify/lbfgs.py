@@ -83,7 +83,7 @@ def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, f
 
 def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk, memory_size, progress, phase):
     free, fixed = eqx.partition(strong(raw), spec)
-    state = strong(_init_state(free, memory_size))
+    state = _init_state(free, memory_size)
     total, last_good, f, g, stalled = 0, free, math.inf, math.inf, False
     temp = jnp.asarray(temp, jnp.float64)
     gtol_a, ftol_a = jnp.asarray(gtol, jnp.float64), jnp.asarray(ftol, jnp.float64)
