@@ -10,7 +10,9 @@ writes inside it too; the global rcParams are never changed.
 
 Output: `save_figure` / `save_figures` write a figure in one or more of
 `diffmuscle.outputs.FIGURE_FORMATS` (PNG, and the vector PDF and SVG), each
-file atomically; `diffmuscle.outputs.add_format_argument` gives a command
+file atomically; `encode_figure` / `encode_figures` give the same bytes
+without writing them (a figure encoded in one thread, written in another:
+`write_encoded`); `diffmuscle.outputs.add_format_argument` gives a command
 its ``--format`` option (there, so that ``--help`` imports no NumPy).
 
 Study plots (`diffmuscle study`):
@@ -31,8 +33,11 @@ import numpy as np
 
 __all__ = [
     "STYLE",
+    "encode_figure",
+    "encode_figures",
     "save_figure",
     "save_figures",
+    "write_encoded",
     "rms_against_errors",
     "rms_heatmap_loads",
     "study_figures",
@@ -108,38 +113,67 @@ def close(fig) -> None:
     fig.clear()
 
 
-def save_figure(fig, folder: str | os.PathLike, name: str, formats: Iterable[str] = ("png",), dpi: float = 150) -> list[Path]:
-    """Write `fig` as ``folder/name.<format>`` for each of `formats`
-    (`diffmuscle.outputs.FIGURE_FORMATS`), each file atomically (`atomic_file`),
-    in the figures' style. `dpi`: of the PNG and of the rasterised dots in
-    the vector files. **Returns:** the paths written."""
-    from .outputs import FIGURE_FORMATS, atomic_file
+def encode_figure(fig, formats: Iterable[str] = ("png",), dpi: float = 150) -> dict[str, bytes]:
+    """`fig` encoded in each of `formats` (`diffmuscle.outputs.FIGURE_FORMATS`),
+    in the figures' style: ``{format: bytes}``, what `save_figure` writes.
+    `dpi`: of the PNG and of the rasterised dots in the vector files."""
+    from io import BytesIO
+
+    from .outputs import FIGURE_FORMATS
 
     formats = tuple(formats)
     bad = [f for f in formats if f not in FIGURE_FORMATS]
     if bad:
         raise ValueError(f"figure format {bad[0]!r}: expected one of {', '.join(FIGURE_FORMATS)}")
-    paths = []
+    encoded = {}
     with _rc():
         for fmt in formats:
+            buffer = BytesIO()
+            fig.savefig(buffer, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
+            encoded[fmt] = buffer.getvalue()
+    return encoded
+
+
+def write_encoded(encoded: dict[str, dict[str, bytes]], folder: str | os.PathLike) -> list[Path]:
+    """Write ``{name: {format: bytes}}`` (`encode_figure`'s, by figure name)
+    as ``folder/name.<format>``, each file atomically. **Returns:** the paths."""
+    from .outputs import atomic_file
+
+    paths = []
+    for name, by_format in encoded.items():
+        for fmt, data in by_format.items():
             path = Path(folder) / f"{name}.{fmt}"
             with atomic_file(path) as tmp:
-                fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
+                tmp.write_bytes(data)
             paths.append(path)
     return paths
+
+
+def save_figure(fig, folder: str | os.PathLike, name: str, formats: Iterable[str] = ("png",), dpi: float = 150) -> list[Path]:
+    """Write `fig` as ``folder/name.<format>`` for each of `formats`
+    (`diffmuscle.outputs.FIGURE_FORMATS`), each file atomically, in the
+    figures' style (`encode_figure`). `dpi`: of the PNG and of the rasterised
+    dots in the vector files. **Returns:** the paths written."""
+    return write_encoded({name: encode_figure(fig, formats, dpi)}, folder)
 
 
 def save_figures(figs: dict, folder: str | os.PathLike, formats: Iterable[str] = ("png",), dpi: float = 150) -> list[Path]:
     """`save_figure` for each ``name -> Figure`` of `figs`, closing each once
     written. **Returns:** every path written."""
+    return write_encoded(encode_figures(figs, formats, dpi), folder)
+
+
+def encode_figures(figs: dict, formats: Iterable[str] = ("png",), dpi: float = 150) -> dict[str, dict[str, bytes]]:
+    """`encode_figure` for each ``name -> Figure`` of `figs`, closing each once
+    encoded: ``{name: {format: bytes}}``."""
     formats = tuple(formats)
-    paths = []
+    encoded = {}
     for name, fig in figs.items():
         try:
-            paths += save_figure(fig, folder, name, formats, dpi)
+            encoded[name] = encode_figure(fig, formats, dpi)
         finally:
             close(fig)
-    return paths
+    return encoded
 
 
 # --------------------------------------------------------------------------- labels

@@ -6,6 +6,7 @@ One quick run (module-scoped) serves every test."""
 import csv
 import json
 import math
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -223,6 +224,48 @@ def test_cli_quick_is_deterministic(quick, tmp_path, capsys):
     for name in CONTROLLERS:
         np.testing.assert_allclose(res["controllers"][name]["rms_deg"], quick.rms_deg[name], rtol=1e-9)
     assert not any(p.suffix == ".png" for p in out.iterdir())
+
+
+def test_cli_figures_drawn_beside_the_run_are_the_same_bytes(quick, out_dir, tmp_path, capsys):
+    """The command draws its figures in a background thread (Figs. 7 and 10
+    from when the identification is known): the same files, byte for byte,
+    as `write_outputs` drawing them all at the end, and no thread left."""
+    out = tmp_path / "cli"
+    assert cli.main(["reproduce", "--quick", "--seed", "0", "--format", "png,pdf", "--out", str(out)]) == 0
+    capsys.readouterr()
+    figures = sorted(p.name for p in out_dir.iterdir() if p.suffix in (".png", ".pdf"))
+    assert len(figures) == 12
+    assert sorted(p.name for p in out.iterdir() if p.suffix in (".png", ".pdf")) == figures
+    for name in figures:
+        assert (out / name).read_bytes() == (out_dir / name).read_bytes(), name
+    assert not [t for t in threading.enumerate() if t.name.startswith("diffmuscle-figures")]
+
+
+def test_figure_drawing_queues_in_one_thread_and_raises_in_the_caller(quick, tmp_path):
+    drawn_in = []
+
+    def figs():
+        drawn_in.append(threading.current_thread().name)
+        return output.identification_figures(quick.truth, quick.config, quick.identification)
+
+    with output.FigureDrawing(("png",)) as drawing:
+        drawing.submit(figs)
+        drawing.submit(lambda: output.controller_figures(quick))
+        encoded = drawing.encoded()
+    assert drawn_in[0].startswith("diffmuscle-figures")
+    assert list(encoded) == ["fig07_burst_responses", "fig10_velocity_torque"] + [
+        f"fig{n}_controller_{k}" for k, n in output.FIGURE_NUMBERS.items()
+    ]
+    # an error of a figure is raised by `encoded`, in the caller's thread, and writes no folder
+    out = tmp_path / "run"
+    with output.FigureDrawing(("png",)) as drawing:
+        drawing.submit(lambda: (_ for _ in ()).throw(RuntimeError("figure failed")))
+        with pytest.raises(RuntimeError, match="figure failed"):
+            output.write_outputs(quick, out, figures=True, drawing=drawing)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    with output.FigureDrawing(("png",)) as drawing, pytest.raises(ValueError, match="drawing encodes"):
+        output.write_outputs(quick, out, figures=True, formats=("svg",), drawing=drawing)
+    assert not out.exists()
 
 
 def test_stage_totals_count_from_the_run_s_start():

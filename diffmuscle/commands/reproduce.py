@@ -7,6 +7,7 @@ files `diffmuscle.reproduce.output` describes.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -49,6 +50,7 @@ def run(args) -> int:
     from ..errors import InputError
     from ..outputs import claim_output
     from ..reproduce import ReproduceConfig, format_table, run_reproduce, write_outputs
+    from ..reproduce.output import FigureDrawing
 
     if args.seed < 0:  # numpy's own message named no option
         raise InputError(f"--seed must be an integer >= 0, got {args.seed}")
@@ -64,11 +66,14 @@ def run(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"reproduce-{time.strftime('%Y%m%d-%H%M%S')}"
     target = claim_output(out, "reproduce", args.force)
     say(f"{'quick' if args.quick else 'full'} run, seed {args.seed}, output {out}")
-    result = run_reproduce(cfg, progress=say)
-    print(format_table(result))
-    write_outputs(
-        result, target.path, figures=not args.no_figures, progress=say, formats=figure_formats(args.formats), started=t0
-    )
+    formats = figure_formats(args.formats)
+    # the figures are drawn in a thread beside the run, the identification's from when it is known
+    with contextlib.nullcontext() if args.no_figures else FigureDrawing(formats) as drawing:
+        result = run_reproduce(cfg, progress=say, on_identification=None if drawing is None else drawing.identified)
+        print(format_table(result))
+        write_outputs(
+            result, target.path, figures=drawing is not None, progress=say, formats=formats, started=t0, drawing=drawing
+        )
     say(
         f"wrote {out}/ (results.json, results.csv, table.txt, parameter files{', figures' if not args.no_figures else ''}) "
         f"in {time.perf_counter() - t0:.1f} s"

@@ -26,7 +26,19 @@ from ..stats import ALPHA
 from .config import CONTROLLERS, PAPER_TABLE_II
 from .pipeline import ReproduceResult, Stages, phi_nom_for_rest
 
-__all__ = ["CSV_COLUMNS", "FIGURE_NUMBERS", "format_table", "results_json", "results_csv", "make_figures", "write_outputs"]
+__all__ = [
+    "CSV_COLUMNS",
+    "FIGURE_DPI",
+    "FIGURE_NUMBERS",
+    "FigureDrawing",
+    "controller_figures",
+    "format_table",
+    "identification_figures",
+    "make_figures",
+    "results_csv",
+    "results_json",
+    "write_outputs",
+]
 
 CSV_COLUMNS = (
     "controller",
@@ -165,23 +177,36 @@ def results_csv(result) -> str:
     return buf.getvalue()
 
 
-def make_figures(result) -> dict:
-    """name -> matplotlib Figure: Fig. 7 (burst responses of the truth),
-    Fig. 10 (velocity-torque points with the fitted forms), Figs. 11-14
-    (one trial of each controller, the same load and plant)."""
+FIGURE_DPI = 100  # of the PNGs `write_outputs` writes
+
+
+def identification_figures(truth, config, identification) -> dict:
+    """name -> matplotlib Figure of what the identification alone decides:
+    Fig. 7 (burst responses of `truth` on `config`'s burst loads) and Fig. 10
+    (the classical velocity-torque points with the fitted forms of
+    `identification`, a `pipeline.Identification`)."""
     from .. import plots  # matplotlib: only when figures are made
 
-    cfg = result.config
-    ident = result.identification
     bursts = [
-        {"C_deg_per_Nm": C, "zeta": z, "f_n_hz": f, "phi_nom_deg": phi_nom_for_rest(result.truth, C, cfg.rest_angle_deg)}
-        for C, z, f in cfg.burst_loads
+        {"C_deg_per_Nm": C, "zeta": z, "f_n_hz": f, "phi_nom_deg": phi_nom_for_rest(truth, C, config.rest_angle_deg)}
+        for C, z, f in config.burst_loads
     ]
-    figs = {"fig07_burst_responses": plots.plot_burst_responses(result.truth, bursts, n_sub=cfg.n_sub)}
-    pts = ident.classical_dynamic.points
+    figs = {"fig07_burst_responses": plots.plot_burst_responses(truth, bursts, n_sub=config.n_sub)}
+    pts = identification.classical_dynamic.points
     figs["fig10_velocity_torque"] = plots.plot_velocity_torque(
-        pts.velocity_deg_per_s, pts.fv, two_line=ident.two_line.params.f_velocity, dynamic=ident.dynamic.params.f_velocity
+        pts.velocity_deg_per_s,
+        pts.fv,
+        two_line=identification.two_line.params.f_velocity,
+        dynamic=identification.dynamic.params.f_velocity,
     )
+    return figs
+
+
+def controller_figures(result) -> dict:
+    """name -> matplotlib Figure: Figs. 11-14, one trial of each controller
+    (the same load and plant)."""
+    from .. import plots  # matplotlib: only when figures are made
+
     i = result.figure_trial
     g = result.grid
     where = (
@@ -189,10 +214,75 @@ def make_figures(result) -> dict:
         f"perturbed plant {int(g.perturbation[i])}"
     )
     T = float(result.truth.T_sp_s)
+    figs = {}
     for name in CONTROLLERS:
         title = f"Fig. {FIGURE_NUMBERS[name]}: {name}, {PAPER_TABLE_II[name]['label']}\n{where}"
         figs[f"fig{FIGURE_NUMBERS[name]}_controller_{name}"] = plots.plot_controller_trial(result.trial(name, i), T, title)
     return figs
+
+
+def make_figures(result) -> dict:
+    """name -> matplotlib Figure: Fig. 7 (burst responses of the truth),
+    Fig. 10 (velocity-torque points with the fitted forms), Figs. 11-14
+    (one trial of each controller, the same load and plant)."""
+    return identification_figures(result.truth, result.config, result.identification) | controller_figures(result)
+
+
+class FigureDrawing:
+    """`write_outputs`' figures, drawn and encoded in one background thread
+    while the run goes on: Figs. 7 and 10 as soon as the identification is
+    known (`identified`, `run_reproduce`'s ``on_identification``), beside the
+    controllers' building and closed loops, which mostly compile and leave
+    a core free; Figs. 11-14 once `write_outputs` has the trials. The same
+    bytes as drawn in the caller's thread.
+
+    Every figure of a run is drawn in this one thread: matplotlib's style
+    (`plots.STYLE`, an rc context) is process-wide state, so two threads
+    drawing at once would mix their settings. A context manager: leaving it
+    stops the thread (what is queued is dropped, a figure being drawn is
+    finished). An error of a figure is raised by `encoded`, in the caller.
+
+    ```python
+    with FigureDrawing(("png",)) as drawing:
+        result = run_reproduce(config, on_identification=drawing.identified)
+        write_outputs(result, out, drawing=drawing)
+    ```
+    """
+
+    def __init__(self, formats: tuple[str, ...] = ("png",), dpi: float = FIGURE_DPI):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.formats, self.dpi = tuple(formats), dpi
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="diffmuscle-figures")
+        self._jobs = []
+
+    def __enter__(self) -> FigureDrawing:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the thread: drop what is queued, wait for a figure being drawn."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def submit(self, make) -> None:
+        """Draw ``make()`` (name -> Figure) and encode it, in the thread."""
+        from .. import plots  # matplotlib: only when figures are made
+
+        self._jobs.append(self._pool.submit(lambda: plots.encode_figures(make(), self.formats, self.dpi)))
+
+    def identified(self, truth, config, identification) -> None:
+        """Queue `identification_figures` (``on_identification``'s signature)."""
+        self.submit(lambda: identification_figures(truth, config, identification))
+
+    def encoded(self) -> dict[str, dict[str, bytes]]:
+        """``{name: {format: bytes}}`` of every figure queued so far, in the
+        order queued, once drawn; a figure's error is raised here."""
+        encoded = {}
+        for job in self._jobs:
+            encoded |= job.result()
+        return encoded
 
 
 def write_outputs(
@@ -202,16 +292,19 @@ def write_outputs(
     progress=None,
     formats: tuple[str, ...] = ("png",),
     started: float | None = None,
+    drawing: FigureDrawing | None = None,
 ) -> Path:
     """Write everything into the folder `out` atomically, with the manifest
     of ``diffmuscle reproduce`` (a failure leaves no folder, or the previous
     one untouched); the figures in `formats` (`outputs.FIGURE_FORMATS`).
     `progress` reports the figures as a stage, its total counted from
     `started` (a `time.perf_counter` value: the run's start; default now).
+    `drawing`: a `FigureDrawing` of these `formats` that has the
+    identification's figures queued already; the rest are drawn in it too.
     An existing `out` is replaced: check it first with
     `diffmuscle.outputs.claim_output`. **Returns:** the folder."""
-    from .. import plots  # matplotlib: only when figures are made
-
+    if figures and drawing is not None and drawing.formats != tuple(formats):
+        raise ValueError(f"the drawing encodes {drawing.formats}, the figures asked for are {tuple(formats)}")
     out = Path(out)
     with atomic_dir(out, command="reproduce") as tmp:
         (tmp / "results.json").write_text(dumps_json(results_json(result)) + "\n")
@@ -225,5 +318,14 @@ def write_outputs(
             tmp / "fit_two_line.json", result.identification.two_line.params, fit=result.identification.two_line.fit_block()
         )
         if figures:
-            Stages(progress, t0=started).run("figures", lambda: plots.save_figures(make_figures(result), tmp, formats, dpi=100))
+            Stages(progress, t0=started).run("figures", _write_figures, result, tmp, formats, drawing)
     return out
+
+
+def _write_figures(result, folder: Path, formats, drawing: FigureDrawing | None) -> list[Path]:
+    from .. import plots  # matplotlib: only when figures are made
+
+    if drawing is None:
+        return plots.save_figures(make_figures(result), folder, formats, dpi=FIGURE_DPI)
+    drawing.submit(lambda: controller_figures(result))
+    return plots.write_encoded(drawing.encoded(), folder)

@@ -530,12 +530,20 @@ def _nearest_load(grid: TrialGrid, target: tuple, perturbation: int = 0) -> int:
     return int(np.argmin(cost))
 
 
-def run_reproduce(config: ReproduceConfig | None = None, progress: Progress | None = None) -> ReproduceResult:
+def run_reproduce(
+    config: ReproduceConfig | None = None,
+    progress: Progress | None = None,
+    on_identification: Callable[[MuscleParams, ReproduceConfig, Identification], None] | None = None,
+) -> ReproduceResult:
     """The paper in silico: identification, controllers A-D, their trials,
     Table II and the sign tests (see the module docstring).
 
     **Arguments:** `config` (default `ReproduceConfig.full()`); `progress`:
-    called with one line per stage start and end (stage name, seconds).
+    called with one line per stage start and end (stage name, seconds);
+    `on_identification`: called with the truth, the config and the
+    [`Identification`][] as soon as they are known, before the controllers
+    are built (the command line starts drawing Figs. 7 and 10 there:
+    `output.FigureDrawing`); it should return at once.
     Needs float64 (``jax.config.update("jax_enable_x64", True)``).
 
     **Returns:** a [`ReproduceResult`][].
@@ -551,6 +559,8 @@ def run_reproduce(config: ReproduceConfig | None = None, progress: Progress | No
     st = Stages(progress)
     truth = shipped_params(config.truth)
     ident = identify(truth, config, st)
+    if on_identification is not None:
+        on_identification(truth, config, ident)
     models = {"dynamic": ident.dynamic.params, "two_line": ident.two_line.params}
     T = float(truth.T_sp_s)
     grid = st.run("trials: loads x perturbed plants", trial_grid, truth, config)
