@@ -29,14 +29,26 @@ def _lbfgs(memory_size: int = 20) -> optax.GradientTransformationExtraArgs:
     return optax.lbfgs(memory_size=memory_size, linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
 
 
-@eqx.filter_jit
-def _init_state(free, memory_size: int):
-    # one program: optax's init run eagerly compiled some ten small ones per first fit
-    return strong(_lbfgs(memory_size).init(free))
-
-
 def _value_fn(free, *, fixed, data, temp, load_data):
     return loss(from_raw(eqx.combine(free, fixed)), data, temp, load_data)
+
+
+@_exported.program(lambda leaves, args: jax.tree.unflatten(jax.tree.structure((0, args[0])), leaves), brief=True)
+def _first_value_and_grad(free, fixed, data, load_data, temp):
+    """The loss and its gradient in `free` where a phase starts: ``(value,
+    grad)``. Its own brief program, so that `_lbfgs_run`'s loop holds the
+    loss once (in the line search) instead of twice (measured 2026-12-24,
+    `reproduce --quick`'s dynamic fit: the loop compiled in 1.58 s against
+    2.29 s with optax's ``value_and_grad_from_state``, this in 0.24 s)."""
+    return jax.value_and_grad(_value_fn)(free, fixed=fixed, data=data, temp=temp, load_data=load_data)
+
+
+@eqx.filter_jit
+def _init_state(free, memory_size: int, value, grad):
+    # One program: optax's init run eagerly compiled some ten small ones per first fit. The state
+    # holds the loss and gradient at `free`, as the line search leaves them after every step.
+    state = _lbfgs(memory_size).init(free)
+    return strong(otu.tree_set(state, value=value, grad=grad))
 
 
 def _carry(leaves, args):
@@ -56,12 +68,12 @@ def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, f
     (one per step plus the line search's trial points).
     """
     optimizer = _lbfgs(memory_size)
-    vag = optax.value_and_grad_from_state(_value_fn)
     kw = dict(fixed=fixed, data=data, temp=temp, load_data=load_data)
 
     def step(carry):
         free, state, k, f, g, stalled, n_eval = carry
-        value, grad = vag(free, state=state, **kw)
+        # the loss and gradient at `free`: `_init_state`'s, then the line search's at its accepted point
+        value, grad = otu.tree_get(state, "value"), otu.tree_get(state, "grad")
         updates, state = optimizer.update(grad, state, free, value=value, grad=grad, value_fn=_value_fn, **kw)
         free = optax.apply_updates(free, updates)
         f_new = otu.tree_get(state, "value")
@@ -74,7 +86,7 @@ def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, f
         _, _, k, f, g, stalled, _ = carry
         return (k < max_steps) & (g > gtol) & ~stalled & ~jnp.isnan(f)
 
-    # (inf, inf) only opens the loop; the first step evaluates the loss itself.
+    # (inf, inf) only opens the loop: the state holds the loss at `free`.
     inf = jnp.asarray(jnp.inf, jnp.float64)
     zero = jnp.zeros((), max_steps.dtype)
     init = (free, opt_state, zero, inf, inf, jnp.asarray(False), zero)
@@ -83,9 +95,9 @@ def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, f
 
 def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk, memory_size, progress, phase):
     free, fixed = eqx.partition(strong(raw), spec)
-    state = _init_state(free, memory_size)
-    total, last_good, f, g, stalled = 0, free, math.inf, math.inf, False
     temp = jnp.asarray(temp, jnp.float64)
+    state = _init_state(free, memory_size, *_first_value_and_grad(free, fixed, data, load_data, temp))
+    total, last_good, f, g, stalled = 0, free, math.inf, math.inf, False
     gtol_a, ftol_a = jnp.asarray(gtol, jnp.float64), jnp.asarray(ftol, jnp.float64)
     while total < max_iter:
         steps = min(chunk, max_iter - total)
