@@ -323,3 +323,52 @@ def test_take_is_the_rows_and_every_row_in_order_is_the_tree_itself():
         got = F._take(tree, sel)
         for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(tree), strict=True):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y)[np.asarray(sel)])
+
+
+@pytest.mark.parametrize("member", [1, 4])
+def test_lbfgs_in_chunks_is_optaxs_own_loop(member):
+    """`lbfgs._run_phase` (chunks of compiled steps, the first loss and
+    gradient from their own program) takes the steps optax's documented loop
+    takes (``value_and_grad_from_state`` then ``update``, one jitted step at
+    a time): the same iterate, loss and count after 12 steps, on a family
+    truth's experiment with the two-line factor at a smoothing temperature
+    and at none, from a perturbed start."""
+    import optax
+
+    from diffmuscle.identify import lbfgs
+    from diffmuscle.identify.parameterisation import filter_spec, to_raw_jit
+    from diffmuscle.truths import truth_family
+
+    truth = P.as_float64(truth_family(5, seed=3)[member])
+    experiment = identification_experiment(truth)
+    start = perturbed_start(truth, member)
+    data, load_data, free_set, init, _ = F._prepare(experiment, start, "two_line", None, "teacher", False)
+    raw = to_raw_jit(init)
+    spec = filter_spec(raw, free_set)
+    steps, memory = 12, 20
+    optimizer = optax.lbfgs(memory_size=memory, linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=40))
+    value_and_grad = optax.value_and_grad_from_state(lbfgs._value_fn)
+
+    @eqx.filter_jit
+    def step(free, state, kw):
+        value, grad = value_and_grad(free, state=state, **kw)
+        updates, state = optimizer.update(grad, state, free, value=value, grad=grad, value_fn=lbfgs._value_fn, **kw)
+        return optax.apply_updates(free, updates), state
+
+    for temp in (0.5, 0.0):
+        out, total, f, _, how = lbfgs._run_phase(
+            raw, spec, data, load_data, temp, max_iter=steps, gtol=0.0, ftol=0.0, chunk=5,
+            memory_size=memory, progress=F._Progress(quiet=True), phase="test",
+        )  # fmt: skip
+        assert (total, how) == (steps, "max_iter")
+
+        free, fixed = eqx.partition(raw, spec)
+        kw = dict(fixed=fixed, data=data, temp=jnp.asarray(temp), load_data=load_data)
+        state = optimizer.init(free)
+        for _ in range(steps):
+            free, state = step(free, state, kw)
+        f_ref = float(optax.tree_utils.tree_get(state, "value"))
+        assert f == pytest.approx(f_ref, rel=1e-9)
+        assert f < float(lbfgs._value_fn(eqx.partition(raw, spec)[0], **kw))  # it moved downhill
+        for a, b in zip(jax.tree.leaves(eqx.filter(out, spec)), jax.tree.leaves(free), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-9)
