@@ -228,10 +228,10 @@ def test_the_code_is_in_the_signature(lib, store, monkeypatch):
 
 def test_the_fit_command_exports_its_programs(exp, tmp_path):
     """``python -m diffmuscle fit`` keeps its programs exported beside the
-    compilation cache (the L-BFGS loop, its first value and gradient and the
-    Jacobians of ``--free a``), a file per program; `main` called in-process
-    keeps none (the tests' own programs stay in memory). Reading them back in a new process is the
-    library test's above."""
+    compilation cache (the L-BFGS loop, its start state and the Jacobians
+    of ``--free a``), a file per program; `main` called in-process keeps
+    none (the tests' own programs stay in memory). Reading them back in a
+    new process is the library test's above."""
     from diffmuscle import cli, io
 
     cache = tmp_path / "cache"
@@ -245,7 +245,7 @@ def test_the_fit_command_exports_its_programs(exp, tmp_path):
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     names = sorted(p.name.split("-")[0] for p in cache.rglob("*.exported"))
-    assert names == ["_first_value_and_grad", "_jacobians", "_lbfgs_run"]
+    assert names == ["_jacobians", "_lbfgs_run", "_start_state"]
     assert cli.main([*argv, "--out", str(tmp_path / "b.json")]) == 0
     assert sorted(p.name.split("-")[0] for p in cache.rglob("*.exported")) == names
     assert _exported.folder() is None

@@ -33,22 +33,33 @@ def _value_fn(free, *, fixed, data, temp, load_data):
     return loss(from_raw(eqx.combine(free, fixed)), data, temp, load_data)
 
 
-@_exported.program(lambda leaves, args: jax.tree.unflatten(jax.tree.structure((0, args[0])), leaves), brief=True)
-def _first_value_and_grad(free, fixed, data, load_data, temp):
-    """The loss and its gradient in `free` where a phase starts: ``(value,
-    grad)``. Its own brief program, so that `_lbfgs_run`'s loop holds the
-    loss once (in the line search) instead of twice (measured 2026-12-24,
-    `reproduce --quick`'s dynamic fit: the loop compiled in 1.58 s against
-    2.29 s with optax's ``value_and_grad_from_state``, this in 0.24 s)."""
-    return jax.value_and_grad(_value_fn)(free, fixed=fixed, data=data, temp=temp, load_data=load_data)
+_STATE_STRUCTURES: dict = {}  # (memory_size, free's tree) -> the optimizer state's tree
 
 
-@eqx.filter_jit
-def _init_state(free, memory_size: int, value, grad):
-    # One program: optax's init run eagerly compiled some ten small ones per first fit. The state
-    # holds the loss and gradient at `free`, as the line search leaves them after every step.
-    state = _lbfgs(memory_size).init(free)
-    return strong(otu.tree_set(state, value=value, grad=grad))
+def _state_tree(leaves, args):
+    """`_start_state`'s output from its leaves: optax's L-BFGS state for
+    ``free`` (``args[0]``) and ``memory_size`` (``args[5]``)."""
+    free, memory_size = args[0], args[5]
+    key = (memory_size, jax.tree.structure(free))
+    if key not in _STATE_STRUCTURES:  # traced abstractly, once: nothing is compiled
+        _STATE_STRUCTURES[key] = jax.tree.structure(jax.eval_shape(_lbfgs(memory_size).init, free))
+    return jax.tree.unflatten(_STATE_STRUCTURES[key], leaves)
+
+
+@_exported.program(_state_tree, brief=True)
+def _start_state(free, fixed, data, load_data, temp, memory_size: int):
+    """The optimizer state where a phase starts at `free`, holding the loss
+    and its gradient there, as the line search leaves them after every step.
+
+    A brief program of its own, so that `_lbfgs_run`'s loop holds the loss
+    once (in the line search) instead of twice: optax's
+    ``value_and_grad_from_state`` puts a second copy in the loop for its
+    first step. Measured 2026-12-24 (`fit --velocity two_line` of a
+    synthesised experiment): the loop compiled in 3.1-3.8 s against
+    4.2-4.6 s, this in 0.4 s. One program, not two: optax's init run
+    eagerly had compiled some ten small ones per first fit."""
+    value, grad = jax.value_and_grad(_value_fn)(free, fixed=fixed, data=data, temp=temp, load_data=load_data)
+    return strong(otu.tree_set(_lbfgs(memory_size).init(free), value=value, grad=grad))
 
 
 def _carry(leaves, args):
@@ -72,7 +83,7 @@ def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, f
 
     def step(carry):
         free, state, k, f, g, stalled, n_eval = carry
-        # the loss and gradient at `free`: `_init_state`'s, then the line search's at its accepted point
+        # the loss and gradient at `free`: `_start_state`'s, then the line search's at its accepted point
         value, grad = otu.tree_get(state, "value"), otu.tree_get(state, "grad")
         updates, state = optimizer.update(grad, state, free, value=value, grad=grad, value_fn=_value_fn, **kw)
         free = optax.apply_updates(free, updates)
@@ -96,7 +107,7 @@ def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, f
 def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk, memory_size, progress, phase):
     free, fixed = eqx.partition(strong(raw), spec)
     temp = jnp.asarray(temp, jnp.float64)
-    state = _init_state(free, memory_size, *_first_value_and_grad(free, fixed, data, load_data, temp))
+    state = _start_state(free, fixed, data, load_data, temp, memory_size)
     total, last_good, f, g, stalled = 0, free, math.inf, math.inf, False
     gtol_a, ftol_a = jnp.asarray(gtol, jnp.float64), jnp.asarray(ftol, jnp.float64)
     while total < max_iter:
