@@ -1,12 +1,33 @@
-"""Strong dtypes for pytrees passed to jitted functions."""
+"""Arrays for jitted functions: strong dtypes for pytrees (`strong`), and
+host values put on the device without a compilation (`as_array`)."""
 
 from __future__ import annotations
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["strong"]
+__all__ = ["strong", "as_array"]
+
+_HOST_SCALARS = (bool, int, float, np.bool_, np.integer, np.floating)
+_HOST_KINDS = "biuf"  # booleans, integers and reals: complex values keep jnp's own casts
+
+
+def as_array(x, dtype=None):
+    """``jnp.asarray(x, dtype)``, the same dtype and weak type, where a NumPy
+    array or a Python or NumPy scalar is put on the device
+    (`jax.device_put`) instead of staged: outside a trace, jax 0.10's
+    `jnp.asarray` of a host value runs ``lax.stage`` as a compiled program,
+    one per shape and dtype (measured 2026-12-24: 25 of a first `reproduce
+    --quick`'s compilations, 10 of a warm `fit`'s programs). Anything else
+    (a JAX array, a tracer, a list, a complex value) goes to `jnp.asarray`."""
+    host = isinstance(x, _HOST_SCALARS) or (
+        isinstance(x, np.ndarray) and not isinstance(x, np.ma.MaskedArray) and x.dtype.kind in _HOST_KINDS
+    )
+    if host:
+        return jax.device_put(x if dtype is None else np.asarray(x, dtype=dtype))
+    return jnp.asarray(x, dtype)
 
 
 def strong(tree):

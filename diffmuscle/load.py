@@ -15,6 +15,8 @@ import jax.numpy as jnp
 from equinox import AbstractVar
 from jax import Array
 
+from ._dtypes import as_array
+
 __all__ = [
     "AbstractSecondOrderLoad",
     "SecondOrderLoad",
@@ -135,12 +137,12 @@ class NaturalLoad(AbstractSecondOrderLoad):
     transform: Transform = eqx.field(static=True)
 
     def __init__(self, C_deg_per_Nm, zeta, f_n_hz, phi_nom_deg, transform: Transform = "impulse"):
-        C = jnp.asarray(C_deg_per_Nm)
-        w = 2.0 * jnp.pi * jnp.asarray(f_n_hz)
+        C = as_array(C_deg_per_Nm)
+        w = 2.0 * jnp.pi * as_array(f_n_hz)
         self.C_deg_per_Nm = C
-        self.zeta = jnp.asarray(zeta)
-        self.f_n_hz = jnp.asarray(f_n_hz)
-        self.phi_nom_deg = jnp.asarray(phi_nom_deg)
+        self.zeta = as_array(zeta)
+        self.f_n_hz = as_array(f_n_hz)
+        self.phi_nom_deg = as_array(phi_nom_deg)
         self.I_Nm_s2_per_deg = 1.0 / (C * w * w)
         self.B_Nm_s_per_deg = 2.0 * self.zeta / (C * w)
         self.transform = transform

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from ._dtypes import as_array
 from ._piecewise import HingeCurve, hinge_interp, relu
 
 __all__ = [
@@ -33,7 +34,7 @@ __all__ = [
 
 
 def _array(x) -> Array:
-    return jnp.asarray(x)
+    return as_array(x)
 
 
 # Fitting coordinates (`unconstrain`/`constrain` of the velocity factors):
@@ -327,7 +328,7 @@ class Dynamic(AbstractVelocityFactor):
     h2_s_per_deg: Array = eqx.field(converter=_array)
     tau_s: Array = eqx.field(converter=_array)
     thr_deg_per_s: Array = eqx.field(converter=_array)
-    h3_s_per_deg: Array | None = eqx.field(default=None, converter=lambda x: None if x is None else jnp.asarray(x))
+    h3_s_per_deg: Array | None = eqx.field(default=None, converter=lambda x: None if x is None else as_array(x))
 
     def recovery(self, E: Array) -> Array:
         """The below-threshold factor ``1 - (1-h1)*E``, ``E = exp(-s/tau)``."""

@@ -43,9 +43,9 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Literal
 
-import jax.numpy as jnp
 import numpy as np
 
+from ._dtypes import as_array
 from .experiment import Experiment, Trial, load_from_spec
 from .params import MuscleParams
 from .plant import ContinuousPlant
@@ -123,8 +123,8 @@ def _imposed_torque(truth: MuscleParams, angle_deg: np.ndarray, pulse_width_us: 
     """Torque (N*m) of the imposed protocol for given angles and pulse widths."""
     n = angle_deg.shape[0]
     ang = _padded(angle_deg, angle_deg[-1])
-    u = truth.recruitment(jnp.asarray(_padded(pulse_width_us, 0.0)))
-    out = simulate_imposed(truth, jnp.asarray(ang), u)
+    u = truth.recruitment(as_array(_padded(pulse_width_us, 0.0)))
+    out = simulate_imposed(truth, as_array(ang), u)
     return np.asarray(out.torque_Nm, dtype=float)[:n]
 
 
@@ -287,7 +287,7 @@ def _loaded(truth, load_spec, pw, n_sub, torque_source, name) -> Trial:
     n = pw.shape[0]
     load = load_from_spec(load_spec)
     plant = ContinuousPlant(int(n_sub))
-    u = truth.recruitment(jnp.asarray(_padded(pw, 0.0)))
+    u = truth.recruitment(as_array(_padded(pw, 0.0)))
     out = simulate_load(truth, load, u, plant)
     angle = np.asarray(out.angle_deg, dtype=float)[:n]
     if not np.all(np.isfinite(angle)):
@@ -357,7 +357,7 @@ def loaded_train(
     if not 0.0 < u_level <= 1.0:
         raise ValueError(f"u_level must lie in (0, 1], got {u_level}")
     T = _T(truth)
-    pw_level = float(truth.recruitment.inverse(jnp.asarray(u_level)))
+    pw_level = float(truth.recruitment.inverse(as_array(u_level)))
     pw = _stimulus(T, pw_level, rest_before_s, duration_s, rest_after_s)
     name = name or f"load_train_u{int(round(100 * u_level)):03d}_{_load_name(load_spec)}"
     return _loaded(truth, load_spec, pw, n_sub, torque_source, name)

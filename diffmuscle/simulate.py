@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from . import model
+from ._dtypes import as_array
 from .adjoint import continuous_trial_loss
 from .errors import StabilityWarning
 from .load import AnyLoad, DiscreteLoad
@@ -96,7 +97,7 @@ def simulate_activation(a, u: Array) -> Array:
     A = simulate_activation(0.2, jnp.ones(20))   # rises to 1
     ```
     """
-    return _simulate_activation(jnp.asarray(a), jnp.asarray(u))
+    return _simulate_activation(as_array(a), as_array(u))
 
 
 @eqx.filter_jit
@@ -118,7 +119,7 @@ def simulate_velocity_factor(f_velocity: AbstractVelocityFactor, v_deg_per_s: Ar
     are trials).
     **Returns:** fv_k, the shape of `v_deg_per_s`.
     """
-    return _simulate_velocity_factor(f_velocity, jnp.asarray(v_deg_per_s), jnp.asarray(T_sp_s))
+    return _simulate_velocity_factor(f_velocity, as_array(v_deg_per_s), as_array(T_sp_s))
 
 
 @eqx.filter_jit

@@ -45,10 +45,10 @@ from typing import Literal, NamedTuple
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .._dtypes import as_array
 from ..errors import InputError
 from ..experiment import Experiment, Trial, pad_last, padded_length
 from ..params import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
@@ -927,7 +927,7 @@ def threshold_between_velocities(
     vs = _Stacked.of([d.v for d in decomposed])
     # candidates padded like the samples: one compiled program for any count of them
     thr = pad_last(mids, padded_length(mids.size, 16))
-    fvs = np.asarray(_factor_over_thresholds(Dynamic(h1, h2, tau, 0.0), jnp.asarray(thr), jnp.asarray(vs.x), T_sp_s))
+    fvs = np.asarray(_factor_over_thresholds(Dynamic(h1, h2, tau, 0.0), as_array(thr), as_array(vs.x), T_sp_s))
     fvs = fvs[: mids.size]
     costs = np.array(
         [sum(float(r @ r) for r in (d.Ma - d.drive * fv for d, fv in zip(decomposed, vs.split(f), strict=True))) for f in fvs]

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from .._dtypes import as_array
 from ..errors import InputError
 from ..experiment import Experiment
 from ..load import AbstractSecondOrderLoad, SecondOrderLoad
@@ -152,12 +153,12 @@ def pack_experiment(experiment: Experiment, *, drop_nan: bool = False, trials=No
     if not scale > 0:
         scale = 1.0
     return FitData(
-        jnp.asarray(angle),
-        jnp.asarray(torque),
-        jnp.asarray(stim),
+        as_array(angle),
+        as_array(torque),
+        as_array(stim),
         jnp.asarray([p[3] for p in packed]),
-        jnp.asarray(mask),
-        jnp.asarray(scale),
+        as_array(mask),
+        as_array(scale),
     )
 
 

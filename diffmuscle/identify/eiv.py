@@ -13,6 +13,7 @@ import numpy as np
 from jax import Array
 
 from .. import _exported
+from .._dtypes import as_array
 from . import newton
 from .data import FitData
 from .likelihood import branch_log_contributions
@@ -218,7 +219,7 @@ def _newton_path(*args):
 
 def _newton_path_args(xf_start, nll_hat, thr_steps, hold_thr, template, fixed, data, prior, max_iter, decrement_tol):
     # values of one dtype, never weakly typed: every call shares one compiled program
-    xf_start = jnp.asarray(xf_start)
+    xf_start = as_array(xf_start)
     dtype = xf_start.dtype
     nll_hat, thr_steps = (jnp.asarray(z, dtype=dtype) for z in (nll_hat, thr_steps))
     values = jnp.asarray(hold_thr, bool), jnp.asarray(max_iter, jnp.int32), jnp.asarray(decrement_tol, dtype)
@@ -239,7 +240,7 @@ def compile_ahead(xf, theta, params, layout, template, fixed, data, prior) -> No
     _newton_path_jit.ahead(
         *_newton_path_args(xf, np.zeros(E), _one_point(np.zeros(E)), False, template, fixed, data, prior, 0, DECREMENT_TOL)
     )
-    theta = jnp.asarray(theta)
+    theta = as_array(theta)
     eiv_gradient_hessian.ahead(theta, params, layout, data, prior)
     _eiv_nll_along.ahead(jnp.repeat(theta[:, None, :], _THR_PROFILE_POINTS, axis=1), params, layout, data, prior)
 
@@ -372,7 +373,7 @@ def thr_profile_intervals(theta, H, i_thr, se_thr, gaps, params, layout, data, p
     trial's exact velocity) or an asymmetric profile shows in the interval.
     """
     lines = [_profile_line(np.asarray(theta[e]), H[e], i_thr, se_thr[e], gaps[e]) for e in range(len(gaps))]
-    thetas = jnp.asarray(np.stack([t for _, t in lines]))
+    thetas = as_array(np.stack([t for _, t in lines]))
     nll = np.asarray(_eiv_nll_along(thetas, params, layout, data, prior))
     return [_interval_from_profile(lines[e][0], nll[e], float(theta[e][i_thr]), gaps[e]) for e in range(len(gaps))]
 
@@ -531,7 +532,7 @@ def velocity_sd(data: FitData, measured: np.ndarray, sigma_angle_deg: float, T_s
     B, N = data.angle_deg.shape
     sv = np.zeros((B, N))
     sv[measured, 1:] = velocity_noise_sd(sigma_angle_deg, T_sp_s)
-    return jnp.asarray(sv)
+    return as_array(sv)
 
 
 def inverse_curvature(H: np.ndarray) -> np.ndarray:

@@ -96,7 +96,7 @@ import numpy as np
 from jax import Array
 
 from .. import _exported
-from .._dtypes import strong
+from .._dtypes import as_array, strong
 from .._xla_flags import brief_options
 from ..errors import InputError
 from ..experiment import Experiment
@@ -856,7 +856,7 @@ def _noisy(batch: _Batch, e: int) -> bool:
 def _eiv_compile_ahead(batch: _Batch, sel, prior, free_set) -> None:
     """`eiv.compile_ahead` for the experiments `sel`, with arguments built as
     `_eiv_stage` and `_take_eiv` build theirs (the start's values)."""
-    params = [_params_at(jnp.asarray(batch.x0[e]), batch.templates[e], batch.fixeds[e], jnp.asarray(0.0)) for e in sel]
+    params = [_params_at(as_array(batch.x0[e]), batch.templates[e], batch.fixeds[e], as_array(0.0)) for e in sel]
     layout = natural_layout(params[0], free_set)
     nuisance = np.zeros(N_NUISANCE + 1)
     xf = np.stack([np.concatenate([batch.x0[e], nuisance]) for e in sel])
@@ -911,7 +911,7 @@ def _eiv_stage(batch: _Batch, est: list[_Estimate], sel, prior, free_set, progre
     # every round runs the whole batch (one size, one compiled program), recording the rows to do
     todo = np.array([starts is None or e in starts for e in sel])
     for budget in (_OUTER_ITERS, POLISH_ITERS - _OUTER_ITERS):
-        r = eiv_fit(jnp.asarray(xf0), *rows, prior, budget)
+        r = eiv_fit(as_array(xf0), *rows, prior, budget)
         was_converged = np.asarray(r.converged)
         r = jax.tree.map(np.asarray, settle_on_walls(r, walls, *rows, prior))
         if budget == _OUTER_ITERS:
@@ -972,14 +972,14 @@ def _take_eiv(batch: _Batch, est, sel, r, was_converged, free_set, prior, exact=
         est[e].on_wall = bool(r.converged[j]) and not bool(was_converged[j])
     layout = None
     for e in sel:
-        est[e].params = _params_at(jnp.asarray(est[e].x), batch.templates[e], batch.fixeds[e], jnp.asarray(est[e].thr))
+        est[e].params = _params_at(as_array(est[e].x), batch.templates[e], batch.fixeds[e], as_array(est[e].thr))
         if layout is None:  # one layout: the experiments of a batch share their free parameters' shapes
             layout = natural_layout(est[e].params, free_set)
         est[e].theta = np.concatenate([np.asarray(_natural_vector(est[e].params, layout)), est[e].nuisance])
     _, _, data = batch.rows(sel)
     theta, params = np.stack([est[e].theta for e in sel]), _stack([est[e].params for e in sel])
     if exact is None:
-        exact = eiv_gradient_hessian(jnp.asarray(theta), params, tuple(layout), data, prior)
+        exact = eiv_gradient_hessian(as_array(theta), params, tuple(layout), data, prior)
     g, H = (np.asarray(z) for z in exact)
     for j, e in enumerate(sel):
         if not write[j]:
@@ -1011,7 +1011,7 @@ def _eiv_errors(batch: _Batch, est, params, sel, prior, free_set, warnings_out) 
         ridge,
         [est[e].thr for e in sel],
         [est[e].nll for e in sel],
-        jnp.asarray(np.stack([est[e].xf for e in sel])),
+        as_array(np.stack([est[e].xf for e in sel])),
         template,
         fixed,
         data,

@@ -82,6 +82,7 @@ import numpy as np
 from jax import Array
 from jax.scipy.stats import norm
 
+from .._dtypes import as_array
 from ..params import Dynamic, MuscleParams
 from ..simulate import simulate_imposed
 
@@ -246,11 +247,11 @@ def velocity_prior(v_rec: np.ndarray, sigma_v: np.ndarray, mask: np.ndarray) -> 
     log_w = np.full(1 << int(np.ceil(np.log2(max(w.size, _MIN_GRID)))), _NEG)
     log_w[: w.size] = np.log(w / total)
     return VelocityPrior(
-        jnp.asarray(np.maximum(sigma_v, 0.0)),
-        jnp.asarray(means[0]),
-        jnp.asarray(means[1] - means[0]),
-        jnp.asarray(log_w),
-        jnp.asarray(np.log(max(w_rest / total, 1e-300))),
+        as_array(np.maximum(sigma_v, 0.0)),
+        as_array(means[0]),
+        as_array(means[1] - means[0]),
+        as_array(log_w),
+        as_array(np.log(max(w_rest / total, 1e-300))),
         tuple(int(b) for b in rows),
         length,
     )

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _exported
+from .._dtypes import as_array
 from . import newton
 from .data import velocity_gap
 from .objective import residuals
@@ -185,7 +186,7 @@ def _profile_lanes(thrs, starts, n_params, template, fixed, data, max_iter):
                 T[e, :n] = part
                 X[e, :n] = np.stack(starts[e][k : k + _LANES])
                 M[e, :n] = max_iter
-        r = _profile_thr(jnp.asarray(X), jnp.asarray(T), jnp.asarray(M), template, fixed, data)
+        r = _profile_thr(as_array(X), as_array(T), as_array(M), template, fixed, data)
         r = jax.tree.map(np.asarray, r)
         for e in range(E):
             parts[e].append(jax.tree.map(lambda a, e=e, n=counts[e]: a[e, :n], r))

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._dtypes import as_array
 from .._xla_flags import brief_options
 from ..control import batch_closed_loop, build_controller, compensate, paper_reference, scheduled, tune
 from ..control.closed_loop import ClosedLoopTrial
@@ -346,7 +347,7 @@ def choose_excursions(model: MuscleParams, loads: DiscreteLoad, rest_deg, config
     the smallest candidate where none does. **Returns:** shape `(L,)`."""
     n = int(math.floor(config.excursion_deg / config.excursion_step_deg + 1e-9))
     cand = config.excursion_deg - config.excursion_step_deg * np.arange(n)
-    umax = np.asarray(_max_feedforward(model, loads, jnp.asarray(rest_deg), jnp.asarray(cand), T_sp_s, config.N))
+    umax = np.asarray(_max_feedforward(model, loads, as_array(rest_deg), as_array(cand), T_sp_s, config.N))
     ok = np.nan_to_num(umax, nan=np.inf) <= config.max_u_feedforward
     idx = np.where(ok.any(axis=1), np.argmax(ok, axis=1), n - 1)
     return cand[idx]
@@ -396,7 +397,7 @@ def build_controllers(
     uloads = model_loads(
         grid.C_deg_per_Nm[first], grid.zeta[first], grid.f_n_hz[first], grid.phi_nom_deg[first], config.model_transform, T_sp_s
     )
-    li = jnp.asarray(grid.load_index)
+    li = as_array(grid.load_index)
     tloads = jax.tree.map(lambda x: x[li], uloads)
     dummy = jnp.zeros(grid.n_trials)
 
@@ -455,7 +456,7 @@ def run_closed_loops(controllers: dict, grid: TrialGrid, refs, n_sub: int) -> di
     plants = _stack([grid.plants[p] for p in grid.perturbation])
     loads = _loads(grid.C_deg_per_Nm, grid.zeta, grid.f_n_hz, grid.phi_nom_deg)
     names = list(controllers)
-    out = _closed_loops(tuple(controllers[k] for k in names), plants, loads, refs, jnp.asarray(grid.noise_deg), n_sub)
+    out = _closed_loops(tuple(controllers[k] for k in names), plants, loads, refs, as_array(grid.noise_deg), n_sub)
     return dict(zip(names, out, strict=True))
 
 
@@ -578,7 +579,7 @@ def run_reproduce(
         T,
     )
     exc_t = excursion[grid.load_index]
-    refs = jax.vmap(lambda r, e: paper_reference(r, T, config.N, e))(jnp.asarray(grid.rest_angle_deg), jnp.asarray(exc_t))
+    refs = jax.vmap(lambda r, e: paper_reference(r, T, config.N, e))(as_array(grid.rest_angle_deg), as_array(exc_t))
     ctrls, tuning = st.run(
         "build controllers (compensators, PID tuning)", build_controllers, models, grid, refs, config, T, config.threads
     )
