@@ -43,6 +43,7 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Literal
 
+import jax
 import numpy as np
 
 from ._dtypes import as_array
@@ -119,11 +120,17 @@ def _padded(x: np.ndarray, fill: float) -> np.ndarray:
     return np.concatenate([x, np.full(m - n, fill)])
 
 
+# The truth's recruitment curve at host pulse widths, and its inverse, each one compiled program:
+# evaluated eagerly, its hinges compiled some fifteen small ones (one per operation and shape).
+_recruitment_u = jax.jit(lambda recruitment, pulse_width_us: recruitment(pulse_width_us))
+_recruitment_pw = jax.jit(lambda recruitment, u: recruitment.inverse(u))
+
+
 def _imposed_torque(truth: MuscleParams, angle_deg: np.ndarray, pulse_width_us: np.ndarray) -> np.ndarray:
     """Torque (N*m) of the imposed protocol for given angles and pulse widths."""
     n = angle_deg.shape[0]
     ang = _padded(angle_deg, angle_deg[-1])
-    u = truth.recruitment(as_array(_padded(pulse_width_us, 0.0)))
+    u = _recruitment_u(truth.recruitment, as_array(_padded(pulse_width_us, 0.0)))
     out = simulate_imposed(truth, as_array(ang), u)
     return np.asarray(out.torque_Nm, dtype=float)[:n]
 
@@ -287,7 +294,7 @@ def _loaded(truth, load_spec, pw, n_sub, torque_source, name) -> Trial:
     n = pw.shape[0]
     load = load_from_spec(load_spec)
     plant = ContinuousPlant(int(n_sub))
-    u = truth.recruitment(as_array(_padded(pw, 0.0)))
+    u = _recruitment_u(truth.recruitment, as_array(_padded(pw, 0.0)))
     out = simulate_load(truth, load, u, plant)
     angle = np.asarray(out.angle_deg, dtype=float)[:n]
     if not np.all(np.isfinite(angle)):
@@ -357,7 +364,7 @@ def loaded_train(
     if not 0.0 < u_level <= 1.0:
         raise ValueError(f"u_level must lie in (0, 1], got {u_level}")
     T = _T(truth)
-    pw_level = float(truth.recruitment.inverse(as_array(u_level)))
+    pw_level = float(_recruitment_pw(truth.recruitment, as_array(u_level)))
     pw = _stimulus(T, pw_level, rest_before_s, duration_s, rest_after_s)
     name = name or f"load_train_u{int(round(100 * u_level)):03d}_{_load_name(load_spec)}"
     return _loaded(truth, load_spec, pw, n_sub, torque_source, name)

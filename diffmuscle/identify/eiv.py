@@ -83,6 +83,12 @@ def eiv_fit(xf0, template, fixed, data, prior, max_iter: int) -> newton.NewtonRe
     xf0 = jnp.asarray(xf0)
     steps, nll_hat = _one_point(xf0[:, _I_THR]), np.full(xf0.shape[0], np.inf)
     r = _newton_path(xf0, nll_hat, steps, False, template, fixed, data, prior, max_iter, DECREMENT_TOL)
+    return _first_point(r)
+
+
+@jax.jit  # one program: indexed eagerly, each field's slice compiled two small ones
+def _first_point(r: newton.NewtonResult) -> newton.NewtonResult:
+    """The first point of each experiment's first side, ``[:, 0, 0]`` of every field."""
     return jax.tree.map(lambda z: z[:, 0, 0], r)
 
 

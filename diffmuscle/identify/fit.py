@@ -666,6 +666,7 @@ def _measured_trials(experiment: Experiment, data: FitData) -> np.ndarray:
     return is_load if is_load.shape[0] == data.angle_deg.shape[0] else np.zeros(data.angle_deg.shape[0], bool)
 
 
+@eqx.filter_jit  # one program per call's shapes, not one eager stack per leaf shape
 def _stack(trees):
     """Pytrees of one structure stacked along a new leading axis."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
