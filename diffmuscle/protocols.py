@@ -107,11 +107,11 @@ def _T(truth: MuscleParams) -> float:
 
 
 def _threshold_us(truth: MuscleParams) -> float:
-    return float(truth.recruitment.pulse_width_us[0])
+    return float(np.asarray(truth.recruitment.pulse_width_us)[0])  # read on the host: no indexing program
 
 
 def _saturation_us(truth: MuscleParams) -> float:
-    return float(truth.recruitment.pulse_width_us[-1])
+    return float(np.asarray(truth.recruitment.pulse_width_us)[-1])
 
 
 def _padded(x: np.ndarray, fill: float) -> np.ndarray:
@@ -122,8 +122,14 @@ def _padded(x: np.ndarray, fill: float) -> np.ndarray:
 
 # The truth's recruitment curve at host pulse widths, and its inverse, each one compiled program:
 # evaluated eagerly, its hinges compiled some fifteen small ones (one per operation and shape).
-_recruitment_u = jax.jit(lambda recruitment, pulse_width_us: recruitment(pulse_width_us))
-_recruitment_pw = jax.jit(lambda recruitment, u: recruitment.inverse(u))
+@jax.jit
+def _recruitment_u(recruitment, pulse_width_us):
+    return recruitment(pulse_width_us)
+
+
+@jax.jit
+def _recruitment_pw(recruitment, u):
+    return recruitment.inverse(u)
 
 
 def _imposed_torque(truth: MuscleParams, angle_deg: np.ndarray, pulse_width_us: np.ndarray) -> np.ndarray:
@@ -476,7 +482,7 @@ def identification_experiment(
     if train_pulse_widths_us is None:
         train_pulse_widths_us = np.linspace(_threshold_us(truth), _saturation_us(truth), 7)
     if burst_angles_deg is None:
-        burst_angles_deg = float(truth.f_angle.angle_deg[0]) + 10.0 * np.arange(6)
+        burst_angles_deg = float(np.asarray(truth.f_angle.angle_deg)[0]) + 10.0 * np.arange(6)
     train_load = loads[0] if train_load is None else train_load
 
     trials: list[Trial] = []

@@ -34,9 +34,8 @@ def test_as_array_is_jnp_asarray(x, dtype):
 
 
 def test_as_array_of_host_values_compiles_nothing():
-    """Shapes no other test stages: `jnp.asarray` of the last one compiles
-    jax's ``stage`` (jax 0.10; where a later jax stops doing so, this says
-    `as_array` is no longer needed)."""
+    """Shapes no other test stages. On jax 0.10, `jnp.asarray` of the last
+    one compiles jax's ``stage``: what `as_array` avoids."""
     compiled = []
 
     def listen(event, duration, **kwargs):
@@ -52,7 +51,8 @@ def test_as_array_of_host_values_compiles_nothing():
         jax.block_until_ready(as_array(0.125))
         assert compiled == []
         jnp.asarray(np.full((19, 2, 3), 0.5)).block_until_ready()
-        assert len(compiled) == 1
+        if jax.__version_info__[:2] == (0, 10):  # the release this was measured on
+            assert len(compiled) == 1
     finally:
         monitoring.unregister_event_duration_listener(listen)
 

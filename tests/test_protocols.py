@@ -225,3 +225,41 @@ def test_no_recompilation_for_new_values(exp):
     assert len(other.trials) == len(exp.trials)
     ramp = other.trial("ramp_short_20dps")  # first ramp sample 25, at 92 deg, fv = h1 - h2*v with the new h2
     assert ramp.torque_Nm[25] == pytest.approx(f_angle(92.0) * (0.7 - 0.001 * 20.0) + M_P0 - 92.0 / C_P, abs=1e-9)
+
+
+def test_the_protocol_compiles_only_its_own_programs():
+    """Synthesising a family truth's identification experiment from empty
+    caches compiles diffmuscle's jitted programs only: no eager JAX
+    operation (indexing, arithmetic, ``jnp.asarray``'s ``stage``), each of
+    which is a compilation of its own per shape (a first `reproduce` had
+    some fifty). The loads' own arithmetic (`NaturalLoad`) is the one
+    exception, two programs."""
+    import logging
+
+    import jax
+
+    from diffmuscle.protocols import identification_experiment
+    from diffmuscle.truths import truth_family
+
+    truth = truth_family(5, seed=2)[1]
+    names = []
+
+    class Names(logging.Handler):
+        def emit(self, record):
+            message = record.getMessage()
+            if message.startswith("Compiling jit("):
+                names.append(message.split()[1][4:-1])
+
+    handler = Names()
+    logger = logging.getLogger("jax._src.interpreters.pxla")
+    logger.addHandler(handler)
+    jax.clear_caches()
+    try:
+        with jax.log_compiles(True):
+            exp = identification_experiment(truth)
+    finally:
+        logger.removeHandler(handler)
+    assert len(exp.trials) > 20
+    own = {"_simulate_imposed", "_simulate_load", "_recruitment_u", "_recruitment_pw"}
+    assert own & set(names) == own
+    assert sorted(n for n in names if n not in own) == ["multiply", "true_divide"]
