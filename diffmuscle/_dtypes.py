@@ -1,5 +1,6 @@
-"""Arrays for jitted functions: strong dtypes for pytrees (`strong`), and
-host values put on the device without a compilation (`as_array`)."""
+"""Arrays for jitted functions: strong dtypes for pytrees (`strong`), host
+values put on the device without a compilation (`as_array`), and rows of
+a stacked pytree in one program (`take_rows`)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["strong", "as_array"]
+__all__ = ["strong", "as_array", "take_rows"]
 
 _HOST_SCALARS = (bool, int, float, np.bool_, np.integer, np.floating)
 _HOST_KINDS = "biuf"  # booleans, integers and reals: complex values keep jnp's own casts
@@ -36,3 +37,9 @@ def strong(tree):
     `filter_jit` than the strong leaf an update turns it into, i.e. a second
     compilation."""
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.result_type(x)) if eqx.is_array(x) else x, tree)
+
+
+@jax.jit  # one program: indexed eagerly, every leaf's gather compiled some eight small ones
+def take_rows(tree, index):
+    """Rows `index` (integers) of every leaf of `tree`, ``leaf[index]``."""
+    return jax.tree.map(lambda x: x[index], tree)

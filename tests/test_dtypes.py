@@ -63,3 +63,16 @@ def test_strong_drops_weak_types_and_keeps_values():
     assert not out["a"].weak_type and out["a"].dtype == jnp.asarray(0.5).dtype and float(out["a"]) == 0.5
     assert not out["b"][0].weak_type and int(out["b"][0]) == 3
     assert out["c"] == "label"
+
+
+def test_take_rows_is_numpy_indexing_of_every_leaf():
+    from diffmuscle._dtypes import take_rows
+
+    rng = np.random.default_rng(0)
+    tree = {"a": jnp.asarray(rng.normal(size=(5, 3))), "b": (jnp.arange(5), jnp.asarray(rng.normal(size=(5, 2, 2)))), "c": None}
+    index = np.array([4, 0, 0, 2])
+    out = take_rows(tree, index)
+    assert out["c"] is None
+    for got, leaf in zip(jax.tree.leaves(out), jax.tree.leaves(tree), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(leaf)[index])
+        assert got.dtype == leaf.dtype

@@ -96,7 +96,7 @@ import numpy as np
 from jax import Array
 
 from .. import _exported
-from .._dtypes import as_array, strong
+from .._dtypes import as_array, strong, take_rows
 from .._xla_flags import brief_options
 from ..errors import InputError
 from ..experiment import Experiment
@@ -681,7 +681,7 @@ def _take(tree, sel):
     leaves = jax.tree.leaves(tree)
     if leaves and np.array_equal(idx, np.arange(leaves[0].shape[0])):
         return tree
-    return jax.tree.map(lambda x: x[idx], tree)
+    return take_rows(tree, idx)
 
 
 def _recorded_noise(experiment, angle_noise_deg) -> float | None:

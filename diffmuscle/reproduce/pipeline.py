@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._dtypes import as_array
+from .._dtypes import as_array, take_rows
 from .._xla_flags import brief_options
 from ..control import batch_closed_loop, build_controller, compensate, paper_reference, scheduled, tune
 from ..control.closed_loop import ClosedLoopTrial
@@ -378,12 +378,6 @@ def _build(kind: str, model: MuscleParams, loads: DiscreteLoad, refs, K, z1, z2)
     return jax.vmap(lambda ld, r, k, a, b: build_controller(kind, model, ld, r, K=k, zeros=(a, b)))(loads, refs, K, z1, z2)
 
 
-@jax.jit  # one program: indexed eagerly, each field's gather compiled some eight small ones
-def _rows(tree, index):
-    """Rows `index` of every leaf of `tree`."""
-    return jax.tree.map(lambda x: x[index], tree)
-
-
 def build_controllers(
     models: dict[str, MuscleParams], grid: TrialGrid, refs, config: ReproduceConfig, T_sp_s: float, threads: bool = True
 ):
@@ -404,7 +398,7 @@ def build_controllers(
         grid.C_deg_per_Nm[first], grid.zeta[first], grid.f_n_hz[first], grid.phi_nom_deg[first], config.model_transform, T_sp_s
     )
     li = as_array(grid.load_index)
-    tloads = _rows(uloads, li)
+    tloads = take_rows(uloads, li)
     dummy = jnp.zeros(grid.n_trials)
 
     def compensators():
