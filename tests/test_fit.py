@@ -372,3 +372,37 @@ def test_lbfgs_in_chunks_is_optaxs_own_loop(member):
         assert f < float(lbfgs._value_fn(eqx.partition(raw, spec)[0], **kw))  # it moved downhill
         for a, b in zip(jax.tree.leaves(eqx.filter(out, spec)), jax.tree.leaves(free), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-9)
+
+
+def test_a_fit_compiles_only_its_own_programs(exp):
+    """A gradient fit (`fit --free a`, the command line's quickest) from
+    empty caches compiles diffmuscle's jitted programs, not eager JAX
+    operations: each of those (indexing a device array, iterating over
+    one, ``jnp.asarray`` of a list, ``jnp.pad``) is a compilation of its own
+    per shape, and in a new process a lowering and a cache read (a warm
+    `fit --free a` had 27 programs, 2026-12-24, 22 after). The two left
+    are the start's conversion to float64 and the count of valid samples."""
+    import logging
+
+    names = []
+
+    class Names(logging.Handler):
+        def emit(self, record):
+            message = record.getMessage()
+            if message.startswith("Compiling jit("):
+                names.append(message.split()[1][4:-1])
+
+    handler = Names()
+    logger = logging.getLogger("jax._src.interpreters.pxla")
+    logger.addHandler(handler)
+    jax.clear_caches()
+    try:
+        with jax.log_compiles(True):
+            result = F.fit(exp, free=["a"])
+    finally:
+        logger.removeHandler(handler)
+    assert result.converged
+    own = {"_lbfgs_run", "_start_state", "_jacobians", "loss_exact", "from_raw", "to_raw", "natural_vector"}
+    own |= {"_apply_curve", "_factor_over_thresholds", "_simulate_activation", "_simulate_velocity_factor"}  # the classical start
+    assert own <= set(names)
+    assert sorted(n for n in names if n not in own) == ["_reduce_sum", "convert_element_type"]

@@ -90,6 +90,8 @@ def _fmt(x) -> str:
 
 def _table(params, se: dict) -> str:
     """A table of values and standard errors (the field names of docs/model.md)."""
+    import numpy as np
+
     fv = params.f_velocity
     rows = [("a", float(params.a), se.get("a"))]
     for name in ("h1", "h2_s_per_deg", "h3_s_per_deg", "tau_s", "thr_deg_per_s"):
@@ -99,10 +101,11 @@ def _table(params, se: dict) -> str:
     rows.append(("M_p0_Nm", float(params.passive.M_p0_Nm), se.get("M_p0_Nm")))
     rows.append(("C_p_deg_per_Nm", float(params.passive.C_p_deg_per_Nm), se.get("C_p_deg_per_Nm")))
     fa_se = se.get("f_angle.torque_Nm") or [None] * len(params.f_angle.torque_Nm)
-    for ang, tq, s in zip(params.f_angle.angle_deg, params.f_angle.torque_Nm, fa_se, strict=False):
+    # host copies: iterating over a device array slices it by one compiled program per row
+    for ang, tq, s in zip(np.asarray(params.f_angle.angle_deg), np.asarray(params.f_angle.torque_Nm), fa_se, strict=False):
         rows.append((f"f_angle.torque_Nm @ {float(ang):g} deg", float(tq), s))
     rc_se = se.get("recruitment.u") or [None] * len(params.recruitment.u)
-    for pw, u, s in zip(params.recruitment.pulse_width_us, params.recruitment.u, rc_se, strict=False):
+    for pw, u, s in zip(np.asarray(params.recruitment.pulse_width_us), np.asarray(params.recruitment.u), rc_se, strict=False):
         rows.append((f"recruitment.u @ {float(pw):g} us", float(u), s))
     width = max(len(r[0]) for r in rows)
     lines = [f"{'parameter':<{width}}  {'value':>12}  {'std. error':>12}"]

@@ -1158,10 +1158,11 @@ def classical_fit(
         notes.append(
             f"f_angle: {b_ang.size} burst angles (16) at knots " + ", ".join(f"{x:g}" for x in np.asarray(fa.angle_deg)) + " deg"
         )
-    if rng[0] < float(fa.angle_deg[0]) - 1e-9 or rng[1] > float(fa.angle_deg[-1]) + 1e-9:
+    knots = np.asarray(fa.angle_deg)  # read on the host: indexing the device array compiles a slice
+    if rng[0] < float(knots[0]) - 1e-9 or rng[1] > float(knots[-1]) + 1e-9:
         notes.append(
             f"f_angle: the angular range {rng[0]:.4g} .. {rng[1]:.4g} deg exceeds the knots "
-            f"{float(fa.angle_deg[0]):g} .. {float(fa.angle_deg[-1]):g} deg; f_angle is constant beyond them"
+            f"{float(knots[0]):g} .. {float(knots[-1]):g} deg; f_angle is constant beyond them"
         )
     notes += vel.notes
     if a_iso is not None:

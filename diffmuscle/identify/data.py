@@ -156,7 +156,7 @@ def pack_experiment(experiment: Experiment, *, drop_nan: bool = False, trials=No
         as_array(angle),
         as_array(torque),
         as_array(stim),
-        jnp.asarray([p[3] for p in packed]),
+        as_array(np.asarray([p[3] for p in packed])),
         as_array(mask),
         as_array(scale),
     )

@@ -80,8 +80,8 @@ def eiv_fit(xf0, template, fixed, data, prior, max_iter: int) -> newton.NewtonRe
     (`eiv_polish`) only where that check fails.
 
     **Returns:** a `newton.NewtonResult` with a leading axis E."""
-    xf0 = jnp.asarray(xf0)
-    steps, nll_hat = _one_point(xf0[:, _I_THR]), np.full(xf0.shape[0], np.inf)
+    steps, nll_hat = _one_point(np.asarray(xf0)[:, _I_THR]), np.full(xf0.shape[0], np.inf)
+    xf0 = as_array(xf0)
     r = _newton_path(xf0, nll_hat, steps, False, template, fixed, data, prior, max_iter, DECREMENT_TOL)
     return _first_point(r)
 
@@ -227,8 +227,8 @@ def _newton_path_args(xf_start, nll_hat, thr_steps, hold_thr, template, fixed, d
     # values of one dtype, never weakly typed: every call shares one compiled program
     xf_start = as_array(xf_start)
     dtype = xf_start.dtype
-    nll_hat, thr_steps = (jnp.asarray(z, dtype=dtype) for z in (nll_hat, thr_steps))
-    values = jnp.asarray(hold_thr, bool), jnp.asarray(max_iter, jnp.int32), jnp.asarray(decrement_tol, dtype)
+    nll_hat, thr_steps = (as_array(z, dtype) for z in (nll_hat, thr_steps))
+    values = as_array(hold_thr, bool), as_array(max_iter, jnp.int32), as_array(decrement_tol, dtype)
     return (xf_start, nll_hat, thr_steps, template, fixed, data, prior, *values)
 
 
@@ -246,9 +246,9 @@ def compile_ahead(xf, theta, params, layout, template, fixed, data, prior) -> No
     _newton_path_jit.ahead(
         *_newton_path_args(xf, np.zeros(E), _one_point(np.zeros(E)), False, template, fixed, data, prior, 0, DECREMENT_TOL)
     )
-    theta = as_array(theta)
-    eiv_gradient_hessian.ahead(theta, params, layout, data, prior)
-    _eiv_nll_along.ahead(jnp.repeat(theta[:, None, :], _THR_PROFILE_POINTS, axis=1), params, layout, data, prior)
+    theta = np.asarray(theta)
+    eiv_gradient_hessian.ahead(as_array(theta), params, layout, data, prior)
+    _eiv_nll_along.ahead(as_array(np.repeat(theta[:, None, :], _THR_PROFILE_POINTS, axis=1)), params, layout, data, prior)
 
 
 @_exported.program(lambda leaves, args: newton.NewtonResult(*leaves))

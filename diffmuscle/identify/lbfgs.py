@@ -14,7 +14,7 @@ import optax
 import optax.tree_utils as otu
 
 from .. import _exported
-from .._dtypes import strong
+from .._dtypes import as_array, strong
 from .objective import loss
 from .parameterisation import from_raw
 
@@ -106,14 +106,14 @@ def _lbfgs_run(free, opt_state, fixed, data, load_data, temp, max_steps, gtol, f
 
 def _run_phase(raw, spec, data, load_data, temp, *, max_iter, gtol, ftol, chunk, memory_size, progress, phase):
     free, fixed = eqx.partition(strong(raw), spec)
-    temp = jnp.asarray(temp, jnp.float64)
+    temp = as_array(temp, jnp.float64)
     state = _start_state(free, fixed, data, load_data, temp, memory_size)
     total, last_good, f, g, stalled = 0, free, math.inf, math.inf, False
-    gtol_a, ftol_a = jnp.asarray(gtol, jnp.float64), jnp.asarray(ftol, jnp.float64)
+    gtol_a, ftol_a = as_array(gtol, jnp.float64), as_array(ftol, jnp.float64)
     while total < max_iter:
         steps = min(chunk, max_iter - total)
         free_new, state, k, f_j, g_j, st_j, n_j = _lbfgs_run(
-            free, state, fixed, data, load_data, temp, jnp.asarray(steps, jnp.int64), gtol_a, ftol_a, memory_size
+            free, state, fixed, data, load_data, temp, as_array(steps, jnp.int64), gtol_a, ftol_a, memory_size
         )
         free_new, state = strong(free_new), strong(state)
         total += int(k)

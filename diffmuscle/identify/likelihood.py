@@ -271,7 +271,7 @@ def pad_priors(priors: list[VelocityPrior]) -> list[VelocityPrior]:
 
     def pad(p: VelocityPrior) -> VelocityPrior:
         k = m - p.log_weight.shape[0]
-        log_w = jnp.pad(p.log_weight, (0, k), constant_values=_NEG)
+        log_w = as_array(np.pad(np.asarray(p.log_weight), (0, k), constant_values=_NEG))  # on the host: no program
         return VelocityPrior(p.sigma_v_deg_per_s, p.grid_start_deg_per_s, p.spacing_deg_per_s, log_w, p.log_rest, rows, length)
 
     return [pad(p) for p in priors]

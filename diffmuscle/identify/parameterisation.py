@@ -214,6 +214,7 @@ def natural_labels(layout):
     return out
 
 
+@jax.jit  # one program per tree, not an eager ravel per leaf and a concatenation
 def flatten(tree) -> Array:
     """Every leaf of `tree` raveled into one vector (inverse: [`unflatten`][])."""
     leaves = jax.tree.leaves(tree)

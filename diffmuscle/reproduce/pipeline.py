@@ -399,7 +399,7 @@ def build_controllers(
     )
     li = as_array(grid.load_index)
     tloads = take_rows(uloads, li)
-    dummy = jnp.zeros(grid.n_trials)
+    dummy = as_array(np.zeros(grid.n_trials), jnp.result_type(float))  # on the device, no program compiled
 
     def compensators():
         return {
@@ -409,10 +409,10 @@ def build_controllers(
 
     def feedback():
         (z1, z2), t20, t10 = _tune_per_load(models["dynamic"], uloads)
-        z1t, z2t = z1[li], z2[li]
+        z1t, z2t, K20, K10 = take_rows((z1, z2, t20.K, t10.K), li)  # one program, not an eager gather each
         ctrls = {
-            "C": _build("pid", models["dynamic"], tloads, refs, t20.K[li], z1t, z2t),
-            "D": _build("combined", models["dynamic"], tloads, refs, t10.K[li], z1t, z2t),
+            "C": _build("pid", models["dynamic"], tloads, refs, K20, z1t, z2t),
+            "D": _build("combined", models["dynamic"], tloads, refs, K10, z1t, z2t),
         }
         tuning = {
             "z1": z1,
