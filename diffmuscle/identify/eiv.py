@@ -399,9 +399,9 @@ def settle_on_walls(r: newton.NewtonResult, walls, template, fixed, data, prior)
     `eiv_profile_outward`, to `DECREMENT_TOL`), which is the likelihood's
     maximum on its side of the wall when that converges. Other experiments
     are returned as they are. `r` has a leading axis E."""
-    thr = np.asarray(r.x)[:, -N_NUISANCE - 1]
+    thr, converged = np.asarray(r.x)[:, -N_NUISANCE - 1], np.asarray(r.converged)  # host reads: no indexing programs
     on_wall = [
-        (not bool(r.converged[e])) and w.size > 0 and float(np.min(np.abs(w - thr[e]))) <= WALL_TOL for e, w in enumerate(walls)
+        (not bool(converged[e])) and w.size > 0 and float(np.min(np.abs(w - thr[e]))) <= WALL_TOL for e, w in enumerate(walls)
     ]
     if not any(on_wall):
         return r
