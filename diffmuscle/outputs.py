@@ -1,16 +1,26 @@
 """Where a command may write, and how: the output rule (no JAX in here).
 
-**The rule.** A command's output path (``--out``) is one of:
+**The rule.** diffmuscle never deletes or replaces a path it did not
+create. A command's output path (``--out``) is one of:
 - new: absent, or an empty folder;
 - the same command's own earlier output: a folder holding the manifest
   `MANIFEST_NAME` (``.diffmuscle-output.json``, a JSON object
-  ``{"command": "synth", "version": "0.1.0"}``) that names this command, or,
-  for ``fit``, whose output is one file, a parameter JSON whose ``"fit"``
-  block has ``"method": "gradient"`` or ``"classical"`` (what ``diffmuscle
-  fit`` writes; the file's own content is its mark);
-- anything else (a foreign folder or file, another command's output, a
-  symbolic link), which `claim_output` refuses with an `InputError` (the
-  CLI's exit 2) before the command computes anything, unless `force`.
+  ``{"command": "synth", "version": "0.1.0", "files": [...]}``) that names
+  this command, or, for ``fit``, whose output is one file, a parameter JSON
+  whose ``"fit"`` block has ``"method": "gradient"`` or ``"classical"``
+  (what ``diffmuscle fit`` writes; the file's own content is its mark);
+- with `force` (``--force``), another command's output, marked the same way.
+
+A folder is replaced whole, so it may hold nothing that its manifest's
+``"files"`` (every path the command wrote there) does not list: a file
+that the user added to an output folder, or another command's output
+written inside it (``fit --out exp/fit.json`` in synth's folder), is
+refused, named, even with `force`. A folder whose manifest lists no files
+(``study``'s, which a run fills in place, or an output of diffmuscle before
+0.1.0's file lists) is replaced by nothing but its own command resuming it.
+Anything else (a folder or file that diffmuscle did not write, a symbolic
+link) is refused, whatever `force` says. `claim_output` refuses with an
+`InputError` (the CLI's exit 2) before the command computes anything.
 
 Never, even with `force`: the current folder or a folder that contains it
 (replacing it is impossible: EBUSY), a path that is or contains one of
@@ -53,6 +63,7 @@ __all__ = [
     "claim_output",
     "manifest",
     "read_manifest",
+    "entries",
     "atomic_file",
     "atomic_dir",
     "check_trial_file",
@@ -77,11 +88,39 @@ _FIT_METHODS = ("gradient", "classical")
 # --------------------------------------------------------------------------- the manifest
 
 
-def manifest(command: str) -> dict:
-    """The manifest of `command`'s output: ``{"command": .., "version": ..}``."""
+def manifest(command: str, files: Iterable[str] | None = None) -> dict:
+    """The manifest of `command`'s output: ``{"command": .., "version": ..}``
+    and, for a folder written whole, ``"files"``: the sorted relative paths
+    (POSIX) of everything the command wrote there (`entries`)."""
     from . import __version__  # late: the package's __init__ may still be running
 
-    return {"command": command, "version": __version__}
+    out = {"command": command, "version": __version__}
+    if files is not None:
+        out["files"] = sorted(files)
+    return out
+
+
+def entries(folder: str | os.PathLike) -> set[str]:
+    """The relative paths (POSIX) of every file, folder and link under
+    `folder`, the manifest excepted; links are not followed."""
+    folder = Path(folder)
+    out = set()
+    for root, dirs, files in os.walk(folder):  # a link to a folder is listed in `dirs` and not walked
+        for name in dirs + files:
+            rel = (Path(root) / name).relative_to(folder).as_posix()
+            if rel != MANIFEST_NAME:
+                out.add(rel)
+    return out
+
+
+def _unlisted(folder: Path, m: dict) -> list[str] | None:
+    """What `folder` holds that its manifest `m` does not list (sorted), or
+    None where the manifest lists no files."""
+    files = m.get("files")
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        return None
+    listed = set(files)
+    return sorted(e for e in entries(folder) if e not in listed)
 
 
 def _small_json(path: Path) -> object | None:
@@ -170,7 +209,7 @@ def atomic_dir(path: str | os.PathLike, overwrite: bool = True, command: str | N
     try:
         yield tmp
         if command is not None:
-            (tmp / MANIFEST_NAME).write_text(json.dumps(manifest(command)) + "\n")
+            (tmp / MANIFEST_NAME).write_text(json.dumps(manifest(command, entries(tmp))) + "\n")
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700; give it the usual mode
         if os.path.lexists(path):
             _swap_in(tmp, path)
@@ -223,9 +262,14 @@ class Output:
     def mark(self) -> Path:
         """Make the folder and write the manifest now, for a command that
         fills its folder in place over a long run (``study``), so that a rerun
-        after a crash finds its own output. **Returns:** the folder."""
-        if os.path.lexists(self.path) and not (self.path.is_dir() and not self.path.is_symlink()):
-            self.path.unlink()  # a file or link that claim_output was told (force) to replace
+        after a crash finds its own output. Another command's output that
+        `claim_output` was told (force) to replace, and found to hold only
+        what that command wrote, is deleted first. **Returns:** the folder."""
+        if self.replaces is not None and self.replaces.startswith(_ANOTHER):
+            if self.path.is_dir() and not self.path.is_symlink():
+                shutil.rmtree(self.path)
+            else:
+                self.path.unlink()
         self.path.mkdir(parents=True, exist_ok=True)
         if (read_manifest(self.path) or {}).get("command") != self.command:
             with atomic_file(self.path / MANIFEST_NAME) as tmp:
@@ -259,9 +303,10 @@ def claim_output(
 
     **Arguments:**
     - `command`: the subcommand's name, as its manifest records it.
-    - `force`: replace whatever is at `path` (``--force``), except the
-      current folder or a folder containing it, the inputs, what exists
-      inside an input folder, and a folder where `kind` is ``"file"``.
+    - `force`: replace another command's output at `path` (``--force``),
+      except the current folder or a folder containing it, the inputs,
+      what exists inside an input folder, and a folder where `kind` is
+      ``"file"``; never a path diffmuscle did not write.
     - `kind`: ``"folder"`` or ``"file"`` (only ``fit`` writes a file).
     - `inputs`: the paths the command reads (None entries are skipped);
       `path` may be neither one of them nor a folder holding one.
@@ -293,30 +338,55 @@ def claim_output(
 
     if not os.path.lexists(out):
         return Output(out, command, kind, None)
+    own = None  # the command that wrote what is there, if diffmuscle did
     if out.is_symlink():
         what = "a symbolic link"
-    elif kind == "folder" and out.is_dir():
+    elif out.is_dir():
         if not any(out.iterdir()):
             return Output(out, command, kind, "an empty folder")
+        if kind == "file":
+            # not even with force: replacing a folder by one file is never what was meant
+            raise InputError(f"{label}: is a folder, not a file; name a file to write, such as {Path(path) / 'fit.json'}")
         m = read_manifest(out)
-        if m is not None and m["command"] == command:
-            return Output(out, command, kind, f"the earlier output of diffmuscle {command}")
-        if m is not None:
-            what = f"the output of diffmuscle {m['command'][:40]}, not of {command}"
+        if m is None:
+            what = f"a folder that diffmuscle did not write (it has no {MANIFEST_NAME})"
         else:
-            what = f"a folder that diffmuscle {command} did not write (it has no {MANIFEST_NAME})"
+            own = m["command"][:40]
+            unlisted = _unlisted(out, m)
+            if unlisted is None and not (own == command == "study"):  # a study resumes its folder in place
+                raise InputError(
+                    f"{label}: is the output of diffmuscle {own}, whose manifest does not list its files (written in place, "
+                    "or by an older diffmuscle), so what else it holds cannot be told apart; diffmuscle never deletes what it "
+                    "did not write: move it away yourself, or choose a new path"
+                )
+            if unlisted:
+                shown = ", ".join(unlisted[:3]) + (f" and {len(unlisted) - 3} more" if len(unlisted) > 3 else "")
+                raise InputError(
+                    f"{label}: the output of diffmuscle {own} also holds {shown}, which diffmuscle {own} did not write "
+                    "there; replacing the folder would delete it, so it is refused, even with --force: move it away, "
+                    "or choose a new path"
+                )
+            what = f"the output of diffmuscle {own}"
     elif kind == "folder":
-        what = "a file, not a folder"
-    elif out.is_dir():
-        # not even with force: replacing a folder by one file is never what was meant
-        raise InputError(f"{label}: is a folder, not a file; name a file to write, such as {Path(path) / 'fit.json'}")
+        if _is_fit_file(out):
+            own, what = "fit", "the output of diffmuscle fit (a file, not a folder)"
+        else:
+            what = "a file that diffmuscle did not write"
     elif _FILE_MARKS.get(command, lambda p: False)(out):
         return Output(out, command, kind, f"the earlier output of diffmuscle {command}")
     else:
         what = f"a file that diffmuscle {command} did not write"
+    if own == command:
+        return Output(out, command, kind, f"the earlier output of diffmuscle {command}")
+    if own is None:
+        raise InputError(
+            f"{label}: exists and is {what}; diffmuscle never replaces what it did not create, even with --force: "
+            "choose a new path, or move it away yourself"
+        )
     if not force:
         raise InputError(
-            f"{label}: exists and is {what}; refusing to overwrite it. Choose a new path, or add --force to overwrite it"
+            f"{label}: exists and is {what}, not of {command}; refusing to overwrite it. Choose a new path, or add --force "
+            "to replace it"
         )
     if in_input_folder is not None:
         # a trial CSV of the experiment being read, say: --force never replaces an input
@@ -324,12 +394,15 @@ def claim_output(
             f"{label}: exists inside the input folder {in_input_folder}, whose files the command reads; "
             "--force does not replace them; choose another output path"
         )
-    return Output(out, command, kind, what)
+    return Output(out, command, kind, f"{_ANOTHER}{what}")
+
+
+_ANOTHER = "another command's output: "  # how `Output.replaces` names what `force` lets a command replace
 
 
 FORCE_HELP = (
-    "replace what is at the output path even if this command did not write it (never the current folder, "
-    "a folder containing it, or an input)"
+    "replace another diffmuscle command's output at the output path (never a file or folder that diffmuscle did "
+    "not write, the current folder, a folder containing it, or an input)"
 )
 
 

@@ -16,9 +16,9 @@ command on them and check, for every case:
    ``user/`` and a file ``notes.txt`` of the user's, and a folder
    ``outside/`` beside the working folder that trial files and links point
    into. Where the output path is not the command's to write (the user's
-   folder or file without ``--force``, the current folder, an input, a path
-   under a file) the command must exit 2 and the output path is compared
-   too;
+   folder, file or link, with or without ``--force``; another command's
+   output without it; the current folder, an input, a path under a file)
+   the command must exit 2 and the output path is compared too;
 4. on exit 0, no NaN or infinite number in any CSV or JSON file under
    ``--out`` (nor on stdout). A study's ``results.npz`` holds NaN for
    missing values by design (its ``status`` column says why), so only CSV
@@ -292,10 +292,11 @@ OUT_KINDS = (
     "input2",  # another input (study: the model its config names)
     "under_file",  # a path below a file
 )
-# kinds a command may write to (exit 0 allowed); the others need --force, or are never allowed
+# kinds a command may write to (exit 0 allowed); another command's output needs --force; what diffmuscle did
+# not write (the user's folder or file, a link) is never replaced, nor the current folder, an input, a path under a file
 OPEN_OUT = {"new", "nested", "empty_dir", "own"}
-FORCE_OUT = {"user_dir", "user_file", "other_cmd", "link_out", "dangling"}
-NEVER_OUT = {"dot", "parent", "input", "input2", "under_file"}
+FORCE_OUT = {"other_cmd"}
+NEVER_OUT = {"user_dir", "user_file", "link_out", "dangling", "dot", "parent", "input", "input2", "under_file"}
 
 _CMD = {"fit_classical": "fit", "fit_gradient": "fit"}
 
@@ -673,6 +674,7 @@ def make_sandbox(base: Base, case: dict, root: Path) -> Path:
         folder = work / ("own" if kind == "own" else "other")
         folder.mkdir()
         mark = {"command": cmd if kind == "own" else ("synth" if cmd != "synth" else "simulate"), "version": "0.1.0"}
+        mark["files"] = ["old.txt"]  # what it wrote (a study's own folder lists none: filled in place)
         (folder / ".diffmuscle-output.json").write_text(json.dumps(mark))
         (folder / "old.txt").write_text("an old output\n")
     elif kind == "link_out":
@@ -1015,6 +1017,9 @@ FAST = settings(
 @example(c=case("simulate", "experiment", [{"op": "file", "sel": 0, "name": "../../outside/victim.csv"}]))
 @example(c=case("simulate", out="user_dir"))
 @example(c=case("control", out="user_file", force=True))
+@example(c=case("simulate", out="user_dir", force=True))  # --force replaced the user's folder before 2026-12-24
+@example(c=case("study", out="user_file", force=True))  # and study deleted the user's file up front
+@example(c=case("synth", out="other_cmd", force=True))
 @example(c=case("study", flags=[("--max-memory-mb", ["nan"])]))
 @example(c=case("fit_gradient", "params", [{"op": "set", "sel": 1, "value": 1e-310}]))  # a = 1e-310: diverges, exit 1
 def test_fuzz_in_process(base, worker, c):
@@ -1059,9 +1064,11 @@ def test_fit_max_iter_below_one_is_refused(base, worker):
 def test_force_never_replaces_a_trial_file(base, worker, cmd, out):
     """``fit tiny --out tiny/burst.csv --force`` replaced a trial CSV of the
     experiment it read with the fit (the rule refused only a path that is or
-    contains an input, not a file inside an input folder)."""
+    contains an input, not a file inside an input folder). A trial CSV is
+    the user's file, which diffmuscle never replaces."""
     result = run_case(base, case(cmd, out=out, force=True), worker.run)
-    assert result["rc"] == 2 and "inside the input folder" in result["stderr"], result
+    assert result["rc"] == 2, result
+    assert "inside the input folder" in result["stderr"] or "never replaces what it did not create" in result["stderr"], result
 
 
 def test_force_never_replaces_the_study_model(base, worker):

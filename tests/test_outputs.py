@@ -145,20 +145,48 @@ def test_rerun_on_own_output_and_force(work, capsys, command):
     assert snapshot(out) == first
     after = snapshot(work)
     assert {k: v for k, v in after.items() if not k.startswith("out")} == others  # nothing outside --out
-    # --force replaces a foreign folder
-    assert main([*args(work, work / "d"), "--force"]) == 0
-    assert not (work / "d" / "thesis.txt").exists()
-    assert snapshot(work / "d") == first
+    # --force never replaces a folder diffmuscle did not write
+    before = snapshot(work)
+    refused(capsys, [*args(work, work / "d"), "--force"], work / "d", "never replaces what it did not create")
+    assert snapshot(work) == before
+    # a file the user added to the command's own output: the rerun would delete it, so it is refused, named
+    (out / "notes.txt").write_text("my notes\n")
+    (out / "mine").mkdir()
+    before = snapshot(work)
+    for force in ([], ["--force"]):
+        refused(capsys, [*args(work, out), *force], "mine, notes.txt", "did not write")
+    assert snapshot(work) == before
+    capsys.readouterr()
+
+
+def test_force_replaces_another_commands_output_and_only_that(work, capsys):
+    """``--force`` lets a command replace another diffmuscle command's
+    output (its manifest lists every file it wrote), nothing else."""
+    out = work / "out"
+    assert main(control_args(work, out)) == 0
+    listed = json.loads((out / MANIFEST_NAME).read_text())["files"]
+    assert listed and set(listed) == outputs.entries(out)  # every path it wrote
+    refused(capsys, simulate_args(work, out), "output of diffmuscle control, not of simulate", "--force")
+    assert main([*simulate_args(work, out), "--force"]) == 0
+    assert json.loads((out / MANIFEST_NAME).read_text())["command"] == "simulate"
+    # a manifest that lists no files (an older diffmuscle's, or written by hand): nothing tells the user's files apart
+    legacy = work / "legacy"
+    legacy.mkdir()
+    (legacy / MANIFEST_NAME).write_text(json.dumps({"command": "simulate", "version": "0.0.9"}))
+    (legacy / "data.csv").write_text("mine\n")
+    before = snapshot(work)
+    for force in ([], ["--force"]):
+        refused(capsys, [*simulate_args(work, legacy), *force], "does not list its files")
+    assert snapshot(work) == before
     capsys.readouterr()
 
 
 def test_simulate_does_not_turn_a_users_file_into_a_folder(work, capsys):
     (work / "f.json").write_text('{"mine": 1}\n')
     before = snapshot(work)
-    refused(capsys, simulate_args(work, work / "f.json"), work / "f.json", "a file, not a folder")
+    for force in ([], ["--force"]):
+        refused(capsys, [*simulate_args(work, work / "f.json"), *force], work / "f.json", "a file that diffmuscle did not write")
     assert snapshot(work) == before
-    assert main([*simulate_args(work, work / "f.json"), "--force"]) == 0
-    assert (work / "f.json" / MANIFEST_NAME).is_file()
 
 
 def test_study_refuses_a_folder_it_did_not_write(work, capsys):
@@ -169,13 +197,16 @@ def test_study_refuses_a_folder_it_did_not_write(work, capsys):
     before = snapshot(work)
     refused(capsys, ["study", str(REPO / "examples" / "study_small.json"), "--out", str(d), "--quiet"], d)
     assert snapshot(work) == before
-    # its own folder (marked when a run starts) and --force are accepted: the library's claim
-    assert claim_output(d, "study", force=True).replaces.startswith("a folder that")
+    # not even with --force; its own folder (marked when a run starts) is accepted: the library's claim
+    with pytest.raises(InputError, match="never replaces what it did not create"):
+        claim_output(d, "study", force=True)
     own = work / "own"
     claim_output(own, "study").mark()
     assert claim_output(own, "study").replaces == "the earlier output of diffmuscle study"
-    with pytest.raises(InputError, match="output of diffmuscle study, not of synth"):
-        claim_output(own, "synth")
+    # filled in place, a study's folder lists no files: no other command replaces it, not even with force
+    for force in (False, True):
+        with pytest.raises(InputError, match="output of diffmuscle study, whose manifest does not list its files"):
+            claim_output(own, "synth", force=force)
 
 
 def test_study_marks_its_folder_and_resumes_it(tmp_path, capsys):
@@ -411,3 +442,17 @@ def test_trial_files_unique_property(names):
     else:
         with pytest.raises(InputError, match="is also the file of"):
             check_trial_files(pairs, "e")
+
+
+def test_study_replaces_another_commands_output_whole(work, capsys):
+    """``study --force`` over another command's output deletes that output
+    (it holds only what its manifest lists) before filling the folder in
+    place, instead of mixing the two; over a user's folder it is refused."""
+    out = work / "out"
+    assert main(simulate_args(work, out)) == 0
+    capsys.readouterr()
+    with pytest.raises(InputError, match="not of study"):
+        claim_output(out, "study")
+    claim_output(out, "study", force=True).mark()
+    assert outputs.entries(out) == set() and outputs.read_manifest(out)["command"] == "study"
+    assert claim_output(out, "study").replaces == "the earlier output of diffmuscle study"

@@ -537,7 +537,7 @@ def test_import_command(tmp_path, capsys):
     mine.mkdir()
     (mine / "notes.txt").write_text("keep")
     assert main(["import", str(raw_dir), "--out", str(mine)]) == 2
-    assert "refusing to overwrite" in capsys.readouterr().err
+    assert "never replaces what it did not create" in capsys.readouterr().err
     assert [p.name for p in mine.iterdir()] == ["notes.txt"]
     # the input folder itself is never an output, not even with --force
     files = sorted(p.name for p in raw_dir.iterdir())
