@@ -526,6 +526,9 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: b
     unknown = [str(j + 1) for j, c in enumerate(header) if c not in needed]
     if unknown:
         raise InputError(f"{label}: unknown column(s) at position {', '.join(unknown)} of the header ({expected}, only)")
+    repeated = [str(j + 1) for j, c in enumerate(header) if c in header[:j]]
+    if repeated:  # which copy would be meant cannot be told
+        raise InputError(f"{label}: repeated column(s) at position {', '.join(repeated)} of the header ({expected}, each once)")
     idx = [header.index(c) for c in needed]
     data = np.empty((len(rows) - 1, 4))
     for r, row in enumerate(rows[1:]):
@@ -701,6 +704,18 @@ def write_experiment(
     `command`: write that command's manifest into the folder.
     """
     check_trial_files(((f"trial {t.name!r}", t.file) for t in experiment.trials), str(folder))
+    for t in experiment.trials:  # what the reader refuses is never written (a synth with absurd noise, say)
+        for name, values, bound, unit in (
+            ("angle_deg", t.angle_deg, MAX_ABS_ANGLE_DEG, "deg"),
+            ("torque_Nm", t.torque_Nm, MAX_ABS_TORQUE_NM, "N*m"),
+        ):
+            far = np.nonzero(np.abs(np.asarray(values, dtype=float)) > bound)[0]  # NaN (a missing sample) is not far
+            if far.size:
+                r = int(far[0])
+                raise InputError(
+                    f"{folder}: trial {t.name!r}, sample {r}: {name} {float(values[r]):g} is beyond +-{bound:g} {unit}, "
+                    "which no experiment file may hold; nothing written"
+                )
     meta = {"T_sp_s": float(experiment.T_sp_s), "trials": []}
     if experiment.angle_noise_deg is not None:
         meta["angle_noise_deg"] = float(experiment.angle_noise_deg)

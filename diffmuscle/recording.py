@@ -325,6 +325,11 @@ def pulse_grid(raw: RawTrial, T_sp_s: float, tolerance_s: float, margin_s: float
             said.append(f"{raw.file}: trial {raw.name!r} ({raw.protocol}) has no stimulation (no pulse in {where})")
         start = _checked_t0(raw, first)
         n = int(math.floor((last - start) / T + 1e-9)) + 1
+        if n < 1:
+            raise InputError(
+                f"{raw.file}: trial {raw.name!r}: the recording ({raw.time_s[0]:g} .. {raw.time_s[-1]:g} s) holds no sample "
+                f"from t0_s {start:g} s with a window of +-{margin_s:g} s inside it; it is too short"
+            )
         return start + T * np.arange(n), np.zeros(n), 0.0, said
     d = np.diff(P)
     back = np.flatnonzero(d <= 0)

@@ -195,6 +195,18 @@ def test_missing_protocol_named(exp):
     assert float(res.params.f_velocity.tau_s) == 1.0
 
 
+def test_one_train_below_the_recruitment_threshold_gives_the_default_f_angle(exp):
+    """Three trials (one isometric train, the passive sinusoid, one load
+    burst): the recruitment curve from one train puts u = 0 at its own
+    pulse width, so its torque says nothing of f_angle; the default is used
+    and noted (the procedure divided by zero: a command-line audit, 2026-12-24)."""
+    keep = [t for t in exp.trials if t.name in ("iso_train_100us", "passive_sine", "load_burst_C200_z1_f2")]
+    assert len(keep) == 3
+    res = classical_fit(Experiment(exp.T_sp_s, tuple(keep)), allow_missing=True)
+    assert any("recruits nothing by the recruitment curve" in n and "iso_train_100us" in n for n in res.notes)
+    np.testing.assert_array_equal(np.asarray(res.params.f_angle.torque_Nm), [0.2, 0.2])
+
+
 def test_nan_sample_named(exp):
     t = exp.trials[3]
     bad = t.torque_Nm.copy()

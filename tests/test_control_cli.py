@@ -56,3 +56,22 @@ def test_control_cli_refuses_bad_loads(model_path, tmp_path, capsys, load, messa
     assert _run_pid(model_path, load, out) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "load, message",
+    [
+        ("C=200,C=300,zeta=2,f_n=3,phi_nom=85", "--load: C is given twice"),
+        ("C=200,zeta=2,f_n=3,phi_nom=85,transform=impulse,transform=gain_matched", "--load: transform is given twice"),
+    ],
+)
+def test_a_repeated_load_key_is_refused(tmp_path, capsys, load, message):
+    """A key given twice in --load was taken at its last value, exit 0 (an audit, 2026-12-24)."""
+    from diffmuscle.commands.control import parse_load
+
+    with pytest.raises(io.InputError, match=message):
+        parse_load(load)
+    model = tmp_path / "m.json"
+    io.write_params(model, io.shipped_params())
+    assert main(["control", "--model", str(model), "--load", load, "--controller", "pid", "--K", "0.02"]) == 2
+    assert message in capsys.readouterr().err

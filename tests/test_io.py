@@ -424,3 +424,25 @@ def test_continuous_load_trials_run_at_their_bucket_length_with_the_same_samples
         assert padded_length(n) >= n and got.angle_deg.shape == (n,) and got.torque_Nm.shape == (n,)
         np.testing.assert_array_equal(got.angle_deg, np.asarray(want.angle_deg))
         np.testing.assert_array_equal(got.torque_Nm, np.asarray(want.torque_Nm))
+
+
+@pytest.mark.parametrize("column, value", [("angle_deg", 1.0e4 + 1.0), ("torque_Nm", -np.inf), ("angle_deg", 1e300)])
+def test_what_the_reader_refuses_is_never_written(tmp_path, column, value):
+    """`synth --noise-angle-deg 1e300` wrote an experiment that every other
+    command then refused (an audit, 2026-12-24): the writer checks the
+    reader's bounds first, names the trial and sample, and writes nothing.
+    A missing sample (NaN) is not out of range."""
+    n = 4
+    t, zero = 0.1 * np.arange(n), np.zeros(n)
+    bad = np.full(n, 90.0 if column == "angle_deg" else 0.0)
+    bad[2] = value
+    angle, torque = (bad, zero) if column == "angle_deg" else (np.full(n, 90.0), bad)
+    exp = Experiment(0.1, (Trial("ok", "isometric", "ok.csv", t, np.full(n, 90.0), zero, pulse_width_us=zero),
+                           Trial("far", "isometric", "far.csv", t, angle, torque, pulse_width_us=zero)))  # fmt: skip
+    with pytest.raises(io.InputError, match=rf"trial 'far', sample 2: {column} .* is beyond \+-10000"):
+        io.write_experiment(tmp_path / "e", exp)
+    assert not (tmp_path / "e").exists() and list(tmp_path.iterdir()) == []
+    nan = np.full(n, 90.0)
+    nan[1] = np.nan
+    io.write_experiment(tmp_path / "e", Experiment(0.1, (Trial("gap", "isometric", "g.csv", t, nan, zero, pulse_width_us=zero),)))
+    assert (tmp_path / "e" / "g.csv").is_file()

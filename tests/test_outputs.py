@@ -383,6 +383,17 @@ def test_two_trials_may_not_share_a_file(work, second):
     assert not (work / "w").exists()
 
 
+def test_a_repeated_column_is_refused_and_named(work):
+    """A trial CSV naming a column twice: which copy is meant cannot be
+    told (the first was used, the second dropped, exit 0: an audit,
+    2026-12-24), so it is refused, naming the file and the position."""
+    text = (work / "exp" / "burst.csv").read_text().splitlines()
+    (work / "exp" / "burst.csv").write_text("\n".join([text[0] + ",t_s", *(row + ",9" for row in text[1:])]) + "\n")
+    with pytest.raises(InputError, match=r"burst.csv \(trial 'burst'\): repeated column\(s\) at position 5 of the header") as e:
+        io.read_experiment(work / "exp")
+    assert "each once" in str(e.value)
+
+
 def test_messages_never_echo_a_files_text(work):
     text = (work / "exp" / "burst.csv").read_text().splitlines()
     (work / "exp" / "burst.csv").write_text("\n".join([SECRET, *text[1:]]) + "\n")

@@ -565,3 +565,17 @@ def test_import_command_refuses_a_bad_recording_and_writes_nothing(tmp_path, cap
     assert main(["import", str(raw_dir), "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "diffmuscle import: warning: " in err and "1 pulse(s) missing between row 5 (t = 1.4 s)" in err
+
+
+def test_a_recording_too_short_for_one_sample_is_named(tmp_path):
+    """A passive trial of 3 rows (3 ms) holds no sample with its window
+    inside it: the grid's length came out negative and NumPy raised
+    "negative dimensions are not allowed", naming nothing (an audit,
+    2026-12-24)."""
+    raw = simple_raw(protocol="imposed")
+    short = raw.replace(
+        time_s=raw.time_s[:3], angle_deg=raw.angle_deg[:3], torque_Nm=raw.torque_Nm[:3],
+        pulse_time_s=np.zeros(0), pulse_width_us=np.zeros(0), pulse_row=np.zeros(0, int), t0_s=0.05,
+    )  # fmt: skip
+    with pytest.raises(InputError, match=r"trial 'burst': the recording \(0 \.\. 0\.002 s\) holds no sample .* too short"):
+        import_recording([short], T)

@@ -281,3 +281,27 @@ def test_cli_bad_config_exits_2(tmp_path, capsys):
 def test_example_config_is_valid():
     config = study.read_config(REPO / "examples" / "study_small.json")
     assert study.build_table(config).n_rows == 4 * 3 * 2 * 4
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--distributed", "--coordinator", "notahost", "--num-processes", "1", "--process-id", "0"], "expected HOST:PORT"),
+        (["--distributed", "--coordinator", "h:0", "--num-processes", "1", "--process-id", "0"], "a port 1-65535"),
+        (["--distributed", "--coordinator", "::1:5000", "--num-processes", "1", "--process-id", "0"], "in brackets"),
+        (["--cpu-devices", "0"], "--cpu-devices must be in 1 .."),
+        (["--cpu-devices", "-1"], "--cpu-devices must be in 1 .."),
+        (["--cpu-devices", "100000"], "--cpu-devices must be in 1 .."),
+    ],
+)
+def test_bad_process_and_device_options_exit_2(tmp_path, capsys, flags, message):
+    """A coordinator address without a port raised JAX's IndexError
+    (a traceback), and --cpu-devices 0, -1 or 100000 ran or hung (an
+    audit, 2026-12-24): both are checked before JAX starts."""
+    from diffmuscle.cli import main
+
+    config = Path(__file__).resolve().parents[1] / "examples" / "study_small.json"
+    assert main(["study", str(config), "--out", str(tmp_path / "o"), "--no-plots", "--quiet", *flags]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()

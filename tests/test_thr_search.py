@@ -87,3 +87,31 @@ def test_noise_free_fit_finds_thr_among_a_sliding_stretchs_rounded_quotients():
     rec = table.records[0]
     assert rec.thr_in_true_gap and rec.recovered, table.format()
     assert rec.worst_relative_error < 1e-8, table.format()
+
+
+def test_an_unstimulated_trials_velocities_bound_no_gap():
+    """A trial without stimulation (the passive sinusoid) has no activation
+    whatever the parameters, so its velocities are left out of the gaps thr
+    is searched and bounded in; the stimulated trials' are all kept."""
+    truth = truth_family(3, 1)[0]
+    exp = identification_experiment(truth)
+    data = F.pack_experiment(exp)
+    stimulated = np.any(np.asarray(data.stim) != 0, axis=1)
+    assert 0 < stimulated.sum() < stimulated.size  # the sinusoid is not stimulated
+    all_v = F.trial_velocities(data, exp.T_sp_s)
+    mask = np.asarray(data.mask) > 0
+    np.testing.assert_array_equal(F.recorded_velocities(data, exp.T_sp_s), all_v[mask & stimulated[:, None]])
+
+
+def test_noise_free_thr_interval_is_not_a_gap_between_passive_velocities():
+    """Family truth 2 of `truth_family(5, 42)`, noise-free: the fit had put
+    thr in a 1.4e-13 deg/s gap between two velocities of the passive
+    sinusoid (where activation is 0, so thr changes nothing there) and
+    reported that gap as its interval, excluding the truth 0.09 deg/s away
+    (loss 8e-23 at both; an audit, 2026-12-24). Bounded by stimulated
+    samples only, the interval is the whole gap of equal loss, and holds it."""
+    truth = truth_family(5, 42)[2]
+    result = F.fit(identification_experiment(truth), quiet=True)
+    lo, hi = result.thr_interval_deg_per_s
+    thr = float(truth.f_velocity.thr_deg_per_s)
+    assert lo <= thr < hi and hi - lo > 0.1, (lo, hi, thr)

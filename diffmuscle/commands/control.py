@@ -64,12 +64,15 @@ def parse_load(text: str):
     from ..io import InputError, _Where, validate_load
     from ..load import SecondOrderLoad
 
-    values, transform = {}, "impulse"
+    values, transform, seen = {}, "impulse", set()
     for part in filter(None, (s.strip() for s in text.split(","))):
         key, sep, val = part.partition("=")
         key = key.strip()
         if not sep:
             raise InputError(f"--load: {part!r} is not key=value")
+        if key in seen:  # which value is meant cannot be told (JSON refuses a repeated key too)
+            raise InputError(f"--load: {key} is given twice")
+        seen.add(key)
         if key == "transform":
             if val not in ("impulse", "gain_matched"):
                 raise InputError(f"--load: transform must be impulse or gain_matched, got {val!r}")

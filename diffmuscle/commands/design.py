@@ -139,7 +139,7 @@ def run(args) -> int:
         guess_name = f"truth family ({args.family_draws} draws, seed {args.family_seed})"
     else:
         guess_name = args.guess or "cat_soleus_default"
-        guesses = [_read_truth(guess_name)]
+        guesses = [_read_truth(guess_name, "--guess")]
         reference = guesses[0]
         if guesses[0].f_velocity.kind != "dynamic":
             raise InputError(

@@ -20,6 +20,7 @@ run at a time per folder: ``study.lock`` (a second run exits 2).
 from __future__ import annotations
 
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -99,7 +100,11 @@ def run(args) -> int:
     explicit = [args.coordinator, args.num_processes, args.process_id]
     if any(x is not None for x in explicit) and not args.distributed:
         raise InputError("--coordinator, --num-processes and --process-id need --distributed")
-    if args.cpu_devices:
+    if args.cpu_devices is not None:
+        cores = os.cpu_count() or 1
+        most = max(4 * cores, 64)  # JAX starts a thread pool per device
+        if not 1 <= args.cpu_devices <= most:
+            raise InputError(f"--cpu-devices must be in 1 .. {most} (this machine has {cores} cores), got {args.cpu_devices}")
         use_cpu_devices(args.cpu_devices)
     if args.distributed:
         initialize_distributed(*explicit)

@@ -48,7 +48,8 @@ def register(sub) -> None:
     p.set_defaults(run=run)
 
 
-def _read_truth(spec: str):
+def _read_truth(spec: str, option: str = "--truth"):
+    """A parameter set from a JSON file or a shipped set's name; errors name `option`."""
     from ..io import InputError, read_params, shipped_params
 
     path = Path(spec)
@@ -57,7 +58,7 @@ def _read_truth(spec: str):
     try:
         return shipped_params(spec)
     except InputError:
-        raise InputError(f"--truth {spec}: no such file, and no shipped parameter set of that name") from None
+        raise InputError(f"{option} {spec}: no such file, and no shipped parameter set of that name") from None
 
 
 def run(args) -> int:

@@ -1251,7 +1251,14 @@ def _f_angle_step(P: _Protocols, T: float, rec, rng, points_ang, points_val, kno
                 val = float(points_val[0])
             elif ref:
                 t = max(ref, key=_level)
-                val = _steady_minus_rest(t, T, "isometric trial") / _stimulated_u(t, rec)
+                u = _stimulated_u(t, rec)
+                if u > 0:
+                    val = _steady_minus_rest(t, T, "isometric trial") / u
+                else:  # the recruitment curve says the trial recruits nothing: its torque says nothing of f_angle
+                    notes.append(
+                        f"f_angle: trial '{t.name}' recruits nothing by the recruitment curve (u = 0 at its pulse widths); "
+                        f"the default {val:.4g} N*m is used"
+                    )
             notes.append(f"f_angle: no data at 2 angles; constant {val:.4g} N*m assumed over the angular range")
             return FAngle(np.array([rng[0], max(rng[1], rng[0] + 1.0)]), np.array([val, val]))
     vals, n = fit_f_angle_knots(knots, points_ang, points_val, weight)

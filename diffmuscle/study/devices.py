@@ -26,6 +26,16 @@ def use_cpu_devices(n: int | None = None) -> int:
     return len(jax.devices("cpu"))
 
 
+def _check_address(coordinator: str) -> None:
+    """Refuse a coordinator address that is not ``HOST:PORT`` (JAX itself
+    fails on one with an IndexError); an IPv6 host goes in brackets."""
+    host, sep, port = str(coordinator).rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(f"--coordinator: expected HOST:PORT (a port 1-65535), got {coordinator!r}")
+    if ":" in host and not (host.startswith("[") and host.endswith("]")):
+        raise InputError(f"--coordinator: an IPv6 host goes in brackets, [HOST]:PORT; got {coordinator!r}")
+
+
 def batch_mesh() -> Mesh:
     """Every device of every process on one axis, ``"batch"``."""
     return Mesh(np.asarray(jax.devices()), ("batch",))
@@ -67,6 +77,8 @@ def initialize_distributed(
         raise InputError(f"--num-processes must be >= 1, got {num_processes}")
     if all(given) and not 0 <= process_id < num_processes:
         raise InputError(f"--process-id must be in [0, {num_processes}), got {process_id}")
+    if all(given):
+        _check_address(coordinator)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if all(given):
         jax.distributed.initialize(coordinator, num_processes, process_id)
