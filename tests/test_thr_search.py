@@ -103,6 +103,7 @@ def test_an_unstimulated_trials_velocities_bound_no_gap():
     np.testing.assert_array_equal(F.recorded_velocities(data, exp.T_sp_s), all_v[mask & stimulated[:, None]])
 
 
+@pytest.mark.filterwarnings("ignore::diffmuscle.errors.StabilityWarning")  # h2 < 0: its load trials warn
 def test_noise_free_thr_interval_is_not_a_gap_between_passive_velocities():
     """Family truth 2 of `truth_family(5, 42)`, noise-free: the fit had put
     thr in a 1.4e-13 deg/s gap between two velocities of the passive
