@@ -153,6 +153,7 @@ from .parameterisation import (
     to_raw_jit,
     velocity_knots_from_data,
 )
+from .sliding import sliding_warning
 from .threshold import POLISH_ITERS, ThrSearch, global_thr, params_at
 
 __all__ = [
@@ -1164,6 +1165,10 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
     for e in range(E):
         if e not in errors:
             f_final[e], errors[e] = _least_squares_errors(batch, e, params[e], est[e].thr, free_set, warnings_out[e])
+    for e in sel:  # with angle noise: whether thr's interval can be trusted (identify.sliding)
+        said = sliding_warning(params[e], experiments[e])
+        if said is not None:
+            warnings_out[e].append(said)
     messages = [_message(x) for x in est]
     progress.done(messages[0] if E == 1 else f"{sum(x.converged for x in est)} of {E} fits converged")
     return [
