@@ -649,6 +649,8 @@ def _trial_entry(td: Any, i: int, w: _Where, names: set, files: TrialFiles, opti
         raise w.err(field, "a load trial needs a load")
     if td["protocol"] != "load" and "load" in td:
         raise w.err(f"{field}.load", f"only load trials take a load ({td['protocol']} trial)")
+    if td["protocol"] != "load" and "plant" in td:  # a plant moves a load: without one it would be ignored
+        raise w.err(f"{field}.plant", f"only load trials take a plant ({td['protocol']} trial)")
     load = load_from_spec(validate_load(td["load"], w, f"{field}.load")) if "load" in td else None
     plant = plant_from_spec(validate_plant(td["plant"], w, f"{field}.plant")) if "plant" in td else None
     if isinstance(plant, ContinuousPlant) and isinstance(load, DiscreteLoad):

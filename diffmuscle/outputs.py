@@ -320,6 +320,10 @@ def claim_output(
     if str(path) == "":
         raise InputError(f"{option}: empty path")
     label = f"{option} {path}"
+    if kind == "file" and str(path).endswith(("/", os.sep)):  # Path() would drop the separator and write a file
+        raise InputError(
+            f"{label}: ends with a path separator (a folder); name the file to write, such as {Path(path) / 'fit.json'}"
+        )
     out = Path(os.path.abspath(path))
     real = out.resolve()
     if _is_cwd_or_above(out):

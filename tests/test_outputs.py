@@ -467,3 +467,21 @@ def test_study_replaces_another_commands_output_whole(work, capsys):
     claim_output(out, "study", force=True).mark()
     assert outputs.entries(out) == set() and outputs.read_manifest(out)["command"] == "study"
     assert claim_output(out, "study").replaces == "the earlier output of diffmuscle study"
+
+
+def test_a_plant_on_a_trial_without_a_load_is_refused(work):
+    """A plant moves a load: on an isometric trial it was read and written
+    back, and ignored (a load there is refused; an audit, 2026-12-24)."""
+    meta = json.loads((work / "exp" / "experiment.json").read_text())
+    meta["trials"][0]["plant"] = {"kind": "continuous", "n_sub": 10}
+    (work / "exp" / "experiment.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match=r"trials\[0\] \(iso\)\.plant: only load trials take a plant \(isometric trial\)"):
+        io.read_experiment(work / "exp")
+
+
+def test_a_fit_output_ending_in_a_separator_is_refused(work, capsys):
+    """``fit --out newf/`` wrote a file named ``newf``: a path ending in a
+    separator names a folder, and fit writes one file."""
+    argv = ["fit", str(work / "exp"), "--out", str(work / "newf") + "/", "--quiet"]
+    refused(capsys, argv, "ends with a path separator", "fit.json")
+    assert not (work / "newf").exists()
