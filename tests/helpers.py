@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 from diffmuscle import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
 
 RC_PW = [50.0, 75.0, 100.0, 125.0, 150.0, 175.0, 200.0]
@@ -19,3 +21,31 @@ def make_params(kind: str = "dynamic", a: float = 0.22, h2: float = 0.002) -> Mu
     else:
         raise ValueError(kind)
     return MuscleParams(0.1, a, Recruitment(RC_PW, RC_U), FAngle(FA_ANG, FA_TQ), fvel, Passive(0.05, 1000.0))
+
+
+@contextlib.contextmanager
+def compiled_names():
+    """Yield a list that fills, inside the block, with the name of every
+    program JAX compiles (``jit(NAME)``), from empty caches: eager
+    operations show as their primitive's name (``multiply``, ``squeeze``)."""
+    import logging
+
+    import jax
+
+    names: list[str] = []
+
+    class Names(logging.Handler):
+        def emit(self, record):
+            message = record.getMessage()
+            if message.startswith("Compiling jit("):
+                names.append(message.split()[1][4:-1])
+
+    handler = Names()
+    logger = logging.getLogger("jax._src.interpreters.pxla")
+    logger.addHandler(handler)
+    jax.clear_caches()
+    try:
+        with jax.log_compiles(True):
+            yield names
+    finally:
+        logger.removeHandler(handler)

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import compiled_names
 
 from diffmuscle import cli
 from diffmuscle.bench.fit import _np_start_vector, np_residuals, perturbed_start, worst_relative_error
@@ -382,25 +383,8 @@ def test_a_fit_compiles_only_its_own_programs(exp):
     per shape, and in a new process a lowering and a cache read (a warm
     `fit --free a` had 27 programs, 2026-12-24, 22 after). The two left
     are the start's conversion to float64 and the count of valid samples."""
-    import logging
-
-    names = []
-
-    class Names(logging.Handler):
-        def emit(self, record):
-            message = record.getMessage()
-            if message.startswith("Compiling jit("):
-                names.append(message.split()[1][4:-1])
-
-    handler = Names()
-    logger = logging.getLogger("jax._src.interpreters.pxla")
-    logger.addHandler(handler)
-    jax.clear_caches()
-    try:
-        with jax.log_compiles(True):
-            result = F.fit(exp, free=["a"])
-    finally:
-        logger.removeHandler(handler)
+    with compiled_names() as names:
+        result = F.fit(exp, free=["a"])
     assert result.converged
     own = {"_lbfgs_run", "_start_state", "_jacobians", "loss_exact", "from_raw", "to_raw", "natural_vector"}
     own |= {"_apply_curve", "_factor_over_thresholds", "_simulate_activation", "_simulate_velocity_factor"}  # the classical start

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import FA_ANG, FA_TQ, RC_PW, RC_U, make_params
+from helpers import FA_ANG, FA_TQ, RC_PW, RC_U, compiled_names, make_params
 
 from diffmuscle import SecondOrderLoad, simulate_imposed, simulate_load
 from diffmuscle.cli import main
@@ -234,31 +234,12 @@ def test_the_protocol_compiles_only_its_own_programs():
     which is a compilation of its own per shape (a first `reproduce` had
     some fifty). The loads' own arithmetic (`NaturalLoad`) is the one
     exception, two programs."""
-    import logging
-
-    import jax
-
     from diffmuscle.protocols import identification_experiment
     from diffmuscle.truths import truth_family
 
     truth = truth_family(5, seed=2)[1]
-    names = []
-
-    class Names(logging.Handler):
-        def emit(self, record):
-            message = record.getMessage()
-            if message.startswith("Compiling jit("):
-                names.append(message.split()[1][4:-1])
-
-    handler = Names()
-    logger = logging.getLogger("jax._src.interpreters.pxla")
-    logger.addHandler(handler)
-    jax.clear_caches()
-    try:
-        with jax.log_compiles(True):
-            exp = identification_experiment(truth)
-    finally:
-        logger.removeHandler(handler)
+    with compiled_names() as names:
+        exp = identification_experiment(truth)
     assert len(exp.trials) > 20
     own = {"_simulate_imposed", "_simulate_load", "_recruitment_u", "_recruitment_pw"}
     assert own & set(names) == own
