@@ -83,6 +83,8 @@ def register(sub) -> None:
 
 
 def _fmt(x) -> str:
+    if isinstance(x, str):
+        return x
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "-"
     return f"{x:.6g}"
@@ -94,10 +96,11 @@ def _table(params, se: dict) -> str:
 
     fv = params.f_velocity
     rows = [("a", float(params.a), se.get("a"))]
+    unused = {"h3_s_per_deg"} if hasattr(fv, "tau_s") else set()  # the dynamic factor keeps h3 for reference only
     for name in ("h1", "h2_s_per_deg", "h3_s_per_deg", "tau_s", "thr_deg_per_s"):
         val = getattr(fv, name, None)
         if val is not None:
-            rows.append((name, float(val), se.get(name)))
+            rows.append((name, float(val), "not used" if name in unused else se.get(name)))
     rows.append(("M_p0_Nm", float(params.passive.M_p0_Nm), se.get("M_p0_Nm")))
     rows.append(("C_p_deg_per_Nm", float(params.passive.C_p_deg_per_Nm), se.get("C_p_deg_per_Nm")))
     fa_se = se.get("f_angle.torque_Nm") or [None] * len(params.f_angle.torque_Nm)
