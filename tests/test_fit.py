@@ -390,3 +390,11 @@ def test_a_fit_compiles_only_its_own_programs(exp):
     own |= {"_apply_curve", "_factor_over_thresholds", "_simulate_activation", "_simulate_velocity_factor"}  # the classical start
     assert own <= set(names)
     assert sorted(n for n in names if n not in own) == ["_reduce_sum", "convert_element_type"]
+
+
+def test_a_complete_experiment_starts_without_a_note(exp):
+    """Methods B holds every protocol of the classical procedure: its start
+    has no defaults, so the fit says nothing of a local minimum (an
+    experiment lacking one says so: `test_identify_family.py`)."""
+    *_, notes = F._prepare(exp, None, "dynamic", None, "teacher", False)
+    assert notes == []

@@ -253,7 +253,11 @@ def test_a_classical_start_outside_the_fits_domain_is_moved_inside():
 
     ex = _one_protocol(truth_family(5, 3)[2], "imposed")
     _, _, _, init, notes = F._prepare(ex, None, "dynamic", None, "teacher", False)
-    assert notes == ["the classical start's h1 = 1.05403 lies outside (0, 1); the fit starts from h1 = 0.999"]
+    lacks, moved = notes
+    # imposed trials alone: the start says what it lacks (a local minimum is likely), then what it moved
+    assert lacks.startswith("the experiment lacks the classical procedure's isometric trains, isometric bursts, ")
+    assert "local minimum" in lacks and "--init" in lacks
+    assert moved == "the classical start's h1 = 1.05403 lies outside (0, 1); the fit starts from h1 = 0.999"
     assert math.isclose(float(init.f_velocity.h1), 0.999, rel_tol=0, abs_tol=1e-15)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(to_raw(init)))
     # a start inside the domain comes back unchanged, with no note

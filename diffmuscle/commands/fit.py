@@ -126,7 +126,11 @@ def _refuse_non_finite(params, method: str) -> None:
     for path, leaf in jax.tree_util.tree_leaves_with_path(params):
         if not np.all(np.isfinite(np.asarray(leaf, dtype=float))):
             name = jax.tree_util.keystr(path).lstrip(".")
-            raise InputError(f"the {method} fit produced a non-finite {name}; nothing written")
+            raise InputError(
+                f"the {method} fit produced a non-finite {name}; nothing written. A parameter that the experiment "
+                "does not identify can run away (C_p without a passive sinusoid, say): hold it (--free without it, "
+                "its value from --init), or add the protocol that identifies it"
+            )
 
 
 def _check_start_knots(args, init, experiment, free) -> None:

@@ -353,14 +353,25 @@ def _prepare(experiment, init, velocity, free, method, drop_nan):
             data = eqx.tree_at(lambda d: d.mask, pack_experiment(experiment, drop_nan=drop_nan), replace_fn=lambda m: 0.0 * m)
     free_set = _resolve_free(free, velocity, data)
     source = "the start"
+    missing = []
     if init is None:
         start_kind = "two_line" if velocity == "piecewise" else velocity
-        init = classical_fit(experiment, velocity=start_kind, allow_missing=True, drop_nan=drop_nan).params
-        source = "the classical start"
+        start = classical_fit(experiment, velocity=start_kind, allow_missing=True, drop_nan=drop_nan)
+        init, source = start.params, "the classical start"
+        missing = [n.removeprefix("missing: ").split(" (")[0] for n in start.notes if n.startswith("missing: ")]
     if not np.isclose(float(init.T_sp_s), experiment.T_sp_s, rtol=0, atol=1e-12):
         raise InputError(f"T_sp_s disagrees: start {float(init.T_sp_s)} s, experiment {experiment.T_sp_s} s")
     knots = velocity_knots_from_data(recorded_velocities(data, experiment.T_sp_s)) if velocity == "piecewise" else None
     init, notes = feasible_start(as_float64(convert_velocity(init, velocity, knots)), source)
+    if missing:
+        # measured 2026-12-24 (an audit): noise-free load trials alone, or imposed trials alone, ended at a local
+        # minimum (loss 6e-3 and 2e-3 against 1e-25 from the truth) that the fit reported as converged
+        notes = [
+            f"the experiment lacks the classical procedure's {', '.join(missing)}, so parts of the start are Table I "
+            "defaults; from such a start the fit can end at a local minimum that it reports as converged (its error "
+            "bars assume the global one): a start from a fit of a complete experiment (--init) is safer",
+            *notes,
+        ]
     # a free parameter whose coordinate is not finite would make the whole fit NaN
     raw = to_raw_jit(init)
     paths = jax.tree_util.tree_leaves_with_path(raw)
