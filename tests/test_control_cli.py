@@ -75,3 +75,19 @@ def test_a_repeated_load_key_is_refused(tmp_path, capsys, load, message):
     io.write_params(model, io.shipped_params())
     assert main(["control", "--model", str(model), "--load", load, "--controller", "pid", "--K", "0.02"]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_load_the_discrete_plant_cannot_rest_with_is_named(tmp_path, capsys):
+    """A load so stiff and fast that its discretisation overflows gave the
+    discrete plant a NaN rest angle, reported as "reference: contains NaN"
+    though no reference was given (an audit, 2026-12-24); the continuous
+    plant runs it."""
+    model = tmp_path / "m.json"
+    io.write_params(model, io.shipped_params())
+    load = "C=1e-3,zeta=1000,f_n=1000,phi_nom=85"
+    argv = ["control", "--model", str(model), "--load", load, "--controller", "pid", "--K", "0.02"]
+    assert main([*argv, "--plant-kind", "discrete"]) == 2
+    err = capsys.readouterr().err
+    assert f"--load {load}: the discrete plant has no finite rest angle" in err and "reference" not in err
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["rms_deg"] >= 0

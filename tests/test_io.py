@@ -446,3 +446,22 @@ def test_what_the_reader_refuses_is_never_written(tmp_path, column, value):
     nan[1] = np.nan
     io.write_experiment(tmp_path / "e", Experiment(0.1, (Trial("gap", "isometric", "g.csv", t, nan, zero, pulse_width_us=zero),)))
     assert (tmp_path / "e" / "g.csv").is_file()
+
+
+def test_a_diverged_simulation_names_the_parameters_the_experiment_and_the_trial(tmp_path, capsys):
+    """The message named only the parameter file, though the load that
+    diverged is the experiment's (an audit, 2026-12-24)."""
+    from diffmuscle.load import SecondOrderLoad
+
+    n = 20
+    t, pw = 0.1 * np.arange(n), np.full(n, 150.0)
+    load = SecondOrderLoad.from_natural(1e-3, 1000.0, 1000.0, 85.0)  # its discretisation overflows
+    trial = Trial("stiff", "load", "stiff.csv", t, np.full(n, 85.0), np.zeros(n), pulse_width_us=pw, load=load)
+    io.write_experiment(tmp_path / "exp", Experiment(0.1, (trial,)))
+    params = tmp_path / "p.json"
+    io.write_params(params, io.shipped_params())
+    argv = ["simulate", "--params", str(params), "--experiment", str(tmp_path / "exp"), "--out", str(tmp_path / "out")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"{params} on {tmp_path / 'exp'}: the simulation produced NaN" in err and "'stiff' (angle_deg, sample 0)" in err
+    assert "--plant continuous" in err and not (tmp_path / "out").exists()

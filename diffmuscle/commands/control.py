@@ -153,6 +153,11 @@ def run(args) -> int:
         reference = jnp.asarray(read_reference(args.reference, float(model.T_sp_s)))
     else:
         rest = plant.rest_angle_deg(plant_params, plant.prepare(plant_params, load))
+        if not math.isfinite(float(rest)):  # the reference starts there: say why it cannot, not that it is NaN
+            raise InputError(
+                f"--load {args.load}: the {args.plant_kind} plant has no finite rest angle with this load (its "
+                "discretisation at the stimulus period overflows); a load this stiff or fast cannot be simulated"
+            )
         reference = paper_reference(rest, model.T_sp_s)
     if args.controller != "compensator" and args.K is None:
         print("diffmuscle control: tuning K on the model's 5 deg step test", file=sys.stderr)

@@ -85,5 +85,8 @@ def _diverged_message(args, experiment, bad) -> str:
             "The discrete model is often unstable against a load (docs/model.md, 'Two plants, and why'): try --plant continuous"
         )
     else:
-        hint = "Check the parameters (C_p_deg_per_Nm, f_angle, f_velocity)"
-    return f"{args.params}: the simulation produced NaN or infinite values in trial(s) {listed}{more}; nothing written. {hint}"
+        hint = "Check the parameters (C_p_deg_per_Nm, f_angle, f_velocity) and those trials' loads in experiment.json"
+    return (
+        f"{args.params} on {args.experiment}: the simulation produced NaN or infinite values in trial(s) {listed}{more}; "
+        f"nothing written. {hint}"
+    )
