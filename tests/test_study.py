@@ -75,6 +75,8 @@ def small():
         ({"controllers": [{"kind": "compensator", "K": 1.0}]}, "takes no K"),
         ({"structure": {"plant": ["analog"]}}, "structure.plant[0]: must be one of"),
         ({"references": [{"kind": "step", "k0": 50, "N": 40}]}, "references[0].k0"),
+        ({"references": ["nope.csv"]}, "references[0]: must be paper, step, csv or an object"),  # quoted a dict before
+        ({"references": [{"kind": "nope"}]}, "references[0].kind: must be paper, step or csv, got 'nope'"),
         ({"noise_deg": -0.1}, "noise_deg"),
         ({"model": "no_such_fit"}, "model: no shipped parameter set"),
     ],
