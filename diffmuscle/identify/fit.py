@@ -304,12 +304,14 @@ class _Progress:
         self.shown = False
         self.evaluations = 0
 
-    def __call__(self, phase: str, it: int, value: float, gnorm: float):
+    def __call__(self, phase: str, it: int, value: float, gnorm: float | None):
         if self.quiet:
             return
         if time.perf_counter() - self.t0 > 1.0:
             self.shown = True
-            print(f"fit: {phase:<18s} iteration {it:5d}  loss {value:.6e}  |grad| {gnorm:.2e}", file=sys.stderr, flush=True)
+            # a stage of many lanes (thr's profile) has no one gradient (None): it shows none, where a NaN shows
+            grad = "" if gnorm is None else f"  |grad| {gnorm:.2e}"
+            print(f"fit: {phase:<18s} iteration {it:5d}  loss {value:.6e}{grad}", file=sys.stderr, flush=True)
 
     def done(self, msg: str):
         if self.shown and not self.quiet:

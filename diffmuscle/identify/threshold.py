@@ -247,14 +247,14 @@ def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearc
     r1 = profile(first, [[x0[e]] * first[e].size for e in range(E)], _START_ITERS)
     warm = [r1[e].x[int(np.argmin(r1[e].f))] for e in range(E)]
     r2 = profile(coarse, [[warm[e]] * idx[e].size for e in range(E)], _PROFILE_ITERS)
-    progress("thr profile (coarse)", _START_ITERS + _PROFILE_ITERS, float(min(np.min(r.f) for r in r2)), float("nan"))
+    progress("thr profile (coarse)", _START_ITERS + _PROFILE_ITERS, float(min(np.min(r.f) for r in r2)), None)
     fine = [_fine_indices(idx[e], r2[e].f, cand[e].size) for e in range(E)]
     best_x = [r2[e].x[int(np.argmin(r2[e].f))] for e in range(E)]
     r3 = profile([cand[e][fine[e]] for e in range(E)], [[best_x[e]] * len(fine[e]) for e in range(E)], _PROFILE_ITERS)
     prof_thr = [np.concatenate([coarse[e], cand[e][fine[e]]]) for e in range(E)]
     all_f = [np.concatenate([r2[e].f, r3[e].f]) for e in range(E)]
     all_x = [np.concatenate([r2[e].x, r3[e].x]) for e in range(E)]
-    progress("thr profile (fine)", max(t.size for t in prof_thr), float(min(np.min(f) for f in all_f)), float("nan"))
+    progress("thr profile (fine)", max(t.size for t in prof_thr), float(min(np.min(f) for f in all_f)), None)
     won, n_iter = _polish_best(profile, velocities, prof_thr, all_f, all_x)
     n_iter = [_START_ITERS + _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + n_iter[e] for e in range(E)]
     micro = [_micro_candidates(velocities[e], won[e][0]) for e in range(E)]

@@ -381,9 +381,7 @@ def _parse_references(source: str, spec: Any, base: Path, T_sp: float) -> tuple[
         key = f"references[{i}]"
         if isinstance(r, str):
             if r not in ("paper", "step", "csv"):  # a file name, say: quote what was written, not a dict made of it
-                raise _err(
-                    source, key, f"must be paper, step, csv or an object such as {{\"kind\": \"csv\", ...}}, got {_short(r)}"
-                )
+                raise _err(source, key, f'must be paper, step, csv or an object such as {{"kind": "csv", ...}}, got {_short(r)}')
             r = {"kind": r}
         if not isinstance(r, dict) or r.get("kind") not in ("paper", "step", "csv"):
             shown = _short(r.get("kind")) if isinstance(r, dict) else _short(r)
