@@ -76,6 +76,10 @@ def small():
         ({"structure": {"plant": ["analog"]}}, "structure.plant[0]: must be one of"),
         ({"references": [{"kind": "step", "k0": 50, "N": 40}]}, "references[0].k0"),
         ({"references": ["nope.csv"]}, "references[0]: must be paper, step, csv or an object"),  # quoted a dict before
+        # absolute load errors that make the plant's load invalid ran, every trial "ok" (an audit, 2026-12-24)
+        ({"errors": {"load_C_deg_per_Nm": {"uniform": [-1e6, -250], "absolute": True}}}, "makes the plant's C_deg_per_Nm <= 0"),
+        ({"errors": {"load_f_n_hz": {"values": [-1e3], "absolute": True}}}, "makes the plant's f_n_hz <= 0"),
+        ({"errors": {"load_zeta": {"uniform": [-1e3, -1.5], "absolute": True}}}, "makes the plant's zeta <= 0"),
         ({"references": [{"kind": "nope"}]}, "references[0].kind: must be paper, step or csv, got 'nope'"),
         ({"noise_deg": -0.1}, "noise_deg"),
         ({"model": "no_such_fit"}, "model: no shipped parameter set"),
@@ -307,3 +311,18 @@ def test_bad_process_and_device_options_exit_2(tmp_path, capsys, flags, message)
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()
+
+
+def test_a_trial_beyond_a_full_turn_is_diverged():
+    """A closed loop that ran away to a huge but finite angle (rms up to
+    2e19 deg, h2 < 0 on a light load: an audit, 2026-12-24) was "ok" and
+    its rms poisoned the means: beyond `RUNAWAY_RMS_DEG` it is diverged, as
+    a NaN or infinite rms is, and its rms missing."""
+    from diffmuscle.control import RUNAWAY_RMS_DEG
+    from diffmuscle.study.run import result_columns
+
+    rms = np.array([0.0, 12.5, RUNAWAY_RMS_DEG, np.nextafter(RUNAWAY_RMS_DEG, np.inf), 2e19, np.inf, np.nan])
+    out = result_columns({"rms_deg": rms})
+    assert list(out["status"]) == ["ok", "ok", "ok", "diverged", "diverged", "diverged", "diverged"]
+    np.testing.assert_array_equal(out["rms_deg"][:3], rms[:3])
+    assert np.all(np.isnan(out["rms_deg"][3:]))

@@ -121,7 +121,7 @@ def run(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from ..control import PID, Combined, build_controller, closed_loop, paper_reference
+    from ..control import PID, RUNAWAY_RMS_DEG, Combined, build_controller, closed_loop, paper_reference, ran_away
     from ..io import MAX_N_SUB, InputError, dumps_json, read_params
     from ..outputs import claim_output
     from ..plant import ContinuousPlant, DiscretePlant
@@ -178,8 +178,11 @@ def run(args) -> int:
     }
     if isinstance(ctrl, (PID, Combined)):
         summary.update(K=float(ctrl.gains.K), z1=float(ctrl.gains.z1), z2=float(ctrl.gains.z2))
-    if not math.isfinite(summary["rms_deg"]):
-        raise InputError(f"the closed loop produced a non-finite angle (rms {summary['rms_deg']}); the plant ran away")
+    if ran_away(summary["rms_deg"]):
+        raise InputError(
+            f"the closed loop ran away (rms {summary['rms_deg']:.4g} deg: not finite, or beyond {RUNAWAY_RMS_DEG:g} deg); "
+            "nothing written"
+        )
     if target is not None:
         t = np.arange(reference.shape[0]) * float(model.T_sp_s)
         cols = {

@@ -23,6 +23,8 @@ from .pid import PIDGains as PIDGains
 from .pid import pid_zeros as pid_zeros
 from .reference import paper_reference as paper_reference
 from .reference import step_reference as step_reference
+from .score import RUNAWAY_RMS_DEG as RUNAWAY_RMS_DEG
+from .score import ran_away as ran_away
 from .score import rms_deg as rms_deg
 from .tuning import TuneResult as TuneResult
 from .tuning import TuningWarning as TuningWarning

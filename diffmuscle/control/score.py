@@ -3,9 +3,15 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
-__all__ = ["rms_deg", "delayed", "safe_sqrt"]
+__all__ = ["rms_deg", "delayed", "safe_sqrt", "RUNAWAY_RMS_DEG", "ran_away"]
+
+# A tracking error whose rms exceeds a full turn: the closed loop ran away (no joint turns that far), and its
+# number (up to 1e19 deg, finite, from a plant whose h2 < 0 let a light load run off: an audit, 2026-12-24) is
+# no score: a study marks such a trial diverged, as it does a NaN, and `control` refuses it.
+RUNAWAY_RMS_DEG = 360.0
 
 
 def delayed(reference_deg: Array, delay: int = 2) -> Array:
@@ -41,3 +47,10 @@ def safe_sqrt(x: Array) -> Array:
     """sqrt with a zero (not nan) gradient at 0 (double-where), for rms losses."""
     pos = x > 0.0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def ran_away(rms) -> bool | Array:
+    """Whether an rms error (deg; NumPy or JAX, any shape) is no score: not
+    finite, or beyond `RUNAWAY_RMS_DEG`."""
+    within = rms <= RUNAWAY_RMS_DEG  # NaN compares False: it ran away too
+    return jnp.logical_not(within) if isinstance(within, Array) else np.logical_not(within)

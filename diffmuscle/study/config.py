@@ -451,9 +451,15 @@ def _plant_value_check(source: str, key: str, factor: Factor, model: dict, loads
     lo_e, hi_e = factor.bounds()
     if key.startswith("load_"):
         lk = key[len("load_") :]
-        if absolute:
-            return
         lo_n, _ = loads[lk].bounds()
+        if absolute:
+            # the plant's value is the load's plus the error: its lowest must stay > 0 (a negative compliance,
+            # damping or frequency ran, every trial "ok": an audit, 2026-12-24)
+            if lk != "phi_nom_deg" and lo_n + lo_e <= 0:
+                raise _err(
+                    source, name, f"an absolute error down to {lo_e} makes the plant's {lk} <= 0 (the loads' lowest is {lo_n})"
+                )
+            return
         if lk != "phi_nom_deg" and 1.0 + lo_e <= 0:
             raise _err(source, name, f"a relative error down to {lo_e} makes the plant's {lk} <= 0")
         return

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
+from ..control.score import ran_away
 from ..params import MuscleParams
 from ..plant import ContinuousPlant, DiscretePlant
 from .batch import _get_run_chunk, build_controllers, controller_gain, truth_params
@@ -169,7 +170,7 @@ def result_columns(values: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     the rms, and the others as int64 / float64."""
     out = {}
     if "rms_deg" in values:
-        finite = np.isfinite(values["rms_deg"])
+        finite = ~ran_away(np.asarray(values["rms_deg"]))  # NaN, inf, or beyond a full turn
         out["status"] = np.where(finite, "ok", "diverged")
         # a diverged trial's rms is missing, not a number: NaN here, an empty cell in the CSV
         out["rms_deg"] = np.where(finite, values["rms_deg"], np.nan).astype(np.float64)
