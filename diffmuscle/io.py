@@ -90,6 +90,8 @@ MAX_KNOTS = 1000
 T_SP_RANGE_S = (1e-4, 10.0)
 MAX_ABS_ANGLE_DEG = 1e4
 MAX_ABS_TORQUE_NM = 1e4
+# a trial file's recorded columns and their bounds: what the reader refuses, the writer never writes
+_TRIAL_BOUNDS = (("angle_deg", MAX_ABS_ANGLE_DEG, "deg"), ("torque_Nm", MAX_ABS_TORQUE_NM, "N*m"))
 MAX_PULSE_WIDTH_US = 1e5
 MIN_COMPLIANCE_DEG_PER_NM = 1e-3
 MAX_ABS_SLOPE_S_PER_DEG = 10.0
@@ -547,7 +549,8 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: b
     if bad[0].size:
         r, j = int(bad[0][0]), int(bad[1][0])
         raise InputError(f"{label}: line {r + 2} (sample {r}), column {needed[j]}: {data[r, j]} (NaN or infinite)")
-    for j, bound, unit in ((2, MAX_ABS_ANGLE_DEG, "deg"), (3, MAX_ABS_TORQUE_NM, "N*m")):
+    for name, bound, unit in _TRIAL_BOUNDS:
+        j = needed.index(name)
         # NaN (an empty cell under allow_nan) compares False: it is not out of range
         far = np.nonzero(np.abs(data[:, j]) > bound)[0]
         if far.size:
@@ -707,10 +710,8 @@ def write_experiment(
     """
     check_trial_files(((f"trial {t.name!r}", t.file) for t in experiment.trials), str(folder))
     for t in experiment.trials:  # what the reader refuses is never written (a synth with absurd noise, say)
-        for name, values, bound, unit in (
-            ("angle_deg", t.angle_deg, MAX_ABS_ANGLE_DEG, "deg"),
-            ("torque_Nm", t.torque_Nm, MAX_ABS_TORQUE_NM, "N*m"),
-        ):
+        for name, bound, unit in _TRIAL_BOUNDS:
+            values = getattr(t, name)
             far = np.nonzero(np.abs(np.asarray(values, dtype=float)) > bound)[0]  # NaN (a missing sample) is not far
             if far.size:
                 r = int(far[0])

@@ -247,13 +247,15 @@ class Output:
 
     `path`: absolute (links not followed). `kind`: ``"folder"`` or
     ``"file"``. `replaces`: what is there now and will be replaced
-    (``None`` if the path is new).
+    (``None`` if the path is new). `other`: it is another command's output
+    (`force` let it be replaced).
     """
 
     path: Path
     command: str
     kind: str
     replaces: str | None
+    other: bool = False
 
     def folder(self) -> contextlib.AbstractContextManager[Path]:
         """`atomic_dir` for this folder, with the command's manifest."""
@@ -265,7 +267,7 @@ class Output:
         after a crash finds its own output. Another command's output that
         `claim_output` was told (force) to replace, and found to hold only
         what that command wrote, is deleted first. **Returns:** the folder."""
-        if self.replaces is not None and self.replaces.startswith(_ANOTHER):
+        if self.other:
             if self.path.is_dir() and not self.path.is_symlink():
                 shutil.rmtree(self.path)
             else:
@@ -371,15 +373,12 @@ def claim_output(
                     "or choose a new path"
                 )
             what = f"the output of diffmuscle {own}"
-    elif kind == "folder":
-        if _is_fit_file(out):
-            own, what = "fit", "the output of diffmuscle fit (a file, not a folder)"
-        else:
+    else:  # a file: its content is its mark, if a command that writes one file wrote it
+        own = next((c for c, is_mark in _FILE_MARKS.items() if is_mark(out)), None)
+        if own is None:
             what = "a file that diffmuscle did not write"
-    elif _FILE_MARKS.get(command, lambda p: False)(out):
-        return Output(out, command, kind, f"the earlier output of diffmuscle {command}")
-    else:
-        what = f"a file that diffmuscle {command} did not write"
+        else:
+            what = f"the output of diffmuscle {own}" + (" (a file, not a folder)" if kind == "folder" else "")
     if own == command:
         return Output(out, command, kind, f"the earlier output of diffmuscle {command}")
     if own is None:
@@ -398,10 +397,7 @@ def claim_output(
             f"{label}: exists inside the input folder {in_input_folder}, whose files the command reads; "
             "--force does not replace them; choose another output path"
         )
-    return Output(out, command, kind, f"{_ANOTHER}{what}")
-
-
-_ANOTHER = "another command's output: "  # how `Output.replaces` names what `force` lets a command replace
+    return Output(out, command, kind, what, other=True)
 
 
 FORCE_HELP = (

@@ -127,6 +127,8 @@ class ClassicalResult:
       velocities that holds the threshold (dynamic kind), else None.
     - `angular_range_deg`: ``(lo, hi)`` of the recorded angles (step 2).
     - `a_isometric`: `a` from the rise of isometric torque (a cross-check).
+    - `missing`: the protocols the experiment lacks (keys of
+      `PROTOCOL_NAMES`), for which stated defaults were used.
     """
 
     params: MuscleParams
@@ -135,6 +137,7 @@ class ClassicalResult:
     thr_interval_deg_per_s: tuple[float, float] | None
     angular_range_deg: tuple[float, float]
     a_isometric: float | None
+    missing: tuple[str, ...] = ()
 
 
 # --------------------------------------------------------------------------- numerics on recordings
@@ -1140,7 +1143,7 @@ def classical_fit(
     """
     if velocity not in ("dynamic", "two_line"):
         raise InputError(f"velocity must be 'dynamic' or 'two_line', got {velocity!r}")
-    experiment, P, notes = _protocols_of(experiment, allow_missing, drop_nan)
+    experiment, P, notes, missing = _protocols_of(experiment, allow_missing, drop_nan)
     T = float(experiment.T_sp_s)
     rec = _recruitment_step(experiment, P, T, recruitment_knots_us, notes)
     rng = _angular_range_step(experiment, P, notes)
@@ -1168,10 +1171,12 @@ def classical_fit(
     if a_iso is not None:
         notes.append(f"a = {a_iso:.5g} from the rise of isometric torque (cross-check)")
     params = MuscleParams(T, vel.a, rec, fa, _velocity_factor(vel, velocity), passive)
-    return ClassicalResult(params, notes, vel.points, vel.thr_interval, rng, a_iso)
+    return ClassicalResult(params, notes, vel.points, vel.thr_interval, rng, a_iso, missing)
 
 
-def _protocols_of(experiment: Experiment, allow_missing: bool, drop_nan: bool) -> tuple[Experiment, _Protocols, list[str]]:
+def _protocols_of(
+    experiment: Experiment, allow_missing: bool, drop_nan: bool
+) -> tuple[Experiment, _Protocols, list[str], tuple[str, ...]]:
     """The experiment (NaN samples filled if `drop_nan`), its trials sorted
     into protocols, and the first notes (what was filled, what is missing).
     A missing protocol raises `InputError` unless `allow_missing`."""
@@ -1187,7 +1192,7 @@ def _protocols_of(experiment: Experiment, allow_missing: bool, drop_nan: bool) -
             + "; ".join(PROTOCOL_NAMES[k] for k in missing)
             + ". Pass allow_missing=True to use stated defaults instead."
         )
-    return experiment, P, filled + [f"missing: {PROTOCOL_NAMES[k]}" for k in missing]
+    return experiment, P, filled + [f"missing: {PROTOCOL_NAMES[k]}" for k in missing], tuple(missing)
 
 
 def _recruitment_step(experiment: Experiment, P: _Protocols, T: float, knots_us, notes: list[str]) -> Recruitment:

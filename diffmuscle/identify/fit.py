@@ -102,7 +102,7 @@ from ..errors import InputError
 from ..experiment import Experiment
 from ..params import MuscleParams
 from . import uncertainty
-from .classical import classical_fit
+from .classical import PROTOCOL_NAMES, classical_fit
 from .data import (
     FitData,
     LoadData,
@@ -360,7 +360,7 @@ def _prepare(experiment, init, velocity, free, method, drop_nan):
         start_kind = "two_line" if velocity == "piecewise" else velocity
         start = classical_fit(experiment, velocity=start_kind, allow_missing=True, drop_nan=drop_nan)
         init, source = start.params, "the classical start"
-        missing = [n.removeprefix("missing: ").split(" (")[0] for n in start.notes if n.startswith("missing: ")]
+        missing = [PROTOCOL_NAMES[k].split(" (")[0] for k in start.missing]  # "isometric trains", ...
     if not np.isclose(float(init.T_sp_s), experiment.T_sp_s, rtol=0, atol=1e-12):
         raise InputError(f"T_sp_s disagrees: start {float(init.T_sp_s)} s, experiment {experiment.T_sp_s} s")
     knots = velocity_knots_from_data(recorded_velocities(data, experiment.T_sp_s)) if velocity == "piecewise" else None
