@@ -142,6 +142,15 @@ def _no_hash(p: Path, _):
         np.savez(f, **arrays)
 
 
+def _format_2(p: Path, _):
+    """A chunk of the format before K_bracketed (2026-12-25)."""
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files if k != "K_bracketed"}
+    arrays["chunk_format"] = np.asarray(2)
+    with open(p, "wb") as f:
+        np.savez(f, **arrays)
+
+
 @pytest.mark.parametrize(
     "damage, why",
     [
@@ -152,6 +161,7 @@ def _no_hash(p: Path, _):
         (_foreign, "written by another config"),
         (_wrong_rows, "do not match its name"),
         (_no_hash, "no config_hash"),
+        (_format_2, f"not a chunk of format {checkpoint.CHUNK_FORMAT} (no K_bracketed)"),
     ],
 )
 def test_bad_chunk_is_named_and_run_again(full, tmp_path, capsys, damage, why):

@@ -285,7 +285,7 @@ def built_controller_arrays(config, table, plant_obj, dtype, rows: np.ndarray | 
         if sel.size == 0:
             continue
         gcols = table.take(rows[sel])
-        ctrl, refs, of_row = build_controllers(truth, g, gcols, plant_obj, dtype)
+        ctrl, refs, _, of_row = build_controllers(truth, g, gcols, plant_obj, dtype)
         out["reference"][sel] = np.asarray(refs, float)[of_row]
         if hasattr(ctrl, "u_ff"):
             out["u_ff"][sel] = np.asarray(ctrl.u_ff, float)[of_row]

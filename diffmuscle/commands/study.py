@@ -7,9 +7,10 @@ the manifest first, then ``chunks/`` and
 ``study_state.json`` (the checkpoint, after every chunk), then
 ``results.npz`` and, up to ``CSV_MAX_ROWS`` trials, ``results.csv`` (one
 row per trial: every factor, status ``ok``/``diverged``, rms_deg, the
-saturation counts and K; empty cells where a value is missing or does not
-apply), ``summary.json`` (per controller n, n_diverged, mean, sd, median
-rms), ``config.json`` and ``plots/*.png`` (and ``.pdf``/``.svg`` with
+saturation counts, K and K_tuning; empty cells where a value is missing or
+does not apply), ``summary.json`` (per controller n, n_diverged,
+n_K_unbracketed, mean, sd, median rms), ``config.json`` (the config as
+read, with its model and references) and ``plots/*.png`` (and ``.pdf``/``.svg`` with
 ``--format``), all streamed from the chunks.
 With ``--distributed`` the same command runs in every process and process
 0 alone writes. Rerunning the same command resumes; a changed config is
@@ -22,6 +23,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import warnings
 from pathlib import Path
 
 from ..outputs import add_force, add_format_argument, figure_formats
@@ -80,7 +82,7 @@ def register(sub) -> None:
 def run(args) -> int:
     import jax
 
-    from ..errors import InputError
+    from ..errors import InputError, TuningWarning
     from ..io import shipped_example_path, shipped_examples
     from ..outputs import claim_output
     from ..study import build_table, format_summary, initialize_distributed, read_config, run_study, use_cpu_devices
@@ -141,6 +143,16 @@ def run(args) -> int:
         print(f"study: resumed {result.n_resumed} finished trials from {out / 'chunks'}", file=sys.stderr)
     if writer:
         summary = result.summary
+        for e in summary["by_controller"]:
+            if e["n_K_unbracketed"]:
+                # what `control` warns for one trial: here for the rows of a batch, counted
+                warnings.warn(
+                    f"K tuning of controller {e['controller']!r}: the step test's search range did not bracket the "
+                    f"overshoot target for {e['n_K_unbracketed']} of {e['n']} trials (K at the range's edge); "
+                    "they are marked K_tuning 'unbracketed' in the results",
+                    TuningWarning,
+                    stacklevel=1,
+                )
         print(format_summary(summary["by_controller"]))
         if not args.quiet:
             print(f"study: {result.n_run} trials run in {result.seconds:.1f} s; results in {out}", file=sys.stderr)

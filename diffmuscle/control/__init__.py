@@ -3,7 +3,9 @@ the nonlinear compensator, the PID, their combination, the closed loop, the
 paper's tuning rule and robust tuning through the differentiable closed loop."""
 
 from ._checks import ReferenceRangeWarning as ReferenceRangeWarning
+from .build import BuiltController as BuiltController
 from .build import build_controller as build_controller
+from .build import build_controller_with_tuning as build_controller_with_tuning
 from .closed_loop import ClosedLoopScore as ClosedLoopScore
 from .closed_loop import ClosedLoopTrial as ClosedLoopTrial
 from .closed_loop import batch_closed_loop as batch_closed_loop

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..control import build_controller
+from ..control import build_controller_with_tuning
 from ..control.closed_loop import closed_loop_score
 from ..control.reference import paper_reference, step_reference
 from ..io import params_from_dict
@@ -78,7 +78,8 @@ _RUN_CHUNK = None
 
 
 def _build_impl(truth, C, zeta, fn, phi, kind, velocity_kind, transform, ref_spec, plant, K, overshoot):
-    """Controllers and references for a batch of model loads (vmapped)."""
+    """Controllers, references and whether K's tuning bracketed its target
+    (None where K is not tuned) for a batch of model loads (vmapped)."""
 
     model = convert_velocity(truth, velocity_kind)
 
@@ -86,7 +87,8 @@ def _build_impl(truth, C, zeta, fn, phi, kind, velocity_kind, transform, ref_spe
         load = SecondOrderLoad.from_natural(C, z, f, p, transform)
         rest = plant.rest_angle_deg(model, plant.prepare(model, load))
         ref = make_reference(ref_spec, rest, model.T_sp_s)
-        return build_controller(kind, model, load, ref, K=K, overshoot=overshoot), ref
+        built = build_controller_with_tuning(kind, model, load, ref, K=K, overshoot=overshoot)
+        return built.controller, ref, built.K_bracketed
 
     return eqx.filter_vmap(one)(C, zeta, fn, phi)
 
@@ -109,7 +111,8 @@ def build_controllers(truth, group: Group, cols: dict[str, np.ndarray], plant, d
     repeated), so that chunks of one group, whatever their count of
     distinct models, compile one build.
 
-    **Returns:** ``(controllers, references (n_models, N), index (rows,))``.
+    **Returns:** ``(controllers, references (n_models, N), K_bracketed
+    (n_models,) bool or None where K is not tuned, index (rows,))``.
     """
 
     build = _get_build()
@@ -126,7 +129,7 @@ def build_controllers(truth, group: Group, cols: dict[str, np.ndarray], plant, d
         codes = codes * len(values) + inv.reshape(-1)
     uniq, inverse = np.unique(codes, return_inverse=True)
     inverse = inverse.reshape(-1)
-    ctrls, refs, order = [], [], []
+    ctrls, refs, bracketed, order = [], [], [], []
     for mv in np.unique(cols["model_velocity"]):
         for mt in np.unique(cols["model_transform"]):
             sel = np.nonzero((cols["model_velocity"] == mv) & (cols["model_transform"] == mt))[0]
@@ -138,16 +141,19 @@ def build_controllers(truth, group: Group, cols: dict[str, np.ndarray], plant, d
             if pad_to is not None and m < pad_to:
                 first = np.concatenate([first, np.full(pad_to - m, first[-1])])
             args = [jnp.asarray(cols[k][first], dtype) for k in LOAD_KEYS]
-            c, r = build(truth, *args, group.controller.kind, str(mv), str(mt), group.reference, plant, K, overshoot)
+            c, r, ok = build(truth, *args, group.controller.kind, str(mv), str(mt), group.reference, plant, K, overshoot)
             ctrls.append(jax.tree.map(lambda x, m=m: x[:m], c) if first.size > m else c)
             refs.append(r[:m])
+            bracketed.append(None if ok is None else ok[:m])
             order.append(models)
     order = np.concatenate(order)
     ctrl_all = jax.tree.map(lambda *xs: jnp.concatenate(xs), *ctrls) if len(ctrls) > 1 else ctrls[0]
     refs_all = jnp.concatenate(refs) if len(refs) > 1 else refs[0]
+    # K given, or a compensator: no tuning (the same for every batch of a group)
+    ok_all = None if bracketed[0] is None else jnp.concatenate(bracketed)
     pos = np.empty(uniq.shape[0], dtype=np.int64)
     pos[order] = np.arange(order.size)
-    return ctrl_all, refs_all, pos[inverse]
+    return ctrl_all, refs_all, ok_all, pos[inverse]
 
 
 def truth_params(config: StudyConfig, dtype):

@@ -8,8 +8,10 @@ An output folder of a study holds (besides the results of `write_results`):
 - ``study.lock`` while a run is in progress (see `study_lock`);
 - ``chunks/rows_AAAAAAA-BBBBBBB.npz``: rows A..B (inclusive, contiguous,
   one group) of one config: arrays chunk_format, config_hash, n_rows, rows,
-  rms_deg, n_saturated_low, n_saturated_high, K (the columnar store of the
-  results; the factor columns are regenerated from the config).
+  rms_deg, n_saturated_low, n_saturated_high, K, K_bracketed (1 where K's
+  tuning bracketed its target, 0 where not, -1 where K was not tuned; the
+  columnar store of the results; the factor columns are regenerated from
+  the config).
 
 A chunk's name is its row range, so a recomputed chunk can only replace a
 chunk of the same rows; its config hash is inside, so a chunk of another
@@ -37,14 +39,14 @@ from ._files import warn as _warn
 from ._files import write_npz
 from .config import FORMAT_VERSION, StudyConfig
 
-CHUNK_FORMAT = 2
+CHUNK_FORMAT = 3  # 3: K_bracketed
 STATE_FILE = "study_state.json"
 RESULT_FILES = ("results.npz", "results.csv", "summary.json", "config.json")
 # the files `plots.study_figures` can give, in every format `plots.save_figures` writes
 PLOT_FILES = tuple(f"{name}.{fmt}" for name in ("rms_vs_errors", "rms_loads") for fmt in FIGURE_FORMATS)
 _CHUNK_RE = re.compile(r"rows_(\d{7,})-(\d{7,})\.npz")
 _LEGACY_CHUNK_RE = re.compile(r"chunk_\d{6,}\.npz")  # format 1: a serial number, no config hash
-RESULT_KEYS = ("rms_deg", "n_saturated_low", "n_saturated_high", "K")
+RESULT_KEYS = ("rms_deg", "n_saturated_low", "n_saturated_high", "K", "K_bracketed")
 _MAX_NAMED = 10  # bad chunks named one by one; the rest are counted in one line
 
 
@@ -77,6 +79,7 @@ def write_chunk(out: Path, config: StudyConfig, n_rows: int, rows: np.ndarray, v
             "n_saturated_low": np.asarray(values["n_saturated_low"], np.int64),
             "n_saturated_high": np.asarray(values["n_saturated_high"], np.int64),
             "K": np.asarray(values["K"], np.float64),
+            "K_bracketed": np.asarray(values["K_bracketed"], np.int8),
         },
     )
     return path

@@ -221,6 +221,8 @@ class StudyConfig:
     references: tuple[ReferenceSpec, ...]
     hash: str
     input_files: tuple[str, ...] = ()  # the files the config names (model, reference CSVs): no output may replace them
+    # what `hash` is the digest of: the format version, the config as written, the model, the references resolved
+    canonical: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @property
     def velocity_kind(self) -> str:
@@ -592,7 +594,7 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
         "model": model_dict,
         "references": [dataclasses.asdict(r) for r in references],
     }
-    digest = hashlib.sha256(json.dumps(canonical, sort_keys=True).encode()).hexdigest()[:16]
+    digest = config_digest(canonical)
     csv_refs = [r["file"] for r in d.get("references") or [] if isinstance(r, dict) and r.get("kind") == "csv"]
     return StudyConfig(
         source,
@@ -612,7 +614,14 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
         references,
         digest,
         (str(model_path), *(str(base / f) for f in csv_refs)),
+        canonical,
     )
+
+
+def config_digest(canonical: dict) -> str:
+    """A config's hash: the first 16 hex digits of the SHA-256 of its
+    canonical object (`StudyConfig.canonical`) as sorted-key JSON."""
+    return hashlib.sha256(json.dumps(canonical, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def group_rows(model_transform, factors, seeds, draws: int) -> int:

@@ -16,7 +16,7 @@ import numpy as np
 from ..io import dumps_json
 from ..outputs import atomic_file
 from .config import ERROR_KEYS, LOAD_KEYS, StudyConfig, error_column
-from .run import StudyResult
+from .run import K_TUNING_DTYPE, StudyResult
 from .summary import summarise_blocks
 
 # A CSV is for a spreadsheet: Excel and LibreOffice hold 1,048,576 rows. A
@@ -80,7 +80,8 @@ def write_npz_streamed(path: Path, result: StudyResult) -> None:
 def _dtype(result: StudyResult, name: str) -> np.dtype:
     if name in result.table.names:
         return result.table.dtype(name)
-    return {"status": np.dtype("U8"), "rms_deg": np.dtype(np.float64), "K": np.dtype(np.float64)}.get(name, np.dtype(np.int64))
+    fixed = {"status": np.dtype("U8"), "rms_deg": np.dtype(np.float64), "K": np.dtype(np.float64), "K_tuning": K_TUNING_DTYPE}
+    return fixed.get(name, np.dtype(np.int64))
 
 
 def write_csv_streamed(path: Path, result: StudyResult) -> None:
@@ -95,6 +96,17 @@ def write_csv_streamed(path: Path, result: StudyResult) -> None:
                 for p in parts[1:]:
                     lines = np.char.add(np.char.add(lines, ","), p)
                 f.write("\n".join(lines.tolist()) + "\n")
+
+
+def count_unbracketed(result: StudyResult) -> dict[str, int]:
+    """Per controller name, the trials whose K tuning did not bracket its
+    overshoot target (``K_tuning == "unbracketed"``), streamed."""
+    counts: dict[str, int] = {}
+    for _, _, cols in result.blocks(("controller", "K_tuning")):
+        bad = cols["K_tuning"] == "unbracketed"
+        for name in np.unique(cols["controller"][bad]):
+            counts[str(name)] = counts.get(str(name), 0) + int(np.sum(bad & (cols["controller"] == name)))
+    return counts
 
 
 def plot_sample(result: StudyResult, names: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -129,6 +141,9 @@ def write_results(
         return summarise_blocks(blocks, keys)
 
     by_controller = by(("controller",))
+    unbracketed = count_unbracketed(result)
+    for e in by_controller:
+        e["n_K_unbracketed"] = unbracketed.get(e["controller"], 0)
     summary = {
         "config_hash": config.hash,
         "n_trials": n,
@@ -148,7 +163,9 @@ def write_results(
     with atomic_file(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     with atomic_file(out / "config.json") as tmp:
-        tmp.write_text(dumps_json({"source": config.source, "hash": config.hash, "model": config.model_dict}) + "\n")
+        # everything the hash covers (`config_digest` of all but source, hash and float32 gives it back)
+        record = {"source": config.source, "hash": config.hash, "float32": config.float32, **config.canonical}
+        tmp.write_text(dumps_json(record) + "\n")
     if plots:
         from .. import plots as plotmod
 

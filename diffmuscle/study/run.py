@@ -130,8 +130,12 @@ class StudyResult:
     `columns` (read on demand; memory proportional to the number of
     trials) is the table's columns plus ``status`` (``ok``, or ``diverged``
     where the closed loop gave a non-finite rms), ``rms_deg`` (deg; NaN
-    where diverged), ``n_saturated_low``, ``n_saturated_high`` and ``K``
-    (the controller gain; NaN where it does not apply: a compensator)."""
+    where diverged), ``n_saturated_low``, ``n_saturated_high``, ``K``
+    (the controller gain; NaN where it does not apply: a compensator) and
+    ``K_tuning``: ``bracketed`` where the paper's step test found K,
+    ``unbracketed`` where its search range did not bracket the overshoot
+    target (K is then the range's edge; `control.tune`), ``given`` where
+    the config gave K, empty for a compensator."""
 
     table: Table
     segments: list[Segment]
@@ -143,15 +147,15 @@ class StudyResult:
     @property
     def names(self) -> tuple[str, ...]:
         """The result columns, in order."""
-        return (*self.table.names, "status", *RESULT_KEYS)
+        return (*self.table.names, *RESULT_COLUMNS)
 
     def blocks(self, names: tuple[str, ...] | None = None) -> Iterator[tuple[int, int, dict[str, np.ndarray]]]:
         """``(start, stop, columns)`` of each finished segment in row order:
         the result columns `names` (default all) of rows ``start:stop``."""
         names = self.names if names is None else names
         tnames = tuple(k for k in names if k in self.table.names)
-        # the raw results the columns need (status: from the rms)
-        raw = tuple(k for k in RESULT_KEYS if k in names or (k == "rms_deg" and "status" in names))
+        # the raw results the columns need
+        raw = tuple(k for k in RESULT_KEYS if any(k in _RAW_OF.get(n, (n,)) for n in names))
         for seg in self.segments:
             cols = self.table.rows(seg.start, seg.stop, tnames) if tnames else {}
             if raw:
@@ -164,10 +168,17 @@ class StudyResult:
         return {k: np.concatenate([p[k] for p in parts]) for k in self.names}
 
 
+# the result columns after the table's, and the raw results (`RESULT_KEYS`) each is computed from
+RESULT_COLUMNS = ("status", "rms_deg", "n_saturated_low", "n_saturated_high", "K", "K_tuning")
+_RAW_OF = {"status": ("rms_deg",), "K_tuning": ("K_bracketed", "K")}
+K_TUNING_DTYPE = np.dtype("U11")
+
+
 def result_columns(values: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """A chunk's result columns from its raw values (some of `RESULT_KEYS`):
     ``status`` and ``rms_deg`` (NaN where the closed loop diverged) from
-    the rms, and the others as int64 / float64."""
+    the rms, ``K_tuning`` from ``K_bracketed`` and K (see `StudyResult`),
+    and the others as int64 / float64."""
     out = {}
     if "rms_deg" in values:
         finite = ~ran_away(np.asarray(values["rms_deg"]))  # NaN, inf, or beyond a full turn
@@ -179,6 +190,11 @@ def result_columns(values: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
             out[k] = np.asarray(values[k], np.int64)
     if "K" in values:
         out["K"] = np.asarray(values["K"], np.float64)
+    if "K_bracketed" in values:
+        b = np.asarray(values["K_bracketed"])
+        out["K_tuning"] = np.select([b == 1, b == 0], ["bracketed", "unbracketed"], "").astype(K_TUNING_DTYPE)
+        if "K" in values:
+            out["K_tuning"][(b < 0) & np.isfinite(values["K"])] = "given"
     return out
 
 
@@ -347,8 +363,9 @@ def _run_rows(ctx: _RunContext, cols, n: int, size: int, ctrl_all, refs_all, Kva
     idx = put_global(of_row[pad].astype(np.int32), ctx.row_sh)
     rms, lo, hi = ctx.run_chunk(ctrl_all, refs_all, ctx.truth, idx, X, ctx.names, sd, plant, ctx.absolute, ctx.has_noise)
     rms, lo, hi = gather(rms)[:n], gather(lo)[:n], gather(hi)[:n]
+    Kvals, tuning = Kvals
     K = Kvals[of_row] if Kvals is not None else np.full(n, np.nan)
-    return {"rms_deg": rms, "n_saturated_low": lo, "n_saturated_high": hi, "K": K}
+    return {"rms_deg": rms, "n_saturated_low": lo, "n_saturated_high": hi, "K": K, "K_bracketed": tuning[of_row]}
 
 
 def _open_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool) -> list[Segment]:
@@ -386,8 +403,8 @@ def _device_controllers(truth, g, cols, plant, dtype, sharding, pad_to=None):
     """`build_controllers` for the rows of `cols` (in batches of `pad_to`
     models, and as many controllers, if given), the controllers and
     references replicated on every device, and their gains K on the host
-    (None for a compensator)."""
-    ctrl_all, refs_all, of_row = build_controllers(truth, g, cols, plant, dtype, pad_to)
+    (None for a compensator) with whether their tuning bracketed its target."""
+    ctrl_all, refs_all, bracketed, of_row = build_controllers(truth, g, cols, plant, dtype, pad_to)
     n_models = refs_all.shape[0]
     if pad_to is not None and n_models < pad_to:
         # a chunk's count of distinct models varies: one shape for the compiled chunk
@@ -395,4 +412,6 @@ def _device_controllers(truth, g, cols, plant, dtype, sharding, pad_to=None):
         ctrl_all, refs_all = jax.tree.map(lambda x: x[fill], (ctrl_all, refs_all))
     K = controller_gain(ctrl_all)
     K = None if K is None else np.asarray(K)
-    return jax.device_put(ctrl_all, sharding), jax.device_put(refs_all, sharding), K, of_row
+    # per model: 1 where K's tuning bracketed its target, 0 where not, -1 where K is not tuned
+    tuning = np.full(n_models, -1, np.int8) if bracketed is None else np.asarray(bracketed).astype(np.int8)
+    return jax.device_put(ctrl_all, sharding), jax.device_put(refs_all, sharding), (K, tuning), of_row

@@ -173,8 +173,8 @@ def summarise_blocks(
 
 
 def format_summary(summary: list[dict], by: tuple[str, ...] = ("controller",)) -> str:
-    """A plain-text table of `summarise`'s output (diverged trials counted
-    after their row)."""
+    """A plain-text table of `summarise`'s output (diverged trials, and
+    trials whose K tuning did not bracket its target, counted after their row)."""
 
     def f(x):
         return "-" if x is None else f"{x:.3f}"
@@ -183,7 +183,10 @@ def format_summary(summary: list[dict], by: tuple[str, ...] = ("controller",)) -
     lines = [head]
     for e in summary:
         n_bad = e.get("n_diverged", e["n"] - e["n_finite"])
-        bad = f"  ({n_bad} diverged)" if n_bad else ""
+        notes = [f"{n_bad} diverged"] if n_bad else []
+        if e.get("n_K_unbracketed"):
+            notes.append(f"{e['n_K_unbracketed']} K unbracketed")
+        bad = f"  ({', '.join(notes)})" if notes else ""
         lines.append(
             "".join(f"{e[b]:<14}" for b in by) + f"{e['n']:>8} {f(e['mean_deg']):>8} {f(e['sd_deg']):>8} "
             f"{f(e['median_deg']):>8}{bad}"
