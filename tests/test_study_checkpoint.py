@@ -8,6 +8,7 @@ subprocess); diverged trials as a status and empty cells, never nan/inf."""
 from __future__ import annotations
 
 import csv
+import gc
 import json
 import math
 import os
@@ -455,3 +456,38 @@ def test_diverged_rows_have_a_status_and_empty_cells(full, tmp_path, monkeypatch
     monkeypatch.setattr(batch, "_RUN_CHUNK", None)
     res2 = run(config, out, write=True, plots=False)
     assert res2.n_run == 0 and (out / "results.csv").read_bytes() == first
+
+
+# --------------------------------------------------------------------------- Ctrl-C
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_ctrl_c_lost_in_a_gc_callback_still_stops_the_study(full, tmp_path, monkeypatch):
+    """An audit (2026-12-24): Ctrl-C during a study was swallowed 2 times in
+    6, printed as "Exception ignored in: _xla_gc_callback", and the study
+    ran to its end. Here SIGINT's handler runs inside a gc callback, as
+    then: the study stops at the end of that chunk, its chunks kept."""
+    config, table, _ = full
+    real = batch._get_run_chunk()
+    calls = []
+
+    def interrupted_in_gc(*args):
+        calls.append(1)
+        if len(calls) == 2:
+
+            def callback(phase, info):
+                gc.callbacks.remove(callback)
+                signal.getsignal(signal.SIGINT)(signal.SIGINT, None)  # raises: the exception is lost
+
+            gc.callbacks.append(callback)
+            gc.collect()
+        return real(*args)
+
+    monkeypatch.setattr(batch, "_RUN_CHUNK", interrupted_in_gc)
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt, match="end of a chunk"):
+        run(config, tmp_path / "d")
+    assert signal.getsignal(signal.SIGINT) is before
+    assert len(calls) == 2 and chunk_names(tmp_path / "d") == NAMES[:2]
+    res = run(config, tmp_path / "d")
+    assert (res.n_run, res.n_resumed) == (table.n_rows - 6, 6)

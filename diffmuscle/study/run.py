@@ -15,7 +15,9 @@ import dataclasses
 import functools
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -299,6 +301,49 @@ def _run_context(config: StudyConfig, table: Table) -> _RunContext:
     )
 
 
+class _InterruptLatch:
+    """Ctrl-C remembered until the end of the current chunk.
+
+    Python raises KeyboardInterrupt at the next bytecode the main thread
+    runs; when that is inside a garbage-collection callback (JAX registers
+    one), the exception is printed as "Exception ignored" and lost, and the
+    study ran to its end (2 of 6 tries in an audit, 2026-12-24). While the
+    latch is on, SIGINT sets `requested` and then raises as before, and the
+    chunk loop raises again at the next chunk boundary if the first one
+    was lost. Only in the main thread (signal handlers live there)."""
+
+    def __init__(self):
+        self.requested = False
+        self._installed = False
+        self._previous = None
+
+    def _handler(self, signum, frame):
+        self.requested = True
+        previous = self._previous
+        if callable(previous):
+            previous(signum, frame)
+        elif previous != signal.SIG_IGN:
+            raise KeyboardInterrupt
+
+    def __enter__(self) -> _InterruptLatch:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.getsignal(signal.SIGINT)
+            signal.signal(signal.SIGINT, self._handler)
+            self._installed = True
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._installed:
+            # None: a handler not set from Python, which cannot be put back; Python's own then
+            signal.signal(signal.SIGINT, self._previous if self._previous is not None else signal.default_int_handler)
+            self._installed = False
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if Ctrl-C came (and was lost)."""
+        if self.requested:
+            raise KeyboardInterrupt("interrupted (Ctrl-C), at the end of a chunk")
+
+
 def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks) -> StudyResult:
     """`run_study`'s work, with `out` (a Path or None) already locked."""
     t0 = time.perf_counter()
@@ -309,7 +354,8 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
     n_resumed = sum(s.stop - s.start for s in done)
     prog = _Progress(n_rows, n_resumed, quiet=not progress)
     new: list[Segment] = []
-    with ChunkWriter(out, config, n_rows) if out is not None and writer else contextlib.nullcontext() as chunks:
+    latch = _InterruptLatch()
+    with latch, ChunkWriter(out, config, n_rows) if out is not None and writer else contextlib.nullcontext() as chunks:
         for g in table.groups:
             pending = _pending_ranges(g.start, g.stop, done)
             if not pending:
@@ -322,6 +368,7 @@ def _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress,
                 prog.update(b - a, f"{g.controller.name}/{g.reference.name}/{g.plant}{g.n_sub or ''}")
                 if stop_after_chunks is not None and len(new) >= stop_after_chunks:
                     raise KeyboardInterrupt(f"stopped after {len(new)} chunks")
+                latch.check()
     segments = sorted(done + new, key=lambda s: s.start)
     return StudyResult(table, segments, n_rows - n_resumed, n_resumed, time.perf_counter() - t0)
 
