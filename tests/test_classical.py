@@ -197,14 +197,26 @@ def test_missing_protocol_named(exp):
 
 def test_one_train_below_the_recruitment_threshold_gives_the_default_f_angle(exp):
     """Three trials (one isometric train, the passive sinusoid, one load
-    burst): the recruitment curve from one train puts u = 0 at its own
-    pulse width, so its torque says nothing of f_angle; the default is used
-    and noted (the procedure divided by zero: a command-line audit, 2026-12-24)."""
+    burst), with recruitment knots that put u = 0 at the train's pulse
+    width: its torque says nothing of f_angle; the default is used and
+    noted (the procedure divided by zero: a command-line audit, 2026-12-24,
+    when the default recruitment put u = 0 at the lowest recorded level).
+    The default now puts u = 0 at half the lowest level, so the train's
+    torque gives f_angle: its steady torque above rest over its u."""
     keep = [t for t in exp.trials if t.name in ("iso_train_100us", "passive_sine", "load_burst_C200_z1_f2")]
     assert len(keep) == 3
-    res = classical_fit(Experiment(exp.T_sp_s, tuple(keep)), allow_missing=True)
+    ex = Experiment(exp.T_sp_s, tuple(keep))
+    res = classical_fit(ex, allow_missing=True, recruitment_knots_us=[100.0, 200.0])
     assert any("recruits nothing by the recruitment curve" in n and "iso_train_100us" in n for n in res.notes)
     np.testing.assert_array_equal(np.asarray(res.params.f_angle.torque_Nm), [0.2, 0.2])
+    res = classical_fit(ex, allow_missing=True)
+    rc = res.params.recruitment
+    levels = sorted({100.0, float(np.max(ex.trials[2].pulse_width_us))})
+    np.testing.assert_allclose(np.asarray(rc.pulse_width_us), [50.0, *levels])
+    np.testing.assert_allclose(np.asarray(rc.u), (np.asarray(rc.pulse_width_us) - 50.0) / (levels[-1] - 50.0))
+    assert not any("recruits nothing" in n for n in res.notes)
+    (val,) = set(np.asarray(res.params.f_angle.torque_Nm).tolist())
+    assert val > 0.0
 
 
 def test_nan_sample_named(exp):

@@ -341,3 +341,28 @@ def test_the_eiv_stage_is_compiled_ahead_as_it_is_called(monkeypatch, noisy_fit)
     assert res.converged
     assert {name for name, _ in asked} == {"_newton_path_jit", "eiv_gradient_hessian", "_eiv_nll_along"}
     assert set(asked) <= set(called), [name for name, key in asked if (name, key) not in called]
+
+
+def test_load_trials_alone_fit_near_the_truth():
+    """Load trials alone, noise-free, on three family truths (h2 of both
+    signs). Without isometric trains the classical start's recruitment was
+    one straight line between the lowest and highest recorded pulse widths,
+    u = 0 at the lowest, so no fit could shape it or recruit anything at the
+    lowest train: the fit ended at losses 7e-3 to 2e-2 with tau at 64.6 and
+    18.4 s and thr at 112 and 95 deg/s on two of them (truths 1 and 5; truth
+    values 0.94 s / 11.5 deg/s and 0.84 s / 5.5 deg/s). With a knot at
+    every recorded level and u = 0 below the lowest, measured 2026-12-25
+    on the 12 truths of `truth_family(6, 11)` and `truth_family(6, 23)`:
+    tau within 13 %, h1 within 0.05; thr stays poorly determined by load
+    trials alone (up to 12 deg/s off, on a truth with h2 near 0)."""
+    fam = truth_family(6, 11)
+    exps = [_one_protocol(fam[i], "load") for i in (1, 4, 5)]
+    for i, r in zip((1, 4, 5), F.fit_many(exps, velocity="dynamic", quiet=True), strict=True):
+        truth, got = fam[i].f_velocity, r.params.f_velocity
+        assert abs(float(got.thr_deg_per_s) - float(truth.thr_deg_per_s)) < 15.0, i
+        assert abs(float(got.tau_s) / float(truth.tau_s) - 1.0) < 0.3, i
+        assert abs(float(got.h1) - float(truth.h1)) < 0.08, i
+        lacks = [w for w in r.warnings if w.startswith("the experiment lacks")]
+        assert len(lacks) == 1, r.warnings
+        rc = r.params.recruitment.pulse_width_us
+        assert np.asarray(rc).size > 2  # a knot at every recorded level

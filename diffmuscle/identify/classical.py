@@ -1197,17 +1197,26 @@ def _protocols_of(
 
 def _recruitment_step(experiment: Experiment, P: _Protocols, T: float, knots_us, notes: list[str]) -> Recruitment:
     """Step 1: the recruitment curve from the isometric trains, else a
-    straight line over the recorded pulse widths (noted)."""
+    straight line (noted) from u = 0 at half the lowest recorded level to
+    u = 1 at the highest, with a knot at every recorded level (given
+    `knots_us`: at those)."""
     if P.trains:
         rec, n = recruitment_from_trains(P.trains, T, knots_us)
         notes += n
         return rec
     levels = sorted({_level(t) for t in experiment.trials if t.pulse_width_us is not None and _window(t) is not None})
     hi = levels[-1] if levels else 200.0
-    lo = levels[0] if len(levels) > 1 else hi / 4.0
-    knots = np.asarray(knots_us, float) if knots_us is not None else np.array([lo, hi])
-    notes.append(f"recruitment: no isometric trains; linear from {knots[0]:g} us (u = 0) to {knots[-1]:g} us (u = 1) assumed")
-    return Recruitment(knots, np.linspace(0.0, 1.0, knots.size))
+    if knots_us is not None:
+        knots = np.asarray(knots_us, float)
+    else:
+        # A knot at every recorded level, so that the gradient fit can bend the curve where the
+        # data are, and u = 0 below the lowest: a trial there still recruits something
+        knots = np.unique(np.round([0.5 * levels[0] if len(levels) > 1 else hi / 4.0, *levels, hi], 6))
+    notes.append(
+        f"recruitment: no isometric trains; linear from {knots[0]:g} us (u = 0) to {knots[-1]:g} us (u = 1) assumed, "
+        f"knots at {', '.join(f'{k:.4g}' for k in knots)} us"
+    )
+    return Recruitment(knots, (knots - knots[0]) / (knots[-1] - knots[0]))  # a straight line in pulse width
 
 
 def _angular_range_step(experiment: Experiment, P: _Protocols, notes: list[str]) -> tuple[float, float]:

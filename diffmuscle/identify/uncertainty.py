@@ -170,7 +170,7 @@ def correlation_warnings(corr: np.ndarray, labels, threshold: float = CORRELATIO
             if np.isfinite(c) and abs(c) > threshold:
                 out.append(
                     f"parameters {labels[i]} and {labels[j]} are correlated (corr = {c:+.4f}): "
-                    "the data cannot separate them; their standard errors are large and tied"
+                    "the data hardly separate them: their errors are tied (one's error moves the other's)"
                 )
     return out
 
