@@ -256,7 +256,7 @@ def test_a_classical_start_outside_the_fits_domain_is_moved_inside():
     lacks, moved = notes
     # imposed trials alone: the start says what it lacks (a local minimum is likely), then what it moved
     assert lacks.startswith("the experiment lacks the classical procedure's isometric trains, isometric bursts, ")
-    assert "local minimum" in lacks and "--init" in lacks
+    assert "local minimum" in lacks and "error bars too narrow" in lacks and "--init" in lacks
     assert moved == "the classical start's h1 = 1.05403 lies outside (0, 1); the fit starts from h1 = 0.999"
     assert math.isclose(float(init.f_velocity.h1), 0.999, rel_tol=0, abs_tol=1e-15)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(to_raw(init)))
@@ -366,3 +366,22 @@ def test_load_trials_alone_fit_near_the_truth():
         assert len(lacks) == 1, r.warnings
         rc = r.params.recruitment.pulse_width_us
         assert np.asarray(rc).size > 2  # a knot at every recorded level
+
+
+def test_imposed_trials_alone_put_thr_in_a_gap_between_ramps():
+    """Imposed trials alone, noise-free (an audit, 2026-12-25): on four of six
+    truths with thr 6.7-11.5 deg/s the fit put thr inside the cluster of the
+    12 deg/s ramp's velocities (equal up to rounding), reported as an
+    interval 1.4e-13 deg/s wide that missed the truth: the misspecified
+    model (its start's knots are defaults) flipped a few of the ramp's
+    samples by their last bit. A ramp's samples share one true velocity, so
+    thr is now searched between the ramps (and inside clusters of load-trial
+    velocities only): the interval is the gap between the ramps that holds
+    the truth."""
+    fam = truth_family(6, 11)
+    picks = (1, 2, 3, 4)
+    exps = [_one_protocol(fam[i], "imposed") for i in picks]
+    for i, r in zip(picks, F.fit_many(exps, velocity="dynamic", quiet=True), strict=True):
+        lo, hi = r.thr_interval_deg_per_s
+        truth = float(fam[i].f_velocity.thr_deg_per_s)
+        assert hi - lo > 1.0 and lo <= truth < hi, (i, lo, hi, truth)

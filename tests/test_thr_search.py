@@ -65,6 +65,23 @@ def test_micro_candidates_are_every_gap_of_the_cluster_at_thr(thr):
     assert TH._micro_candidates(VELOCITIES, 1.5).size == 0
 
 
+def test_a_cluster_of_imposed_velocities_alone_is_never_split():
+    """Only a cluster holding a load trial's velocity (where the plant can
+    slide at thr) is split; the ramp's cluster at 6 deg/s is not."""
+    sliding = TH._clusters(VELOCITIES)[2]
+    ramp = TH._clusters(VELOCITIES)[4]
+    free = np.concatenate([[1.0, 4.5], sliding])  # the load trials' velocities
+    inside = lambda c, x: c[(c > x[0]) & (c < x[-1])]  # noqa: E731
+    assert inside(TH._thr_candidates(VELOCITIES), ramp).size == 1  # every cluster split: the old search
+    assert inside(TH._thr_candidates(VELOCITIES, free), ramp).size == 0
+    np.testing.assert_array_equal(
+        inside(TH._thr_candidates(VELOCITIES, free), sliding), inside(TH._thr_candidates(VELOCITIES), sliding)
+    )
+    assert TH._micro_candidates(VELOCITIES, 6.0).size == 1
+    assert TH._micro_candidates(VELOCITIES, 6.0, free).size == 0
+    np.testing.assert_array_equal(TH._micro_candidates(VELOCITIES, 3.0, free), TH._micro_candidates(VELOCITIES, 3.0))
+
+
 def test_recorded_velocities_are_the_models_to_the_last_bit():
     # the old conversion (a division by T_sp) disagreed with the model's step (a product with 1/T_sp)
     # in one sample of this experiment, enough to put a sliding sample on the other side of thr

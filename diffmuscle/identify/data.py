@@ -231,15 +231,18 @@ def trial_velocities(data: FitData, T_sp_s: float) -> np.ndarray:
     return np.concatenate([np.zeros_like(angle[:, :1]), velocity_deg_per_s(angle[:, 1:], angle[:, :-1], float(T_sp_s))], axis=1)
 
 
-def recorded_velocities(data: FitData, T_sp_s: float) -> np.ndarray:
+def recorded_velocities(data: FitData, T_sp_s: float, trials: np.ndarray | None = None) -> np.ndarray:
     """[`trial_velocities`][] of the samples in the loss of every trial that
-    is stimulated at all, flattened: shape `(n,)`, ``n <= n_valid``. A trial
+    is stimulated at all (and among `trials`, a `(B,)` bool, if given),
+    flattened: shape `(n,)`, ``n <= n_valid``. A trial
     without stimulation (a passive sinusoid: zero pulse width or u
     throughout) has no activation whatever the parameters, so where its
     velocities lie against thr changes nothing: a gap between two of them
     is no place for thr's search or interval (the noise-free interval was
     such a gap, 1e-13 deg/s wide, beside the truth: an audit, 2026-12-24)."""
     stimulated = np.any(np.asarray(data.stim) != 0, axis=1)
+    if trials is not None:
+        stimulated = stimulated & np.asarray(trials, bool)
     keep = (np.asarray(data.mask) > 0) & stimulated[:, None]
     return trial_velocities(data, T_sp_s)[keep]
 

@@ -366,12 +366,12 @@ def _prepare(experiment, init, velocity, free, method, drop_nan):
     knots = velocity_knots_from_data(recorded_velocities(data, experiment.T_sp_s)) if velocity == "piecewise" else None
     init, notes = feasible_start(as_float64(convert_velocity(init, velocity, knots)), source)
     if missing:
-        # measured 2026-12-24 (an audit): noise-free load trials alone, or imposed trials alone, ended at a local
-        # minimum (loss 6e-3 and 2e-3 against 1e-25 from the truth) that the fit reported as converged
+        # measured 2026-12-24/25 (audits): on load trials alone, or imposed trials alone, the fit ends converged
+        # but 3-23 standard errors from the truth on family truths: the defaults' knots misspecify the curves
         notes = [
             f"the experiment lacks the classical procedure's {', '.join(missing)}, so parts of the start are Table I "
-            "defaults; from such a start the fit can end at a local minimum that it reports as converged (its error "
-            "bars assume the global one): a start from a fit of a complete experiment (--init) is safer",
+            "defaults, whose knots the fit keeps: it can end biased, or at a local minimum, and report converged with "
+            "error bars too narrow (README 'Identification'): a start from a fit of a complete experiment (--init) is safer",
             *notes,
         ]
     # a free parameter whose coordinate is not finite would make the whole fit NaN
@@ -744,7 +744,8 @@ def _thr_warnings(v_rec, thr, search: ThrSearch, sigma_angle) -> list[str]:
 class _Batch:
     """Experiments of one layout, packed for the dynamic teacher fit: the
     data padded to one length (`datas`, and `data` stacked), the recorded
-    velocities, which trials have measured angles, the angle noise (given,
+    velocities (`v_free`: the load trials', where the plant can slide at
+    thr), which trials have measured angles, the angle noise (given,
     and the `uncertainty.AngleNoise` used, `sigma` its sd), and the free values' templates (one per experiment,
     and stacked) with thr left out (it is searched)."""
 
@@ -753,6 +754,7 @@ class _Batch:
     datas: list
     data: FitData
     v_recs: list
+    v_free: list
     measured: list
     given: list
     noise: list
@@ -779,6 +781,7 @@ class _Batch:
             datas=datas,
             data=_stack(datas),
             v_recs=[recorded_velocities(d, T_sp) for d in datas],
+            v_free=[recorded_velocities(d, T_sp, m) for d, m in zip(datas, measured, strict=True)],
             measured=measured,
             given=given,
             noise=noise,
@@ -843,7 +846,7 @@ def _search_thr(batch: _Batch, progress, n_starts, seed) -> list[ThrSearch]:
     iters = np.zeros(E, int)
     for start in range(max(1, int(n_starts))):
         xs = batch.x0 if start == 0 else batch.x0 + 0.3 * rng.standard_normal(batch.x0.shape)
-        for e, found in enumerate(global_thr(xs, batch.template, batch.fixed, batch.data, batch.v_recs, progress)):
+        for e, found in enumerate(global_thr(xs, batch.template, batch.fixed, batch.data, batch.v_recs, progress, batch.v_free)):
             iters[e] += found.n_iter
             if best[e] is None or found.f < best[e].f:
                 best[e] = found

@@ -10,8 +10,13 @@ so a candidate splits the samples exactly as the model's ``v > thr`` does.
 Values equal up to rounding form a cluster (`_clusters`): the samples of a
 stretch that slid at ``v = thr`` have quotients a few ulp either side of
 thr, and which side each lands on decided its branch in the data. The
-passes compare the gaps between clusters (and a split of each cluster); the
-last one tries every gap inside the cluster at the winner."""
+passes compare the gaps between clusters (and a split of each cluster that
+holds a velocity of a load trial); the last one tries every gap inside such
+a cluster at the winner. A cluster of imposed velocities alone (a ramp) is
+never split: its samples share one true velocity, so no thr inside it is
+the truth, and a fit of a misspecified model used its rounding to flip a
+few samples' branch (imposed trials alone: thr in a 1e-13 deg/s interval
+at the 12 deg/s ramp, the truths 6.7-11.5 deg/s; an audit, 2026-12-25)."""
 
 from __future__ import annotations
 
@@ -103,13 +108,21 @@ def _clusters(velocities: np.ndarray) -> list[np.ndarray]:
     return np.split(v, cut)
 
 
-def _thr_candidates(velocities: np.ndarray) -> np.ndarray:
+def _splittable(cluster: np.ndarray, free: np.ndarray | None) -> bool:
+    """Whether thr may lie inside `cluster` (several values): it holds a
+    velocity of a load trial (`free`; None: any cluster), where the plant can
+    slide at ``v = thr``."""
+    return cluster.size > 1 and (free is None or bool(np.isin(cluster, free).any()))
+
+
+def _thr_candidates(velocities: np.ndarray, free: np.ndarray | None = None) -> np.ndarray:
     """Midpoints of every gap between clusters of positive recorded
     velocities (`_clusters`; one below the lowest, one beyond the largest),
     and of the gaps at a quarter, half and three quarters of each cluster of
-    several values (a stretch sliding at thr splits there, by rounding, into
-    samples on either branch; `_micro_candidates` refines the split), sorted:
-    each stands for its whole gap."""
+    several values that holds a load trial's velocity (`free`, a subset of
+    `velocities`; None: every cluster): a stretch sliding at thr splits
+    there, by rounding, into samples on either branch (`_micro_candidates`
+    refines the split). Sorted; each stands for its whole gap."""
     c = _clusters(velocities)
     if not c:
         return np.array([1.0])
@@ -117,23 +130,24 @@ def _thr_candidates(velocities: np.ndarray) -> np.ndarray:
     hi = np.array([x[-1] for x in c])
     mids = [_midpoints(hi[:-1], lo[1:])]
     for x in c:
-        if x.size > 1:
+        if _splittable(x, free):
             inner = _midpoints(x[:-1], x[1:])
             mids.append(inner[np.unique(np.round(np.array([0.25, 0.5, 0.75]) * (inner.size - 1)).astype(int))])
     return np.sort(np.concatenate([[0.5 * lo[0]], *mids, [hi[-1] + max(1.0, 0.05 * hi[-1])]]))
 
 
-def _micro_candidates(velocities: np.ndarray, thr: float) -> np.ndarray:
+def _micro_candidates(velocities: np.ndarray, thr: float, free: np.ndarray | None = None) -> np.ndarray:
     """Midpoints of every gap inside the clusters (`_clusters`) that hold
-    `thr` or border its gap: where a cluster's samples lie on both sides of
-    the true thr (a stretch sliding at ``v = thr``, its quotients scattered
-    around thr by a few ulp), only one of those gaps holds the truth, and
-    noise-free data say which (the others give some samples the other
-    branch). Empty when no such cluster has several values."""
+    `thr` or border its gap and hold a load trial's velocity (`free`; None:
+    any): where a cluster's samples lie on both sides of the true thr (a
+    stretch sliding at ``v = thr``, its quotients scattered around thr by a
+    few ulp), only one of those gaps holds the truth, and noise-free data
+    say which (the others give some samples the other branch). Empty when
+    no such cluster has several values."""
     v = velocities[velocities > 0]
     lo = v[v <= thr].max(initial=-np.inf)
     hi = v[v > thr].min(initial=np.inf)
-    out = [_midpoints(x[:-1], x[1:]) for x in _clusters(velocities) if x.size > 1 and x[0] <= hi and x[-1] >= lo]
+    out = [_midpoints(x[:-1], x[1:]) for x in _clusters(velocities) if _splittable(x, free) and x[0] <= hi and x[-1] >= lo]
     return np.concatenate(out) if out else np.zeros(0)
 
 
@@ -214,11 +228,12 @@ class ThrSearch(NamedTuple):
     profile: tuple[np.ndarray, np.ndarray]
 
 
-def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearch]:
+def global_thr(x0, template, fixed, data, velocities, progress, free=None) -> list[ThrSearch]:
     """The best gap for thr in each experiment, every candidate with the
     other parameters re-fitted; the experiments (leading axis of `x0`
     `(E, P)`, `template`, `fixed`, `data`; `velocities` a list of E arrays of
-    recorded velocities) are searched together, each pass one program.
+    recorded velocities, `free` of their load trials' ones, or None: every
+    cluster may be split) are searched together, each pass one program.
 
     1. Start: `_FIRST_PASS` of the coarse candidates (below), spread over
        them, from `x0`; the best gives the warm point.
@@ -235,7 +250,8 @@ def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearc
     """
     x0 = np.asarray(x0)
     E, P = x0.shape
-    cand = [_thr_candidates(v) for v in velocities]
+    free = [None] * len(velocities) if free is None else free
+    cand = [_thr_candidates(v, f) for v, f in zip(velocities, free, strict=True)]
     idx = [_coarse_indices(c) for c in cand]
     coarse = [c[i] for c, i in zip(cand, idx, strict=True)]
 
@@ -257,7 +273,7 @@ def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearc
     progress("thr profile (fine)", max(t.size for t in prof_thr), float(min(np.min(f) for f in all_f)), None)
     won, n_iter = _polish_best(profile, velocities, prof_thr, all_f, all_x)
     n_iter = [_START_ITERS + _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + n_iter[e] for e in range(E)]
-    micro = [_micro_candidates(velocities[e], won[e][0]) for e in range(E)]
+    micro = [_micro_candidates(velocities[e], won[e][0], free[e]) for e in range(E)]
     if any(m.size for m in micro):
         r4 = profile(micro, [[won[e][1].x] * micro[e].size for e in range(E)], _START_ITERS)
         m_f = [r4[e].f for e in range(E)]
