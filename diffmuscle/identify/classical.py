@@ -1197,9 +1197,9 @@ def _protocols_of(
 
 def _recruitment_step(experiment: Experiment, P: _Protocols, T: float, knots_us, notes: list[str]) -> Recruitment:
     """Step 1: the recruitment curve from the isometric trains, else a
-    straight line (noted) from u = 0 at half the lowest recorded level to
-    u = 1 at the highest, with a knot at every recorded level (given
-    `knots_us`: at those)."""
+    straight line (noted) from u = 0 at half the lowest recorded level (a
+    quarter of it where all share one) to u = 1 at the highest, with a knot
+    at every recorded level (given `knots_us`: at those)."""
     if P.trains:
         rec, n = recruitment_from_trains(P.trains, T, knots_us)
         notes += n
