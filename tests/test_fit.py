@@ -4,6 +4,7 @@ bad input, the fit block and the command."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import equinox as eqx
@@ -315,6 +316,41 @@ def test_cli_fits_several_folders_into_one_output_folder(experiment, truth, tmp_
     write_experiment(twin, exp)
     assert cli.main(["fit", str(dirs[0]), str(twin), "--out", str(tmp_path / "fits2"), "--quiet"]) == 2
     assert "collide" in capsys.readouterr().err and not (tmp_path / "fits2").exists()
+
+
+def test_cli_one_runaway_fit_of_several_costs_only_its_own_result(experiment, truth, tmp_path, capsys, monkeypatch):
+    """`fit D1 D2 D3 --out F` where the fit of D2 runs away (here made to, its
+    C_p infinite): the error named D2 and nothing was written for any (a
+    review, 2026-12-25). Now F holds D1's and D3's results, D2's error names
+    its folder, exit 2; if every fit runs away nothing is written."""
+    exp = _short(experiment, 16)
+    dirs = [tmp_path / f"cat{i}" for i in (1, 2, 3)]
+    for d in dirs:
+        write_experiment(d, exp)
+    init = tmp_path / "init.json"
+    write_params(init, eqx.tree_at(lambda p: p.a, truth, jnp.asarray(0.3)))
+    real = F.fit_many
+    runaway = {1}
+
+    def fit_many(*args, **kw):
+        out = real(*args, **kw)
+        bad = lambda r: dataclasses.replace(r, params=eqx.tree_at(lambda p: p.passive.C_p_deg_per_Nm, r.params, jnp.inf))  # noqa: E731
+        return [bad(r) if i in runaway else r for i, r in enumerate(out)]
+
+    monkeypatch.setattr(F, "fit_many", fit_many)
+    argv = ["fit", *map(str, dirs), "--init", str(init), "--free", ",".join(sorted(SUBSET)), "--quiet"]
+    assert cli.main([*argv, "--out", str(tmp_path / "fits")]) == 2
+    err = capsys.readouterr().err
+    assert f"error: {dirs[1]}: the gradient fit produced a non-finite passive.C_p_deg_per_Nm" in err, err
+    assert "no cat2.json written" in err and str(dirs[0]) not in err
+    assert sorted(p.name for p in (tmp_path / "fits").iterdir()) == [".diffmuscle-output.json", "cat1.json", "cat3.json"]
+    params, _ = read_param_file(tmp_path / "fits" / "cat3.json")
+    assert np.isfinite(float(params.passive.C_p_deg_per_Nm))
+    runaway.update({0, 2})
+    assert cli.main([*argv, "--out", str(tmp_path / "fits2")]) == 2
+    err = capsys.readouterr().err
+    assert all(str(d) in err for d in dirs) and "nothing written" in err
+    assert not (tmp_path / "fits2").exists()
 
 
 def test_take_is_the_rows_and_every_row_in_order_is_the_tree_itself():

@@ -116,21 +116,30 @@ def _table(params, se: dict) -> str:
     return "\n".join(lines)
 
 
-def _refuse_non_finite(params, method: str) -> None:
-    """InputError naming the first NaN or infinite parameter (nothing is written)."""
+def _non_finite(params, method: str) -> str | None:
+    """Why a fit's parameters cannot be written: the first NaN or infinite
+    one named, and what to do; None where all are finite."""
     import jax
     import numpy as np
-
-    from ..io import InputError
 
     for path, leaf in jax.tree_util.tree_leaves_with_path(params):
         if not np.all(np.isfinite(np.asarray(leaf, dtype=float))):
             name = jax.tree_util.keystr(path).lstrip(".")
-            raise InputError(
-                f"the {method} fit produced a non-finite {name}; nothing written. A parameter that the experiment "
-                "does not identify can run away (C_p without a passive sinusoid, say): hold it (--free without it, "
-                "its value from --init), or add the protocol that identifies it"
+            return (
+                f"the {method} fit produced a non-finite {name}. A parameter that the experiment does not identify "
+                "can run away (C_p without a passive sinusoid, say): hold it (--free without it, its value from "
+                "--init), or add the protocol that identifies it"
             )
+    return None
+
+
+def _refuse_non_finite(params, method: str) -> None:
+    """InputError naming the first NaN or infinite parameter (nothing is written)."""
+    from ..io import InputError
+
+    why = _non_finite(params, method)
+    if why is not None:
+        raise InputError(why.replace(". A parameter", "; nothing written. A parameter", 1))
 
 
 def _check_start_knots(args, init, experiment, free) -> None:
@@ -276,13 +285,27 @@ def run(args) -> int:
         )
     except InputError as e:
         raise InputError(f"{dirs[0] if not several else ', '.join(dirs)}: {e}") from None
-    for result in results:
-        _refuse_non_finite(result.params, "gradient")
-    _write(target, names, [(r.params, r.fit_block()) for r in results], write_params)
-    for d, result in zip(dirs, results, strict=True):
-        _report(result, d if several else None)
+    if not several:
+        _refuse_non_finite(results[0].params, "gradient")
+    # several experiments: one that ran away costs only its own result, named (exit 2); the others are written
+    failed = {i: why for i, r in enumerate(results) if (why := _non_finite(r.params, "gradient")) is not None}
+    if len(failed) == len(results):
+        raise InputError("; ".join(f"{dirs[i]}: {why}" for i, why in failed.items()) + "; nothing written")
+    good = [i for i in range(len(results)) if i not in failed]
+    _write(
+        target,
+        None if names is None else [names[i] for i in good],
+        [(results[i].params, results[i].fit_block()) for i in good],
+        write_params,
+    )
+    for i in good:
+        _report(results[i], dirs[i] if several else None)
+    for i, why in failed.items():
+        print(f"diffmuscle fit: error: {dirs[i]}: {why}; no {names[i]} written", file=sys.stderr)
     if not args.quiet:
-        print(f"wrote {args.out}", file=sys.stderr)
+        print(f"wrote {args.out}" + (f" ({len(good)} of {len(results)} experiments)" if failed else ""), file=sys.stderr)
+    if failed:
+        return 2
     return 0 if all(r.converged for r in results) else 1
 
 
