@@ -349,7 +349,7 @@ def test_cli_one_runaway_fit_of_several_costs_only_its_own_result(experiment, tr
     runaway.update({0, 2})
     assert cli.main([*argv, "--out", str(tmp_path / "fits2")]) == 2
     err = capsys.readouterr().err
-    assert all(str(d) in err for d in dirs) and "nothing written" in err
+    assert f"error: nothing written: every fit ran away ({dirs[0]}, {dirs[1]}" in err
     assert not (tmp_path / "fits2").exists()
 
 

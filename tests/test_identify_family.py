@@ -368,16 +368,14 @@ def test_load_trials_alone_fit_near_the_truth():
         assert np.asarray(rc).size > 2  # a knot at every recorded level
 
 
-def test_imposed_trials_alone_put_thr_in_a_gap_between_ramps():
+def test_imposed_trials_alone_give_thr_an_interval_that_holds_it():
     """Imposed trials alone, noise-free (an audit, 2026-12-25): on four of six
     truths with thr 6.7-11.5 deg/s the fit put thr inside the cluster of the
-    12 deg/s ramp's velocities (equal up to rounding), reported as an
-    interval 1.4e-13 deg/s wide that missed the truth: the misspecified
-    model (its start's knots are defaults) flipped a few of the ramp's
-    samples by their last bit. A ramp's samples share one true velocity, so
-    thr is now searched between the ramps (and inside clusters of load-trial
-    velocities only): the interval is the gap between the ramps that holds
-    the truth."""
+    12 deg/s ramp's velocities (equal up to rounding) and reported that
+    micro-gap, 1.4e-13 deg/s wide, as its interval, which missed the truth:
+    the misspecified model (its start's knots are defaults) fitted a few of
+    the ramp's samples by their last bit. Such an interval now spans the
+    cluster and the gaps on both sides: 6 to 20 deg/s here."""
     fam = truth_family(6, 11)
     picks = (1, 2, 3, 4)
     exps = [_one_protocol(fam[i], "imposed") for i in picks]
@@ -385,3 +383,24 @@ def test_imposed_trials_alone_put_thr_in_a_gap_between_ramps():
         lo, hi = r.thr_interval_deg_per_s
         truth = float(fam[i].f_velocity.thr_deg_per_s)
         assert hi - lo > 1.0 and lo <= truth < hi, (i, lo, hi, truth)
+
+
+def test_a_truth_at_exactly_a_ramp_velocity_is_fitted_exactly():
+    """thr at exactly 12 deg/s, the velocity of a ramp (an audit's corner,
+    2026-12-24): noise-free, the split inside the ramp's cluster that the
+    data's rounding made is found (loss 3e-23), and thr's interval, widened
+    across the cluster, holds 12."""
+    import warnings
+
+    import equinox as eqx
+
+    from diffmuscle.simulate import StabilityWarning
+    from diffmuscle.truths import sample_truth
+
+    truth = eqx.tree_at(lambda p: p.f_velocity.thr_deg_per_s, sample_truth(303), 12.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", StabilityWarning)  # h2 = -1.4e-5 s/deg
+        ex = identification_experiment(truth)
+    r = _fit(ex)
+    lo, hi = r.thr_interval_deg_per_s
+    assert r.loss < 1e-20 and lo <= 12.0 < hi and hi - lo > 0.1, (r.loss, lo, hi)

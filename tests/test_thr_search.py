@@ -65,21 +65,21 @@ def test_micro_candidates_are_every_gap_of_the_cluster_at_thr(thr):
     assert TH._micro_candidates(VELOCITIES, 1.5).size == 0
 
 
-def test_a_cluster_of_imposed_velocities_alone_is_never_split():
-    """Only a cluster holding a load trial's velocity (where the plant can
-    slide at thr) is split; the ramp's cluster at 6 deg/s is not."""
+def test_thr_gap_widens_across_a_cluster_of_imposed_velocities_alone():
+    """thr inside the ramp's cluster at 6 deg/s (no load trial's velocity in
+    it): the interval runs from the velocity below the cluster to the one
+    above. Inside the sliding cluster at 3 (load trials' velocities) and in
+    an ordinary gap it is the gap itself."""
     sliding = TH._clusters(VELOCITIES)[2]
     ramp = TH._clusters(VELOCITIES)[4]
     free = np.concatenate([[1.0, 4.5], sliding])  # the load trials' velocities
-    inside = lambda c, x: c[(c > x[0]) & (c < x[-1])]  # noqa: E731
-    assert inside(TH._thr_candidates(VELOCITIES), ramp).size == 1  # every cluster split: the old search
-    assert inside(TH._thr_candidates(VELOCITIES, free), ramp).size == 0
-    np.testing.assert_array_equal(
-        inside(TH._thr_candidates(VELOCITIES, free), sliding), inside(TH._thr_candidates(VELOCITIES), sliding)
-    )
-    assert TH._micro_candidates(VELOCITIES, 6.0).size == 1
-    assert TH._micro_candidates(VELOCITIES, 6.0, free).size == 0
-    np.testing.assert_array_equal(TH._micro_candidates(VELOCITIES, 3.0, free), TH._micro_candidates(VELOCITIES, 3.0))
+    inside_ramp = float(TH._midpoints(ramp[:-1], ramp[1:])[0])
+    assert F.velocity_gap(VELOCITIES, inside_ramp) == (ramp[0], ramp[1])  # 8 ulp wide
+    assert TH.thr_gap(VELOCITIES, free, inside_ramp) == (4.5, None)  # nothing above the ramp
+    assert TH.thr_gap(VELOCITIES, np.concatenate([free, ramp]), inside_ramp) == (ramp[0], ramp[1])
+    inside_sliding = float(TH._midpoints(sliding[1:2], sliding[2:3])[0])
+    assert TH.thr_gap(VELOCITIES, free, inside_sliding) == F.velocity_gap(VELOCITIES, inside_sliding) == (sliding[1], sliding[2])
+    assert TH.thr_gap(VELOCITIES, free, 5.0) == F.velocity_gap(VELOCITIES, 5.0) == (4.5, 6.0)
 
 
 def test_recorded_velocities_are_the_models_to_the_last_bit():

@@ -290,7 +290,8 @@ def run(args) -> int:
     # several experiments: one that ran away costs only its own result, named (exit 2); the others are written
     failed = {i: why for i, r in enumerate(results) if (why := _non_finite(r.params, "gradient")) is not None}
     if len(failed) == len(results):
-        raise InputError("; ".join(f"{dirs[i]}: {why}" for i, why in failed.items()) + "; nothing written")
+        first = next(iter(failed))
+        raise InputError(f"nothing written: every fit ran away ({', '.join(dirs)}); {dirs[first]}: {failed[first]}")
     good = [i for i in range(len(results)) if i not in failed]
     _write(
         target,

@@ -154,7 +154,7 @@ from .parameterisation import (
     velocity_knots_from_data,
 )
 from .sliding import sliding_warning
-from .threshold import POLISH_ITERS, ThrSearch, global_thr, params_at
+from .threshold import POLISH_ITERS, ThrSearch, global_thr, params_at, thr_gap
 
 __all__ = [
     "FREE_NAMES",
@@ -846,7 +846,7 @@ def _search_thr(batch: _Batch, progress, n_starts, seed) -> list[ThrSearch]:
     iters = np.zeros(E, int)
     for start in range(max(1, int(n_starts))):
         xs = batch.x0 if start == 0 else batch.x0 + 0.3 * rng.standard_normal(batch.x0.shape)
-        for e, found in enumerate(global_thr(xs, batch.template, batch.fixed, batch.data, batch.v_recs, progress, batch.v_free)):
+        for e, found in enumerate(global_thr(xs, batch.template, batch.fixed, batch.data, batch.v_recs, progress)):
             iters[e] += found.n_iter
             if best[e] is None or found.f < best[e].f:
                 best[e] = found
@@ -1075,7 +1075,7 @@ def _least_squares_errors(batch: _Batch, e, params, thr, free_set, warnings_out)
     se, corr, labels, cov = _standard_errors(
         params, data, None, free_set, batch.experiments[e], batch.given[e], warnings_out, jac=jac, load_noise=batch.noise[e]
     )
-    gap = velocity_gap(batch.v_recs[e], thr)
+    gap = thr_gap(batch.v_recs[e], batch.v_free[e], thr)
     return f, [se, corr, labels, cov, gap if math.isfinite(gap[0]) else (0.0, gap[1])]
 
 

@@ -10,13 +10,18 @@ so a candidate splits the samples exactly as the model's ``v > thr`` does.
 Values equal up to rounding form a cluster (`_clusters`): the samples of a
 stretch that slid at ``v = thr`` have quotients a few ulp either side of
 thr, and which side each lands on decided its branch in the data. The
-passes compare the gaps between clusters (and a split of each cluster that
-holds a velocity of a load trial); the last one tries every gap inside such
-a cluster at the winner. A cluster of imposed velocities alone (a ramp) is
-never split: its samples share one true velocity, so no thr inside it is
-the truth, and a fit of a misspecified model used its rounding to flip a
-few samples' branch (imposed trials alone: thr in a 1e-13 deg/s interval
-at the 12 deg/s ramp, the truths 6.7-11.5 deg/s; an audit, 2026-12-25)."""
+passes compare the gaps between clusters (and a split of each cluster); the
+last one tries every gap inside the cluster at the winner.
+
+A split inside a cluster of imposed velocities alone (a ramp's samples) is
+kept as the estimate, but it is not reported as thr's interval
+(`thr_gap`): such samples share one true velocity, so the rounding that
+splits them tells thr from the velocity itself only where the model is
+exactly right (a truth at exactly a ramp velocity: the split fits to 1e-23).
+Where it is not (imposed trials alone, the start's knots defaults), the
+split fitted a few samples' last bits, and the gap inside the cluster,
+1.4e-13 deg/s wide, missed truths of 6.7-11.5 deg/s (an audit, 2026-12-25).
+The interval is then the cluster with the gaps on both sides of it."""
 
 from __future__ import annotations
 
@@ -108,21 +113,13 @@ def _clusters(velocities: np.ndarray) -> list[np.ndarray]:
     return np.split(v, cut)
 
 
-def _splittable(cluster: np.ndarray, free: np.ndarray | None) -> bool:
-    """Whether thr may lie inside `cluster` (several values): it holds a
-    velocity of a load trial (`free`; None: any cluster), where the plant can
-    slide at ``v = thr``."""
-    return cluster.size > 1 and (free is None or bool(np.isin(cluster, free).any()))
-
-
-def _thr_candidates(velocities: np.ndarray, free: np.ndarray | None = None) -> np.ndarray:
+def _thr_candidates(velocities: np.ndarray) -> np.ndarray:
     """Midpoints of every gap between clusters of positive recorded
     velocities (`_clusters`; one below the lowest, one beyond the largest),
     and of the gaps at a quarter, half and three quarters of each cluster of
-    several values that holds a load trial's velocity (`free`, a subset of
-    `velocities`; None: every cluster): a stretch sliding at thr splits
-    there, by rounding, into samples on either branch (`_micro_candidates`
-    refines the split). Sorted; each stands for its whole gap."""
+    several values (a stretch sliding at thr splits there, by rounding, into
+    samples on either branch; `_micro_candidates` refines the split), sorted:
+    each stands for its whole gap."""
     c = _clusters(velocities)
     if not c:
         return np.array([1.0])
@@ -130,24 +127,23 @@ def _thr_candidates(velocities: np.ndarray, free: np.ndarray | None = None) -> n
     hi = np.array([x[-1] for x in c])
     mids = [_midpoints(hi[:-1], lo[1:])]
     for x in c:
-        if _splittable(x, free):
+        if x.size > 1:
             inner = _midpoints(x[:-1], x[1:])
             mids.append(inner[np.unique(np.round(np.array([0.25, 0.5, 0.75]) * (inner.size - 1)).astype(int))])
     return np.sort(np.concatenate([[0.5 * lo[0]], *mids, [hi[-1] + max(1.0, 0.05 * hi[-1])]]))
 
 
-def _micro_candidates(velocities: np.ndarray, thr: float, free: np.ndarray | None = None) -> np.ndarray:
+def _micro_candidates(velocities: np.ndarray, thr: float) -> np.ndarray:
     """Midpoints of every gap inside the clusters (`_clusters`) that hold
-    `thr` or border its gap and hold a load trial's velocity (`free`; None:
-    any): where a cluster's samples lie on both sides of the true thr (a
-    stretch sliding at ``v = thr``, its quotients scattered around thr by a
-    few ulp), only one of those gaps holds the truth, and noise-free data
-    say which (the others give some samples the other branch). Empty when
-    no such cluster has several values."""
+    `thr` or border its gap: where a cluster's samples lie on both sides of
+    the true thr (a stretch sliding at ``v = thr``, its quotients scattered
+    around thr by a few ulp), only one of those gaps holds the truth, and
+    noise-free data say which (the others give some samples the other
+    branch). Empty when no such cluster has several values."""
     v = velocities[velocities > 0]
     lo = v[v <= thr].max(initial=-np.inf)
     hi = v[v > thr].min(initial=np.inf)
-    out = [_midpoints(x[:-1], x[1:]) for x in _clusters(velocities) if _splittable(x, free) and x[0] <= hi and x[-1] >= lo]
+    out = [_midpoints(x[:-1], x[1:]) for x in _clusters(velocities) if x.size > 1 and x[0] <= hi and x[-1] >= lo]
     return np.concatenate(out) if out else np.zeros(0)
 
 
@@ -228,12 +224,11 @@ class ThrSearch(NamedTuple):
     profile: tuple[np.ndarray, np.ndarray]
 
 
-def global_thr(x0, template, fixed, data, velocities, progress, free=None) -> list[ThrSearch]:
+def global_thr(x0, template, fixed, data, velocities, progress) -> list[ThrSearch]:
     """The best gap for thr in each experiment, every candidate with the
     other parameters re-fitted; the experiments (leading axis of `x0`
     `(E, P)`, `template`, `fixed`, `data`; `velocities` a list of E arrays of
-    recorded velocities, `free` of their load trials' ones, or None: every
-    cluster may be split) are searched together, each pass one program.
+    recorded velocities) are searched together, each pass one program.
 
     1. Start: `_FIRST_PASS` of the coarse candidates (below), spread over
        them, from `x0`; the best gives the warm point.
@@ -250,8 +245,7 @@ def global_thr(x0, template, fixed, data, velocities, progress, free=None) -> li
     """
     x0 = np.asarray(x0)
     E, P = x0.shape
-    free = [None] * len(velocities) if free is None else free
-    cand = [_thr_candidates(v, f) for v, f in zip(velocities, free, strict=True)]
+    cand = [_thr_candidates(v) for v in velocities]
     idx = [_coarse_indices(c) for c in cand]
     coarse = [c[i] for c, i in zip(cand, idx, strict=True)]
 
@@ -273,7 +267,7 @@ def global_thr(x0, template, fixed, data, velocities, progress, free=None) -> li
     progress("thr profile (fine)", max(t.size for t in prof_thr), float(min(np.min(f) for f in all_f)), None)
     won, n_iter = _polish_best(profile, velocities, prof_thr, all_f, all_x)
     n_iter = [_START_ITERS + _PROFILE_ITERS + (_PROFILE_ITERS if fine[e] else 0) + n_iter[e] for e in range(E)]
-    micro = [_micro_candidates(velocities[e], won[e][0], free[e]) for e in range(E)]
+    micro = [_micro_candidates(velocities[e], won[e][0]) for e in range(E)]
     if any(m.size for m in micro):
         r4 = profile(micro, [[won[e][1].x] * micro[e].size for e in range(E)], _START_ITERS)
         m_f = [r4[e].f for e in range(E)]
@@ -326,6 +320,20 @@ def _polish_best(profile, velocities, thrs, fs, xs):
         won.append((float(mids[e][b]), jax.tree.map(lambda a, b=b: a[b], r)))
         iters.append(int(np.max(r.n_iter)))
     return won, iters
+
+
+def thr_gap(velocities: np.ndarray, free: np.ndarray, thr: float) -> tuple[float, float | None]:
+    """Noise-free thr's interval ``[lo, hi)``: the gap of `velocities` that
+    holds `thr` (`velocity_gap`), or, where `thr` splits a cluster
+    (`_clusters`) that holds none of the load trials' velocities `free`, from
+    the largest velocity below that cluster to the smallest above it (`hi`
+    None if none; see the module docstring)."""
+    lo, hi = velocity_gap(velocities, thr)
+    for c in _clusters(velocities):
+        if c[0] <= thr < c[-1] and not np.isin(c, free).any():
+            below, above = velocities[velocities < c[0]], velocities[velocities > c[-1]]
+            return (float(below.max()) if below.size else -math.inf), (float(above.min()) if above.size else None)
+    return lo, hi
 
 
 def gap_midpoint(velocities: np.ndarray, thr: float) -> float:
