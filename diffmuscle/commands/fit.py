@@ -227,7 +227,10 @@ def _report(result, label: str | None) -> None:
         if "thr_deg_per_s" in result.standard_errors:
             print(f"thr_deg_per_s 95 % interval (likelihood ratio, errors in variables): [{_fmt(lo)}, {_fmt(hi)}] deg/s")
         else:
-            print(f"thr_deg_per_s lies in the gap between recorded velocities [{_fmt(lo)}, {_fmt(hi)}] deg/s")
+            print(
+                f"thr_deg_per_s lies in [{_fmt(lo)}, {_fmt(hi)}] deg/s, between recorded velocities "
+                "(the loss cannot place it closer)"
+            )
     if result.angle_noise_deg is not None:
         print(f"load-trial angle noise sd {result.angle_noise_deg:.4g} deg ({result.angle_noise_source})")
     print(f"loss {result.loss:.6g}, {result.iterations} iterations, {result.message}")
