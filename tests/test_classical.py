@@ -181,6 +181,31 @@ def test_given_f_angle_knots(exp):
     np.testing.assert_allclose(res.params.f_angle.torque_Nm, np.interp([80.0, 100.0, 130.0], FA_ANG, FA_TQ), atol=0.02)
 
 
+def test_without_bursts_f_angle_gets_knots_at_the_ends_of_the_angular_range(exp):
+    """Without isometric bursts the knots are the loaded trains' equilibria,
+    which the load trials pass: knots are added at the ends of the angular
+    range that lie beyond them (by more than half their median spacing),
+    valued so that the curve is the one the procedure estimated (constant
+    beyond its knots), which the gradient fit can then shape. With the
+    bursts (the complete experiment) the knots stay the bursts' angles."""
+    res = classical_fit(without(exp, "iso_burst"), allow_missing=True)
+    ang = np.asarray(res.params.f_angle.angle_deg)
+    lo, hi = res.angular_range_deg
+    inner = ang[1:-1] if ang[0] == lo else ang[:-1]
+    assert ang[-1] == hi and hi > inner[-1] + 0.5 * np.median(np.diff(inner))
+    assert any("knots added at" in n for n in res.notes)
+    # the same function as the curve on the old knots, constant beyond them
+    old = ang[(ang >= inner[0]) & (ang <= inner[-1])]
+    old_val = np.asarray(res.params.f_angle.torque_Nm)[(ang >= inner[0]) & (ang <= inner[-1])]
+    grid = np.linspace(lo - 5.0, hi + 5.0, 401)
+    np.testing.assert_allclose(np.asarray(res.params.f_angle(grid)), np.interp(grid, old, old_val), rtol=0, atol=1e-15)
+    full = classical_fit(exp)
+    np.testing.assert_array_equal(
+        np.asarray(full.params.f_angle.angle_deg),
+        sorted({float(np.median(t.angle_deg)) for t in exp.trials if t.name.startswith("iso_burst")}),
+    )
+
+
 def test_missing_protocol_named(exp):
     with pytest.raises(InputError, match="isokinetic ramps"):
         classical_fit(without(exp, "ramp_"))

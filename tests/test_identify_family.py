@@ -410,10 +410,10 @@ def test_an_experiment_without_isometric_trains_keeps_its_error_bars():
     """Methods B without its isometric trains (27 of 34 trials), angle sd
     0.02 deg, six family truths. The classical start's recruitment was then
     one straight line with u = 0 at the lowest recorded pulse width, which
-    no fit could bend: 43 % of a, tau, h1, h2 and thr lay within 2 standard
-    errors of the truth, tau 6-12 standard errors off (measured 2026-12-25;
-    37 % on `truth_family(6, 23)`). With a knot at every recorded level and
-    u = 0 below the lowest: 97 % (90 % on the other family)."""
+    no fit could bend: 53 % of a, tau, h1, h2 and thr lay within 2 standard
+    errors of the truth (measured 2026-12-25; 43 % on `truth_family(6,
+    23)`). With a knot at every recorded level and u = 0 below the lowest:
+    97 % and 93 %, as for the complete experiment with the same seeds."""
     import dataclasses
     import warnings
 
@@ -421,10 +421,11 @@ def test_an_experiment_without_isometric_trains_keeps_its_error_bars():
 
     fam = truth_family(6, 11)
     exps = []
-    for t in fam:
+    for i, t in enumerate(fam):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", StabilityWarning)
-            ex = identification_experiment(t, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=5)
+            # a seed per truth: one seed for all gives every truth the same noise, and a shared bias
+            ex = identification_experiment(t, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=5 + i)
         exps.append(dataclasses.replace(ex, trials=tuple(tr for tr in ex.trials if not tr.name.startswith("iso_train"))))
     z = []
     for t, r in zip(fam, F.fit_many(exps, velocity="dynamic", quiet=True), strict=True):
@@ -434,4 +435,4 @@ def test_an_experiment_without_isometric_trains_keeps_its_error_bars():
             z.append((got - true) / r.standard_errors[k])
     z = np.asarray(z).reshape(len(fam), 5)
     assert np.mean(np.abs(z) < 2.0) >= 0.85, np.round(z, 1)
-    assert np.all(np.abs(z.mean(axis=0)) < 2.0), np.round(z.mean(axis=0), 2)  # tau's mean z was -7.7
+    assert np.all(np.abs(z.mean(axis=0)) < 1.5), np.round(z.mean(axis=0), 2)

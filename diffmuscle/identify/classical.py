@@ -1162,6 +1162,10 @@ def classical_fit(
             f"f_angle: {b_ang.size} burst angles (16) at knots " + ", ".join(f"{x:g}" for x in np.asarray(fa.angle_deg)) + " deg"
         )
     knots = np.asarray(fa.angle_deg)  # read on the host: indexing the device array compiles a slice
+    if f_angle_knots_deg is None and b_ang.size < 2:
+        # no isometric bursts at 2 angles: the knots are the loaded trains' equilibria (or fewer)
+        fa = _span_angular_range(fa, rng, notes)
+        knots = np.asarray(fa.angle_deg)
     if rng[0] < float(knots[0]) - 1e-9 or rng[1] > float(knots[-1]) + 1e-9:
         notes.append(
             f"f_angle: the angular range {rng[0]:.4g} .. {rng[1]:.4g} deg exceeds the knots "
@@ -1314,6 +1318,35 @@ def _loaded_trains_step(P: _Protocols, T: float, rec, passive, rng, b_ang, b_val
         + " deg"
     )
     return fa, vel
+
+
+def _span_angular_range(fa: FAngle, rng: tuple[float, float], notes: list[str]) -> FAngle:
+    """f_angle (whose knots are not the isometric bursts' angles) with a knot
+    at each end of the angular range `rng` that lies beyond its end knots by
+    more than half their median spacing, valued as
+    the curve there (constant beyond the end knots: the curve is the same),
+    so that a gradient fit from it can shape f_angle where the load trials
+    went. Without isometric bursts the knots are the loaded trains'
+    equilibria, which a load trial can pass by 10 deg and more (measured
+    2026-12-25: Methods B without its bursts, six family truths at 0.02 deg,
+    33 % of the scalars within 2 standard errors with the curve held flat
+    beyond 116 deg where the trials reached 128)."""
+    ang, val = np.asarray(fa.angle_deg, float), np.asarray(fa.torque_Nm, float)
+    margin = 0.5 * float(np.median(np.diff(ang))) if ang.size > 1 else 1.0
+    added = []
+    if rng[0] < ang[0] - margin:
+        ang, val = np.concatenate([[rng[0]], ang]), np.concatenate([[val[0]], val])
+        added.append(rng[0])
+    if rng[1] > ang[-1] + margin:
+        ang, val = np.concatenate([ang, [rng[1]]]), np.concatenate([val, [val[-1]]])
+        added.append(rng[1])
+    if not added:
+        return fa
+    notes.append(
+        "f_angle: knots added at " + ", ".join(f"{x:.4g}" for x in added) + " deg, the ends of the angular range "
+        "(valued as the curve there, constant beyond its knots), so the fit can shape it where the trials went"
+    )
+    return FAngle(ang, val)
 
 
 def _velocity_factor(vel: _Velocity, velocity: str):
