@@ -49,3 +49,20 @@ def compiled_names():
             yield names
     finally:
         logger.removeHandler(handler)
+
+
+def one_protocol(truth, protocol, noise_angle_deg=0.0, seed=11):
+    """Methods B's trials of one protocol (``"load"``, ``"imposed"``, ...) of
+    `truth`'s synthetic experiment; torque noise 1 % where there is angle noise."""
+    import dataclasses
+    import warnings
+
+    from diffmuscle.protocols import identification_experiment
+    from diffmuscle.simulate import StabilityWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", StabilityWarning)
+        ex = identification_experiment(
+            truth, noise_angle_deg=noise_angle_deg, noise_torque_frac=0.01 if noise_angle_deg else 0.0, seed=seed
+        )
+    return dataclasses.replace(ex, trials=tuple(t for t in ex.trials if t.protocol == protocol))
