@@ -116,20 +116,22 @@ def _table(params, se: dict) -> str:
     return "\n".join(lines)
 
 
+_RUNAWAY_HINT = (
+    "A parameter that the experiment does not identify can run away (C_p without a passive sinusoid, say): hold it "
+    "(--free without it, its value from --init), or add the protocol that identifies it"
+)
+
+
 def _non_finite(params, method: str) -> str | None:
-    """Why a fit's parameters cannot be written: the first NaN or infinite
-    one named, and what to do; None where all are finite."""
+    """Why a fit's parameters cannot be written (its first NaN or infinite
+    parameter named), without what to do (`_RUNAWAY_HINT`); None where all
+    are finite."""
     import jax
     import numpy as np
 
     for path, leaf in jax.tree_util.tree_leaves_with_path(params):
         if not np.all(np.isfinite(np.asarray(leaf, dtype=float))):
-            name = jax.tree_util.keystr(path).lstrip(".")
-            return (
-                f"the {method} fit produced a non-finite {name}. A parameter that the experiment does not identify "
-                "can run away (C_p without a passive sinusoid, say): hold it (--free without it, its value from "
-                "--init), or add the protocol that identifies it"
-            )
+            return f"the {method} fit produced a non-finite {jax.tree_util.keystr(path).lstrip('.')}"
     return None
 
 
@@ -139,7 +141,7 @@ def _refuse_non_finite(params, method: str) -> None:
 
     why = _non_finite(params, method)
     if why is not None:
-        raise InputError(why.replace(". A parameter", "; nothing written. A parameter", 1))
+        raise InputError(f"{why}; nothing written. {_RUNAWAY_HINT}")
 
 
 def _check_start_knots(args, init, experiment, free) -> None:
@@ -291,7 +293,7 @@ def run(args) -> int:
     if not several:
         _refuse_non_finite(results[0].params, "gradient")
     # several experiments: one that ran away costs only its own result, named (exit 2); the others are written
-    failed = {i: why for i, r in enumerate(results) if (why := _non_finite(r.params, "gradient")) is not None}
+    failed = {i: f"{why}. {_RUNAWAY_HINT}" for i, r in enumerate(results) if (why := _non_finite(r.params, "gradient"))}
     if len(failed) == len(results):
         first = next(iter(failed))
         raise InputError(f"nothing written: every fit ran away ({', '.join(dirs)}); {dirs[first]}: {failed[first]}")

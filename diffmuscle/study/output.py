@@ -103,9 +103,9 @@ def count_unbracketed(result: StudyResult) -> dict[str, int]:
     overshoot target (``K_tuning == "unbracketed"``), streamed."""
     counts: dict[str, int] = {}
     for _, _, cols in result.blocks(("controller", "K_tuning")):
-        bad = cols["K_tuning"] == "unbracketed"
-        for name in np.unique(cols["controller"][bad]):
-            counts[str(name)] = counts.get(str(name), 0) + int(np.sum(bad & (cols["controller"] == name)))
+        names, n = np.unique(cols["controller"][cols["K_tuning"] == "unbracketed"], return_counts=True)
+        for name, k in zip(names.tolist(), n.tolist(), strict=True):
+            counts[name] = counts.get(name, 0) + k
     return counts
 
 
