@@ -6,6 +6,7 @@ the curves, and where thr's noise-free interval missed the truth (audits,
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from helpers import one_protocol
 
 from diffmuscle.identify import fit as F
@@ -76,20 +77,28 @@ def test_a_truth_at_exactly_a_ramp_velocity_is_fitted_exactly():
     assert r.loss < 1e-20 and lo <= 12.0 < hi and hi - lo > 0.1, (r.loss, lo, hi)
 
 
-def test_an_experiment_without_isometric_trains_keeps_its_error_bars():
+@pytest.mark.slow
+@pytest.mark.parametrize("family_seed", [11, 23])
+def test_an_experiment_without_isometric_trains_keeps_its_error_bars(family_seed):
     """Methods B without its isometric trains (27 of 34 trials), angle sd
     0.02 deg, six family truths. The classical start's recruitment was then
     one straight line with u = 0 at the lowest recorded pulse width, which
     no fit could bend: 53 % of a, tau, h1, h2 and thr lay within 2 standard
     errors of the truth (measured 2026-12-25; 43 % on `truth_family(6,
     23)`). With a knot at every recorded level and u = 0 below the lowest:
-    97 % and 93 %, as for the complete experiment with the same seeds."""
+    97 % and 93 %, as for the complete experiment with the same seeds.
+
+    Slow (some 40 s a family, most of it compiling the noisy fit for this
+    experiment's shape); the default run keeps the start's own checks
+    (`test_load_trials_alone_fit_near_the_truth` and
+    `test_classical.py`'s recruitment without trains), which fail on the
+    old start too."""
     import dataclasses
     import warnings
 
     from diffmuscle.simulate import StabilityWarning
 
-    fam = truth_family(6, 11)
+    fam = truth_family(6, family_seed)
     exps = []
     for i, t in enumerate(fam):
         with warnings.catch_warnings():
