@@ -69,6 +69,33 @@ def test_error_bars_calibrated_on_family_truths_at_002_deg():
     _check_calibration(table, min_coverage=0.85, max_abs_mean_z=1.0, min_interval=5 / 6)
 
 
+def test_thr_interval_holds_a_truth_whose_sliding_samples_lie_below_thr():
+    """`truth_family(6, 11)[5]` (thr 5.51 deg/s, h2 < 0, just below the 6
+    deg/s ramp) slides at thr in 25 of its load trials' samples, and the
+    synthetic torque puts all 25 on the lower branch (the quotients' rounding),
+    so the atom at thr wants q near 0. The prior on logit q (sd 2) then cost
+    over a nat at the truth, and thr's 95 % interval held the truth in 1 of
+    these 4 fits (the maximum on the 6 deg/s wall, the interval [5.6, 6) and
+    narrower; measured 2026-12-25); with sd 10, 4 of 4. Fitted one by one: a
+    single fit's programs, which the module's other fits share."""
+    import warnings
+
+    from diffmuscle.simulate import StabilityWarning
+
+    truth = truth_family(6, 11)[5]
+    thr = float(truth.f_velocity.thr_deg_per_s)
+    held = []
+    for s in range(4):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", StabilityWarning)  # h2 < 0: the warning is the point of no test here
+            experiment = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=100 * s + 5)
+        r = _fit(experiment)
+        lo, hi = r.thr_interval_deg_per_s
+        held.append((round(lo, 3), round(hi, 3)) if not lo <= thr <= hi else True)
+        assert r.converged
+    assert all(h is True for h in held), (thr, held)
+
+
 @pytest.fixture(scope="module")
 def noisy_fit():
     """One noisy experiment of a family truth (h2 > 0) and its fit alone,

@@ -26,7 +26,14 @@ _GTOL = 1e-9  # relative gradient max-norm that also stops the likelihood's Newt
 EXACT_ITERS = 6  # exact-Hessian steps at most where the exact check rejects a maximum
 N_NUISANCE = 3  # log sigma_M, log rho, logit q after thr in the likelihood's vector
 LOG_RHO_PRIOR = (0.0, 4.0)  # the atom at thr relative to the continuum: weak, N(0, 4^2) on log rho
-_LOGIT_Q_PRIOR_SD = 2.0
+# logit q's prior only keeps q identifiable where no sample lies at thr; it must not decide
+# where thr is. The synthetic data's pile of sliding samples often lies on one side of thr
+# entirely (which side is the quotients' rounding), so q near 0 or 1: at sd 2 the prior cost
+# 1-1.5 nats there, more than half the likelihood ratio that put the true thr outside its
+# 95 % interval (measured 2026-12-25, `truth_family(6, 11)[4]`: 2.34 nats at the truth, 1.37
+# of them the penalty), and thr's interval held the truth in 35 of 48 fits of two held-out
+# families at 0.02 deg; at sd 10, 46 of 48 (README, "Identification")
+_LOGIT_Q_PRIOR_SD = 10.0
 
 
 def eiv_split(xf):
