@@ -269,12 +269,15 @@ def test_outer_product_steps_cut_short_are_finished_by_exact_steps(monkeypatch):
 
 
 def test_a_wall_maximum_is_still_found_after_a_short_first_round(monkeypatch):
-    """Truth 4 at 0.1 deg, noise seed 3 (its maximum on the 6 deg/s wall, above) with
+    """Truth 4 at 0.1 deg, noise seed 2 (its maximum on the 6 deg/s wall) with
     two outer-product steps first: the exact steps cannot settle a maximum
     where the likelihood jumps, so the outer-product steps go on and the
-    fit ends on the wall as with the full budget."""
+    fit ends on the wall as with the full budget. (Seed 3, `WALL_SEED`,
+    served until logit q's prior was widened, 2026-12-25: its short first
+    round now ends at an interior maximum, thr 6.10, 0.012 nats above the
+    wall's, so both budgets are right there.)"""
     truth = truth_family(5, 0)[4]
-    exp = identification_experiment(truth, noise_angle_deg=0.1, noise_torque_frac=0.01, seed=WALL_SEED)
+    exp = identification_experiment(truth, noise_angle_deg=0.1, noise_torque_frac=0.01, seed=2)
     monkeypatch.setattr(F, "_OUTER_ITERS", 2)
     res = F.fit(exp, velocity="dynamic", quiet=True)
     assert "on the wall thr = 6 deg/s" in res.message and res.converged, res.message
@@ -282,13 +285,15 @@ def test_a_wall_maximum_is_still_found_after_a_short_first_round(monkeypatch):
 
 
 def test_a_local_maximum_on_a_wall_gives_way_to_the_profiles_better_point(monkeypatch):
-    """Truth 4 at 0.02 deg, noise seed 4: the search from the least-squares
+    """Truth 4 at 0.1 deg, noise seed 10: the search from the least-squares
     estimate runs into the 6 deg/s wall and settles there, but thr's
-    profile finds a point 0.9 nats better inside (6.2 deg/s). The fit
-    starts again from it, says so, and ends at that interior maximum,
-    its interval holding the truth (6.31)."""
+    profile finds a better point inside. The fit starts again from it,
+    says so, and ends at that interior maximum (7.0 deg/s, 1.42 nats
+    higher), its interval holding the truth (6.31). (Until logit q's prior
+    was widened, 2026-12-25, seed 4 at 0.02 deg did this; its first search
+    now ends inside.)"""
     truth = truth_family(5, 0)[4]
-    exp = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=4)
+    exp = identification_experiment(truth, noise_angle_deg=0.1, noise_torque_frac=0.01, seed=10)
     seen = []
     real = F._eiv_stage
 
@@ -306,7 +311,7 @@ def test_a_local_maximum_on_a_wall_gives_way_to_the_profiles_better_point(monkey
     assert res.converged and "wall" not in res.message, res.message
     thr = float(res.params.f_velocity.thr_deg_per_s)
     lo, hi = res.thr_interval_deg_per_s
-    assert 6.1 < thr < 6.3 and lo < float(truth.f_velocity.thr_deg_per_s) < hi
+    assert 6.5 < thr < 7.5 and lo < float(truth.f_velocity.thr_deg_per_s) < hi
     # no warning twice: the error bars of the second pass replace the first's
     assert len(set(res.warnings)) == len(res.warnings), res.warnings
 
