@@ -9,6 +9,9 @@ well: measured 2026-12-24 on 35 truths (family draws and corners) x 1-8
 noise seeds at 0.02 and 0.1 deg, thr's 95 % interval missed the truth in
 16 of 55 fits of truths whose noise-free load trials slide in 2 % or more
 of their samples, against 3 of 58 below 2 % (README, "Identification").
+Since logit q's prior was widened (2026-12-25, `eiv._LOGIT_Q_PRIOR_SD`),
+on two other families at 0.02 deg: 2 of 28 fits of such truths, 0 of 20
+below 2 %.
 `predicted_sliding` counts the samples the fitted muscle slides in, so a
 fit can say when its thr interval is not to be trusted.
 """
@@ -62,8 +65,9 @@ def sliding_warning(params: MuscleParams, experiment: Experiment) -> str | None:
         return None
     return (
         f"the fitted muscle slides at v = thr in {sliding} of the load trials' {samples} samples "
-        f"({100.0 * sliding / samples:.0f} %): with angle noise thr's interval and error bars are too narrow on such "
-        "muscles (its 95 % interval missed the truth in 16 of 55 fits of muscles sliding in 2 % or more, README "
+        f"({100.0 * sliding / samples:.0f} %): with angle noise thr's interval and error bars can be too narrow on "
+        "such muscles (its 95 % interval missed the truth in 16 of 55 fits of muscles sliding in 2 % or more before "
+        "the atom's prior was widened on 2026-12-25, in 2 of 28 of other such muscles since; README "
         "'Identification'); trials whose load does not stall the muscle at thr (a stiffer load, wider pulses) would "
         "identify it better"
     )
