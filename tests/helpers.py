@@ -51,10 +51,10 @@ def compiled_names():
         logger.removeHandler(handler)
 
 
-def one_protocol(truth, protocol, noise_angle_deg=0.0, seed=11):
-    """Methods B's trials of one protocol (``"load"``, ``"imposed"``, ...) of
-    `truth`'s synthetic experiment; torque noise 1 % where there is angle noise."""
-    import dataclasses
+def synthetic_experiment(truth, **kwargs):
+    """`protocols.identification_experiment(truth, **kwargs)` without its
+    StabilityWarning: family truths with h2 < 0 warn of negative damping when
+    synthesised, and the tests that fit them are not about that warning."""
     import warnings
 
     from diffmuscle.protocols import identification_experiment
@@ -62,7 +62,15 @@ def one_protocol(truth, protocol, noise_angle_deg=0.0, seed=11):
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", StabilityWarning)
-        ex = identification_experiment(
-            truth, noise_angle_deg=noise_angle_deg, noise_torque_frac=0.01 if noise_angle_deg else 0.0, seed=seed
-        )
+        return identification_experiment(truth, **kwargs)
+
+
+def one_protocol(truth, protocol, noise_angle_deg=0.0, seed=11):
+    """Methods B's trials of one protocol (``"load"``, ``"imposed"``, ...) of
+    `truth`'s synthetic experiment; torque noise 1 % where there is angle noise."""
+    import dataclasses
+
+    ex = synthetic_experiment(
+        truth, noise_angle_deg=noise_angle_deg, noise_torque_frac=0.01 if noise_angle_deg else 0.0, seed=seed
+    )
     return dataclasses.replace(ex, trials=tuple(t for t in ex.trials if t.protocol == protocol))

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import one_protocol
+from helpers import one_protocol, synthetic_experiment
 
 from diffmuscle.bench.calibration import calibration, recovery
 from diffmuscle.identify import eiv, objective
@@ -78,18 +78,11 @@ def test_thr_interval_holds_a_truth_whose_sliding_samples_lie_below_thr():
     these 4 fits (the maximum on the 6 deg/s wall, the interval [5.6, 6) and
     narrower; measured 2026-12-25); with sd 10, 4 of 4. Fitted one by one: a
     single fit's programs, which the module's other fits share."""
-    import warnings
-
-    from diffmuscle.simulate import StabilityWarning
-
     truth = truth_family(6, 11)[5]
     thr = float(truth.f_velocity.thr_deg_per_s)
     held = []
     for s in range(4):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", StabilityWarning)  # h2 < 0: the warning is the point of no test here
-            experiment = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=100 * s + 5)
-        r = _fit(experiment)
+        r = _fit(synthetic_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=100 * s + 5))
         lo, hi = r.thr_interval_deg_per_s
         held.append((round(lo, 3), round(hi, 3)) if not lo <= thr <= hi else True)
         assert r.converged
@@ -235,15 +228,10 @@ def test_load_trials_only_with_angle_noise_never_crash():
     # an experiment of Methods B's load trials alone, where the likelihood's search ran away (seed 1) and the
     # fit raised: every fit returns finite parameters, the runaway one not converged with its warning
     import dataclasses
-    import warnings
-
-    from diffmuscle.simulate import StabilityWarning
 
     truth = truth_family(5, 0)[0]  # h2 < 0: the synthesis warns of negative damping
     for seed in (1, 2):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", StabilityWarning)
-            ex = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=seed)
+        ex = synthetic_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=seed)
         ex = dataclasses.replace(ex, trials=tuple(t for t in ex.trials if t.protocol == "load"))
         res = _fit(ex)
         assert all(np.all(np.isfinite(np.asarray(x))) for x in jax_leaves(res.params))

@@ -7,10 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import one_protocol
+from helpers import one_protocol, synthetic_experiment
 
 from diffmuscle.identify import fit as F
-from diffmuscle.protocols import identification_experiment
 from diffmuscle.truths import truth_family
 
 
@@ -61,18 +60,12 @@ def test_a_truth_at_exactly_a_ramp_velocity_is_fitted_exactly():
     2026-12-24): noise-free, the split inside the ramp's cluster that the
     data's rounding made is found (loss 3e-23), and thr's interval, widened
     across the cluster, holds 12."""
-    import warnings
-
     import equinox as eqx
 
-    from diffmuscle.simulate import StabilityWarning
     from diffmuscle.truths import sample_truth
 
-    truth = eqx.tree_at(lambda p: p.f_velocity.thr_deg_per_s, sample_truth(303), 12.0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", StabilityWarning)  # h2 = -1.4e-5 s/deg
-        ex = identification_experiment(truth)
-    r = F.fit(ex, velocity="dynamic", quiet=True)
+    truth = eqx.tree_at(lambda p: p.f_velocity.thr_deg_per_s, sample_truth(303), 12.0)  # h2 = -1.4e-5 s/deg
+    r = F.fit(synthetic_experiment(truth), velocity="dynamic", quiet=True)
     lo, hi = r.thr_interval_deg_per_s
     assert r.loss < 1e-20 and lo <= 12.0 < hi and hi - lo > 0.1, (r.loss, lo, hi)
 
@@ -94,17 +87,12 @@ def test_an_experiment_without_isometric_trains_keeps_its_error_bars(family_seed
     `test_classical.py`'s recruitment without trains), which fail on the
     old start too."""
     import dataclasses
-    import warnings
-
-    from diffmuscle.simulate import StabilityWarning
 
     fam = truth_family(6, family_seed)
     exps = []
     for i, t in enumerate(fam):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", StabilityWarning)
-            # a seed per truth: one seed for all gives every truth the same noise, and a shared bias
-            ex = identification_experiment(t, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=5 + i)
+        # a seed per truth: one seed for all gives every truth the same noise, and a shared bias
+        ex = synthetic_experiment(t, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=5 + i)
         exps.append(dataclasses.replace(ex, trials=tuple(tr for tr in ex.trials if not tr.name.startswith("iso_train"))))
     z = []
     for t, r in zip(fam, F.fit_many(exps, velocity="dynamic", quiet=True), strict=True):
