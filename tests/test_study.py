@@ -83,12 +83,72 @@ def small():
         ({"references": [{"kind": "nope"}]}, "references[0].kind: must be paper, step or csv, got 'nope'"),
         ({"noise_deg": -0.1}, "noise_deg"),
         ({"model": "no_such_fit"}, "model: no shipped parameter set"),
+        # a name that is not a string met set() unchecked: TypeError, a traceback (an audit, 2026-12-25)
+        ({"references": [{"kind": "step", "N": 20, "name": ["x"]}]}, "references[0].name: must be a non-empty string"),
+        ({"references": ["paper", {"kind": "paper", "name": {"a": 1}}]}, "references[1].name: must be a non-empty string"),
+        ({"references": [{"kind": "step", "name": "a,b"}]}, "references[0].name: must be a non-empty string without commas"),
+        # loads and noise beyond any muscle ran, every trial "ok" with rms 0 (the same audit): the limits of
+        # an experiment file's load (io.validate_load), named by the config's field
+        ({"loads": {"C_deg_per_Nm": 1e-300}}, "loads.C_deg_per_Nm: must be >= 0.001, got 1e-300"),
+        ({"loads": {"f_n_hz": 1e300}}, "loads.f_n_hz: must be <= 1000.0, got 1e+300"),
+        ({"loads": {"zeta": {"uniform": [1, 2e3]}}}, "loads.zeta: must be <= 1000.0, got 2000.0"),
+        ({"loads": {"phi_nom_deg": [85, 1e300]}}, "loads.phi_nom_deg: must be <= 10000.0, got 1e+300"),
+        ({"loads": {"phi_nom_deg": {"linspace": [-2e4, 85, 3]}}}, "loads.phi_nom_deg: must be >= -10000.0, got -20000.0"),
+        ({"noise_deg": 1e300}, "noise_deg: must be at most 10000 deg (an sd of the angle), got 1e+300"),
+        ({"noise_deg": {"uniform": [0, 2e4]}}, "noise_deg: must be at most 10000 deg (an sd of the angle), got 20000"),
+        ({"errors": {"load_f_n_hz": [2000]}}, "errors.load_f_n_hz: must be <= 1000.0, got 3001.5 (the plant's f_n_hz"),
+        (
+            {"errors": {"load_phi_nom_deg": {"uniform": [0, 2e4]}}},
+            "errors.load_phi_nom_deg: must be <= 10000.0, got 20085.0 (the plant's phi_nom_deg",
+        ),
     ],
 )
 def test_bad_config_names_the_key(over, needle):
     with pytest.raises(InputError) as e:
         cfg(**over)
     assert needle in str(e.value)
+
+
+def test_drawn_load_beyond_the_limits_is_refused_before_running():
+    """A normal's bounds are infinite: its draws are checked one by one, by the same limits."""
+    config = cfg(loads={"C_deg_per_Nm": 200, "phi_nom_deg": {"normal": [85, 1e5]}})
+    with pytest.raises(InputError) as e:
+        study.build_table(config)
+    assert str(e.value).startswith("<test>: loads.phi_nom_deg: must be ")
+    assert "(a draw of seed 0; narrow the distribution)" in str(e.value)
+
+
+def test_loads_take_the_limits_of_an_experiment_files_load():
+    """One rule: the study's limits are `io.validate_load`'s, which `control --load` uses too."""
+    from diffmuscle.commands.control import parse_load
+
+    for field, limit in [("C_deg_per_Nm", 1e-3), ("zeta", 1e3), ("f_n_hz", 1e3), ("phi_nom_deg", 1e4), ("phi_nom_deg", -1e4)]:
+        cfg(loads={field: limit}, errors={})  # at the limit: allowed
+        beyond = limit * 1.01 if field != "C_deg_per_Nm" else limit * 0.99
+        with pytest.raises(InputError) as e:
+            cfg(loads={field: beyond}, errors={})
+        short = {"C_deg_per_Nm": "C", "zeta": "zeta", "f_n_hz": "f_n", "phi_nom_deg": "phi_nom"}
+        load = {"C": 200, "zeta": 1, "f_n": 1, "phi_nom": 85, short[field]: beyond}
+        with pytest.raises(InputError) as c:
+            parse_load(",".join(f"{k}={v}" for k, v in load.items()))
+        assert str(e.value).partition(": ")[2] == str(c.value).partition(": ")[2].replace("load.", "loads.")
+
+
+def test_piecewise_model_file_is_named(tmp_path):
+    """The controllers' model cannot be piecewise: the message blamed structure.model_velocity[0], which the
+    config never wrote (an audit, 2026-12-25); it names the model file and its velocity field."""
+    from diffmuscle.io import read_json, shipped_params_path
+
+    d = read_json(shipped_params_path("cat_soleus_default"))
+    d.pop("fit", None)
+    d["f_velocity"] = {"kind": "piecewise", "velocity_deg_per_s": [0, 100], "factor": [1, 0]}
+    (tmp_path / "pw.json").write_text(json.dumps(d))
+    with pytest.raises(InputError) as e:
+        study.parse_config(dict(SMALL, model="pw.json", errors={}), "<test>", tmp_path)
+    msg = str(e.value)
+    assert msg.startswith(f"<test>: model: {tmp_path / 'pw.json'}: f_velocity.kind: ")
+    assert msg.endswith("needs a dynamic or two_line velocity factor, got piecewise")
+    assert "structure" not in msg
 
 
 def test_absolute_error_and_reference_csv(tmp_path):
@@ -282,6 +342,27 @@ def test_cli_bad_config_exits_2(tmp_path, capsys):
     assert main(["study", str(tmp_path / "c.json"), "--out", str(tmp_path / "o")]) == 2
     assert "errors.a.uniform: empty range" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    "over, needle",
+    [
+        ({"references": [{"kind": "step", "N": 20, "name": ["x"]}]}, "references[0].name: must be a non-empty string"),
+        ({"noise_deg": 1e300, "loads": {"f_n_hz": 1e300}}, "loads.f_n_hz: must be <= 1000.0, got 1e+300"),
+    ],
+)
+def test_cli_hostile_config_exits_2_naming_the_field(tmp_path, capsys, over, needle):
+    """A reference name written as a list was a TypeError traceback; loads of 1e300 ran, every row "ok"
+    with rms 0 (an audit, 2026-12-25)."""
+    from diffmuscle.cli import main
+
+    config = tmp_path / "c.json"
+    base = {"seeds": [0], "controllers": ["compensator"], "references": [{"kind": "step", "N": 20}]}
+    config.write_text(json.dumps({**base, **over}))
+    assert main(["study", str(config), "--out", str(tmp_path / "o"), "--no-plots", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"{config}: {needle}" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.json"]
 
 
 def test_example_config_is_valid():

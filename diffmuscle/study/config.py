@@ -51,7 +51,11 @@ Conventions chosen here (documented, so results are comparable):
   model only.
 - Noise: ``noise_deg`` is the sd of white Gaussian noise added to the angle
   the controller sees, drawn from ``jax.random.fold_in(key(seed), draw)``,
-  so it is shared across controllers too.
+  so it is shared across controllers too; at most `MAX_NOISE_DEG` (1e4 deg,
+  an experiment file's ``angle_noise_deg`` limit).
+- Loads: every value a factor can take (and the plant's, after its
+  ``load_*`` errors) within the limits of an experiment file's load
+  (`check_load_value`, i.e. `io.validate_load`).
 - float32 (``"float32": true`` or ``--float32``) is allowed for studies and
   the benchmark; the tests run in float64.
 """
@@ -75,10 +79,12 @@ from ..io import (
     MAX_ABS_ANGLE_DEG,
     MAX_N_SUB,
     _short,
+    _Where,
     params_from_dict,
     read_json,
     read_reference_csv,
     shipped_params_path,
+    validate_load,
 )
 
 FORMAT_VERSION = 1
@@ -114,6 +120,8 @@ MAX_DRAWS = 10**6
 MAX_GRID_VALUES = 10**5  # values of one factor's grid (a list, linspace or logspace)
 MAX_REFERENCE_SAMPLES = 10**6  # N of a paper or step reference (a day at T_sp = 0.1 s)
 MAX_TRIALS = 10**7  # rows of the factor table
+# noise_deg's sd: at most an experiment file's angle_noise_deg (io: the limit of any angle read)
+MAX_NOISE_DEG = MAX_ABS_ANGLE_DEG
 _TOP_KEYS = {"model", "float32", "seeds", "draws", "loads", "errors", "noise_deg", "structure", "controllers", "references"}
 _STRUCT_KEYS = {"model_velocity", "model_transform", "plant", "n_sub"}
 
@@ -263,6 +271,38 @@ def _check_keys(source: str, where: str, d: Any, allowed: set[str]) -> dict:
     return d
 
 
+def _check_name(source: str, key: str, name: Any) -> str:
+    """A controller's or reference's name: a non-empty string without the
+    characters that would break its results.csv cell. **Returns:** `name`."""
+    if not isinstance(name, str) or not name or any(ch in name for ch in ',\n"'):
+        raise _err(source, key, f"must be a non-empty string without commas or quotes, got {_short(name)}")
+    return name
+
+
+class _LoadWhere(_Where):
+    """Where `io.validate_load`'s messages point in a study config: the load
+    it checks is made of one value of each factor, so its field
+    ``load.KEY`` is reported as the config's ``fields[KEY]``, with `note`
+    (which value that was) after the message."""
+
+    def __init__(self, source: str, fields: dict[str, str], note: str = ""):
+        super().__init__(source)
+        self.fields, self.note = fields, note
+
+    def err(self, field: str, msg: str) -> InputError:
+        return super().err(self.fields.get(field.rpartition(".")[2], field), msg + self.note)
+
+
+def check_load_value(source: str, key: str, value: float, field: str | None = None, note: str = "") -> None:
+    """Refuse a value of the load parameter `key` (a `LOAD_KEYS` name, in its
+    unit) outside the limits an experiment file's load and ``control
+    --load`` are read with: the same `io.validate_load` (README, "Limits on
+    input"). `field` names it in the message (default ``loads.KEY``),
+    followed by `note`. Raises `InputError`."""
+    spec = {**_LOAD_DEFAULTS, key: value}  # the other parameters at their defaults, which are within the limits
+    validate_load(spec, _LoadWhere(source, {key: field or f"loads.{key}"}, note), "load")
+
+
 def _parse_factor(source: str, key: str, spec: Any, allow_absolute: bool = False) -> Factor:
     absolute = False
     if isinstance(spec, dict):
@@ -355,9 +395,7 @@ def _parse_controllers(source: str, spec: Any) -> tuple[ControllerSpec, ...]:
                 raise _err(source, f"{key}.{k}", f"must be a finite positive number, got {_short(c[k])}")
         if c["kind"] == "compensator" and (c.get("K") is not None or c.get("overshoot") is not None):
             raise _err(source, key, "a compensator takes no K or overshoot")
-        name = c.get("name", c["kind"] if mv is None else f"{c['kind']}_{mv}")
-        if not isinstance(name, str) or not name or any(ch in name for ch in ',\n"'):
-            raise _err(source, f"{key}.name", f"must be a non-empty string without commas or quotes, got {name!r}")
+        name = _check_name(source, f"{key}.name", c.get("name", c["kind"] if mv is None else f"{c['kind']}_{mv}"))
         out.append(ControllerSpec(name, c["kind"], mv, c.get("K"), c.get("overshoot")))
     names = [c.name for c in out]
     dup = sorted({n for n in names if names.count(n) > 1})
@@ -411,12 +449,11 @@ def _parse_references(source: str, spec: Any, base: Path, T_sp: float) -> tuple[
                 raise _err(source, f"{key}.file", "must be a file name (a CSV with t_s and angle_deg or offset_deg)")
             vals, absolute = _read_reference_csv(source, key, base / r["file"], T_sp)
             out.append(ReferenceSpec(r.get("name", Path(r["file"]).stem), "csv", len(vals), values=vals, absolute=absolute))
+        # before the names meet in a set: a name written as a list or an object is unhashable
+        _check_name(source, f"{key}.name", out[-1].name)
     names = [r.name for r in out]
     if len(set(names)) != len(names):
         raise _err(source, "references", f"duplicate reference names {names}; give each a distinct 'name'")
-    for r in out:
-        if not isinstance(r.name, str) or not r.name or "," in r.name:
-            raise _err(source, "references", f"bad reference name {r.name!r}")
     return tuple(out)
 
 
@@ -453,7 +490,7 @@ def _plant_value_check(source: str, key: str, factor: Factor, model: dict, loads
     lo_e, hi_e = factor.bounds()
     if key.startswith("load_"):
         lk = key[len("load_") :]
-        lo_n, _ = loads[lk].bounds()
+        lo_n, hi_n = loads[lk].bounds()
         if absolute:
             # the plant's value is the load's plus the error: its lowest must stay > 0 (a negative compliance,
             # damping or frequency ran, every trial "ok": an audit, 2026-12-24)
@@ -461,9 +498,14 @@ def _plant_value_check(source: str, key: str, factor: Factor, model: dict, loads
                 raise _err(
                     source, name, f"an absolute error down to {lo_e} makes the plant's {lk} <= 0 (the loads' lowest is {lo_n})"
                 )
-            return
-        if lk != "phi_nom_deg" and 1.0 + lo_e <= 0:
-            raise _err(source, name, f"a relative error down to {lo_e} makes the plant's {lk} <= 0")
+            ends = (lo_n + lo_e, hi_n + hi_e)
+        else:
+            if lk != "phi_nom_deg" and 1.0 + lo_e <= 0:
+                raise _err(source, name, f"a relative error down to {lo_e} makes the plant's {lk} <= 0")
+            ends = (lo_n * (1.0 + lo_e), hi_n * (1.0 + hi_e))  # both factors > 0: the ends are the products of the ends
+        if all(math.isfinite(x) for x in (lo_n, hi_n, lo_e, hi_e)):  # a normal's +-inf: checked draw by draw
+            for v in ends:
+                check_load_value(source, lk, v, name, f" (the plant's {lk}: the loads' {lk} with this error)")
         return
     if key == "f_angle_scale":
         if 1.0 + lo_e <= 0:
@@ -534,6 +576,13 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
     params_from_dict(model_dict, str(model_path))  # validates; raises InputError
     model_dict = {k: v for k, v in model_dict.items() if k != "fit"}
     T_sp = float(model_dict["T_sp_s"])
+    kind = model_dict["f_velocity"]["kind"]
+    if kind not in VELOCITY_KINDS:
+        # the controllers' model is built from this file: name it, not structure.model_velocity's default
+        raise InputError(
+            f"{source}: model: {model_path}: f_velocity.kind: a study builds its controllers' model from this file, which "
+            f"needs a {' or '.join(VELOCITY_KINDS)} velocity factor, got {kind}"
+        )
 
     f32 = d.get("float32", False)
     if not isinstance(f32, bool):
@@ -559,6 +608,10 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
         lo, _ = loads[k].bounds()
         if not lo > 0:
             raise _err(source, f"loads.{k}", f"must be > 0 (smallest possible value {lo})")
+    for k, f in loads.items():
+        for v in f.bounds():
+            if math.isfinite(v):  # a normal's +-inf: its draws are checked one by one (`table.build_table`)
+                check_load_value(source, k, v)
 
     errors_d = _check_keys(source, "errors", d.get("errors", {}), set(ERROR_KEYS))
     errors = {}
@@ -571,9 +624,10 @@ def parse_config(d: Any, source: str = "<config>", base_dir: str | os.PathLike =
     noise = _parse_factor(source, "noise_deg", d.get("noise_deg", 0.0))
     if noise.dist == "normal" or noise.bounds()[0] < 0:
         raise _err(source, "noise_deg", "is a standard deviation: must be >= 0 (use values, linspace or uniform)")
+    if noise.bounds()[1] > MAX_NOISE_DEG:
+        raise _err(source, "noise_deg", f"must be at most {MAX_NOISE_DEG:g} deg (an sd of the angle), got {noise.bounds()[1]:g}")
 
     st = _check_keys(source, "structure", d.get("structure", {}), _STRUCT_KEYS)
-    kind = model_dict["f_velocity"]["kind"]
     mv = _str_list(source, "structure.model_velocity", st.get("model_velocity", [kind]), VELOCITY_KINDS)
     mt = _str_list(source, "structure.model_transform", st.get("model_transform", ["impulse"]), TRANSFORMS)
     plants = _str_list(source, "structure.plant", st.get("plant", ["continuous"]), PLANT_KINDS)

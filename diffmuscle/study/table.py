@@ -16,7 +16,17 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .config import LOAD_KEYS, ControllerSpec, Factor, ReferenceSpec, StudyConfig, _err, _plant_value_check, group_rows
+from .config import (
+    LOAD_KEYS,
+    ControllerSpec,
+    Factor,
+    ReferenceSpec,
+    StudyConfig,
+    _err,
+    _plant_value_check,
+    check_load_value,
+    group_rows,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,8 +229,11 @@ def _check_drawn(config: StudyConfig) -> None:
                     config.loads,
                 )
     for k, f in config.loads.items():
-        if f.is_random and k != "phi_nom_deg":
+        if f.is_random:
             for s in config.seeds:
-                lo = f.draw(s, config.draws).min()
-                if lo <= 0:
+                vals = f.draw(s, config.draws)
+                lo = vals.min()
+                if lo <= 0 and k != "phi_nom_deg":
                     raise _err(config.source, f"loads.{k}", f"seed {s} draws {lo:.6g} <= 0; narrow the distribution")
+                for v in (lo, vals.max()):
+                    check_load_value(config.source, k, float(v), note=f" (a draw of seed {s}; narrow the distribution)")
