@@ -324,6 +324,81 @@ def test_lock_removed_on_interrupt_and_on_error(full, tmp_path):
     assert not fresh.exists()  # created for the lock only, left empty: removed
 
 
+@pytest.mark.parametrize("n_rows", [5, "16"])
+def test_inconsistent_state_names_its_field(full, tmp_path, capsys, n_rows):
+    """A state edited to another n_rows was "a different config (hash X, this config X)", the two hashes
+    equal (an audit, 2026-12-25): the message names the field that contradicts the hash."""
+    config, _, _ = full
+    out = tmp_path / "d"
+    assert _cli(tmp_path, TINY, out) == 0
+    state = json.loads((out / study.STATE_FILE).read_text())
+    state["n_rows"] = n_rows
+    (out / study.STATE_FILE).write_text(json.dumps(state))
+    before = snapshot(out)
+    capsys.readouterr()
+    assert _cli(tmp_path, TINY, out) == 2
+    err = capsys.readouterr().err
+    assert f"{out / study.STATE_FILE}: field n_rows is {n_rows!r}, but its config_hash {config.hash} is this config's" in err
+    assert "whose table has n_rows = 16: the checkpoint state is inconsistent" in err and "--restart" in err
+    assert "different config" not in err and "Traceback" not in err
+    assert snapshot(out) == before
+    assert _cli(tmp_path, TINY, out, "--restart") == 0
+
+
+def _user_file(tmp_path: Path) -> Path:
+    mine = tmp_path / "user" / "notes.txt"
+    mine.parent.mkdir()
+    mine.write_text("thesis")
+    return mine
+
+
+@pytest.mark.parametrize("flags", [[], ["--restart"]])
+@pytest.mark.parametrize("what", ["chunk folder", "chunk link", "lock folder", "lock link", "results link", "state folder"])
+def test_folder_or_link_at_a_study_path_is_refused_untouched(full, tmp_path, capsys, what, flags):
+    """A folder at a chunk's name was reported "deleted, its rows run again", was not, and the write then
+    crashed (IsADirectoryError), as a folder at study.lock did; a link at results.csv was replaced by a file,
+    and one at study.lock had the lock written through it into the user's file (an audit, 2026-12-25).
+    Now each is refused before anything runs, with --restart too, and left as it was."""
+    out = tmp_path / "d"
+    assert _cli(tmp_path, TINY, out) == 0
+    mine = _user_file(tmp_path)
+    name = {"chunk": f"chunks/{NAMES[0]}", "lock": study.LOCK_FILE, "results": "results.csv", "state": study.STATE_FILE}
+    path = out / name[what.split()[0]]
+    if path.exists():
+        path.unlink()
+    if what.endswith("folder"):
+        path.mkdir()
+        (path / "keep.txt").write_text("mine")
+    else:
+        path.symlink_to(mine)
+    before = snapshot(out), sorted(str(f.relative_to(out)) for f in out.rglob("*"))
+    capsys.readouterr()
+    assert _cli(tmp_path, TINY, out, *flags) == 2
+    err = capsys.readouterr().err
+    kind = "a folder" if what.endswith("folder") else "a symbolic link"
+    assert f"{path}: is {kind}, where the study keeps its " in err
+    assert "never deletes or replaces what it did not create, with --restart too: move it away yourself" in err
+    assert "deleted" not in err and "Traceback" not in err
+    assert (snapshot(out), sorted(str(f.relative_to(out)) for f in out.rglob("*"))) == before
+    assert mine.read_text() == "thesis" and sorted(p.name for p in mine.parent.iterdir()) == ["notes.txt"]
+    assert path.is_symlink() == what.endswith("link")
+
+
+def test_linked_figure_folder_is_refused(full, tmp_path):
+    """Figures written through a link at OUT/plots would land outside the output folder."""
+    config, _, _ = full
+    out = tmp_path / "d"
+    run(config, out)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (out / "plots").symlink_to(elsewhere, target_is_directory=True)
+    with pytest.raises(InputError, match=r"plots: is a symbolic link, where the study keeps its figure folder \(a folder"):
+        run(config, out, write=True, plots=True)
+    assert not any(elsewhere.iterdir()) and not (out / "results.csv").exists()
+    run(config, out, write=True, plots=False)  # no figures: the link is not in the way
+    assert (out / "results.csv").is_file() and not any(elsewhere.iterdir())
+
+
 # --------------------------------------------------------------------------- --restart
 
 

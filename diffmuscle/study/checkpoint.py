@@ -32,11 +32,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io import dumps_json
+from ..io import _short, dumps_json
 from ..outputs import FIGURE_FORMATS, atomic_file
+from ._files import check_own_path, write_npz
 from ._files import remove as _remove
 from ._files import warn as _warn
-from ._files import write_npz
 from .config import FORMAT_VERSION, StudyConfig
 
 CHUNK_FORMAT = 3  # 3: K_bracketed
@@ -194,6 +194,31 @@ def discard_study_files(out: Path) -> list[str]:
     return gone
 
 
+def check_study_paths(out: Path, results: bool = True, plots: bool = True) -> None:
+    """Refuse (`InputError`), before a run computes anything, what the
+    study would have to replace or write through at its own paths in `out`
+    (`check_own_path`): its state, its chunks (the folder and every entry
+    of a chunk's name), and if `results` its result files and if `plots`
+    its figures. A folder or link there was reported deleted and was not,
+    then crashed the write (IsADirectoryError), or a link was silently
+    replaced by a file (an audit, 2026-12-25); ``--restart`` leaves them too."""
+    check_own_path(out / STATE_FILE, "checkpoint state")
+    cdir = chunk_dir(out)
+    check_own_path(cdir, "chunk folder", folder=True)
+    if cdir.is_dir():
+        for f in sorted(cdir.iterdir()):
+            if _CHUNK_RE.fullmatch(f.name) or _LEGACY_CHUNK_RE.fullmatch(f.name):
+                check_own_path(f, "chunk of results")
+    if results:
+        for name in RESULT_FILES:
+            check_own_path(out / name, "results")
+    if plots:
+        pdir = out / "plots"
+        check_own_path(pdir, "figure folder", folder=True)
+        for name in PLOT_FILES:
+            check_own_path(pdir / name, "figure")
+
+
 def remove_stale_temps(out: Path) -> None:
     """Temporaries of a run killed mid-write (only ours, by name)."""
     for d, finals in ((chunk_dir(out), _CHUNK_RE), (out, (*RESULT_FILES, STATE_FILE, "plots"))):
@@ -258,38 +283,44 @@ def load_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool, 
     folder whose ``study_state.json`` is of another config unless `restart`.
     A chunk that cannot be used (truncated, corrupt, of another config, of
     the old serial-numbered format) is named in a one-line warning on
-    stderr, deleted (if `writer`) and its rows are run again."""
+    stderr, deleted (if `writer`) and its rows are run again; a folder, link
+    or other non-file at a chunk's name is refused (`check_own_path`), never
+    deleted. A state whose config hash is this config's but whose n_rows is
+    not is refused as inconsistent, naming the field."""
     state_path = out / STATE_FILE
-    if not state_path.exists():
+    if restart or not state_path.exists():
         return []
     try:
         state = json.loads(state_path.read_text())
         if not isinstance(state, dict):
             raise ValueError("not an object")
     except (ValueError, UnicodeDecodeError, OSError):
-        if restart:
-            return []
         raise InputError(f"{state_path}: unreadable checkpoint state; use --restart to start over") from None
-    if state.get("config_hash") != config.hash or state.get("n_rows") != n_rows:
-        if not restart:
-            raise InputError(
-                f"{out}: holds a study of a different config (hash {state.get('config_hash')}, this config "
-                f"{config.hash}); refusing to resume. Use --restart to discard it and start over, or choose another --out"
-            )
-        return []
-    if restart:
-        return []
+    if state.get("config_hash") != config.hash:
+        raise InputError(
+            f"{out}: holds a study of a different config (hash {_short(state.get('config_hash'))}, this config "
+            f"{config.hash}); refusing to resume. Use --restart to discard it and start over, or choose another --out"
+        )
+    n = state.get("n_rows")
+    if not isinstance(n, int) or isinstance(n, bool) or n != n_rows:
+        # the hash is this config's, so its row count is known: the state contradicts itself (edited, damaged)
+        raise InputError(
+            f"{state_path}: field n_rows is {_short(n)}, but its config_hash {config.hash} is this config's, whose table "
+            f"has n_rows = {n_rows}: the checkpoint state is inconsistent (edited or damaged); refusing to resume. Use "
+            "--restart to discard it and start over, or choose another --out"
+        )
     cdir = chunk_dir(out)
     bad: list[tuple[Path, str]] = []
     good: list[tuple[int, int, Path]] = []
     files = sorted(cdir.iterdir()) if cdir.is_dir() else []
     for f in files:
+        if not (_LEGACY_CHUNK_RE.fullmatch(f.name) or _CHUNK_RE.fullmatch(f.name)):
+            continue  # not ours: left alone
+        check_own_path(f, "chunk of results")  # a folder or link: not ours to delete or to replace
         if _LEGACY_CHUNK_RE.fullmatch(f.name):
             got = "an old serial-numbered chunk without a config hash"
-        elif _CHUNK_RE.fullmatch(f.name):
-            got = read_chunk(f, config.hash, n_rows) if f.is_file() else "not a file"
         else:
-            continue  # not ours: left alone
+            got = read_chunk(f, config.hash, n_rows)
         if isinstance(got, str):
             bad.append((f, got))
             continue
@@ -300,13 +331,14 @@ def load_checkpoint(out: Path, config: StudyConfig, n_rows: int, restart: bool, 
         done_to = segments[-1].stop if segments else 0
         if b > done_to:  # rows already held by an earlier chunk are read from that one
             segments.append(Segment(max(a, done_to), b, f, a))
+    fate = "deleted" if writer else "left to the writing process"  # the message says what was done
     for i, (f, why) in enumerate(bad):
-        if writer and f.is_file() and not f.is_symlink():
+        if writer:
             _remove(f)  # ours by its name; its rows get a new chunk if no other chunk holds them
         if i < _MAX_NAMED:
             m = _CHUNK_RE.fullmatch(f.name)
             held = m is not None and int(m.group(2)) < n_rows and covered(segments, int(m.group(1)), int(m.group(2)) + 1)
-            _warn(f"{f}: {why}; " + ("deleted (its rows are in other chunks)" if held else "deleted, its rows run again"))
+            _warn(f"{f}: {why}; {fate}" + (" (its rows are in other chunks)" if held else ", its rows run again"))
     if len(bad) > _MAX_NAMED:
-        _warn(f"and {len(bad) - _MAX_NAMED} more unusable chunks in {cdir}; deleted, their rows run again")
+        _warn(f"and {len(bad) - _MAX_NAMED} more unusable chunks in {cdir}; {fate}, their rows run again")
     return segments

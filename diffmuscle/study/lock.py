@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from ..errors import InputError
+from ._files import check_own_path
 from ._files import remove as _remove
 from ._files import warn as _warn
 
@@ -110,6 +111,8 @@ def _acquire(folder: Path) -> _FolderLock:
     except OSError as e:
         raise InputError(f"{folder}: cannot create the output folder ({e.strerror})") from None
     path = folder / LOCK_FILE
+    # a folder there crashed os.open (IsADirectoryError); a link would have the lock written through it
+    check_own_path(path, "lock file")
     me = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
     for _ in range(10):
         try:
@@ -117,9 +120,12 @@ def _acquire(folder: Path) -> _FolderLock:
             created = True
         except FileExistsError:
             try:
-                fd = os.open(path, os.O_RDWR)
+                fd = os.open(path, os.O_RDWR | getattr(os, "O_NOFOLLOW", 0))  # a link made since the check: ELOOP
             except FileNotFoundError:
                 continue  # released in between: try to create it again
+            except OSError:
+                check_own_path(path, "lock file")  # what is there now, named
+                raise
             created = False
         except OSError as e:
             raise InputError(f"{path}: cannot create the lock file ({e.strerror})") from None

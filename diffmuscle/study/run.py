@@ -36,6 +36,7 @@ from .checkpoint import (
     STATE_FILE,
     ChunkWriter,
     Segment,
+    check_study_paths,
     chunk_dir,
     discard_study_files,
     load_checkpoint,
@@ -241,6 +242,8 @@ def run_study(
         return _run_study(config, table, None, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks)
     out = Path(out_dir)
     writer = jax.process_index() == 0
+    if writer:
+        check_study_paths(out, results=write, plots=write and plots)  # before anything is computed or locked
     with study_lock(out) if writer else contextlib.nullcontext():
         result = _run_study(config, table, out, chunk_rows, max_memory_mb, restart, progress, stop_after_chunks)
         if write and writer:
