@@ -136,12 +136,18 @@ def host_tag() -> str:
 
 def _usable_cache_dir(environ=None) -> Path | None:
     """`default_cache_dir` / `host_tag`, created if need be; None (and one
-    warning on stderr) if it cannot be created or written."""
+    warning on stderr) if it cannot be created or written (tried, as
+    ``--out`` is: `outputs.probe_folder`)."""
+    from .outputs import probe_folder
+
     path = default_cache_dir(environ) / host_tag()
     try:
         path.mkdir(parents=True, exist_ok=True)
         if not os.access(path, os.W_OK | os.X_OK):
             raise PermissionError("not writable")
+        why = probe_folder(path)
+        if why is not None:
+            raise PermissionError(why)
     except (OSError, ValueError) as e:
         reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
         print(f"diffmuscle: warning: compilation cache off: cannot use {path}: {one_line(reason)}", file=sys.stderr)

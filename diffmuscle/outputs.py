@@ -27,7 +27,9 @@ Never, even with `force`: the current folder or a folder that contains it
 the command's inputs, an existing path inside an input folder (a trial file
 of the experiment read, say) that is not the command's own output, or a
 folder where one file is to be written. The nearest existing folder on the path must be a
-writable folder.
+folder that entries can be created in (tried, `probe_folder`: as root, `os.access` passes in
+/proc), and each name still to be made must fit the file system's name length (`name_max`),
+the last one with the `TEMP_NAME_EXTRA` bytes of its temporary.
 
 **Writes** are atomic: `atomic_file` writes a temporary file in the same
 folder and renames it; `atomic_dir` builds a temporary sibling folder, adds
@@ -61,6 +63,9 @@ __all__ = [
     "RESERVED_NAMES",
     "Output",
     "claim_output",
+    "probe_folder",
+    "name_max",
+    "TEMP_NAME_EXTRA",
     "manifest",
     "read_manifest",
     "entries",
@@ -81,6 +86,9 @@ MANIFEST_NAME = ".diffmuscle-output.json"
 # An experiment folder's own files, which no trial may name (compared ignoring case).
 RESERVED_NAMES = ("experiment.json", MANIFEST_NAME)
 _MAX_NAME_BYTES = 255  # the usual file-name limit (ext4, APFS, NTFS)
+# What an atomic write's temporary adds to the final name: ".NAME." + tempfile's 8 random
+# characters + ".tmp" (".old" for a folder moved aside): `atomic_file`, `atomic_dir`, `_swap_in`.
+TEMP_NAME_EXTRA = 2 + 8 + 4
 _MAX_MARK_BYTES = 1 << 24  # a mark (manifest or fit file) larger than 16 MiB is not one of ours
 _FIT_METHODS = ("gradient", "classical")
 
@@ -279,8 +287,44 @@ class Output:
         return self.path
 
 
-def _writable_folder(path: Path, label: str) -> None:
-    """Refuse unless the nearest existing folder above `path` is a writable folder."""
+def name_max(folder: str | os.PathLike) -> int:
+    """The longest file name (bytes) the file system of the existing
+    `folder` allows (``os.pathconf``'s ``PC_NAME_MAX``; 255 where it does
+    not say, or on Windows)."""
+    try:
+        return int(os.pathconf(folder, "PC_NAME_MAX"))
+    except (AttributeError, ValueError, OSError):
+        return _MAX_NAME_BYTES
+
+
+def probe_folder(folder: str | os.PathLike, name: str = "probe", kind: str = "folder") -> str | None:
+    """Whether entries can be created in the existing `folder`, found by
+    trying: create a temporary named as an atomic write's temporary of
+    `name` would be (``.NAME.XXXXXXXX.tmp``, `TEMP_NAME_EXTRA` bytes longer;
+    a folder, or a file if `kind` is ``"file"``), then remove it, and only
+    it. `os.access` alone passes for root where nothing can be made (/proc,
+    /sys), and knows nothing of name lengths.
+
+    **Returns:** None if it could, else the reason (the OS's words)."""
+    try:
+        if kind == "file":
+            fd, probe = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=folder)
+            os.close(fd)
+            os.unlink(probe)
+        else:
+            os.rmdir(tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp", dir=folder))
+    except OSError as e:
+        return e.strerror or str(e)
+    return None
+
+
+def _writable_folder(path: Path, label: str, kind: str = "folder") -> None:
+    """Refuse (`InputError` naming `label`), before anything is computed, an
+    output `path` whose write would fail at the end: the nearest existing
+    folder above it is not a folder or cannot be written in (tried:
+    `probe_folder`), or a name still to be made is longer than its file
+    system allows (`name_max`), the last one counting the
+    `TEMP_NAME_EXTRA` bytes of the temporary it is first written as."""
     parent = path.parent
     while not os.path.lexists(parent) and parent != parent.parent:
         parent = parent.parent
@@ -288,6 +332,24 @@ def _writable_folder(path: Path, label: str) -> None:
         raise InputError(f"{label}: {parent} is not a folder")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise InputError(f"{label}: cannot write in the folder {parent} (permission denied)")
+    most = name_max(parent)
+    *folders, last = path.relative_to(parent).parts
+    for part in folders:
+        if len(os.fsencode(part)) > most:
+            raise InputError(
+                f"{label}: the folder name {_shown(part)} is {len(os.fsencode(part))} bytes, more than the {most} that the "
+                f"file system of {parent} allows; choose a shorter path"
+            )
+    size = len(os.fsencode(last))
+    if size + TEMP_NAME_EXTRA > most:
+        raise InputError(
+            f"{label}: the name {_shown(last)} is {size} bytes; the file system of {parent} allows {most} per name, and "
+            f"the output is first written under a temporary name {TEMP_NAME_EXTRA} bytes longer (.NAME.XXXXXXXX.tmp): "
+            f"choose a name of at most {most - TEMP_NAME_EXTRA} bytes"
+        )
+    why = probe_folder(parent, last, kind)
+    if why is not None:
+        raise InputError(f"{label}: cannot write in the folder {parent} ({why}); nothing was computed")
 
 
 def claim_output(
@@ -340,7 +402,7 @@ def claim_output(
             raise InputError(f"{label}: {what} the input {inp}; choose another output path")
         if ri in real.parents and ri.is_dir():
             in_input_folder = inp
-    _writable_folder(out, label)
+    _writable_folder(out, label, kind)
 
     if not os.path.lexists(out):
         return Output(out, command, kind, None)

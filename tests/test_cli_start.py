@@ -156,6 +156,17 @@ def test_an_unusable_cache_folder_is_a_warning(tmp_path, capsys):
     assert _usable_cache_dir({"DIFFMUSCLE_CACHE_DIR": str(made)}) == made / host_tag() and (made / host_tag()).is_dir()
 
 
+def test_a_cache_folder_where_nothing_can_be_made_is_a_warning(tmp_path, capsys, monkeypatch):
+    """`os.access` passes for root where nothing can be created: the folder is tried, as --out is."""
+    from diffmuscle import outputs
+
+    monkeypatch.setattr(outputs, "probe_folder", lambda folder: "Read-only file system")
+    path = tmp_path / "cache"
+    assert _usable_cache_dir({"DIFFMUSCLE_CACHE_DIR": str(path)}) is None
+    err = capsys.readouterr().err
+    assert err == f"diffmuscle: warning: compilation cache off: cannot use {path / host_tag()}: Read-only file system\n"
+
+
 def test_host_tag_is_stable_and_a_plain_name():
     tag = host_tag()
     assert tag == host_tag() and "/" not in tag and "-" in tag and len(tag.rsplit("-", 1)[1]) == 12

@@ -485,3 +485,75 @@ def test_a_fit_output_ending_in_a_separator_is_refused(work, capsys):
     argv = ["fit", str(work / "exp"), "--out", str(work / "newf") + "/", "--quiet"]
     refused(capsys, argv, "ends with a path separator", "fit.json")
     assert not (work / "newf").exists()
+
+
+# --------------------------------------------------------------------------- the probe of --out
+
+
+def _no_computation(monkeypatch):
+    """Make the commands' computations fail loudly: a refusal must come first."""
+    import diffmuscle.reproduce
+
+    def computed(*a, **k):
+        raise AssertionError("computed before --out was refused")
+
+    monkeypatch.setattr(diffmuscle.reproduce, "run_reproduce", computed)
+    monkeypatch.setattr("diffmuscle.commands.control.parse_load", computed)
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
+@pytest.mark.parametrize("command", ["reproduce", "control"])
+def test_out_in_proc_is_refused_before_computing(work, capsys, monkeypatch, command):
+    """As root `os.access` passes in /proc: `reproduce --quick --out /proc/x` computed 55 s, then failed with
+    FileNotFoundError naming its temporary (an audit, 2026-12-25). The check now tries to create an entry."""
+    _no_computation(monkeypatch)
+    out = Path("/proc") / "diffmuscle-out"
+    argv = folder_commands(work, out)[command]
+    err = refused(capsys, argv, f"--out {out}: cannot write in the folder /proc (")
+    assert "AssertionError" not in err and ".tmp" not in err
+    assert not out.exists()
+
+
+def test_a_name_too_long_for_its_temporary_is_refused(work, capsys, monkeypatch):
+    """A 250-byte --out name computed, then failed with Errno 36 on its temporary ``.NAME.XXXXXXXX.tmp``,
+    14 bytes longer (an audit, 2026-12-25; 250 where NAME_MAX is 255)."""
+    _no_computation(monkeypatch)
+    before = snapshot(work)
+    most, extra = os.pathconf(work, "PC_NAME_MAX"), 14  # ".NAME." + 8 random characters + ".tmp"
+    long = work / ("a" * (most - 5))
+    for command in ("reproduce", "control"):
+        refused(
+            capsys,
+            folder_commands(work, long)[command],
+            f"the name '{'a' * 76}... is {most - 5} bytes; the file system of {work} allows {most} per name",
+            f"temporary name {extra} bytes longer",
+            f"at most {most - extra} bytes",
+        )
+    # a folder still to be made whose own name is too long
+    refused(capsys, folder_commands(work, work / ("b" * (most + 1)) / "out")["control"], f"is {most + 1} bytes, more than")
+    with pytest.raises(InputError, match=f"is {most - 5} bytes"):
+        claim_output(long, "fit", kind="file")
+    assert snapshot(work) == before  # the probes removed what they made, and nothing else
+    # the longest allowed name is written, temporary and all
+    fits = work / ("c" * (most - extra))
+    with claim_output(fits, "synth").folder() as tmp:
+        (tmp / "x.txt").write_text("x")
+    assert (fits / "x.txt").read_text() == "x"
+    assert (outputs.name_max(work), outputs.TEMP_NAME_EXTRA) == (most, extra)
+
+
+def test_the_probe_removes_only_its_own_entry(tmp_path, monkeypatch):
+    """The probe's temporary is the real one's length, and removing it leaves a look-alike of the user's."""
+    made = []
+    real = outputs.tempfile.mkdtemp
+
+    def mkdtemp(**kw):
+        made.append(real(**kw))
+        return made[-1]
+
+    monkeypatch.setattr(outputs.tempfile, "mkdtemp", mkdtemp)
+    (tmp_path / ".x.keep.tmp").mkdir()  # a user's folder of a temporary-like name
+    assert outputs.probe_folder(tmp_path, "x") is None
+    assert len(made) == 1 and Path(made[0]).name.startswith(".x.") and len(Path(made[0]).name) == len("x") + 14
+    assert [p.name for p in tmp_path.iterdir()] == [".x.keep.tmp"]
+    assert outputs.probe_folder(tmp_path / "missing") is not None  # the OS's reason, not an exception
