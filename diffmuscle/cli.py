@@ -240,12 +240,20 @@ def one_line(text: str, limit: int = _MAX_MESSAGE) -> str:
 
 def _warning_printer(command: str):
     """A `warnings.showwarning` that prints ``diffmuscle CMD: warning: MESSAGE``
-    on one line, without Python's file:line and source echo."""
+    on one line, without Python's file:line and source echo, and each line
+    once: Python's filter tells warnings apart by where they are raised, so
+    one check run in two places (control's reference range, for the model
+    and again for the plant) printed the same line twice."""
+    shown: set[str] = set()
 
     def show(message, category, filename, lineno, file=None, line=None):
         stream = sys.stderr if file is None else file
+        text = f"diffmuscle {command}: warning: {one_line(message)}"
+        if text in shown:
+            return
+        shown.add(text)
         try:
-            print(f"diffmuscle {command}: warning: {one_line(message)}", file=stream)
+            print(text, file=stream)
         except OSError:  # stderr closed: warnings are not worth failing for
             pass
 

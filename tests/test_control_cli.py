@@ -91,3 +91,14 @@ def test_a_load_the_discrete_plant_cannot_rest_with_is_named(tmp_path, capsys):
     assert f"--load {load}: the discrete plant has no finite rest angle" in err and "reference" not in err
     assert main(argv) == 0
     assert json.loads(capsys.readouterr().out)["rms_deg"] >= 0
+
+
+@pytest.mark.filterwarnings("default")  # as on the command line: warnings are printed, not raised
+def test_a_reference_outside_f_angle_is_warned_once(model_path, capsys):
+    """The range warning came twice, checked for the model and again for the plant, with the same text
+    (an audit, 2026-12-25): the CLI prints a warning's line once."""
+    load = "C=200,zeta=2,f_n=3,phi_nom=9999"
+    assert main(["control", "--model", str(model_path), "--load", load, "--controller", "compensator"]) == 0
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if "outside f_angle's knots" in line]
+    assert len(lines) == 1 and lines[0].startswith("diffmuscle control: warning: reference: spans ")
