@@ -29,7 +29,13 @@ is parsed or a value used (README, "Limits on input"):
   `h3_s_per_deg` within +-`MAX_ABS_SLOPE_S_PER_DEG` (10 s/deg); a piecewise
   factor at most `MAX_VELOCITY_FACTOR` (10); a load's `f_n_hz` and `zeta`
   at most `MAX_LOAD_F_N_HZ` (1e3 Hz) and `MAX_LOAD_ZETA` (1e3); a plant's
-  `n_sub` at most `MAX_N_SUB` (1000).
+  `n_sub` at most `MAX_N_SUB` (1000);
+- a trial at most `MAX_TRIAL_SAMPLES` (500,000) samples.
+
+What the reader refuses, `write_experiment` does not write (a trial's
+samples, the values of `SAMPLE_BOUNDS` by `first_outside`, its load by
+`validate_load`), and the protocols and synth's design check refuse by the
+same functions before anything is simulated.
 """
 
 from __future__ import annotations
@@ -76,6 +82,10 @@ __all__ = [
     "MAX_JSON_BYTES",
     "MAX_CSV_BYTES",
     "MAX_KNOTS",
+    "MAX_TRIAL_SAMPLES",
+    "SAMPLE_BOUNDS",
+    "first_outside",
+    "outside_text",
 ]
 
 CSV_COLUMNS = ("t_s", "pulse_width_us", "angle_deg", "torque_Nm")
@@ -90,9 +100,18 @@ MAX_KNOTS = 1000
 T_SP_RANGE_S = (1e-4, 10.0)
 MAX_ABS_ANGLE_DEG = 1e4
 MAX_ABS_TORQUE_NM = 1e4
-# a trial file's recorded columns and their bounds: what the reader refuses, the writer never writes
-_TRIAL_BOUNDS = (("angle_deg", MAX_ABS_ANGLE_DEG, "deg"), ("torque_Nm", MAX_ABS_TORQUE_NM, "N*m"))
 MAX_PULSE_WIDTH_US = 1e5
+# A trial's samples. A written row is at most 100 bytes (four floats' repr of at most 24
+# characters, their commas and a newline), so this many rows keep every trial file that
+# synth or import writes within MAX_CSV_BYTES, and the reader never refuses it for its size.
+MAX_TRIAL_SAMPLES = 500_000
+# What a trial file's columns may hold, (lo, hi, unit): what the reader refuses, the writer
+# never writes, and neither synth's design check nor a protocol ever produces (`first_outside`).
+SAMPLE_BOUNDS = {
+    "angle_deg": (-MAX_ABS_ANGLE_DEG, MAX_ABS_ANGLE_DEG, "deg"),
+    "torque_Nm": (-MAX_ABS_TORQUE_NM, MAX_ABS_TORQUE_NM, "N*m"),
+    "pulse_width_us": (0.0, MAX_PULSE_WIDTH_US, "us"),
+}
 MIN_COMPLIANCE_DEG_PER_NM = 1e-3
 MAX_ABS_SLOPE_S_PER_DEG = 10.0
 MAX_VELOCITY_FACTOR = 10.0
@@ -100,6 +119,24 @@ MAX_LOAD_F_N_HZ = 1e3
 MAX_LOAD_ZETA = 1e3
 MAX_N_SUB = 1000
 _MAX_NAME = 200  # characters of a trial name
+
+
+def first_outside(column: str, values) -> int | None:
+    """The index of the first of `values` that a trial file may not hold in
+    `column` (``angle_deg``, ``torque_Nm`` or ``pulse_width_us``: deg, N*m,
+    us; `SAMPLE_BOUNDS`), or None if every value may be held. NaN (a missing
+    sample) is not outside; infinities are."""
+    lo, hi, _ = SAMPLE_BOUNDS[column]
+    x = np.asarray(values, dtype=float)
+    outside = np.flatnonzero((x < lo) | (x > hi))  # NaN compares False
+    return int(outside[0]) if outside.size else None
+
+
+def outside_text(column: str) -> str:
+    """Where a value `first_outside` finds lies, for messages ("X is ..."):
+    ``"beyond +-10000 deg"``, ``"outside [0, 100000] us"``."""
+    lo, hi, unit = SAMPLE_BOUNDS[column]
+    return f"beyond +-{hi:g} {unit}" if lo == -hi else f"outside [{lo:g}, {hi:g}] {unit}"
 
 
 def dumps_json(obj: Any) -> str:
@@ -532,6 +569,8 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: b
     if repeated:  # which copy would be meant cannot be told
         raise InputError(f"{label}: repeated column(s) at position {', '.join(repeated)} of the header ({expected}, each once)")
     idx = [header.index(c) for c in needed]
+    if len(rows) - 1 > MAX_TRIAL_SAMPLES:
+        raise InputError(f"{label}: {len(rows) - 1} samples, more than the {MAX_TRIAL_SAMPLES} a trial may have")
     data = np.empty((len(rows) - 1, 4))
     for r, row in enumerate(rows[1:]):
         line = r + 2  # 1-based file line, after the header
@@ -549,12 +588,11 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: b
     if bad[0].size:
         r, j = int(bad[0][0]), int(bad[1][0])
         raise InputError(f"{label}: line {r + 2} (sample {r}), column {needed[j]}: {data[r, j]} (NaN or infinite)")
-    for name, bound, unit in _TRIAL_BOUNDS:
+    for name in ("angle_deg", "torque_Nm"):
         j = needed.index(name)
-        # NaN (an empty cell under allow_nan) compares False: it is not out of range
-        far = np.nonzero(np.abs(data[:, j]) > bound)[0]
-        if far.size:
-            r = int(far[0])
+        r = first_outside(name, data[:, j])  # NaN (an empty cell under allow_nan) is not out of range
+        if r is not None:
+            _, bound, unit = SAMPLE_BOUNDS[name]
             raise InputError(
                 f"{label}: line {r + 2} (sample {r}), column {needed[j]}: {data[r, j]:g} is beyond +-{bound:g} {unit}"
             )
@@ -564,13 +602,10 @@ def _read_trial_csv(path: Path, T_sp: float, where: str, name: str, allow_nan: b
         r = int(off[0])
         raise InputError(f"{label}: line {r + 2} (sample {r}): t_s = {data[r, 0]} but must be at k*T_sp = {r * T_sp:g} s")
     if stim == "pulse_width_us":
-        neg = np.nonzero(data[:, 1] < 0)[0]
-        if neg.size:
-            r = int(neg[0])
+        r = first_outside("pulse_width_us", data[:, 1])
+        if r is not None and data[r, 1] < 0:
             raise InputError(f"{label}: line {r + 2} (sample {r}), column pulse_width_us: {data[r, 1]} < 0")
-        long = np.nonzero(data[:, 1] > MAX_PULSE_WIDTH_US)[0]
-        if long.size:
-            r = int(long[0])
+        if r is not None:
             raise InputError(
                 f"{label}: line {r + 2} (sample {r}), column pulse_width_us: {data[r, 1]:g} > {MAX_PULSE_WIDTH_US:g} us"
             )
@@ -710,15 +745,22 @@ def write_experiment(
     """
     check_trial_files(((f"trial {t.name!r}", t.file) for t in experiment.trials), str(folder))
     for t in experiment.trials:  # what the reader refuses is never written (a synth with absurd noise, say)
-        for name, bound, unit in _TRIAL_BOUNDS:
+        if t.n_samples > MAX_TRIAL_SAMPLES:
+            raise InputError(
+                f"{folder}: trial {t.name!r}: {t.n_samples} samples, more than the {MAX_TRIAL_SAMPLES} a trial may have; "
+                "nothing written"
+            )
+        columns = ("angle_deg", "torque_Nm") + (("pulse_width_us",) if t.u is None else ())
+        for name in columns:
             values = getattr(t, name)
-            far = np.nonzero(np.abs(np.asarray(values, dtype=float)) > bound)[0]  # NaN (a missing sample) is not far
-            if far.size:
-                r = int(far[0])
+            r = first_outside(name, values)  # NaN (a missing sample) is not outside
+            if r is not None:
                 raise InputError(
-                    f"{folder}: trial {t.name!r}, sample {r}: {name} {float(values[r]):g} is beyond +-{bound:g} {unit}, "
+                    f"{folder}: trial {t.name!r}, sample {r}: {name} {float(values[r]):g} is {outside_text(name)}, "
                     "which no experiment file may hold; nothing written"
                 )
+        if t.load is not None:  # the reader's own check of the load it will read back
+            validate_load(load_to_spec(t.load), _Where(str(folder)), f"trial {t.name!r}: load")
     meta = {"T_sp_s": float(experiment.T_sp_s), "trials": []}
     if experiment.angle_noise_deg is not None:
         meta["angle_noise_deg"] = float(experiment.angle_noise_deg)
