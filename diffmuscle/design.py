@@ -1019,15 +1019,26 @@ def _finite(x) -> bool:
 _LOAD_KEYS = ("C_deg_per_Nm", "zeta", "f_n_hz", "phi_nom_deg")
 
 
-def specs_from_dict(summary: dict, source: str = "design.json") -> list[tuple[TrialSpec, int]]:
+def specs_from_dict(summary: dict, source: str = "design.json", truth: MuscleParams | None = None) -> list[tuple[TrialSpec, int]]:
     """The ``(spec, repetitions)`` pairs of a design summary (`DesignResult.to_dict`,
     the command's design.json), checked: known kinds, the protocol
-    function's own setting names with finite numbers, loads with positive
-    C, zeta and f_n, whole repetitions >= 0, distinct names.
+    function's own setting names (its required ones present) with finite
+    numbers, loads as an experiment.json's reader checks them
+    (`io.validate_load`: C at least 1e-3 deg/(N*m), zeta and f_n in (0, 1e3]),
+    whole repetitions >= 0, distinct names.
+
+    With `truth` (the parameter set it will be simulated from), every trial
+    is also built as its protocol builds it, without simulating it
+    ([`protocols.protocol_inputs`][diffmuscle.protocols.protocol_inputs]):
+    durations >= 0 s, 3 to `io.MAX_TRIAL_SAMPLES` samples at the truth's
+    T_sp, pulse widths and imposed angles within what an experiment file
+    may hold. So a design that passes is one synth can write and read back.
 
     **Raises:** `ValueError` naming `source`, the trial and the field.
     """
     import inspect
+
+    from .io import _Where, validate_load
 
     trials = summary.get("trials") if isinstance(summary, dict) else None
     if not isinstance(trials, list) or not trials:
@@ -1043,24 +1054,33 @@ def specs_from_dict(summary: dict, source: str = "design.json") -> list[tuple[Tr
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]{1,100}", name) or name in names:
             raise ValueError(f"{where}.name: must be a distinct plain name (letters, digits, _ . -), got {str(name)[:40]!r}")
         names.add(name)
+        where = f"{source}: trials[{i}] ({name})"
         if not (isinstance(reps, int) and not isinstance(reps, bool) and 0 <= reps <= 1000):
             raise ValueError(f"{where}.repetitions: must be a whole number from 0 to 1000, got {str(reps)[:40]!r}")
-        allowed = set(inspect.signature(getattr(protocols, kind)).parameters) - {"truth", "name", "n_sub", "torque_source"}
+        parameters = inspect.signature(getattr(protocols, kind)).parameters
+        allowed = set(parameters) - {"truth", "name", "n_sub", "torque_source"}
         if not isinstance(settings, dict) or not set(settings) <= allowed:
             extra = sorted(set(settings) - allowed) if isinstance(settings, dict) else ["(not an object)"]
             raise ValueError(f"{where}.settings: unknown setting(s) {extra} for {kind}; allowed: {sorted(allowed)}")
+        required = sorted(k for k in allowed if parameters[k].default is inspect.Parameter.empty)
+        missing = [k for k in required if k not in settings]
         if kind == "imposed_sequence":
             _check_sequence(settings, where)
-            out.append((TrialSpec(kind, name, dict(settings)), reps))
-            continue
-        for key, value in settings.items():
+        elif missing:
+            raise ValueError(f"{where}.settings: missing setting(s) {missing} for {kind}")
+        for key, value in settings.items() if kind != "imposed_sequence" else ():
             if key == "load_spec":
-                if not (isinstance(value, dict) and set(value) == set(_LOAD_KEYS) and all(_finite(value[k]) for k in _LOAD_KEYS)):
-                    raise ValueError(f"{where}.settings.load_spec: expected finite {', '.join(_LOAD_KEYS)}")
-                if min(value["C_deg_per_Nm"], value["zeta"], value["f_n_hz"]) <= 0:
-                    raise ValueError(f"{where}.settings.load_spec: C_deg_per_Nm, zeta and f_n_hz must be > 0")
+                if not (isinstance(value, dict) and set(value) == set(_LOAD_KEYS)):
+                    raise ValueError(f"{where}.settings.load_spec: expected an object of {', '.join(_LOAD_KEYS)}")
+                # the experiment reader's own check of the load this trial will be written with
+                validate_load(value, _Where(source), f"trials[{i}] ({name}).settings.load_spec")
             elif not _finite(value):
                 raise ValueError(f"{where}.settings.{key}: must be a finite number, got {str(value)[:40]!r}")
+        if truth is not None:
+            try:
+                protocols.protocol_inputs(kind, truth, name, settings)
+            except protocols.SettingError as e:
+                raise ValueError(f"{where}.settings.{e.setting}: {e.reason}") from None
         out.append((TrialSpec(kind, name, dict(settings)), reps))
     return out
 
@@ -1070,7 +1090,11 @@ _MAX_SEQUENCE = 100_000
 
 def _check_sequence(settings: dict, where: str) -> None:
     """An imposed sequence's settings: angle_deg and pulse_width_us, lists of
-    one length (`MIN_SAMPLES`, 3, to 100,000) of finite numbers, pulse widths >= 0."""
+    one length (`MIN_SAMPLES`, 3, to 100,000) of finite numbers that an
+    experiment file may hold (`io.first_outside`: angles within +-1e4 deg,
+    pulse widths in [0, 1e5] us)."""
+    from .io import first_outside, outside_text
+
     if set(settings) != {"angle_deg", "pulse_width_us"}:
         raise ValueError(f"{where}.settings: an imposed_sequence needs exactly angle_deg and pulse_width_us lists")
     n = None
@@ -1081,10 +1105,9 @@ def _check_sequence(settings: dict, where: str) -> None:
         bad = next((i for i, v in enumerate(x) if not _finite(v)), None)
         if bad is not None:
             raise ValueError(f"{where}.settings.{key}[{bad}]: must be a finite number, got {str(x[bad])[:40]!r}")
-        if key == "pulse_width_us":
-            neg = next((i for i, v in enumerate(x) if v < 0), None)
-            if neg is not None:
-                raise ValueError(f"{where}.settings.{key}[{neg}]: a pulse width must be >= 0, got {x[neg]}")
+        r = first_outside(key, x)
+        if r is not None:
+            raise ValueError(f"{where}.settings.{key}[{r}]: {float(x[r]):g} is {outside_text(key)}")
         if n is not None and len(x) != n:
             raise ValueError(f"{where}.settings: angle_deg and pulse_width_us differ in length ({n} and {len(x)})")
         n = len(x)
@@ -1111,7 +1134,7 @@ def design_experiment(
     if isinstance(result, DesignResult):
         pairs = list(zip(result.specs, result.repetitions, strict=True))
     else:
-        pairs = specs_from_dict(result)
+        pairs = specs_from_dict(result, truth=truth)
     trials = []
     for spec, reps in pairs:
         for r in range(reps):

@@ -17,6 +17,16 @@ as pulse widths (0 us = no stimulation, below any threshold). Protocols:
 
 [`identification_experiment`][] assembles the full set with optional noise.
 
+**Settings are checked before anything is computed** (`SettingError`,
+naming the trial and the setting): durations >= 0 s; a trial of
+`MIN_SAMPLES` to `diffmuscle.io.MAX_TRIAL_SAMPLES` samples (a stimulation
+of at least one sample); pulse widths and imposed angles within the limits
+an experiment file may hold (`diffmuscle.io.first_outside`, the reader's
+own check), so that no protocol builds a trial its experiment's reader
+would refuse; a sinusoid's frequency from 0 to the Nyquist frequency
+``1/(2*T_sp)``. [`protocol_inputs`][] runs these checks, and builds a
+trial's inputs, without simulating it (synth's check of a design.json).
+
 **Load trials and teacher forcing.** The recorded angle of a load trial comes
 from the physical plant (`ContinuousPlant(n_sub)`); the recorded torque is,
 by default (``torque_source="model"``), the model's torque computed from that
@@ -39,6 +49,7 @@ angle: the sensors measure independently.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable, Sequence
 from typing import Literal
@@ -48,6 +59,8 @@ import numpy as np
 
 from ._dtypes import as_array
 from .experiment import Experiment, Trial, load_from_spec
+from .identify.data import MIN_SAMPLES
+from .io import MAX_TRIAL_SAMPLES, first_outside, outside_text
 from .params import MuscleParams
 from .plant import ContinuousPlant
 from .simulate import simulate_imposed, simulate_load
@@ -61,6 +74,8 @@ __all__ = [
     "loaded_burst",
     "loaded_train",
     "imposed_sequence",
+    "SettingError",
+    "protocol_inputs",
     "add_noise",
     "max_isometric_torque_Nm",
     "identification_experiment",
@@ -98,8 +113,47 @@ _BUCKET = 64
 # --------------------------------------------------------------------------- helpers
 
 
-def _n(seconds: float, T_sp: float) -> int:
-    return int(round(seconds / T_sp))
+class SettingError(ValueError):
+    """A protocol setting no trial can be built from: `trial` and `setting`
+    (the argument's name) say where, `reason` why."""
+
+    def __init__(self, trial: str, setting: str, reason: str):
+        super().__init__(f"trial {trial!r}: {setting}: {reason}")
+        self.trial, self.setting, self.reason = trial, setting, reason
+
+
+def _n(seconds: float, T_sp: float, setting: str, trial: str) -> int:
+    """The samples of `seconds` at `T_sp` (rounded); refused when negative
+    or more than a trial may have (before anything that size is built)."""
+    if not seconds >= 0:  # NaN too
+        raise SettingError(trial, setting, f"must be a duration >= 0 s, got {seconds}")
+    samples = seconds / T_sp  # a float: 1e300 s must not overflow int()
+    if samples > MAX_TRIAL_SAMPLES:
+        raise SettingError(
+            trial,
+            setting,
+            f"{seconds:g} s is {samples:.3g} samples at T_sp = {T_sp:g} s, more than the {MAX_TRIAL_SAMPLES} a trial may have",
+        )
+    return int(round(samples))
+
+
+def _check_length(n: int, T_sp: float, settings: str, trial: str) -> None:
+    """A whole trial of `n` samples: at least `MIN_SAMPLES` (what the fit
+    needs), at most `MAX_TRIAL_SAMPLES`; `settings` names what sets `n`."""
+    if n < MIN_SAMPLES:
+        raise SettingError(
+            trial, settings, f"{n} sample(s) at T_sp = {T_sp:g} s; a trial needs at least {MIN_SAMPLES} (the fit's minimum)"
+        )
+    if n > MAX_TRIAL_SAMPLES:
+        raise SettingError(trial, settings, f"{n} samples in all, more than the {MAX_TRIAL_SAMPLES} a trial may have")
+
+
+def _check_values(column: str, values, setting: str, trial: str, what: str = "") -> None:
+    """Refuse values an experiment file may not hold in `column` (the
+    reader's check); `what` starts the message (``"an angle of "``)."""
+    r = first_outside(column, values)
+    if r is not None:
+        raise SettingError(trial, setting, f"{what}{float(np.asarray(values, float)[r]):g} is {outside_text(column)}")
 
 
 def _T(truth: MuscleParams) -> float:
@@ -156,10 +210,17 @@ def _trial(name: str, protocol: str, T_sp: float, angle, torque, pw, load=None, 
     )
 
 
-def _stimulus(T_sp: float, pulse_width_us: float, rest_before_s: float, on_s: float, rest_after_s: float) -> np.ndarray:
-    n0, n1, n2 = _n(rest_before_s, T_sp), _n(on_s, T_sp), _n(rest_after_s, T_sp)
+def _stimulus(
+    T_sp: float, pulse_width_us: float, rest_before_s: float, on_s: float, rest_after_s: float, trial: str
+) -> np.ndarray:
+    """Pulse widths (us) of a rest, a constant train of `on_s` (the setting
+    ``duration_s``) and a rest (s); every setting checked first."""
+    _check_values("pulse_width_us", [pulse_width_us], "pulse_width_us", trial)
+    n0, n2 = _n(rest_before_s, T_sp, "rest_before_s", trial), _n(rest_after_s, T_sp, "rest_after_s", trial)
+    n1 = _n(on_s, T_sp, "duration_s", trial)
     if n1 < 1:
-        raise ValueError(f"stimulation of {on_s} s is shorter than one stimulus period ({T_sp} s)")
+        raise SettingError(trial, "duration_s", f"a stimulation of {on_s:g} s is shorter than one stimulus period ({T_sp:g} s)")
+    _check_length(n0 + n1 + n2, T_sp, "rest_before_s + duration_s + rest_after_s", trial)
     return np.concatenate([np.zeros(n0), np.full(n1, float(pulse_width_us)), np.zeros(n2)])
 
 
@@ -196,11 +257,16 @@ def isometric_train(
     trial.torque_Nm[55]   # u(125 us)*f_angle(90) + M_p0 - 90/C_p
     ```
     """
-    T = _T(truth)
-    pw = _stimulus(T, pulse_width_us, rest_before_s, duration_s, rest_after_s)
-    angle = np.full(pw.shape, float(angle_deg))
-    name = name or f"iso_train_{int(round(pulse_width_us)):03d}us"
-    return _trial(name, "isometric", T, angle, _imposed_torque(truth, angle, pw), pw)
+    name, angle, pw = _isometric_inputs(truth, pulse_width_us, angle_deg, rest_before_s, duration_s, rest_after_s, name)
+    return _trial(name, "isometric", _T(truth), angle, _imposed_torque(truth, angle, pw), pw)
+
+
+def _isometric_inputs(truth, pulse_width_us, angle_deg, rest_before_s, duration_s, rest_after_s, name):
+    """``(name, angle_deg, pulse_width_us)`` of `isometric_train`, checked."""
+    name = name or f"iso_train_{int(round(pulse_width_us)) if math.isfinite(pulse_width_us) else 0:03d}us"
+    _check_values("angle_deg", [angle_deg], "angle_deg", name)
+    pw = _stimulus(_T(truth), pulse_width_us, rest_before_s, duration_s, rest_after_s, name)
+    return name, np.full(pw.shape, float(angle_deg)), pw
 
 
 def passive_sinusoid(
@@ -221,15 +287,32 @@ def passive_sinusoid(
     **Returns:** an imposed [`Trial`][]; its torque is exactly
     ``M_p0 - angle/C_p`` (no activation).
     """
+    name, angle, pw = _sinusoid_inputs(truth, center_deg, amplitude_deg, frequency_hz, duration_s, name)
+    return _trial(name, "imposed", _T(truth), angle, _imposed_torque(truth, angle, pw), pw)
+
+
+def _sinusoid_inputs(truth, center_deg, amplitude_deg, frequency_hz, duration_s, name):
+    """``(name, angle_deg, pulse_width_us)`` of `passive_sinusoid`, checked before
+    anything is computed (a frequency of 1e308 Hz would overflow into NaN)."""
     T = _T(truth)
     if center_deg is None:
         knots = np.asarray(truth.f_angle.angle_deg)
         center_deg = 0.5 * float(knots[0] + knots[-1])
-    n = _n(duration_s, T)
+    # the angle's extremes, in Python floats: 1e308 + 1e308 is inf, without a warning
+    _check_values(
+        "angle_deg",
+        [center_deg - abs(amplitude_deg), center_deg + abs(amplitude_deg)],
+        "center_deg, amplitude_deg",
+        name,
+        "an angle of ",
+    )
+    if not 0 <= frequency_hz <= 0.5 / T:  # above Nyquist the samples alias to a slower sinusoid
+        raise SettingError(name, "frequency_hz", f"must lie in [0, {0.5 / T:g}] Hz (up to 1/(2*T_sp)), got {frequency_hz:g}")
+    n = _n(duration_s, T, "duration_s", name)
+    _check_length(n, T, "duration_s", name)
     t = np.arange(n) * T
     angle = center_deg + amplitude_deg * np.sin(2.0 * np.pi * frequency_hz * t)
-    pw = np.zeros(n)
-    return _trial(name, "imposed", T, angle, _imposed_torque(truth, angle, pw), pw)
+    return name, angle, np.zeros(n)
 
 
 def isometric_burst(
@@ -280,19 +363,50 @@ def isokinetic_ramp(
     **Returns:** an imposed [`Trial`][]; the ramp samples have velocity (4)
     exactly `velocity_deg_per_s`.
     """
-    if velocity_deg_per_s == 0:
-        raise ValueError("an isokinetic ramp needs a nonzero velocity")
+    name, angle, pw = _ramp_inputs(
+        truth, velocity_deg_per_s, low_angle_deg, excursion_deg, max_ramp_s, rest_s, isometric_s, hold_s, pulse_width_us, name
+    )
+    return _trial(name, "imposed", _T(truth), angle, _imposed_torque(truth, angle, pw), pw)
+
+
+def _ramp_inputs(
+    truth, velocity_deg_per_s, low_angle_deg, excursion_deg, max_ramp_s, rest_s, isometric_s, hold_s, pulse_width_us, name
+):
+    """``(name, angle_deg, pulse_width_us)`` of `isokinetic_ramp`, checked
+    before anything is built (a ramp at 1e-9 deg/s would take 3e11 samples)."""
     T = _T(truth)
     v = float(velocity_deg_per_s)
-    n_r = max(1, min(int(round(excursion_deg / (abs(v) * T))), _n(max_ramp_s, T)))
-    n_rest, n_iso, n_hold = _n(rest_s, T), _n(isometric_s, T), _n(hold_s, T)
-    start = low_angle_deg if v > 0 else low_angle_deg + n_r * abs(v) * T
+    name = name or f"ramp_{'short' if v > 0 else 'length'}_{_fmt_num(v)}dps"
+    if v == 0:
+        raise SettingError(name, "velocity_deg_per_s", "an isokinetic ramp needs a nonzero velocity")
+    if not excursion_deg >= 0:
+        raise SettingError(name, "excursion_deg", f"must be >= 0 deg, got {excursion_deg}")
+    if not max_ramp_s >= 0:
+        raise SettingError(name, "max_ramp_s", f"must be a duration >= 0 s, got {max_ramp_s}")
+    # in floats until bounded: max_ramp_s is a cap, however large, and 1e300 samples overflow int()
+    step_deg = abs(v) * T
+    n_r = min(excursion_deg / step_deg if step_deg > 0 else math.inf, max_ramp_s / T)
+    if n_r > MAX_TRIAL_SAMPLES:
+        raise SettingError(
+            name, "velocity_deg_per_s, excursion_deg, max_ramp_s",
+            f"a ramp of {n_r:.3g} samples, more than the {MAX_TRIAL_SAMPLES} a trial may have",
+        )  # fmt: skip
+    n_r = max(1, int(round(n_r)))
+    # the ramp runs between low and high, upwards (v > 0) or downwards
+    high = low_angle_deg + n_r * abs(v) * T
+    _check_values("angle_deg", [low_angle_deg], "low_angle_deg", name)
+    _check_values("angle_deg", [high], "low_angle_deg, excursion_deg, velocity_deg_per_s", name, "the ramp's far end at ")
+    pw_max = _saturation_us(truth) if pulse_width_us is None else float(pulse_width_us)
+    _check_values("pulse_width_us", [pw_max], "pulse_width_us", name)
+    n_rest, n_iso, n_hold = (
+        _n(x, T, key, name) for x, key in ((rest_s, "rest_s"), (isometric_s, "isometric_s"), (hold_s, "hold_s"))
+    )
+    _check_length(2 * n_rest + n_iso + n_r + n_hold, T, "2*rest_s + isometric_s + the ramp + hold_s", name)
+    start = low_angle_deg if v > 0 else high
     ramp = start + v * T * np.arange(1, n_r + 1)
     angle = np.concatenate([np.full(n_rest + n_iso, start), ramp, np.full(n_hold + n_rest, ramp[-1])])
-    pw_max = _saturation_us(truth) if pulse_width_us is None else float(pulse_width_us)
     pw = np.concatenate([np.zeros(n_rest), np.full(n_iso + n_r + n_hold, pw_max), np.zeros(n_rest)])
-    name = name or f"ramp_{'short' if v > 0 else 'length'}_{_fmt_num(v)}dps"
-    return _trial(name, "imposed", T, angle, _imposed_torque(truth, angle, pw), pw)
+    return name, angle, pw
 
 
 def _loaded(truth, load_spec, pw, n_sub, torque_source, name) -> Trial:
@@ -343,10 +457,15 @@ def loaded_burst(
 
     **Returns:** a load [`Trial`][] with ``plant = {"kind": "continuous", "n_sub": n_sub}``.
     """
-    T = _T(truth)
+    name, _, pw = _burst_inputs(truth, load_spec, pulse_width_us, rest_before_s, duration_s, rest_after_s, name)
+    return _loaded(truth, load_spec, pw, n_sub, torque_source, name)
+
+
+def _burst_inputs(truth, load_spec, pulse_width_us, rest_before_s, duration_s, rest_after_s, name):
+    """``(name, None, pulse_width_us)`` of `loaded_burst`, checked (its angles are the plant's)."""
+    name = name or f"load_burst_{_load_name(load_spec)}"
     pw_max = _saturation_us(truth) if pulse_width_us is None else float(pulse_width_us)
-    pw = _stimulus(T, pw_max, rest_before_s, duration_s, rest_after_s)
-    return _loaded(truth, load_spec, pw, n_sub, torque_source, name or f"load_burst_{_load_name(load_spec)}")
+    return name, None, _stimulus(_T(truth), pw_max, rest_before_s, duration_s, rest_after_s, name)
 
 
 def loaded_train(
@@ -371,8 +490,8 @@ def loaded_train(
         raise ValueError(f"u_level must lie in (0, 1], got {u_level}")
     T = _T(truth)
     pw_level = float(_recruitment_pw(truth.recruitment, as_array(u_level)))
-    pw = _stimulus(T, pw_level, rest_before_s, duration_s, rest_after_s)
     name = name or f"load_train_u{int(round(100 * u_level)):03d}_{_load_name(load_spec)}"
+    pw = _stimulus(T, pw_level, rest_before_s, duration_s, rest_after_s, name)
     return _loaded(truth, load_spec, pw, n_sub, torque_source, name)
 
 
@@ -392,21 +511,59 @@ def imposed_sequence(
     torque the model's (`simulate_imposed`) from rest.
 
     **Raises:** `ValueError` for sequences of different lengths, shorter than
-    3 samples, not finite, or with negative pulse widths.
+    3 samples, not finite; `SettingError` for one longer than a trial may
+    have, or with values an experiment file may not hold (angles beyond
+    +-1e4 deg, pulse widths outside [0, 1e5] us).
     """
+    name, angle, pw = _sequence_inputs(truth, angle_deg, pulse_width_us, name)
+    return _trial(name, "imposed", _T(truth), angle, _imposed_torque(truth, angle, pw), pw)
+
+
+def _sequence_inputs(truth, angle_deg, pulse_width_us, name):
+    """``(name, angle_deg, pulse_width_us)`` of `imposed_sequence`, checked."""
     angle = np.asarray(angle_deg, dtype=float)
     pw = np.asarray(pulse_width_us, dtype=float)
-    if angle.ndim != 1 or pw.shape != angle.shape or angle.size < 3:
+    if angle.ndim != 1 or pw.shape != angle.shape or angle.size < MIN_SAMPLES:
         raise ValueError(
-            f"trial {name!r}: angle_deg and pulse_width_us must be 1-d sequences of one length >= 3, "
+            f"trial {name!r}: angle_deg and pulse_width_us must be 1-d sequences of one length >= {MIN_SAMPLES}, "
             f"got shapes {angle.shape} and {pw.shape}"
         )
     if not (np.all(np.isfinite(angle)) and np.all(np.isfinite(pw))):
         raise ValueError(f"trial {name!r}: angle_deg and pulse_width_us must be finite")
-    if np.any(pw < 0):
-        raise ValueError(f"trial {name!r}: pulse widths must be >= 0 us")
-    T = _T(truth)
-    return _trial(name, "imposed", T, angle, _imposed_torque(truth, angle, pw), pw)
+    _check_length(angle.size, _T(truth), "angle_deg, pulse_width_us", name)
+    for column, values in (("angle_deg", angle), ("pulse_width_us", pw)):
+        r = first_outside(column, values)
+        if r is not None:
+            raise SettingError(name, f"{column}[{r}]", f"{values[r]:g} is {outside_text(column)}")
+    return name, angle, pw
+
+
+# What each kind a design names builds, without simulating it (`protocol_inputs`).
+_INPUTS = {
+    "isometric_train": _isometric_inputs,
+    "passive_sinusoid": _sinusoid_inputs,
+    "isokinetic_ramp": _ramp_inputs,
+    "loaded_burst": _burst_inputs,
+    "imposed_sequence": _sequence_inputs,
+}
+
+
+def protocol_inputs(kind: str, truth: MuscleParams, name: str, settings: dict) -> tuple[np.ndarray | None, np.ndarray]:
+    """The inputs of trial `name` of protocol `kind` (``isometric_train``,
+    ``passive_sinusoid``, ``isokinetic_ramp``, ``loaded_burst`` or
+    ``imposed_sequence``) with keyword `settings`, checked as the protocol
+    checks them, without simulating it: what synth checks a design.json by.
+
+    **Returns:** ``(angle_deg, pulse_width_us)``, each `(N,)` (deg, us); the
+    angle is None for a load trial (the plant's). **Raises:**
+    `SettingError` (or the protocol's own `ValueError`); `TypeError` for a
+    setting the protocol does not take or a missing one.
+    """
+    bound = inspect.signature(globals()[kind]).bind(truth, name=name, **settings)
+    bound.apply_defaults()  # the defaults stay the protocol function's own
+    build = _INPUTS[kind]
+    _, angle, pw = build(**{k: bound.arguments[k] for k in inspect.signature(build).parameters})
+    return angle, pw
 
 
 # --------------------------------------------------------------------------- noise and the full set

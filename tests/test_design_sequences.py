@@ -79,7 +79,8 @@ def test_imposed_sequence_is_the_model_along_its_inputs(truth):
     )
     with pytest.raises(ValueError, match="one length"):
         protocols.imposed_sequence(truth, ang, pw[:-1])
-    with pytest.raises(ValueError, match=">= 0"):
+    # the first stimulated sample, negated: the reader's pulse-width limit names it
+    with pytest.raises(protocols.SettingError, match=rf"pulse_width_us\[5\]: {-pw[5]:g} is outside \[0, 100000\] us"):
         protocols.imposed_sequence(truth, ang, -pw)
 
 

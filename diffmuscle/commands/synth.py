@@ -126,7 +126,7 @@ def _run_design(args, target, truth, progress) -> int:
     path = Path(args.design) / "design.json"
     summary = read_json(path, "a design.json file")
     try:
-        specs_from_dict(summary, str(path))
+        specs_from_dict(summary, str(path), truth)  # every trial checked before the first is simulated
         progress(f"designed protocol from {path}")
         experiment = design_experiment(
             summary, truth, noise_angle_deg=args.noise_angle_deg, noise_torque_frac=args.noise_torque_frac, seed=args.seed
