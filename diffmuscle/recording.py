@@ -69,8 +69,9 @@ the median step); a pulse period (median of the pulse intervals under 1.5
 T_sp) that differs from T_sp by more than the tolerance; a pulse whose
 interval from the previous one is off a whole number of periods by more than
 the tolerance (a jittered pulse; default tolerance ``T_sp/50``); a trial
-with no pulse and no ``t0_s``; a first or last pulse too close to the
-recording's ends for a window; a flat run of at least `SATURATION_RUN`
+with no pulse and no ``t0_s``; a first or last pulse outside the recording
+or too close to its ends for a window; a trial of more than
+`diffmuscle.io.MAX_TRIAL_SAMPLES` samples (before its grid is built); a flat run of at least `SATURATION_RUN`
 samples at a column's maximum or minimum (a saturated sensor) that a sample
 uses. Warned (`RecordingWarning`): a missing pulse; a saturated run that no
 sample uses; a trial (not imposed) without stimulation.
@@ -87,6 +88,7 @@ import numpy as np
 
 from .errors import InputError
 from .experiment import Experiment, Trial
+from .io import MAX_TRIAL_SAMPLES
 from .load import AnyLoad
 from .plant import AbstractPlant
 
@@ -330,6 +332,11 @@ def pulse_grid(raw: RawTrial, T_sp_s: float, tolerance_s: float, margin_s: float
                 f"{raw.file}: trial {raw.name!r}: the recording ({raw.time_s[0]:g} .. {raw.time_s[-1]:g} s) holds no sample "
                 f"from t0_s {start:g} s with a window of +-{margin_s:g} s inside it; it is too short"
             )
+        if n > MAX_TRIAL_SAMPLES:  # before the grid is built: 1e9 s at 0.1 s would be 80 GB
+            raise InputError(
+                f"{raw.file}: row {raw.time_s.shape[0]} ({_t(raw.time_s[-1])}): from t0_s = {start:g} s to the recording's end, "
+                f"trial {raw.name!r} has {n} samples of T_sp = {T:g} s, more than the {MAX_TRIAL_SAMPLES} a trial may have"
+            )
         return start + T * np.arange(n), np.zeros(n), 0.0, said
     d = np.diff(P)
     back = np.flatnonzero(d <= 0)
@@ -354,10 +361,6 @@ def pulse_grid(raw: RawTrial, T_sp_s: float, tolerance_s: float, margin_s: float
             f"{off[i - 1] * 1e3:.3g} ms off a whole number of stimulus periods (tolerance {tolerance_s * 1e3:.3g} ms): "
             "a jittered pulse"
         )
-    # the grid between pulses: m periods evenly spaced from each pulse to the next
-    within = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)
-    lattice = np.concatenate([np.repeat(P[:-1], m) + within * np.repeat(d / m, m), P[-1:]])
-    at_pulse = np.concatenate([[0], np.cumsum(m)])
     if raw.t0_s is not None:
         start = _checked_t0(raw, first)
         before = int(np.rint((P[0] - start) / T))
@@ -369,13 +372,37 @@ def pulse_grid(raw: RawTrial, T_sp_s: float, tolerance_s: float, margin_s: float
     else:
         before = int(math.floor((P[0] - first) / T + 1e-9))
     after = int(math.floor((last - P[-1]) / T + 1e-9))
-    for k, pulse, side in ((0, 0, "start"), (-1, -1, "end")):
-        if (before if k == 0 else after) < 0:
+    for k, count, side, which in ((0, before, "start", "first"), (-1, after, "end", "last")):
+        if count >= 0:
+            continue
+        end = f"the recording's {side} ({raw.file}, {_t(raw.time_s[k])})"
+        outside = raw.time_s[0] - P[0] if k == 0 else P[-1] - raw.time_s[-1]
+        if outside > 0:
             raise InputError(
-                f"{where}: row {rows[pulse]} ({_t(P[pulse])}): the {'first' if k == 0 else 'last'} pulse is within "
-                f"{margin_s:.3g} s of the recording's {side} ({raw.file}, {_t(raw.time_s[k])}): too close for the "
-                "sampling window"
+                f"{where}: row {rows[k]} ({_t(P[k])}): the {which} pulse lies {outside:.6g} s "
+                f"{'before' if k == 0 else 'beyond'} {end}"
             )
+        raise InputError(
+            f"{where}: row {rows[k]} ({_t(P[k])}): the {which} pulse is within {margin_s:.3g} s of {end}: too close for "
+            "the sampling window"
+        )
+    # the sample count, before the grid is built: a pulse 5e8 s after the others would be 40 GB
+    at_pulse = np.concatenate([[0], np.cumsum(m)])
+    far = np.flatnonzero(before + at_pulse >= MAX_TRIAL_SAMPLES)
+    too_many = f"more than the {MAX_TRIAL_SAMPLES} samples a trial may have"
+    if far.size:
+        i = int(far[0])
+        raise InputError(
+            f"{where}: row {rows[i]} ({_t(P[i])}): this pulse is sample {before + at_pulse[i]} of trial {raw.name!r}, {too_many}"
+        )
+    if before + at_pulse[-1] + after >= MAX_TRIAL_SAMPLES:
+        raise InputError(
+            f"{raw.file}: row {raw.time_s.shape[0]} ({_t(raw.time_s[-1])}): the recording's end is sample "
+            f"{before + at_pulse[-1] + after} of trial {raw.name!r}, {too_many}"
+        )
+    # the grid between pulses: m periods evenly spaced from each pulse to the next
+    within = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)
+    lattice = np.concatenate([np.repeat(P[:-1], m) + within * np.repeat(d / m, m), P[-1:]])
     grid = np.concatenate([P[0] - T * np.arange(before, 0, -1), lattice, P[-1] + T * np.arange(1, after + 1)])
     pw = np.zeros(grid.shape[0])
     pw[before + at_pulse] = raw.pulse_width_us

@@ -20,7 +20,7 @@ from diffmuscle import ContinuousPlant, DiscretePlant, simulate_imposed, simulat
 from diffmuscle.cli import main
 from diffmuscle.experiment import Experiment, load_from_spec, load_to_spec
 from diffmuscle.identify.fit import fit
-from diffmuscle.io import InputError, read_experiment, read_recording, write_experiment
+from diffmuscle.io import MAX_TRIAL_SAMPLES, InputError, read_experiment, read_recording, write_experiment
 from diffmuscle.outputs import MANIFEST_NAME
 from diffmuscle.protocols import PAPER_LOADS, loaded_burst, loaded_train
 from diffmuscle.recording import (
@@ -386,6 +386,14 @@ def _refusals():
     yield "no stimulation", none, r"burst\.csv: trial 'burst' has no stimulation .* t0_s"
     early = dict(pulse_time_s=0.005 + 0.1 * np.arange(20))
     yield "first pulse at the start", early, r"row 1 \(t = 0\.005 s\): the first pulse is within 0\.01 s of the recording's start"
+    # past the end: it said "within 0.01 s of the recording's end"
+    late = dict(pulse_time_s=np.r_[1.0 + 0.1 * np.arange(19), 10.0])
+    yield (
+        "last pulse past the end",
+        late,
+        r"burst_pulses\.csv: row 20 \(t = 10 s\): the last pulse lies 6\.001 s beyond the recording's end \(burst\.csv, "
+        r"t = 3\.999 s\)$",
+    )
     flat = _edit(raw.angle_deg, slice(1990, 2010), 100.0)
     yield (
         "saturation",
@@ -565,6 +573,46 @@ def test_import_command_refuses_a_bad_recording_and_writes_nothing(tmp_path, cap
     assert main(["import", str(raw_dir), "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "diffmuscle import: warning: " in err and "1 pulse(s) missing between row 5 (t = 1.4 s)" in err
+
+
+def test_a_trial_of_more_samples_than_allowed_is_refused_before_its_grid_is_built():
+    # a day at 1 Hz, pulses at 10 s and 90000 s: the last is sample 899,990 (the fit's window does not fit:
+    # interpolated), more than MAX_TRIAL_SAMPLES; named at the pulse that passes it
+    t = np.arange(0.0, 1e5 + 1, 1.0)
+    rng = np.random.default_rng(0)
+    raw = simple_raw(
+        time_s=t, angle_deg=90 + rng.standard_normal(t.size), torque_Nm=rng.standard_normal(t.size),
+        pulse_time_s=np.array([10.0, 10.1, 90000.0]), pulse_width_us=np.full(3, 150.0), pulse_row=np.arange(3) + 1,
+    )  # fmt: skip
+    message = r"burst_pulses\.csv: row 3 \(t = 90000 s\): this pulse is sample 899990 of trial 'burst', more than the 500000"
+    with pytest.raises(InputError, match=message):
+        import_trial(raw, T)
+    # without pulses, from t0_s: named at the recording's last row
+    sparse = simple_raw(
+        protocol="imposed", time_s=1e7 * np.arange(101), angle_deg=np.full(101, 90.0), torque_Nm=np.full(101, 0.1),
+        pulse_time_s=np.zeros(0), pulse_width_us=np.zeros(0), pulse_row=np.zeros(0, int), t0_s=1e7,
+    )  # fmt: skip
+    message = r"burst\.csv: row 101 \(t = 1e\+09 s\): from t0_s = 1e\+07 s to the recording's end, trial 'burst' has 9800000001"
+    with pytest.raises(InputError, match=message):
+        import_trial(sparse, T)
+    # at the limit itself, a trial imports: (MAX - 0.5) periods between t0_s and the end, less a row either side
+    # (the window's reach when interpolating)
+    span_s = (MAX_TRIAL_SAMPLES - 0.5) * T * 50 / 49
+    trial, _ = import_trial(sparse.replace(time_s=np.linspace(0.0, span_s, 101), t0_s=span_s / 100), T)
+    assert trial.n_samples == MAX_TRIAL_SAMPLES
+
+
+def test_import_refuses_a_pulse_far_past_the_recording_and_writes_nothing(tmp_path, capsys):
+    # pulses at 0.5, 0.6 and 5e8 s in a 4 s recording: a MemoryError built the grid before the end was checked
+    raw_dir, out = tmp_path / "raw", tmp_path / "out"
+    write_raw(raw_dir, [simple_raw(pulse_time_s=np.array([0.5, 0.6, 5e8]), pulse_width_us=np.full(3, 150.0))], events=True)
+    assert main(["import", str(raw_dir), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    expected = (
+        f"diffmuscle import: error: {raw_dir}: {raw_dir / 'burst_pulses.csv'}: row 3 (t = 5e+08 s): the last pulse lies 5e+08 s "
+        f"beyond the recording's end ({raw_dir / 'burst.csv'}, t = 3.999 s)"
+    )
+    assert err.strip().splitlines() == [expected] and not out.exists()
 
 
 def test_a_recording_too_short_for_one_sample_is_named(tmp_path):
