@@ -436,6 +436,22 @@ def test_restart_deletes_only_the_studys_own_files(full, tmp_path):
     assert res.n_resumed == 0
 
 
+def test_a_stale_plots_temporary_loses_only_the_studys_figures(tmp_path):
+    # a `.plots.XXXX.tmp` folder left by a killed write is ours by name, but what is in it
+    # may not be: only the figure files a study writes go, and the folder only if then empty
+    out = tmp_path / "d"
+    ours, mixed = out / ".plots.abc12345.tmp", out / ".plots.def67890.tmp"
+    for d in (ours, mixed):
+        d.mkdir(parents=True)
+        (d / "rms_vs_errors.png").write_bytes(b"\x89PNG")
+        (d / "rms_loads.svg").write_text("<svg/>")
+    (mixed / "thesis.tex").write_text("mine")
+    checkpoint.remove_stale_temps(out)
+    assert not ours.exists()
+    assert sorted(p.name for p in mixed.iterdir()) == ["thesis.tex"]
+    assert (mixed / "thesis.tex").read_text() == "mine"
+
+
 # --------------------------------------------------------------------------- kill -9 and resume
 
 

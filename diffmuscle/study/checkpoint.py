@@ -26,7 +26,6 @@ import contextlib
 import dataclasses
 import json
 import re
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -220,16 +219,24 @@ def check_study_paths(out: Path, results: bool = True, plots: bool = True) -> No
 
 
 def remove_stale_temps(out: Path) -> None:
-    """Temporaries of a run killed mid-write (only ours, by name)."""
+    """Temporaries of a run killed mid-write (only ours, by name). A
+    temporary folder (of ``plots``) loses only the figure files a study
+    writes, and goes only if that leaves it empty: a folder of that name
+    holding anything else is not all ours, and stays."""
     for d, finals in ((chunk_dir(out), _CHUNK_RE), (out, (*RESULT_FILES, STATE_FILE, "plots"))):
         if not d.is_dir():
             continue
         for f in d.iterdir():
-            if _is_own_temp(f.name, finals) and not f.is_symlink():
-                if f.is_dir():
-                    shutil.rmtree(f, ignore_errors=True)
-                else:
-                    _remove(f)
+            if not _is_own_temp(f.name, finals) or f.is_symlink():
+                continue
+            if f.is_dir():
+                for g in f.iterdir():
+                    if g.name in PLOT_FILES and g.is_file() and not g.is_symlink():
+                        _remove(g)
+                with contextlib.suppress(OSError):
+                    f.rmdir()
+            else:
+                _remove(f)
 
 
 @dataclasses.dataclass(frozen=True)
