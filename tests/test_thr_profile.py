@@ -11,12 +11,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import synthetic_experiment
 from scipy.stats import chi2
 
 from diffmuscle.identify import eiv
 from diffmuscle.identify import fit as F
 from diffmuscle.protocols import identification_experiment
-from diffmuscle.truths import truth_family
+from diffmuscle.truths import sample_truth, truth_family
 
 _Q = chi2.ppf(0.95, 1)
 
@@ -282,6 +283,21 @@ def test_a_wall_maximum_is_still_found_after_a_short_first_round(monkeypatch):
     res = F.fit(exp, velocity="dynamic", quiet=True)
     assert "on the wall thr = 6 deg/s" in res.message and res.converged, res.message
     assert float(res.params.f_velocity.thr_deg_per_s) == pytest.approx(6.0, abs=eiv.WALL_TOL)
+
+
+def test_a_flat_wall_maximum_settles_there():
+    """A held-out muscle at 0.1 deg whose maximum lies on the 6 deg/s wall,
+    where the likelihood is nearly flat along logit q: with thr held on the
+    wall the other parameters' maximum took more than the 60 steps the
+    settling had ("not converged"; `sample_truth(101)`, noise seed 1371, on
+    the 12 deg/s wall the same), and settles within the search's own budget
+    (`eiv.SETTLE_ITERS`), its interval reaching down over the truth (4.86)."""
+    exp = synthetic_experiment(sample_truth(303), noise_angle_deg=0.1, noise_torque_frac=0.01, seed=1445)
+    res = F.fit(exp, velocity="dynamic", quiet=True)
+    assert res.converged and "on the wall thr = 6 deg/s" in res.message, res.message
+    assert float(res.params.f_velocity.thr_deg_per_s) == pytest.approx(6.0, abs=eiv.WALL_TOL)
+    lo, hi = res.thr_interval_deg_per_s
+    assert lo < 4.86 and hi == pytest.approx(6.0, abs=1e-3)
 
 
 def test_a_local_maximum_on_a_wall_gives_way_to_the_profiles_better_point(monkeypatch):

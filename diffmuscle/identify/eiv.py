@@ -19,7 +19,7 @@ from .data import FitData
 from .likelihood import branch_log_contributions
 from .objective import stimulus_u
 from .parameterisation import leaf, set_natural
-from .threshold import params_at
+from .threshold import POLISH_ITERS, params_at
 
 DECREMENT_TOL = 1e-3  # nats the exact quadratic model may still promise at convergence: within ~0.05 SE of the maximum
 _GTOL = 1e-9  # relative gradient max-norm that also stops the likelihood's Newton loops (the decrement usually stops them first)
@@ -395,7 +395,13 @@ WALL_TOL = 1e-6  # deg/s: thr this close to an imposed trial's exact velocity si
 PROFILE_ITERS = 20
 BETTER_NATS = 0.05  # a profile point this far below the maximum's value shows a better maximum (points are within 1e-2)
 PROFILE_DECREMENT_TOL = 1e-2  # nats: a profile point's value within ~0.01 of its maximum, 0.02 of 3.84 in the ratio
-SETTLE_ITERS = 60  # one point per experiment, from the last Newton point: may take longer than a profile point
+# One point per experiment, from the last Newton point: may take longer than a profile point.
+# The search's own budget (`threshold.POLISH_ITERS`): since logit q's prior was widened the
+# likelihood can be nearly flat along logit q on a wall (every sample at thr on one side),
+# and 60 steps left 2 of 60 fits of a held-out audit at 0.1 deg "not converged" on the 6 and
+# 12 deg/s walls (`sample_truth(303)`, `sample_truth(101)`, 2026-12-25); both settle within
+# this. A while loop's bound: steps a settled point does not need cost nothing.
+SETTLE_ITERS = POLISH_ITERS
 
 
 def settle_on_walls(r: newton.NewtonResult, walls, template, fixed, data, prior) -> newton.NewtonResult:
