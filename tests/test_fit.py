@@ -207,15 +207,39 @@ def test_the_angle_noise_a_fit_assumes_and_where_it_came_from(experiment, data, 
 
     measured = F._measured_trials(experiment, data)
     assert measured.sum() == 12
-    assert F._angle_noise(experiment, data, measured, 0.03) == (0.03, "given")
+    assert F._angle_noise(experiment, data, measured, 0.03) == (0.03, "given", None)
     recorded = dataclasses.replace(experiment, angle_noise_deg=0.05)
-    assert F._angle_noise(recorded, data, measured, None) == (0.05, "experiment")
-    assert F._angle_noise(recorded, data, measured, 0.03) == (0.03, "given")  # the argument wins
+    assert F._angle_noise(recorded, data, measured, None) == (0.05, "experiment", None)
+    assert F._angle_noise(recorded, data, measured, 0.03) == (0.03, "given", None)  # the argument wins
     assert F._angle_noise(experiment, data, np.zeros_like(measured), None) is None  # no load trials
     for seed in (1, 2):
         noisy = identification_experiment(truth, noise_angle_deg=0.02, noise_torque_frac=0.01, seed=seed)
-        sd, source = F._angle_noise(noisy, F.pack_experiment(noisy), measured, None)
-        assert source == "resting baselines" and abs(sd / 0.02 - 1.0) < 0.25, sd
+        packed = F.pack_experiment(noisy)
+        sd, source, warning = F._angle_noise(noisy, packed, measured, None)
+        assert source == "resting baselines" and abs(sd / 0.02 - 1.0) < 0.25 and warning is None, sd
+        # told a noise the angles contradict (a third of it or less), the fit says so; told the truth, not
+        assert "look noisier than the angle noise given (0.005 deg)" in F._angle_noise(noisy, packed, measured, 0.005).warning
+        assert F._angle_noise(noisy, packed, measured, 0.02).warning is None
+        assert (
+            "angle_noise_deg (0 deg)"
+            in F._angle_noise(dataclasses.replace(noisy, angle_noise_deg=0.0), packed, measured, None).warning
+        )
+
+
+def test_both_fit_paths_carry_the_angle_noises_warning(experiment, truth, monkeypatch):
+    """The dynamic fit (the batch path) and the two-line fit (one by one)
+    put the angle noise's own warning (`uncertainty.checked_given_noise`,
+    `estimate_angle_noise`) among their result's warnings, once."""
+    real = F._angle_noise
+
+    def doubtful(*args):
+        noise = real(*args)
+        return None if noise is None else noise._replace(warning="the angle noise: doubtful")
+
+    monkeypatch.setattr(F, "_angle_noise", doubtful)
+    for velocity in ("dynamic", "two_line"):
+        res = F.fit(experiment, perturbed_start(truth, 0), velocity=velocity, quiet=True)
+        assert res.warnings.count("the angle noise: doubtful") == 1, (velocity, res.warnings)
 
 
 def test_output_error_recovers_a_subset(truth):

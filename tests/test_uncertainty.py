@@ -80,6 +80,35 @@ def test_angle_noise_estimate():
     assert U.estimate_angle_noise_deg(clean, np.ones((B, N))) == 0.0
 
 
+def test_an_angle_noise_too_short_to_estimate_says_so():
+    # 11 samples give 9 second differences, one fewer than the estimate needs; 12 give 10
+    rng = np.random.default_rng(5)
+    angle = 90.0 + 0.05 * rng.standard_normal((1, 12))
+    short = U.estimate_angle_noise(angle[:, :11], np.ones((1, 11)))
+    assert short.sd_deg == 0.0 and "could not be estimated (9 usable second differences" in short.warning
+    enough = U.estimate_angle_noise(angle, np.ones((1, 12)))
+    assert enough.sd_deg > 0.0 and enough.warning is None
+
+
+def test_a_given_angle_noise_the_angles_contradict_is_warned():
+    est = U.AngleNoise(4.708, "resting baselines")
+    told = U.checked_given_noise(0.05, "given", est)
+    assert told.sd_deg == 0.05 and told.source == "given"
+    assert "noisier than the angle noise given (0.05 deg)" in told.warning and "4.708 deg (resting baselines)" in told.warning
+    assert (
+        "angle_noise_deg (0 deg)" in U.checked_given_noise(0.0, "experiment", U.AngleNoise(0.0575, "resting baselines")).warning
+    )
+    # at the factor, below it, a told noise above the estimate (a quantised encoder's baselines
+    # read 0), noise-free angles, and an estimate that is itself doubtful: no warning
+    factor = U.GIVEN_NOISE_FACTOR
+    assert U.checked_given_noise(0.1, "given", U.AngleNoise(factor * 0.1, "second differences")).warning is None
+    assert U.checked_given_noise(0.1, "given", U.AngleNoise(factor * 0.1 * 1.01, "second differences")).warning is not None
+    assert U.checked_given_noise(0.1, "given", U.AngleNoise(0.0, "resting baselines")).warning is None
+    assert U.checked_given_noise(0.0, "given", U.AngleNoise(0.0, "resting baselines")).warning is None
+    doubtful = U.AngleNoise(0.0, "second differences", "could not be estimated")
+    assert U.checked_given_noise(0.0, "given", doubtful).warning is None
+
+
 def _burst_trials(rng, B, N, k0, sd):
     """B trials resting at a trial's own angle (with a slow drift) until
     sample `k0`, then moving far more than the noise; their stimulus."""
@@ -135,7 +164,7 @@ def test_angle_noise_baselines_closed_form_and_fallbacks():
     assert U.estimate_angle_noise_deg(angle, mask, stim3) == U.estimate_angle_noise_deg(angle, mask)
     # noise-free baselines at rest (any angle, any motion after them) give exactly 0, not rounding
     rest = np.repeat(np.where(np.arange(N) < k0, 87.123456789, 87.1 + 0.37 * np.arange(N)), B).reshape(N, B).T
-    assert U.estimate_angle_noise(rest, mask, stim) == (0.0, "resting baselines")
+    assert U.estimate_angle_noise(rest, mask, stim) == (0.0, "resting baselines", None)
     # a trial never stimulated is no baseline (a passive swing would read as noise)
     swing = np.concatenate([angle, 10.0 * np.sin(0.3 * np.arange(N))[None]])
     stim_swing = np.concatenate([stim, np.zeros((1, N))])

@@ -523,7 +523,7 @@ def fit(
         thr_interval_deg_per_s=thr_interval,
         correlation=corr,
         correlation_labels=tuple(labels),
-        warnings=tuple(notes) + tuple(warnings_out),
+        warnings=tuple(notes) + tuple(warnings_out) + (() if used is None or used.warning is None else (used.warning,)),
         message=message,
         method=method,
         covariance=cov,
@@ -707,16 +707,18 @@ def _recorded_noise(experiment, angle_noise_deg) -> float | None:
 def _angle_noise(experiment, data, measured, angle_noise_deg) -> uncertainty.AngleNoise | None:
     """The load trials' angle noise: the `angle_noise_deg` argument, else the
     experiment's own field, else estimated from their angles; None without
-    load trials."""
+    load trials. A noise told is checked against the estimate
+    (`uncertainty.checked_given_noise`: warned where the angles are noisier)."""
     if not measured.any():
         return None
-    if angle_noise_deg is not None:
-        return uncertainty.AngleNoise(float(angle_noise_deg), "given")
-    if experiment.angle_noise_deg is not None:
-        return uncertainty.AngleNoise(float(experiment.angle_noise_deg), "experiment")
-    return uncertainty.estimate_angle_noise(
+    estimate = uncertainty.estimate_angle_noise(
         np.asarray(data.angle_deg)[measured], np.asarray(data.mask)[measured], np.asarray(data.stim)[measured]
     )
+    if angle_noise_deg is not None:
+        return uncertainty.checked_given_noise(float(angle_noise_deg), "given", estimate)
+    if experiment.angle_noise_deg is not None:
+        return uncertainty.checked_given_noise(float(experiment.angle_noise_deg), "experiment", estimate)
+    return estimate
 
 
 def _thr_warnings(v_rec, thr, search: ThrSearch, sigma_angle) -> list[str]:
@@ -1185,6 +1187,9 @@ def _fit_dynamic_teacher(experiments, inits, datas, free_set, angle_noise_deg, p
         said = sliding_warning(params[e], experiments[e])
         if said is not None:
             warnings_out[e].append(said)
+    for e in range(E):  # a noise level the error bars assume that the angles contradict, or none estimable
+        if batch.noise[e] is not None and batch.noise[e].warning is not None:
+            warnings_out[e].append(batch.noise[e].warning)
     messages = [_message(x) for x in est]
     progress.done(messages[0] if E == 1 else f"{sum(x.converged for x in est)} of {E} fits converged")
     return [

@@ -45,6 +45,7 @@ __all__ = [
     "correlation",
     "correlation_warnings",
     "AngleNoise",
+    "checked_given_noise",
     "estimate_angle_noise",
     "estimate_angle_noise_deg",
     "transpose_bidiagonal",
@@ -179,11 +180,44 @@ BASELINE_MIN_DOF = 20  # residual degrees of freedom the resting baselines need 
 
 
 class AngleNoise(NamedTuple):
-    """An estimate of the angle noise: its sd (deg) and where it came from,
-    ``"resting baselines"`` or ``"second differences"``."""
+    """The load trials' angle noise a fit uses: its sd (deg), where it came
+    from (``"resting baselines"`` or ``"second differences"``: estimated;
+    ``"given"`` or ``"experiment"``: told), and a warning for the fit's
+    result where that sd is doubtful (`estimate_angle_noise`,
+    `checked_given_noise`), else None."""
 
     sd_deg: float
     source: str
+    warning: str | None = None
+
+
+# The angles' own estimate this many times the noise a user gave: the given noise is too small.
+# The estimate reads 1.05-1.5 times the truth from the second differences (motion adds to
+# them), about 1 from the baselines, so a true noise level never comes near this factor.
+GIVEN_NOISE_FACTOR = 3.0
+_NOISE_FLOOR_DEG = 1e-6  # an estimate below this is rounding: the angles are exact
+
+
+def checked_given_noise(sd_deg: float, source: str, estimate: AngleNoise) -> AngleNoise:
+    """The angle noise a fit was told (`sd_deg`, from `source`: ``"given"``
+    or ``"experiment"``), with a warning where the angles' own `estimate`
+    (`estimate_angle_noise`) is over `GIVEN_NOISE_FACTOR` times larger: the
+    error bars, which assume the noise told, are then too narrow (measured
+    2026-12-25: 5 deg of load-angle noise given as 0.05 deg gave thr a
+    standard error of 1.4 deg/s and no warning; noise of 0.058 deg given as
+    0 an interval [9.98, 10.07] deg/s beside a truth of 8). A told noise
+    larger than the estimate is not warned of: a quantised encoder reads a
+    resting baseline as 0 noise, though its moving angles carry the
+    rounding's."""
+    told = "the experiment file's angle_noise_deg" if source == "experiment" else "the angle noise given"
+    warning = None
+    if estimate.warning is None and estimate.sd_deg > max(GIVEN_NOISE_FACTOR * sd_deg, _NOISE_FLOOR_DEG):
+        warning = (
+            f"the load trials' angles look noisier than {told} ({sd_deg:.4g} deg): their own estimate is "
+            f"{estimate.sd_deg:.4g} deg ({estimate.source}); the error bars assume {sd_deg:.4g} deg and are then too "
+            "narrow: check the noise level, or leave it out to use the estimate"
+        )
+    return AngleNoise(float(sd_deg), source, warning)
 
 
 def estimate_angle_noise_deg(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarray | None = None) -> float:
@@ -222,8 +256,9 @@ def estimate_angle_noise(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarr
     (only whether it is nonzero matters), or None. Give `stim` for load
     trials only: a motor moves imposed trials before any stimulation, and a
     trial that is never stimulated has no baseline.
-    **Returns:** an [`AngleNoise`][]: the sd in deg (0 with fewer than 10
-    usable samples) and which of the two gave it.
+    **Returns:** an [`AngleNoise`][]: the sd in deg and which of the two
+    gave it; with fewer than 10 usable samples, 0 and a warning that says
+    the noise could not be estimated.
     """
     angle_deg, mask = np.asarray(angle_deg, float), np.asarray(mask)
     if stim is not None:
@@ -234,7 +269,13 @@ def estimate_angle_noise(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarr
     d2 = np.abs(np.diff(angle_deg, n=2, axis=1)[valid])
     d2 = d2[np.isfinite(d2)]
     if d2.size < 10:
-        return AngleNoise(0.0, "second differences")
+        return AngleNoise(
+            0.0,
+            "second differences",
+            f"the load trials' angle noise could not be estimated ({d2.size} usable second differences, 10 needed, and "
+            "no resting baseline): the fit assumes none, so its error bars ignore the angle noise; give the noise "
+            "level (--angle-noise-deg)",
+        )
     return AngleNoise(float(np.quantile(d2, 0.25) / (0.3186 * np.sqrt(6.0))), "second differences")
 
 
