@@ -135,11 +135,34 @@ def _non_finite(params, method: str) -> str | None:
     return None
 
 
-def _refuse_non_finite(params, method: str) -> None:
-    """InputError naming the first NaN or infinite parameter (nothing is written)."""
-    from ..io import InputError
+def _unwritable(params, method: str) -> str | None:
+    """Why a fit's parameters cannot be written, without what to do
+    (`_RUNAWAY_HINT`); None where they can.
+
+    A non-finite parameter is named first (`_non_finite`); then the set,
+    serialised as it would be written, is read back by the very validation
+    that `simulate`, `control` and `fit --init` read a parameter file with
+    (`io.params_from_dict`), so that `fit` never writes a file its own
+    readers refuse (a fit can leave the limits when the data do not
+    identify a parameter: h3 at -149 s/deg from one load trial, decreasing
+    recruitment knots from noise)."""
+    from ..io import InputError, params_from_dict, params_to_dict
 
     why = _non_finite(params, method)
+    if why is not None:
+        return why
+    try:
+        params_from_dict(params_to_dict(params), f"the {method} fit's result")
+    except InputError as e:
+        return f"{e}: a parameter file the readers (simulate, control, fit --init) refuse, so the data do not identify it"
+    return None
+
+
+def _refuse_unwritable(params, method: str) -> None:
+    """InputError saying why the fit's parameters cannot be written (`_unwritable`); nothing is written."""
+    from ..io import InputError
+
+    why = _unwritable(params, method)
     if why is not None:
         raise InputError(f"{why}; nothing written. {_RUNAWAY_HINT}")
 
@@ -216,8 +239,19 @@ def _classical(args, experiment, source, gradient):
         v = gradient.recorded_velocities(data, experiment.T_sp_s)
         lo, hi = gradient.velocity_gap(v, float(fv.thr_deg_per_s))
         block["thr_interval_deg_per_s"] = [lo if math.isfinite(lo) else 0.0, hi]
-    _refuse_non_finite(res.params, "classical")
+    _refuse_unwritable(res.params, "classical")
     return res.params, block, res.notes
+
+
+def _outcome(result) -> str:
+    """The fit's stopping message, led by "not converged" where the fit did
+    not converge: a fit that stopped on ftol with a large gradient is
+    ``converged=False`` (exit 1) while its message ("stopped: relative loss
+    decrease below ftol ...") reads like a converged run's."""
+    message = result.message
+    if result.converged or message.startswith(("not converged", "diverged")):
+        return message
+    return f"not converged: {message}; the loss stopped falling with the gradient still far above its tolerance"
 
 
 def _report(result, label: str | None) -> None:
@@ -235,7 +269,7 @@ def _report(result, label: str | None) -> None:
             )
     if result.angle_noise_deg is not None:
         print(f"load-trial angle noise sd {result.angle_noise_deg:.4g} deg ({result.angle_noise_source})")
-    print(f"loss {result.loss:.6g}, {result.iterations} iterations, {result.message}")
+    print(f"loss {result.loss:.6g}, {result.iterations} iterations, {_outcome(result)}")
     for w in result.warnings:
         print(f"diffmuscle fit: warning: {w}{'' if label is None else f' ({label})'}", file=sys.stderr)
 
@@ -291,9 +325,9 @@ def run(args) -> int:
     except InputError as e:
         raise InputError(f"{dirs[0] if not several else ', '.join(dirs)}: {e}") from None
     if not several:
-        _refuse_non_finite(results[0].params, "gradient")
+        _refuse_unwritable(results[0].params, "gradient")
     # several experiments: one that ran away costs only its own result, named (exit 2); the others are written
-    failed = {i: f"{why}. {_RUNAWAY_HINT}" for i, r in enumerate(results) if (why := _non_finite(r.params, "gradient"))}
+    failed = {i: f"{why}. {_RUNAWAY_HINT}" for i, r in enumerate(results) if (why := _unwritable(r.params, "gradient"))}
     if len(failed) == len(results):
         first = next(iter(failed))
         raise InputError(f"nothing written: every fit ran away ({', '.join(dirs)}); {dirs[first]}: {failed[first]}")

@@ -51,6 +51,7 @@ from jax import Array
 from .._dtypes import as_array
 from ..errors import InputError
 from ..experiment import Experiment, Trial, pad_last, padded_length
+from ..io import MAX_ABS_SLOPE_S_PER_DEG
 from ..params import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
 from ..simulate import simulate_activation, simulate_velocity_factor
 
@@ -462,14 +463,26 @@ def recruitment_from_trains(
     levels, inv = np.unique(np.round(pws, 9), return_inverse=True)
     counts = np.bincount(inv).astype(float)
     dM_mean = np.bincount(inv, weights=dM) / counts
-    top = float(np.max(dM_mean))
-    if not top > 0:
-        raise InputError("isometric trains: no train produces torque above its rest torque; the recruitment curve is undefined")
-    u = _pav(dM_mean / top, counts)
-    # The noise of one steady-minus-rest difference, in units of u.
+    names = ", ".join(repr(t.name) for t in trains)
+    # The monotone fit first, then the normalisation by its top (the widest train's pooled value):
+    # normalised by the largest raw value, a non-monotone set of points (torque falling with the
+    # pulse width) pooled below 1 and left no train at saturation.
+    dM_mono = _pav(dM_mean, counts)
+    top = float(dM_mono[-1])
+    # The noise of one steady-minus-rest difference (N*m): 3 sd of the rest torque, over the means of
+    # the steady second and of the rest before it.
     sd = _rest_noise_sd(trains)
     n_steady = max(1, int(round(_STEADY_S / T_sp_s)))
-    tol = max(3.0 * sd * math.sqrt(2.0 / n_steady) / top, 1e-9)
+    noise = 3.0 * sd * math.sqrt(2.0 / n_steady)
+    if not top > noise:
+        raise InputError(
+            f"isometric trains {names}: no train produces torque above its rest torque by more than the rest noise (the "
+            f"largest steady-minus-rest torque of a monotone fit over the pulse widths is {top:.3g} N*m, the noise "
+            f"{noise:.3g} N*m); "
+            "the recruitment curve is undefined"
+        )
+    u = dM_mono / top
+    tol = max(noise / top, 1e-9)  # the noise in units of u
     notes = []
     zero = np.nonzero(u <= tol)[0]
     if zero.size:
@@ -482,8 +495,15 @@ def recruitment_from_trains(
         slope = (u[1] - u[0]) / (levels[1] - levels[0])
         thr_us = float(max(levels[0] - u[0] / slope, 0.0)) if slope > 0 else 0.0
         notes.append(f"recruitment: no train at or below threshold; threshold {thr_us:.4g} us by linear extrapolation")
-    sat = np.nonzero(u >= 1.0 - tol)[0]
-    i1 = int(sat[0])
+    i1 = int(np.nonzero(u >= 1.0 - tol)[0][0])  # never empty: u[-1] = 1
+    if i1 <= i0:
+        # within twice the noise the same train is both at threshold and at saturation: the knots
+        # would not increase
+        raise InputError(
+            f"isometric trains {names}: the rise of steady torque with the pulse width ({top:.3g} N*m) is within "
+            f"twice the rest noise ({noise:.3g} N*m), so threshold and saturation cannot be told apart; the "
+            "recruitment curve is undefined"
+        )
     inner_pw, inner_u = levels[i0 + 1 : i1], u[i0 + 1 : i1]
     keep = (inner_u > tol) & (inner_u < 1.0 - tol)
     inner_pw, inner_u = inner_pw[keep], inner_u[keep]
@@ -565,11 +585,20 @@ def passive_from_sinusoid(sinusoids: Sequence[Trial], rest_trials: Sequence[Tria
     ang, tq = np.concatenate([sa, ra]), np.concatenate([st, rt])
     slope, _ = np.polyfit(ang, tq, 1)
     names = ", ".join(repr(t.name) for t in sinusoids)
+    sine_slope = float(np.polyfit(sa, st, 1)[0])
     if not slope < 0:
-        raise InputError(f"passive sinusoid {names}: the passive torque does not fall with the angle (slope {slope:.3g} N*m/deg)")
+        # the regression pools the rest samples of the other trials: name them, and say what the
+        # sinusoid alone gives, so a fault in another trial is not blamed on the sinusoid
+        rest = ", ".join(repr(t.name) for t in rest_trials)
+        over = f" and the rest samples (before the first stimulus) of {rest}" if ra.size else ""
+        alone = f"; the sinusoid alone gives {sine_slope:.3g} N*m/deg" if ra.size else ""
+        raise InputError(
+            f"passive sinusoid {names}{over}: the passive torque does not fall with the angle (slope {slope:.3g} "
+            f"N*m/deg over {ang.size} samples{alone})"
+        )
     C_p = -1.0 / slope
     M_p0 = float(np.mean(tq + ang / C_p))
-    sine_only = -1.0 / np.polyfit(sa, st, 1)[0]
+    sine_only = -1.0 / sine_slope
     notes = [
         f"passive: C_p = {C_p:.5g} deg/(N*m) by regression over {sa.size} samples of {names} and {ra.size} rest samples "
         f"of other trials (the sinusoid alone gives {sine_only:.5g}); M_p0 = {M_p0:.5g} N*m from rest"
@@ -955,7 +984,7 @@ class _Velocity(NamedTuple):
     a: float
     h1: float
     h2: float
-    h3: float
+    h3: float | None  # None: the two-line regression gave a value the parameter files refuse (dynamic only)
     tau: float
     thr: float
     thr_interval: tuple[float, float] | None
@@ -1093,14 +1122,41 @@ def _velocity_steps(P: _Protocols, T: float, rec, fa, passive, a0: float | None,
     h1, h2 = velocity_lines(*_above(alld, v_cut))
     notes.append(f"f_velocity: h1 = {h1:.5g}, h2 = {h2:.5g} s/deg by regression over the samples at or above {v_cut:g} deg/s")
     if kind == "two_line":
+        _check_slope("h2_s_per_deg", t2, "the two-line regression", alld)
         h3 = t3
         if not h3 > t2:
             h3 = t2 + 1e-6
             notes.append("two-line regression gave h3 <= h2; h3 set just above h2 so the lines meet at v > 0")
+        _check_slope("h3_s_per_deg", h3, "the two-line regression", alld)
         return _Velocity(a, t1, t2, h3, _DEFAULT_VELOCITY["tau_s"], _DEFAULT_VELOCITY["thr_deg_per_s"], None, points, notes)
+    _check_slope("h2_s_per_deg", h2, f"the regression at or above {v_cut:g} deg/s", alld)
     tau, thr, thr_interval = _recovery_and_threshold(summaries, rdecs, alld, h1, h2, T, v_lo, v_hi, notes)
-    notes.append(f"h3 = {t3:.4g} s/deg from the two-line regression, kept for reference (the dynamic factor does not use it)")
-    return _Velocity(a, h1, h2, t3, tau, thr, thr_interval, points, notes)
+    h3 = t3
+    if abs(t3) <= MAX_ABS_SLOPE_S_PER_DEG:
+        notes.append(f"h3 = {t3:.4g} s/deg from the two-line regression, kept for reference (the dynamic factor does not use it)")
+    else:
+        # the dynamic factor does not use h3, so a value the parameter files refuse is left out, not refused
+        h3 = None
+        notes.append(
+            f"h3: the two-line regression gave {t3:.4g} s/deg, beyond the +-{MAX_ABS_SLOPE_S_PER_DEG:g} s/deg a parameter "
+            "file allows (the recordings do not identify the second line); left out (the dynamic factor does not use it)"
+        )
+    return _Velocity(a, h1, h2, h3, tau, thr, thr_interval, points, notes)
+
+
+def _check_slope(name: str, value: float, how: str, decs) -> None:
+    """InputError where a velocity slope is beyond the parameter files' limit
+    (`io.MAX_ABS_SLOPE_S_PER_DEG`): such a value is not a muscle's, it says
+    that the trials `decs` (decomposed) do not identify it, and a fit from it
+    would write a file that its readers refuse."""
+    if abs(value) <= MAX_ABS_SLOPE_S_PER_DEG:
+        return
+    names = ", ".join(sorted({repr(d.trial.name) for d in decs}))
+    raise InputError(
+        f"f_velocity.{name}: {how} over the shortening samples of {names} gives {value:.4g} s/deg, beyond the "
+        f"+-{MAX_ABS_SLOPE_S_PER_DEG:g} s/deg a parameter file allows: these recordings do not identify it (the "
+        f"{PROTOCOL_NAMES['ramps']} and {PROTOCOL_NAMES['loaded_bursts']} do)"
+    )
 
 
 def classical_fit(
