@@ -13,7 +13,7 @@ from ..params import MuscleParams
 from .compensator import compensate
 from .controllers import PID, AbstractController, Combined, Compensator
 from .pid import PIDGains, pid_zeros
-from .tuning import tune
+from .tuning import TuneResult, tune
 
 __all__ = ["build_controller", "build_controller_with_tuning", "BuiltController", "ControllerKind", "KINDS"]
 
@@ -24,11 +24,13 @@ KINDS = ("compensator", "pid", "combined")
 class BuiltController(NamedTuple):
     """A controller and what its K tuning found: `K_bracketed` (bool array)
     says whether the step test's grid bracketed the overshoot target
-    ([`TuneResult`][]'s ``reached``); None where K was not tuned (given, or
-    a compensator)."""
+    ([`TuneResult`][]'s ``reached``); `tuning`, the whole [`TuneResult`][]
+    (its ``diverged``: the step test ran away at every K, nothing was tuned).
+    Both None where K was not tuned (given, or a compensator)."""
 
     controller: AbstractController
     K_bracketed: Array | None
+    tuning: TuneResult | None = None
 
 
 def build_controller(
@@ -94,12 +96,14 @@ def build_controller_with_tuning(
     if preview != 0:
         raise InputError(f"the {kind} controller uses the compensator with preview 0 (docs/model.md); got preview={preview}")
     z1, z2 = pid_zeros(model_params, model_load) if zeros is None else zeros
-    bracketed = None
+    tuned = None
     if K is None:
         target = overshoot if overshoot is not None else (0.20 if kind == "pid" else 0.10)
         tuned = tune(model_params, model_load, target, zeros=(z1, z2))
-        K, bracketed = tuned.K, tuned.reached
+        K = tuned.K
+    bracketed = None if tuned is None else tuned.reached
     gains = PIDGains(K, z1, z2)
     if kind == "pid":
-        return BuiltController(PID(gains, rc), bracketed)
-    return BuiltController(Combined(compensate(model_params, model_load, reference_deg, 0).u_raw, gains, rc), bracketed)
+        return BuiltController(PID(gains, rc), bracketed, tuned)
+    comp = compensate(model_params, model_load, reference_deg, 0).u_raw
+    return BuiltController(Combined(comp, gains, rc), bracketed, tuned)

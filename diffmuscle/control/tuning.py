@@ -9,7 +9,6 @@ loads is tuned with `eqx.filter_vmap` in one call.
 
 from __future__ import annotations
 
-import math
 import warnings
 from typing import NamedTuple
 
@@ -27,6 +26,7 @@ from .controllers import PID
 from .loop import scan_closed_loop
 from .pid import PIDGains, pid_zeros
 from .reference import step_reference
+from .score import RUNAWAY_RMS_DEG
 
 __all__ = ["TuneResult", "step_overshoot", "step_response", "tune", "tune_K", "TuningWarning"]
 
@@ -37,11 +37,20 @@ STEP_N = 100
 
 class TuneResult(NamedTuple):
     """`K` (u per deg), the `overshoot` it gives, and `reached` (bool): whether
-    the grid bracketed the target."""
+    the grid bracketed the target. `diverged`: the step test ran away at the
+    K returned (the grid's smallest K already did), so no K was tuned."""
 
     K: Array
     overshoot: Array
     reached: Array
+
+    @property
+    def diverged(self) -> Array:
+        """Whether the step test at `K` ran away (its peak not finite, or more
+        than a full turn, `RUNAWAY_RMS_DEG`, beyond its target: the rule
+        `score.ran_away` applies to an rms): the loop was not tuned, and `K`
+        is only the grid's smallest."""
+        return _ran_away(self.overshoot)
 
 
 def step_response(
@@ -67,6 +76,11 @@ def step_overshoot(
     """Overshoot of the step test: ``(max_{k>=k0} phi_k - (rest + step))/step`` (fraction)."""
     phi, rest = step_response(model_params, model_load, K, zeros, step_deg=step_deg, k0=k0, N=N)
     return (jnp.max(phi[k0:]) - (rest + step_deg)) / step_deg
+
+
+def _ran_away(overshoot):
+    """`TuneResult.diverged` of a step test's overshoot (a fraction of `STEP_DEG`)."""
+    return ~(jnp.abs(overshoot) * STEP_DEG <= RUNAWAY_RMS_DEG)  # NaN compares False: ran away
 
 
 @eqx.filter_jit
@@ -119,7 +133,12 @@ def tune(
     **Returns:** a [`TuneResult`][]: the smallest K on the grid's first
     crossing, the overshoot there (within ~(K_max/K_min)^(1/n_grid/2^n_bisect)
     of the target) and whether the target was bracketed. Warns
-    (`TuningWarning`) on concrete values when it was not.
+    (`TuningWarning`) on concrete values when it was not, saying so where
+    the step test diverged already at `K_min` (`TuneResult.diverged`), and
+    whether it diverges with no feedback (K = 0) too: then the model is
+    unstable on the load by itself (e.g. a passive spring 1/C_p far stiffer
+    than the load's 1/C, which the explicit discrete model (8) at T_sp
+    cannot hold), and no K can help.
     """
     if is_concrete(model_load):
         check_load(model_load, "model load")
@@ -127,17 +146,37 @@ def tune(
     z = pid_zeros(model_params, dl) if zeros is None else tuple(jnp.asarray(x) for x in zeros)
     out = _tune(model_params, dl, jnp.asarray(overshoot), z, jnp.asarray(K_min), jnp.asarray(K_max), n_grid, n_bisect)
     if is_concrete(out) and not bool(out.reached):
-        message = _unbracketed(float(out.overshoot), float(overshoot), float(K_min), float(K_max), float(out.K))
+        open_loop = None
+        if bool(out.diverged):  # diverged at K_min: does the model run away uncontrolled too?
+            open_loop = bool(_ran_away(step_overshoot(model_params, dl, jnp.zeros_like(out.K), z)))
+        message = _unbracketed(
+            float(out.overshoot), float(overshoot), float(K_min), float(K_max), float(out.K), open_loop, bool(out.diverged)
+        )
         warnings.warn(message, TuningWarning, stacklevel=2)
     return out
 
 
-def _unbracketed(os: float, target: float, K_min: float, K_max: float, K: float) -> str:
+def _unbracketed(
+    os: float, target: float, K_min: float, K_max: float, K: float, open_loop: bool | None = None, diverged: bool = False
+) -> str:
     """What `tune`'s warning says where the grid did not bracket the target
-    (overshoots as fractions of the step)."""
+    (overshoots as fractions of the step); `diverged`: the step test ran
+    away at `K` (`TuneResult.diverged`), `open_loop`: with K = 0 too."""
     test = f"the {STEP_DEG:g} deg step test"
     # unbracketed: either the grid's first K already reaches the target (or runs away), or its last does not
-    if os >= target or math.isnan(os):
+    if diverged:  # a runaway is no overshoot to report: nothing was tuned
+        why = (
+            "it diverges with no feedback (K = 0) too: the discrete model is unstable on this load by itself (a "
+            "passive or muscle stiffness far above the load's 1/C, or torques in other units than the load's C?)"
+            if open_loop
+            else "it does not with no feedback (K = 0): the loop gain K*f_angle*C is too large already (a muscle this "
+            "strong on this load needs a smaller K): lower K_min"
+        )
+        return (
+            f"K tuning: {test} diverges (its peak not finite or beyond a full turn) already at the smallest K, "
+            f"{K_min:g}: K was not tuned; {why}"
+        )
+    if os >= target:
         return f"K tuning: {test} overshoots by {os:.3g} (target {target:.3g}) already at the smallest K, {K_min:g}; K = {K:.4g}"
     if os < 0.0:
         return (
