@@ -16,7 +16,8 @@ def register(sub) -> None:
         "control",
         help="run one closed-loop trial: the model-based compensator, the PID or both",
         description="Build a controller from --model and run it against --plant (default: the model itself). "
-        "Prints JSON (rms_deg, the PID gains K, z1, z2, saturation counts) on stdout.",
+        "Prints JSON (rms_deg, the PID gains K, z1, z2, K_bracketed: whether the K tuning reached its overshoot "
+        "target, null where K was not tuned; saturation counts) on stdout.",
     )
     p.add_argument(
         "--model", required=True, help="the controller's model: parameter JSON (format: docs/model.md), or a fit result"
@@ -121,7 +122,8 @@ def run(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from ..control import PID, RUNAWAY_RMS_DEG, Combined, build_controller, closed_loop, paper_reference, ran_away
+    from ..control import PID, RUNAWAY_RMS_DEG, Combined, build_controller_with_tuning, closed_loop, paper_reference, ran_away
+    from ..control.reference import RAMP_DEG, RAMP_DEG_PER_S
     from ..io import MAX_N_SUB, InputError, dumps_json, read_params
     from ..outputs import claim_output
     from ..plant import ContinuousPlant, DiscretePlant
@@ -159,15 +161,29 @@ def run(args) -> int:
                 "discretisation at the stimulus period overflows); a load this stiff or fast cannot be simulated"
             )
         reference = paper_reference(rest, model.T_sp_s)
+        if float(jnp.max(reference) - jnp.min(reference)) == 0.0:  # sampled too coarsely: a score of nothing
+            raise InputError(
+                f"{args.model}: T_sp_s = {float(model.T_sp_s):g} s: the default reference (hold 1 s, ramp up "
+                f"{RAMP_DEG:g} deg at {RAMP_DEG_PER_S:g} deg/s, hold 4 s, ramp back) sampled every "
+                f"{float(model.T_sp_s):g} s never leaves the rest angle, so its rms would say nothing of the "
+                "controller; give a --reference"
+            )
     if args.controller != "compensator" and args.K is None:
         print("diffmuscle control: tuning K on the model's 5 deg step test", file=sys.stderr)
-    ctrl = build_controller(args.controller, model, load, reference, K=args.K, overshoot=args.overshoot)
+    built = build_controller_with_tuning(args.controller, model, load, reference, K=args.K, overshoot=args.overshoot)
+    ctrl = built.controller
+    if built.tuning is not None and bool(built.tuning.diverged):  # the warning above says why; no rms of an untuned K
+        raise InputError(
+            f"--model {args.model} with --load {args.load}: K tuning's step test diverged at every K, so the "
+            f"{args.controller} controller has no gain; nothing reported (give --K to run it with a gain of your own)"
+        )
     trial = closed_loop(ctrl, plant_params, load, reference, plant=plant)
 
     summary = {
         "controller": args.controller,
         "rms_deg": float(trial.rms_deg),
         "K": None,
+        "K_bracketed": None if built.K_bracketed is None else bool(built.K_bracketed),
         "z1": None,
         "z2": None,
         "n_saturated_low": int(trial.n_saturated_low),
