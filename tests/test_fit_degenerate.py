@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import types
+import warnings
 
 import numpy as np
 import pytest
@@ -198,3 +199,30 @@ def test_passive_refusal_names_the_rest_trials_it_pooled(base):
     with pytest.raises(InputError, match=r"passive sinusoid 'passive_sine' and the rest samples .*'ramp_short_3dps'") as e:
         C.classical_fit(ex, allow_missing=True)
     assert "the sinusoid alone gives -" in str(e.value)
+
+
+# --------------------------------------------------------------------------- one pulse width for every trial
+
+
+def _one_width(ex, width=120.0):
+    return dataclasses.replace(
+        ex,
+        trials=tuple(
+            t if t.pulse_width_us is None else t.replace(pulse_width_us=np.where(t.pulse_width_us > 0, width, 0.0))
+            for t in ex.trials
+        ),
+    )
+
+
+def test_one_shared_pulse_width_is_said_not_missing_trains(base, tmp_path, capsys):
+    # the warning said the experiment "lacks ... isometric trains, loaded trains" though they were there at 120 us
+    res = C.classical_fit(_one_width(base), allow_missing=True)
+    assert "trains" not in res.missing and "loaded_trains" not in res.missing
+    assert any("shares one pulse width (120 us), so the recruitment curve is not identified" in n for n in res.notes)
+    folder = tmp_path / "pw_equal"
+    write_experiment(folder, _one_width(base))
+    with warnings.catch_warnings():
+        warnings.simplefilter("default")  # printed by the command, not raised (pytest's filter is "error")
+        assert cli.main(["fit", str(folder), "--out", str(tmp_path / "f.json"), "--method", "classical", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err and "shares one pulse width (120 us)" in err and "lacks" not in err

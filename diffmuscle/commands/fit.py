@@ -288,6 +288,11 @@ def run(args) -> int:
     T_sp = None if init is None else float(init.T_sp_s)
     experiments = [read_experiment(d, T_sp_s=T_sp, allow_nan=args.drop_nan) for d in dirs]
     free = _check_options(args, gradient)
+    from ..identify.checks import shared_pulse_width_problem
+
+    for d, experiment in zip(dirs, experiments, strict=True):
+        if (shared := shared_pulse_width_problem(experiment)) is not None:
+            warnings.warn(f"{d}: {shared}", stacklevel=2)
 
     if args.method == "classical":
         outputs = []

@@ -15,7 +15,7 @@ import numpy as np
 from ..experiment import Experiment
 from ..params import Recruitment
 
-__all__ = ["recorded_pulse_width_range", "recruitment_knots_problem", "FAR_BEYOND_SPAN"]
+__all__ = ["recorded_pulse_width_range", "recruitment_knots_problem", "shared_pulse_width_problem", "FAR_BEYOND_SPAN"]
 
 # A recorded width within this of a knot counts as on it (CSV rounding).
 _TOL_US = 1e-6
@@ -88,3 +88,24 @@ def recruitment_knots_problem(recruitment: Recruitment, experiment: Experiment) 
         "fit without --init (the classical start places them from the recorded trains)"
     )
     return ("far" if far else "outside"), sentence
+
+
+def shared_pulse_width_problem(experiment: Experiment) -> str | None:
+    """A sentence where every stimulating pulse width of the experiment is
+    the same one (within 1e-6 us), else None.
+
+    The isometric trials and the load trials are then there, but at one
+    width: the isometric trains of step 1 need several, and every load trial
+    is at the maximal width (a loaded burst, no loaded train), so the
+    recruitment curve is not identified. Said so rather than "the experiment
+    lacks isometric trains, loaded trains", which reads as if those trials
+    were absent (the audit's pw_equal, pw_below_thr, pw_saturated)."""
+    rng = recorded_pulse_width_range(experiment)
+    if rng is None or rng[1] - rng[0] > _TOL_US:
+        return None
+    return (
+        f"every stimulated trial shares one pulse width ({rng[0]:g} us), so the recruitment curve is not identified: "
+        "the isometric trials cannot form trains at several widths (step 1) and every load trial is at the maximal "
+        "width (no loaded trains, eq. 17); the curve is a stated straight line. Record isometric trains at several "
+        "pulse widths to identify it"
+    )

@@ -54,6 +54,7 @@ from ..experiment import Experiment, Trial, pad_last, padded_length
 from ..io import MAX_ABS_SLOPE_S_PER_DEG
 from ..params import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
 from ..simulate import simulate_activation, simulate_velocity_factor
+from .checks import shared_pulse_width_problem
 
 __all__ = [
     "ClassicalResult",
@@ -129,7 +130,10 @@ class ClassicalResult:
     - `angular_range_deg`: ``(lo, hi)`` of the recorded angles (step 2).
     - `a_isometric`: `a` from the rise of isometric torque (a cross-check).
     - `missing`: the protocols the experiment lacks (keys of
-      `PROTOCOL_NAMES`), for which stated defaults were used.
+      `PROTOCOL_NAMES`), for which stated defaults were used; isometric or
+      load trials that are there but all at one pulse width are not
+      missing trains: a note says they share one width
+      (`checks.shared_pulse_width_problem`).
     """
 
     params: MuscleParams
@@ -1246,13 +1250,18 @@ def _protocols_of(
     _check_finite(experiment)
     P = _sort(experiment)
     missing = [k for k in ("trains", "passive", "bursts", "ramps", "loaded_bursts", "loaded_trains") if not getattr(P, k)]
-    if missing and not allow_missing:
+    shared = shared_pulse_width_problem(experiment)
+    if shared is not None:
+        # the trials are there at one width: not "missing" (see checks.shared_pulse_width_problem)
+        missing = [k for k in missing if not ((k == "trains" and P.isometric) or (k == "loaded_trains" and P.loaded_bursts))]
+    if (missing or shared) and not allow_missing:
         raise InputError(
             "the classical procedure needs protocol(s) this experiment lacks: "
-            + "; ".join(PROTOCOL_NAMES[k] for k in missing)
+            + "; ".join([*(PROTOCOL_NAMES[k] for k in missing), *([shared] if shared else [])])
             + ". Pass allow_missing=True to use stated defaults instead."
         )
-    return experiment, P, filled + [f"missing: {PROTOCOL_NAMES[k]}" for k in missing], tuple(missing)
+    notes = filled + [f"missing: {PROTOCOL_NAMES[k]}" for k in missing] + ([f"recruitment: {shared}"] if shared else [])
+    return experiment, P, notes, tuple(missing)
 
 
 def _recruitment_step(experiment: Experiment, P: _Protocols, T: float, knots_us, notes: list[str]) -> Recruitment:
