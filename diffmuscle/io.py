@@ -56,7 +56,7 @@ from .errors import InputError
 from .experiment import PROTOCOLS, Experiment, Trial, load_from_spec, load_to_spec, plant_from_spec, plant_to_spec
 from .load import DiscreteLoad
 from .outputs import TrialFiles, atomic_dir, atomic_file, check_inside, check_trial_files
-from .params import Dynamic, FAngle, MuscleParams, Passive, PiecewiseVelocity, Recruitment, TwoLine
+from .params import MAX_ABS_SLOPE_S_PER_DEG, Dynamic, FAngle, MuscleParams, Passive, PiecewiseVelocity, Recruitment, TwoLine
 from .plant import ContinuousPlant
 
 __all__ = [
@@ -113,7 +113,6 @@ SAMPLE_BOUNDS = {
     "pulse_width_us": (0.0, MAX_PULSE_WIDTH_US, "us"),
 }
 MIN_COMPLIANCE_DEG_PER_NM = 1e-3
-MAX_ABS_SLOPE_S_PER_DEG = 10.0
 MAX_VELOCITY_FACTOR = 10.0
 MAX_LOAD_F_N_HZ = 1e3
 MAX_LOAD_ZETA = 1e3

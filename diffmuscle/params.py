@@ -30,7 +30,13 @@ __all__ = [
     "Passive",
     "MuscleParams",
     "activation_step",
+    "MAX_ABS_SLOPE_S_PER_DEG",
 ]
+
+# The largest |h2| and |h3| (s/deg) a parameter set may hold: no muscle's slope, so a value
+# beyond it says the data did not identify the slope. The parameter-file reader refuses it
+# (`io`), and the classical procedure does not produce it (`identify.classical`).
+MAX_ABS_SLOPE_S_PER_DEG = 10.0
 
 
 def _array(x) -> Array:

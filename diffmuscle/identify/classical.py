@@ -51,8 +51,7 @@ from jax import Array
 from .._dtypes import as_array
 from ..errors import InputError
 from ..experiment import Experiment, Trial, pad_last, padded_length
-from ..io import MAX_ABS_SLOPE_S_PER_DEG
-from ..params import Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
+from ..params import MAX_ABS_SLOPE_S_PER_DEG, Dynamic, FAngle, MuscleParams, Passive, Recruitment, TwoLine
 from ..simulate import simulate_activation, simulate_velocity_factor
 from .checks import shared_pulse_width_problem
 
@@ -1150,7 +1149,7 @@ def _velocity_steps(P: _Protocols, T: float, rec, fa, passive, a0: float | None,
 
 def _check_slope(name: str, value: float, how: str, decs) -> None:
     """InputError where a velocity slope is beyond the parameter files' limit
-    (`io.MAX_ABS_SLOPE_S_PER_DEG`): such a value is not a muscle's, it says
+    (`params.MAX_ABS_SLOPE_S_PER_DEG`): such a value is not a muscle's, it says
     that the trials `decs` (decomposed) do not identify it, and a fit from it
     would write a file that its readers refuse."""
     if abs(value) <= MAX_ABS_SLOPE_S_PER_DEG:
