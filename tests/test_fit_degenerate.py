@@ -226,3 +226,29 @@ def test_one_shared_pulse_width_is_said_not_missing_trains(base, tmp_path, capsy
         assert cli.main(["fit", str(folder), "--out", str(tmp_path / "f.json"), "--method", "classical", "--quiet"]) == 0
     err = capsys.readouterr().err
     assert "warning:" in err and "shares one pulse width (120 us)" in err and "lacks" not in err
+
+
+def test_a_trial_copied_under_new_names_is_warned(base, tmp_path, capsys):
+    # two exact copies of a load trial counted its samples three times, without a word
+    from diffmuscle.identify.checks import duplicated_trials_problem
+
+    assert duplicated_trials_problem(base) is None
+    load = next(i for i, t in enumerate(base.trials) if t.protocol == "load")
+    copies = tuple(dataclasses.replace(base.trials[load], name=f"copy{k}", file=f"copy{k}.csv") for k in (1, 2))
+    doubled = dataclasses.replace(base, trials=base.trials + copies)
+    said = duplicated_trials_problem(doubled)
+    name = base.trials[load].name
+    assert said.startswith("2 trial(s) are exact copies") and f"'copy1' of {name!r}, 'copy2' of {name!r}" in said
+    # a repetition with its own noise is not a copy
+    noisy = base.trials[load].replace(angle_deg=base.trials[load].angle_deg + 1e-12)
+    assert (
+        duplicated_trials_problem(dataclasses.replace(base, trials=(*base.trials, noisy.replace(name="rep", file="rep.csv"))))
+        is None
+    )
+    folder = tmp_path / "dup"
+    write_experiment(folder, doubled)
+    with warnings.catch_warnings():
+        warnings.simplefilter("default")
+        assert cli.main(["fit", str(folder), "--out", str(tmp_path / "f.json"), "--method", "classical", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err and "exact copies of an earlier one" in err

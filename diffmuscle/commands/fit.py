@@ -288,11 +288,12 @@ def run(args) -> int:
     T_sp = None if init is None else float(init.T_sp_s)
     experiments = [read_experiment(d, T_sp_s=T_sp, allow_nan=args.drop_nan) for d in dirs]
     free = _check_options(args, gradient)
-    from ..identify.checks import shared_pulse_width_problem
+    from ..identify.checks import duplicated_trials_problem, shared_pulse_width_problem
 
     for d, experiment in zip(dirs, experiments, strict=True):
-        if (shared := shared_pulse_width_problem(experiment)) is not None:
-            warnings.warn(f"{d}: {shared}", stacklevel=2)
+        for problem in (shared_pulse_width_problem(experiment), duplicated_trials_problem(experiment)):
+            if problem is not None:
+                warnings.warn(f"{d}: {problem}", stacklevel=2)
 
     if args.method == "classical":
         outputs = []

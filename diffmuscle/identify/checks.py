@@ -15,7 +15,13 @@ import numpy as np
 from ..experiment import Experiment
 from ..params import Recruitment
 
-__all__ = ["recorded_pulse_width_range", "recruitment_knots_problem", "shared_pulse_width_problem", "FAR_BEYOND_SPAN"]
+__all__ = [
+    "recorded_pulse_width_range",
+    "recruitment_knots_problem",
+    "shared_pulse_width_problem",
+    "duplicated_trials_problem",
+    "FAR_BEYOND_SPAN",
+]
 
 # A recorded width within this of a knot counts as on it (CSV rounding).
 _TOL_US = 1e-6
@@ -108,4 +114,40 @@ def shared_pulse_width_problem(experiment: Experiment) -> str | None:
         "the isometric trials cannot form trains at several widths (step 1) and every load trial is at the maximal "
         "width (no loaded trains, eq. 17); the curve is a stated straight line. Record isometric trains at several "
         "pulse widths to identify it"
+    )
+
+
+def duplicated_trials_problem(experiment: Experiment) -> str | None:
+    """A sentence naming the trials that hold exactly the samples of an
+    earlier trial (the same angles, torques and stimulation, missing samples
+    in the same places), else None.
+
+    The fit takes every trial as an independent recording, so a copy counts
+    its samples twice and narrows every error bar by up to sqrt(2) with no
+    new information (an audit's trial copied under two new names was
+    accepted without a word, 2026-12-25). Real repetitions differ in their
+    noise; only a copy is identical."""
+
+    def stim(t):
+        return t.pulse_width_us if t.u is None else t.u
+
+    copies = []
+    for j, t in enumerate(experiment.trials):
+        for first in experiment.trials[:j]:
+            if (
+                t.angle_deg.shape == first.angle_deg.shape
+                and (t.u is None) == (first.u is None)
+                and all(
+                    np.array_equal(np.asarray(x, float), np.asarray(y, float), equal_nan=True)
+                    for x, y in ((t.angle_deg, first.angle_deg), (t.torque_Nm, first.torque_Nm), (stim(t), stim(first)))
+                )
+            ):
+                copies.append(f"{t.name!r} of {first.name!r}")
+                break
+    if not copies:
+        return None
+    return (
+        f"{len(copies)} trial(s) are exact copies of an earlier one ({', '.join(copies[:5])}"
+        f"{', ...' if len(copies) > 5 else ''}): the fit counts their samples twice, so its error bars are too narrow; "
+        "leave the copies out (repetitions of a protocol differ in their noise)"
     )
