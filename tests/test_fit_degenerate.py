@@ -239,6 +239,14 @@ def test_a_trial_copied_under_new_names_is_warned(base, tmp_path, capsys):
     said = duplicated_trials_problem(doubled)
     name = base.trials[load].name
     assert said.startswith("2 trial(s) are exact copies") and f"'copy1' of {name!r}, 'copy2' of {name!r}" in said
+    # noise-free trials can coincide (the first samples of an isometric burst and train): not checked
+    clean = identification_experiment(shipped_params("cat_soleus_default"))
+    assert (
+        duplicated_trials_problem(
+            dataclasses.replace(clean, trials=clean.trials + (clean.trials[load].replace(name="c", file="c.csv"),))
+        )
+        is None
+    )
     # a repetition with its own noise is not a copy
     noisy = base.trials[load].replace(angle_deg=base.trials[load].angle_deg + 1e-12)
     assert (

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..experiment import Experiment
 from ..params import Recruitment
+from .uncertainty import baseline_sd
 
 __all__ = [
     "recorded_pulse_width_range",
@@ -126,10 +127,25 @@ def duplicated_trials_problem(experiment: Experiment) -> str | None:
     its samples twice and narrows every error bar by up to sqrt(2) with no
     new information (an audit's trial copied under two new names was
     accepted without a word, 2026-12-25). Real repetitions differ in their
-    noise; only a copy is identical."""
+    noise; only a copy is identical. Noise-free data (the torques' resting
+    baselines exactly constant, `uncertainty.baseline_sd`) are not checked:
+    there two trials can coincide (the first samples of an isometric burst
+    and train at one angle), and error bars of noise-free data say nothing."""
 
     def stim(t):
         return t.pulse_width_us if t.u is None else t.u
+
+    trials = experiment.trials
+    if len(trials) < 2:
+        return None
+    n = max(t.angle_deg.shape[0] for t in trials)
+    torque, stims, mask = np.zeros((len(trials), n)), np.zeros((len(trials), n)), np.zeros((len(trials), n))
+    for b, t in enumerate(trials):
+        k = t.angle_deg.shape[0]
+        torque[b, :k], stims[b, :k], mask[b, :k] = t.torque_Nm, stim(t), 1.0
+    sd = baseline_sd(torque, mask, stims)
+    if sd is None or sd == 0.0:
+        return None
 
     copies = []
     for j, t in enumerate(experiment.trials):

@@ -48,6 +48,7 @@ __all__ = [
     "checked_given_noise",
     "estimate_angle_noise",
     "estimate_angle_noise_deg",
+    "baseline_sd",
     "transpose_bidiagonal",
 ]
 
@@ -262,7 +263,7 @@ def estimate_angle_noise(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarr
     """
     angle_deg, mask = np.asarray(angle_deg, float), np.asarray(mask)
     if stim is not None:
-        sigma = _baseline_noise_deg(angle_deg, mask, np.asarray(stim, float))
+        sigma = baseline_sd(angle_deg, mask, np.asarray(stim, float))
         if sigma is not None:
             return AngleNoise(sigma, "resting baselines")
     valid = (mask[:, 2:] > 0) & (mask[:, 1:-1] > 0) & (mask[:, :-2] > 0)
@@ -279,9 +280,12 @@ def estimate_angle_noise(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarr
     return AngleNoise(float(np.quantile(d2, 0.25) / (0.3186 * np.sqrt(6.0))), "second differences")
 
 
-def _baseline_noise_deg(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarray) -> float | None:
-    """The pooled sd of the resting baselines about a line per trial, or
-    None where they give fewer than `BASELINE_MIN_DOF` degrees of freedom."""
+def baseline_sd(angle_deg: np.ndarray, mask: np.ndarray, stim: np.ndarray) -> float | None:
+    """The pooled sd of the resting baselines (the samples before each
+    trial's first nonzero `stim`) about a line per trial, in the unit of
+    the values given (`angle_deg` here; a torque's baselines work alike), or
+    None where they give fewer than `BASELINE_MIN_DOF` degrees of freedom.
+    Exactly 0 for noise-free baselines at rest. Shapes `(B, N)`."""
     ss, dof = 0.0, 0
     for a, m, s in zip(angle_deg, mask, stim, strict=True):
         started = np.flatnonzero(np.abs(np.nan_to_num(s, nan=1.0)) > 0)  # an unreadable stimulus counts as started
