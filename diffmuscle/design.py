@@ -1062,20 +1062,20 @@ def specs_from_dict(summary: dict, source: str = "design.json", truth: MusclePar
         if not isinstance(settings, dict) or not set(settings) <= allowed:
             extra = sorted(set(settings) - allowed) if isinstance(settings, dict) else ["(not an object)"]
             raise ValueError(f"{where}.settings: unknown setting(s) {extra} for {kind}; allowed: {sorted(allowed)}")
-        required = sorted(k for k in allowed if parameters[k].default is inspect.Parameter.empty)
-        missing = [k for k in required if k not in settings]
         if kind == "imposed_sequence":
             _check_sequence(settings, where)
-        elif missing:
-            raise ValueError(f"{where}.settings: missing setting(s) {missing} for {kind}")
-        for key, value in settings.items() if kind != "imposed_sequence" else ():
-            if key == "load_spec":
-                if not (isinstance(value, dict) and set(value) == set(_LOAD_KEYS)):
-                    raise ValueError(f"{where}.settings.load_spec: expected an object of {', '.join(_LOAD_KEYS)}")
-                # the experiment reader's own check of the load this trial will be written with
-                validate_load(value, _Where(source), f"trials[{i}] ({name}).settings.load_spec")
-            elif not _finite(value):
-                raise ValueError(f"{where}.settings.{key}: must be a finite number, got {str(value)[:40]!r}")
+        else:
+            missing = sorted(k for k in allowed if parameters[k].default is inspect.Parameter.empty and k not in settings)
+            if missing:
+                raise ValueError(f"{where}.settings: missing setting(s) {missing} for {kind}")
+            for key, value in settings.items():
+                if key == "load_spec":
+                    if not (isinstance(value, dict) and set(value) == set(_LOAD_KEYS)):
+                        raise ValueError(f"{where}.settings.load_spec: expected an object of {', '.join(_LOAD_KEYS)}")
+                    # the experiment reader's own check of the load this trial will be written with
+                    validate_load(value, _Where(source), f"trials[{i}] ({name}).settings.load_spec")
+                elif not _finite(value):
+                    raise ValueError(f"{where}.settings.{key}: must be a finite number, got {str(value)[:40]!r}")
         if truth is not None:
             try:
                 protocols.protocol_inputs(kind, truth, name, settings)
