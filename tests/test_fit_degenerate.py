@@ -226,6 +226,13 @@ def test_one_shared_pulse_width_is_said_not_missing_trains(base, tmp_path, capsy
         assert cli.main(["fit", str(folder), "--out", str(tmp_path / "f.json"), "--method", "classical", "--quiet"]) == 0
     err = capsys.readouterr().err
     assert "warning:" in err and "shares one pulse width (120 us)" in err and "lacks" not in err
+    # with the notes printed, the sentence is said once (it was a warning and a note)
+    with warnings.catch_warnings():
+        warnings.simplefilter("default")
+        assert cli.main(["fit", str(folder), "--out", str(tmp_path / "g.json"), "--method", "classical"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("shares one pulse width (120 us)") == 1, err
+    assert "note: recruitment: no isometric trains; linear from 30 us (u = 0) to 120 us (u = 1)" in err  # other notes stay
 
 
 def test_a_trial_copied_under_new_names_is_warned(base, tmp_path, capsys):

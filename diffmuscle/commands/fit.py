@@ -290,10 +290,12 @@ def run(args) -> int:
     free = _check_options(args, gradient)
     from ..identify.checks import duplicated_trials_problem, shared_pulse_width_problem
 
+    warned: dict[str, set[str]] = {}  # per experiment, the problems said as warnings: no note repeats one
     for d, experiment in zip(dirs, experiments, strict=True):
         for problem in (shared_pulse_width_problem(experiment), duplicated_trials_problem(experiment)):
             if problem is not None:
                 warnings.warn(f"{d}: {problem}", stacklevel=2)
+                warned.setdefault(d, set()).add(problem)
 
     if args.method == "classical":
         outputs = []
@@ -305,7 +307,8 @@ def run(args) -> int:
             print(_table(params, {}))
             if not args.quiet:
                 for note in notes:
-                    print(f"note: {note}", file=sys.stderr)
+                    if not any(note.endswith(problem) for problem in warned.get(d, ())):
+                        print(f"note: {note}", file=sys.stderr)
         _write(target, names, outputs, write_params)
         if not args.quiet:
             print(f"wrote {args.out} (classical)", file=sys.stderr)
