@@ -107,3 +107,36 @@ def test_tuned_K_gives_the_overshoot(model):
         assert 0.15 <= os <= 0.25 if target == 0.20 else os < 0.15
     ctrl = build_controller("pid", model, LOAD, step_reference(rest))
     assert float(ctrl.gains.K) == pytest.approx(float(tune(model, LOAD, 0.20).K), rel=1e-12)
+
+
+# Synthetic overshoot curves (fraction of the step) against log K: the tuning's search itself.
+_SMOOTH = lambda logK: jnp.exp(logK) / 10.0  # noqa: E731  (0.2 at K = 2)
+_JUMP_NAN = lambda logK: jnp.where(jnp.exp(logK) < 0.5, 0.1, jnp.nan)  # noqa: E731  (runs away above K = 0.5)
+_JUMP_BIG = lambda logK: jnp.where(jnp.exp(logK) < 0.5, 0.1, 3.0)  # noqa: E731  (300 % above K = 0.5)
+
+
+@pytest.mark.parametrize(
+    ("curve", "K_want", "os_want", "reached"),
+    [(_SMOOTH, 2.0, 0.2, True), (_JUMP_NAN, 0.5, 0.1, False), (_JUMP_BIG, 0.5, 0.1, False)],
+)
+def test_the_search_stops_below_a_jump_of_the_overshoot(curve, K_want, os_want, reached):
+    # a bisection that returned its upper end gave K = 0.5*(1 + 5e-10), a runaway (NaN) or a 300 % overshoot
+    import jax
+
+    from diffmuscle.control.tuning import JUMP_TOL, _crossing
+
+    logK, os, ok = jax.jit(lambda t: _crossing(curve, jnp.log(1e-4), jnp.log(1e2), t, 25, 30))(0.2)
+    K = float(jnp.exp(logK))
+    assert K == pytest.approx(K_want, rel=1e-6)
+    assert float(os) == pytest.approx(os_want, abs=1e-6) and bool(ok) is reached
+    assert not reached or abs(float(curve(logK)) - 0.2) <= JUMP_TOL
+    if not reached:
+        assert K < K_want and np.isfinite(float(curve(logK)))  # below the jump, where the curve is finite
+
+
+def test_a_jump_is_warned_with_the_gain_below_it():
+    from diffmuscle.control.tuning import _unbracketed
+
+    msg = _unbracketed(0.1, 0.2, 1e-4, 1e2, 0.5, above=float("nan"))
+    assert "jumps past the target 0.2 at K = 0.5" in msg and "runs away just above" in msg
+    assert "overshoots by 3 just above" in _unbracketed(0.1, 0.2, 1e-4, 1e2, 0.5, above=3.0)

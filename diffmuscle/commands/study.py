@@ -148,8 +148,8 @@ def run(args) -> int:
                 # what `control` warns for one trial: here for the rows of a batch, counted
                 warnings.warn(
                     f"K tuning of controller {e['controller']!r}: the step test's search range did not bracket the "
-                    f"overshoot target for {e['n_K_unbracketed']} of {e['n']} trials (K at the range's edge); "
-                    "they are marked K_tuning 'unbracketed' in the results",
+                    f"overshoot target for {e['n_K_unbracketed']} of {e['n']} trials (K at the range's edge, or "
+                    "just below a jump of the overshoot past it); they are marked K_tuning 'unbracketed' in the results",
                     TuningWarning,
                     stacklevel=1,
                 )

@@ -3,7 +3,7 @@ one for which a 5 deg step, with controller and plant both the discrete
 model and the trial's load, overshoots by a chosen fraction.
 
 `tune` is one jitted function (a log-spaced grid, then bisection between the
-first two grid points that bracket the target), so a batch of models and
+first two grid points that bracket the target, `_crossing`), so a batch of models and
 loads is tuned with `eqx.filter_vmap` in one call.
 """
 
@@ -83,12 +83,22 @@ def _ran_away(overshoot):
     return ~(jnp.abs(overshoot) * STEP_DEG <= RUNAWAY_RMS_DEG)  # NaN compares False: ran away
 
 
-@eqx.filter_jit
-def _tune(model_params, model_load, target, zeros, K_min, K_max, n_grid: int, n_bisect: int):
-    def os_at(logK):
-        return step_overshoot(model_params, model_load, jnp.exp(logK), zeros)
+# Overshoot (fraction of the step) above the target that the bisection's upper end may keep:
+# more, and the crossing is a jump (the overshoot leaps past the target, or the loop runs away,
+# between two gains a bisection step apart), where the lower end is returned instead.
+JUMP_TOL = 0.05
 
-    grid = jnp.linspace(jnp.log(K_min), jnp.log(K_max), n_grid)
+
+def _crossing(os_at, log_K_min, log_K_max, target, n_grid: int, n_bisect: int) -> TuneResult:
+    """The smallest log K where ``os_at(log K) >= target`` (NaN counts as
+    above: a runaway), by a log-spaced grid of `n_grid` points over
+    ``[log_K_min, log_K_max]``, then `n_bisect` bisection steps between the
+    first two that bracket it. Where the overshoot just above that K is
+    more than `JUMP_TOL` above the target (it jumps there, or runs away),
+    the K just below is returned, with ``reached`` False: a gain a bisection
+    step past a jump would give a loop that the tuning never meant.
+    **Returns:** a `TuneResult` with ``K`` still in log units."""
+    grid = jnp.linspace(log_K_min, log_K_max, n_grid)
     os_grid = jax.vmap(os_at)(grid)
     # nan: the loop ran away, which counts as too much overshoot
     hit = (os_grid >= target) | jnp.isnan(os_grid)
@@ -105,8 +115,21 @@ def _tune(model_params, model_load, target, zeros, K_min, K_max, n_grid: int, n_
         return jnp.where(over, lo, mid), jnp.where(over, mid, hi)
 
     lo, hi = jax.lax.fori_loop(0, n_bisect, bisect, (lo, hi))
-    logK = jnp.where(reached, jnp.where(idx == 0, grid[0], hi), grid[-1])
-    return TuneResult(jnp.exp(logK), os_at(logK), reached & (idx > 0))
+    os_lo, os_hi = os_at(lo), os_at(hi)
+    jump = ~(os_hi - target <= JUMP_TOL)  # NaN: ran away
+    interior = reached & (idx > 0)
+    logK = jnp.where(interior, jnp.where(jump, lo, hi), jnp.where(reached, grid[0], grid[-1]))
+    os = jnp.where(interior, jnp.where(jump, os_lo, os_hi), os_at(logK))
+    return TuneResult(logK, os, interior & ~jump)
+
+
+@eqx.filter_jit
+def _tune(model_params, model_load, target, zeros, K_min, K_max, n_grid: int, n_bisect: int):
+    def os_at(logK):
+        return step_overshoot(model_params, model_load, jnp.exp(logK), zeros)
+
+    logK, os, reached = _crossing(os_at, jnp.log(K_min), jnp.log(K_max), target, n_grid, n_bisect)
+    return TuneResult(jnp.exp(logK), os, reached)
 
 
 def tune(
@@ -132,7 +155,9 @@ def tune(
 
     **Returns:** a [`TuneResult`][]: the smallest K on the grid's first
     crossing, the overshoot there (within ~(K_max/K_min)^(1/n_grid/2^n_bisect)
-    of the target) and whether the target was bracketed. Warns
+    of the target) and whether the target was bracketed. Where the overshoot
+    jumps past the target (or the loop runs away) at that crossing, the K
+    just below it instead, not reached (`JUMP_TOL`). Warns
     (`TuningWarning`) on concrete values when it was not, saying so where
     the step test diverged already at `K_min` (`TuneResult.diverged`), and
     whether it diverges with no feedback (K = 0) too: then the model is
@@ -146,23 +171,41 @@ def tune(
     z = pid_zeros(model_params, dl) if zeros is None else tuple(jnp.asarray(x) for x in zeros)
     out = _tune(model_params, dl, jnp.asarray(overshoot), z, jnp.asarray(K_min), jnp.asarray(K_max), n_grid, n_bisect)
     if is_concrete(out) and not bool(out.reached):
-        open_loop = None
+        open_loop, above = None, None
         if bool(out.diverged):  # diverged at K_min: does the model run away uncontrolled too?
             open_loop = bool(_ran_away(step_overshoot(model_params, dl, jnp.zeros_like(out.K), z)))
+        elif float(out.overshoot) < float(overshoot) and float(out.K) < float(K_max) * (1.0 - 1e-6):
+            # below the target short of K_max: the overshoot jumped past it just above K
+            above = float(step_overshoot(model_params, dl, out.K * (1.0 + 1e-6), z))
         message = _unbracketed(
-            float(out.overshoot), float(overshoot), float(K_min), float(K_max), float(out.K), open_loop, bool(out.diverged)
+            float(out.overshoot), float(overshoot), float(K_min), float(K_max), float(out.K), open_loop, bool(out.diverged), above
         )
         warnings.warn(message, TuningWarning, stacklevel=2)
     return out
 
 
 def _unbracketed(
-    os: float, target: float, K_min: float, K_max: float, K: float, open_loop: bool | None = None, diverged: bool = False
+    os: float,
+    target: float,
+    K_min: float,
+    K_max: float,
+    K: float,
+    open_loop: bool | None = None,
+    diverged: bool = False,
+    above: float | None = None,
 ) -> str:
     """What `tune`'s warning says where the grid did not bracket the target
     (overshoots as fractions of the step); `diverged`: the step test ran
-    away at `K` (`TuneResult.diverged`), `open_loop`: with K = 0 too."""
+    away at `K` (`TuneResult.diverged`), `open_loop`: with K = 0 too;
+    `above`: where the overshoot jumped past the target just above `K`
+    (`_crossing`), the overshoot there (NaN: ran away)."""
     test = f"the {STEP_DEG:g} deg step test"
+    if above is not None:
+        past = "runs away" if bool(_ran_away(jnp.asarray(above))) else f"overshoots by {above:.3g}"
+        return (
+            f"K tuning: {test}'s overshoot jumps past the target {target:.3g} at K = {K:.4g}: it overshoots by {os:.3g} "
+            f"there and {past} just above, so no K gives the target; K = {K:.4g}, the largest gain below the jump"
+        )
     # unbracketed: either the grid's first K already reaches the target (or runs away), or its last does not
     if diverged:  # a runaway is no overshoot to report: nothing was tuned
         why = (
