@@ -3,11 +3,14 @@ loop, the paper's K-tuning rule, and the combined controller's law."""
 
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from control_ref import feedback_u
 from helpers import make_params
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from diffmuscle import DiscreteLoad, DiscretePlant, SecondOrderLoad, StabilityWarning, discretise, simulate_load
 from diffmuscle.control import (
@@ -121,8 +124,6 @@ _JUMP_BIG = lambda logK: jnp.where(jnp.exp(logK) < 0.5, 0.1, 3.0)  # noqa: E731 
 )
 def test_the_search_stops_below_a_jump_of_the_overshoot(curve, K_want, os_want, reached):
     # a bisection that returned its upper end gave K = 0.5*(1 + 5e-10), a runaway (NaN) or a 300 % overshoot
-    import jax
-
     from diffmuscle.control.tuning import JUMP_TOL, _crossing
 
     logK, os, ok = jax.jit(lambda t: _crossing(curve, jnp.log(1e-4), jnp.log(1e2), t, 25, 30))(0.2)
@@ -140,3 +141,42 @@ def test_a_jump_is_warned_with_the_gain_below_it():
     msg = _unbracketed(0.1, 0.2, 1e-4, 1e2, 0.5, above=float("nan"))
     assert "jumps past the target 0.2 at K = 0.5" in msg and "runs away just above" in msg
     assert "overshoots by 3 just above" in _unbracketed(0.1, 0.2, 1e-4, 1e2, 0.5, above=3.0)
+
+
+@jax.jit
+def _search(curve_params, target):
+    """`_crossing` on a family of overshoot curves whose constants are
+    arguments, so that one compiled search serves every example."""
+    from diffmuscle.control.tuning import _crossing
+
+    kind, K_jump, below, above, gain, power = curve_params
+
+    def os_at(logK):
+        K = jnp.exp(logK)
+        smooth = gain * K**power  # rises through the target where (target/gain)^(1/power) lies in range
+        step = jnp.where(K < K_jump, below, above)  # a jump at K_jump from below the target to above (or NaN)
+        return jnp.where(kind == 0, smooth, step)
+
+    return _crossing(os_at, jnp.log(1e-4), jnp.log(1e2), target, 25, 30)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    K_jump=st.floats(2e-4, 50.0),
+    below=st.floats(-0.5, 0.19),
+    above=st.one_of(st.just(float("nan")), st.floats(0.26, 1e3)),
+)
+def test_a_jump_anywhere_in_the_range_gives_the_gain_below_it(K_jump, below, above):
+    logK, os, reached = _search(jnp.array([1.0, K_jump, below, above, 1.0, 1.0]), 0.2)
+    K = float(jnp.exp(logK))
+    assert K_jump * (1 - 1e-6) <= K < K_jump * (1 + 1e-12)
+    assert float(os) == below and not bool(reached)
+
+
+@settings(max_examples=40, deadline=None)
+@given(K_cross=st.floats(2e-4, 50.0), power=st.floats(0.3, 3.0))
+def test_a_smooth_crossing_anywhere_in_the_range_is_found(K_cross, power):
+    gain = 0.2 / K_cross**power  # gain*K^power = 0.2 at K_cross
+    logK, os, reached = _search(jnp.array([0.0, 1.0, 0.0, 0.0, gain, power]), 0.2)
+    assert float(jnp.exp(logK)) == pytest.approx(K_cross, rel=1e-6)
+    assert float(os) == pytest.approx(0.2, abs=1e-6) and bool(reached)
