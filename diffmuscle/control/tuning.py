@@ -89,7 +89,7 @@ def _ran_away(overshoot):
 JUMP_TOL = 0.05
 
 
-def _crossing(os_at, log_K_min, log_K_max, target, n_grid: int, n_bisect: int) -> TuneResult:
+def _crossing(os_at, log_K_min, log_K_max, target, n_grid: int, n_bisect: int) -> tuple[Array, Array, Array]:
     """The smallest log K where ``os_at(log K) >= target`` (NaN counts as
     above: a runaway), by a log-spaced grid of `n_grid` points over
     ``[log_K_min, log_K_max]``, then `n_bisect` bisection steps between the
@@ -97,7 +97,7 @@ def _crossing(os_at, log_K_min, log_K_max, target, n_grid: int, n_bisect: int) -
     more than `JUMP_TOL` above the target (it jumps there, or runs away),
     the K just below is returned, with ``reached`` False: a gain a bisection
     step past a jump would give a loop that the tuning never meant.
-    **Returns:** a `TuneResult` with ``K`` still in log units."""
+    **Returns:** ``(log K, overshoot, reached)``."""
     grid = jnp.linspace(log_K_min, log_K_max, n_grid)
     os_grid = jax.vmap(os_at)(grid)
     # nan: the loop ran away, which counts as too much overshoot
@@ -120,7 +120,7 @@ def _crossing(os_at, log_K_min, log_K_max, target, n_grid: int, n_bisect: int) -
     interior = reached & (idx > 0)
     logK = jnp.where(interior, jnp.where(jump, lo, hi), jnp.where(reached, grid[0], grid[-1]))
     os = jnp.where(interior, jnp.where(jump, os_lo, os_hi), os_at(logK))
-    return TuneResult(logK, os, interior & ~jump)
+    return logK, os, interior & ~jump
 
 
 @eqx.filter_jit
@@ -201,7 +201,8 @@ def _unbracketed(
     (`_crossing`), the overshoot there (NaN: ran away)."""
     test = f"the {STEP_DEG:g} deg step test"
     if above is not None:
-        past = "runs away" if bool(_ran_away(jnp.asarray(above))) else f"overshoots by {above:.3g}"
+        ran_away = not abs(above) * STEP_DEG <= RUNAWAY_RMS_DEG  # `_ran_away` on the host: NaN ran away
+        past = "runs away" if ran_away else f"overshoots by {above:.3g}"
         return (
             f"K tuning: {test}'s overshoot jumps past the target {target:.3g} at K = {K:.4g}: it overshoots by {os:.3g} "
             f"there and {past} just above, so no K gives the target; K = {K:.4g}, the largest gain below the jump"
