@@ -135,12 +135,32 @@ def test_the_search_stops_below_a_jump_of_the_overshoot(curve, K_want, os_want, 
         assert K < K_want and np.isfinite(float(curve(logK)))  # below the jump, where the curve is finite
 
 
-def test_a_jump_is_warned_with_the_gain_below_it():
+def test_a_jump_is_warned_with_both_sides():
     from diffmuscle.control.tuning import _unbracketed
 
-    msg = _unbracketed(0.1, 0.2, 1e-4, 1e2, 0.5, above=float("nan"))
-    assert "jumps past the target 0.2 at K = 0.5" in msg and "runs away just above" in msg
-    assert "overshoots by 3 just above" in _unbracketed(0.1, 0.2, 1e-4, 1e2, 0.5, above=3.0)
+    msg = _unbracketed(0.1, 0.2, 1e-4, 1e2, 0.5, jump=(0.1, float("nan")))
+    assert "jumps across the target 0.2 at K = 0.5, from 0.1 to a runaway" in msg and "(overshoot 0.1)" in msg
+    assert "from 0.1 to 3, so no K gives it" in _unbracketed(0.1, 0.2, 1e-4, 1e2, 0.5, jump=(0.1, 3.0))
+
+
+def test_a_real_jump_of_the_overshoot_is_tuned_to_its_nearer_side():
+    # one of 151 jumps among 1920 tunings of truth_family(10, 1-3) on the 32 paper loads: the step
+    # test's overshoot jumps from 0.199 to 0.275 at K = 1.233, and the bisection returned the upper side
+    import warnings as w
+
+    from diffmuscle.control.tuning import step_overshoot
+    from diffmuscle.truths import truth_family
+
+    truth, load = truth_family(10, 1)[5], SecondOrderLoad.from_natural(100.0, 2.0, 1.0, 85.0)
+    with w.catch_warnings():
+        w.simplefilter("error")  # within JUMP_TOL of the target: nothing to warn of
+        res = tune(truth, load, 0.20)
+    K = float(res.K)
+    dl = discretise(load, truth.T_sp_s)
+    above = float(step_overshoot(truth, dl, K * (1 + 1e-6)))
+    assert above > 0.25  # the jump is there, just past K
+    assert 0.19 < float(res.overshoot) < 0.20 and bool(res.reached)
+    assert float(res.overshoot) == pytest.approx(float(step_overshoot(truth, dl, K)), abs=1e-12)
 
 
 @jax.jit
@@ -164,13 +184,26 @@ def _search(curve_params, target):
 @given(
     K_jump=st.floats(2e-4, 50.0),
     below=st.floats(-0.5, 0.19),
-    above=st.one_of(st.just(float("nan")), st.floats(0.26, 1e3)),
+    above=st.one_of(st.just(float("nan")), st.floats(0.2001, 1e3)),
 )
-def test_a_jump_anywhere_in_the_range_gives_the_gain_below_it(K_jump, below, above):
+def test_a_jump_anywhere_in_the_range_gives_the_side_nearer_the_target(K_jump, below, above):
     logK, os, reached = _search(jnp.array([1.0, K_jump, below, above, 1.0, 1.0]), 0.2)
     K = float(jnp.exp(logK))
-    assert K_jump * (1 - 1e-6) <= K < K_jump * (1 + 1e-12)
-    assert float(os) == below and not bool(reached)
+    runaway = not abs(above) * 5.0 <= 360.0
+    if runaway or 0.2 - below < above - 0.2:  # the lower side: just below the jump
+        assert K_jump * (1 - 1e-6) <= K < K_jump and float(os) == below
+        assert bool(reached) is (0.2 - below <= 0.05)
+    else:  # the upper side, just above it (as before the fix)
+        assert K_jump <= K <= K_jump * (1 + 1e-6) and float(os) == above
+        assert bool(reached) is (above - 0.2 <= 0.05)
+
+
+@settings(max_examples=40, deadline=None)
+@given(K_jump=st.floats(2e-4, 50.0), below=st.floats(0.15, 0.1999), above=st.floats(0.2001, 0.25))
+def test_a_small_jump_gives_the_nearer_side_reached(K_jump, below, above):
+    # a jump within JUMP_TOL on both sides (147 of 151 jumps seen on random truths): the nearer side, reached
+    logK, os, reached = _search(jnp.array([1.0, K_jump, below, above, 1.0, 1.0]), 0.2)
+    assert float(os) == (below if 0.2 - below < above - 0.2 else above) and bool(reached)
 
 
 @settings(max_examples=40, deadline=None)

@@ -149,7 +149,7 @@ def run(args) -> int:
                 warnings.warn(
                     f"K tuning of controller {e['controller']!r}: the step test's search range did not bracket the "
                     f"overshoot target for {e['n_K_unbracketed']} of {e['n']} trials (K at the range's edge, or "
-                    "just below a jump of the overshoot past it); they are marked K_tuning 'unbracketed' in the results",
+                    "beside a jump of the overshoot across it); they are marked K_tuning 'unbracketed' in the results",
                     TuningWarning,
                     stacklevel=1,
                 )

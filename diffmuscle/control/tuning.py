@@ -37,7 +37,8 @@ STEP_N = 100
 
 class TuneResult(NamedTuple):
     """`K` (u per deg), the `overshoot` it gives, and `reached` (bool): whether
-    the grid bracketed the target. `diverged`: the step test ran away at the
+    the grid bracketed the target and the overshoot at K lies within
+    `JUMP_TOL` of it (where it jumps across the target, it may not). `diverged`: the step test ran away at the
     K returned (the grid's smallest K already did), so no K was tuned."""
 
     K: Array
@@ -83,20 +84,27 @@ def _ran_away(overshoot):
     return ~(jnp.abs(overshoot) * STEP_DEG <= RUNAWAY_RMS_DEG)  # NaN compares False: ran away
 
 
-# Overshoot (fraction of the step) above the target that the bisection's upper end may keep:
-# more, and the crossing is a jump (the overshoot leaps past the target, or the loop runs away,
-# between two gains a bisection step apart), where the lower end is returned instead.
+# How far (a fraction of the step) the overshoot at the tuned K may lie from the target for the
+# target to count as reached, where the overshoot jumps across it.
 JUMP_TOL = 0.05
+# The bisection ends within ~1e-9 of a continuous crossing; more than this above the target just
+# past it, and the overshoot jumped across the target (or the loop ran away) between two gains a
+# bisection step apart (the dynamic factor's branches make it discontinuous in K).
+_CONTINUOUS_TOL = 1e-6
 
 
 def _crossing(os_at, log_K_min, log_K_max, target, n_grid: int, n_bisect: int) -> tuple[Array, Array, Array]:
     """The smallest log K where ``os_at(log K) >= target`` (NaN counts as
     above: a runaway), by a log-spaced grid of `n_grid` points over
     ``[log_K_min, log_K_max]``, then `n_bisect` bisection steps between the
-    first two that bracket it. Where the overshoot just above that K is
-    more than `JUMP_TOL` above the target (it jumps there, or runs away),
-    the K just below is returned, with ``reached`` False: a gain a bisection
-    step past a jump would give a loop that the tuning never meant.
+    first two that bracket it.
+
+    Where the overshoot jumps across the target there (it lies more than
+    `_CONTINUOUS_TOL` above it just past the crossing, or the loop runs
+    away), the side of the jump whose overshoot is nearer the target is
+    returned, never a runaway: on random truths the upper side of a jump
+    from 0.17 to 0.27 was returned before. ``reached``: the grid bracketed
+    the target and the overshoot returned is within `JUMP_TOL` of it.
     **Returns:** ``(log K, overshoot, reached)``."""
     grid = jnp.linspace(log_K_min, log_K_max, n_grid)
     os_grid = jax.vmap(os_at)(grid)
@@ -115,12 +123,13 @@ def _crossing(os_at, log_K_min, log_K_max, target, n_grid: int, n_bisect: int) -
         return jnp.where(over, lo, mid), jnp.where(over, mid, hi)
 
     lo, hi = jax.lax.fori_loop(0, n_bisect, bisect, (lo, hi))
-    os_lo, os_hi = os_at(lo), os_at(hi)
-    jump = ~(os_hi - target <= JUMP_TOL)  # NaN: ran away
+    os_lo, os_hi = os_at(lo), os_at(hi)  # os_lo < target by the bisection's invariant
+    jump = ~(os_hi - target <= _CONTINUOUS_TOL)  # NaN: ran away
+    take_lo = jump & (_ran_away(os_hi) | (target - os_lo < os_hi - target))
     interior = reached & (idx > 0)
-    logK = jnp.where(interior, jnp.where(jump, lo, hi), jnp.where(reached, grid[0], grid[-1]))
-    os = jnp.where(interior, jnp.where(jump, os_lo, os_hi), os_at(logK))
-    return logK, os, interior & ~jump
+    logK = jnp.where(interior, jnp.where(take_lo, lo, hi), jnp.where(reached, grid[0], grid[-1]))
+    os = jnp.where(interior, jnp.where(take_lo, os_lo, os_hi), os_at(logK))
+    return logK, os, interior & (jnp.abs(os - target) <= JUMP_TOL)
 
 
 @eqx.filter_jit
@@ -156,8 +165,9 @@ def tune(
     **Returns:** a [`TuneResult`][]: the smallest K on the grid's first
     crossing, the overshoot there (within ~(K_max/K_min)^(1/n_grid/2^n_bisect)
     of the target) and whether the target was bracketed. Where the overshoot
-    jumps past the target (or the loop runs away) at that crossing, the K
-    just below it instead, not reached (`JUMP_TOL`). Warns
+    jumps across the target at that crossing, the side of the jump nearer
+    the target, never a runaway, and reached only if within `JUMP_TOL` of
+    it (`_crossing`). Warns
     (`TuningWarning`) on concrete values when it was not, saying so where
     the step test diverged already at `K_min` (`TuneResult.diverged`), and
     whether it diverges with no feedback (K = 0) too: then the model is
@@ -171,14 +181,14 @@ def tune(
     z = pid_zeros(model_params, dl) if zeros is None else tuple(jnp.asarray(x) for x in zeros)
     out = _tune(model_params, dl, jnp.asarray(overshoot), z, jnp.asarray(K_min), jnp.asarray(K_max), n_grid, n_bisect)
     if is_concrete(out) and not bool(out.reached):
-        open_loop, above = None, None
+        open_loop, jump = None, None
         if bool(out.diverged):  # diverged at K_min: does the model run away uncontrolled too?
             open_loop = bool(_ran_away(step_overshoot(model_params, dl, jnp.zeros_like(out.K), z)))
-        elif float(out.overshoot) < float(overshoot) and float(out.K) < float(K_max) * (1.0 - 1e-6):
-            # below the target short of K_max: the overshoot jumped past it just above K
-            above = float(step_overshoot(model_params, dl, out.K * (1.0 + 1e-6), z))
+        elif float(K_min) * (1.0 + 1e-6) < float(out.K) < float(K_max) * (1.0 - 1e-6):
+            # inside the range yet not reached: the overshoot jumped across the target at K
+            jump = tuple(float(step_overshoot(model_params, dl, out.K * f, z)) for f in (1.0 - 1e-6, 1.0 + 1e-6))
         message = _unbracketed(
-            float(out.overshoot), float(overshoot), float(K_min), float(K_max), float(out.K), open_loop, bool(out.diverged), above
+            float(out.overshoot), float(overshoot), float(K_min), float(K_max), float(out.K), open_loop, bool(out.diverged), jump
         )
         warnings.warn(message, TuningWarning, stacklevel=2)
     return out
@@ -192,20 +202,22 @@ def _unbracketed(
     K: float,
     open_loop: bool | None = None,
     diverged: bool = False,
-    above: float | None = None,
+    jump: tuple[float, float] | None = None,
 ) -> str:
-    """What `tune`'s warning says where the grid did not bracket the target
-    (overshoots as fractions of the step); `diverged`: the step test ran
-    away at `K` (`TuneResult.diverged`), `open_loop`: with K = 0 too;
-    `above`: where the overshoot jumped past the target just above `K`
-    (`_crossing`), the overshoot there (NaN: ran away)."""
+    """What `tune`'s warning says where no K within `JUMP_TOL` of the target
+    was found (overshoots as fractions of the step); `diverged`: the step
+    test ran away at `K` (`TuneResult.diverged`), `open_loop`: with K = 0
+    too; `jump`: where the overshoot jumped across the target at `K`
+    (`_crossing`), the overshoots just below and just above it (NaN: ran
+    away)."""
     test = f"the {STEP_DEG:g} deg step test"
-    if above is not None:
+    if jump is not None:
+        below, above = jump
         ran_away = not abs(above) * STEP_DEG <= RUNAWAY_RMS_DEG  # `_ran_away` on the host: NaN ran away
-        past = "runs away" if ran_away else f"overshoots by {above:.3g}"
         return (
-            f"K tuning: {test}'s overshoot jumps past the target {target:.3g} at K = {K:.4g}: it overshoots by {os:.3g} "
-            f"there and {past} just above, so no K gives the target; K = {K:.4g}, the largest gain below the jump"
+            f"K tuning: {test}'s overshoot jumps across the target {target:.3g} at K = {K:.4g}, from {below:.3g} to "
+            + ("a runaway" if ran_away else f"{above:.3g}")
+            + f", so no K gives it; K = {K:.4g}, the side nearer the target (overshoot {os:.3g})"
         )
     # unbracketed: either the grid's first K already reaches the target (or runs away), or its last does not
     if diverged:  # a runaway is no overshoot to report: nothing was tuned

@@ -137,8 +137,8 @@ class StudyResult:
     (the controller gain; NaN where it does not apply: a compensator) and
     ``K_tuning``: ``bracketed`` where the paper's step test found K,
     ``unbracketed`` where its search range did not bracket the overshoot
-    target (K is then the range's edge, or just below a jump of the
-    overshoot past the target; `control.tune`), ``given`` where
+    target (K is then the range's edge, or beside a jump of the overshoot
+    across the target; `control.tune`), ``given`` where
     the config gave K, empty for a compensator."""
 
     table: Table
