@@ -3,8 +3,8 @@ one for which a 5 deg step, with controller and plant both the discrete
 model and the trial's load, overshoots by a chosen fraction.
 
 `tune` is one jitted function (a log-spaced grid, then bisection between the
-first two grid points that bracket the target, `_crossing`), so a batch of models and
-loads is tuned with `eqx.filter_vmap` in one call.
+first two grid points that bracket the target, `_crossing`), so a batch of
+models and loads is tuned with `eqx.filter_vmap` in one call.
 """
 
 from __future__ import annotations
@@ -38,8 +38,9 @@ STEP_N = 100
 class TuneResult(NamedTuple):
     """`K` (u per deg), the `overshoot` it gives, and `reached` (bool): whether
     the grid bracketed the target and the overshoot at K lies within
-    `JUMP_TOL` of it (where it jumps across the target, it may not). `diverged`: the step test ran away at the
-    K returned (the grid's smallest K already did), so no K was tuned."""
+    `JUMP_TOL` of it (where it jumps across the target, it may not).
+    `diverged`: the step test ran away at the K returned (the grid's
+    smallest K already did), so no K was tuned."""
 
     K: Array
     overshoot: Array
@@ -79,9 +80,15 @@ def step_overshoot(
     return (jnp.max(phi[k0:]) - (rest + step_deg)) / step_deg
 
 
+def _held(overshoot):
+    """Whether a step test's overshoot (a fraction of `STEP_DEG`; an array or
+    a host float) stays within a full turn of its target; NaN compares False."""
+    return abs(overshoot) * STEP_DEG <= RUNAWAY_RMS_DEG
+
+
 def _ran_away(overshoot):
-    """`TuneResult.diverged` of a step test's overshoot (a fraction of `STEP_DEG`)."""
-    return ~(jnp.abs(overshoot) * STEP_DEG <= RUNAWAY_RMS_DEG)  # NaN compares False: ran away
+    """`TuneResult.diverged` of a step test's overshoot (an array)."""
+    return ~_held(overshoot)
 
 
 # How far (a fraction of the step) the overshoot at the tuned K may lie from the target for the
@@ -128,7 +135,8 @@ def _crossing(os_at, log_K_min, log_K_max, target, n_grid: int, n_bisect: int) -
     take_lo = jump & (_ran_away(os_hi) | (target - os_lo < os_hi - target))
     interior = reached & (idx > 0)
     logK = jnp.where(interior, jnp.where(take_lo, lo, hi), jnp.where(reached, grid[0], grid[-1]))
-    os = jnp.where(interior, jnp.where(take_lo, os_lo, os_hi), os_at(logK))
+    # at the grid's ends the overshoot is the grid's own
+    os = jnp.where(interior, jnp.where(take_lo, os_lo, os_hi), jnp.where(reached, os_grid[0], os_grid[-1]))
     return logK, os, interior & (jnp.abs(os - target) <= JUMP_TOL)
 
 
@@ -213,10 +221,9 @@ def _unbracketed(
     test = f"the {STEP_DEG:g} deg step test"
     if jump is not None:
         below, above = jump
-        ran_away = not abs(above) * STEP_DEG <= RUNAWAY_RMS_DEG  # `_ran_away` on the host: NaN ran away
         return (
             f"K tuning: {test}'s overshoot jumps across the target {target:.3g} at K = {K:.4g}, from {below:.3g} to "
-            + ("a runaway" if ran_away else f"{above:.3g}")
+            + (f"{above:.3g}" if _held(above) else "a runaway")
             + f", so no K gives it; K = {K:.4g}, the side nearer the target (overshoot {os:.3g})"
         )
     # unbracketed: either the grid's first K already reaches the target (or runs away), or its last does not
